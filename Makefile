@@ -1,0 +1,34 @@
+# Set-up and the two entry points the README promises. Works on a fresh clone.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup run test lint bench clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	# torch first and pinned, so nothing resolves a multi-GB CUDA build on a CPU machine.
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# The main job on the embedded default data: ingest it into data/store, then inspect the store.
+run: $(STAMP)
+	$(BIN)/ecd ingest --out data/store
+	$(BIN)/ecd inspect data/store
+
+test: $(STAMP)
+	$(BIN)/pytest -m "not slow" -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+bench: $(STAMP)
+	$(BIN)/ecd bench ingest --records 200 --workers 1,2
+
+clean:
+	rm -rf data/default data/store

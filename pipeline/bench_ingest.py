@@ -1,0 +1,73 @@
+"""`ecd bench ingest`: ingest and loader throughput on a real WOMD record replicated N times."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from pipeline.errors import InputError
+from pipeline.ingest import IngestConfig, run
+from pipeline.loader import ScenarioStore
+from pipeline.tfrecord import TFRecordWriter, iter_records
+from pipeline.womd import decode_scenario, encode_scenario, fallback_scenario_id
+
+
+def replicate(source: Path, records: int, out: Path) -> Path:
+    """Write `records` copies of the first record of `source`, each with its own scenario id."""
+    if not source.is_file():
+        raise InputError(f"{source}: benchmark source not found (pass --source)")
+    first = next(iter(iter_records(source)), None)
+    if first is None:
+        raise InputError(f"{source}: no records")
+    base = decode_scenario(first[1], fallback_scenario_id(source, 0))
+    with TFRecordWriter(out) as w:
+        for k in range(records):
+            w.write(encode_scenario(dataclasses.replace(base, scenario_id=f"{base.scenario_id}-{k:05d}")))
+    return out
+
+
+def run_bench(source: Path, records: int, worker_counts: list[int], batch: int, device: str) -> str:
+    """Run the benchmark and return a Markdown report."""
+    lines = [
+        f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
+        f"torch {torch.__version__}; loader device {device}",
+        f"input: {records} copies of {source.name}",
+        "",
+        "| stage | workers | scenarios | seconds | scenarios/s | scenarios/s/core | store / TFRecord bytes |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory(prefix="ecd-bench-") as tmp:
+        tfrecord = replicate(source, records, Path(tmp) / "bench.tfrecord")
+        input_bytes = tfrecord.stat().st_size
+        store = None
+        for workers in worker_counts:
+            store = Path(tmp) / f"store-w{workers}"
+            cfg = IngestConfig(sources=(str(tfrecord),), out=store, records_per_shard=16)
+            t0 = time.perf_counter()
+            result = run(cfg, workers=workers)
+            dt = time.perf_counter() - t0
+            rate = result.num_scenarios / dt
+            lines.append(
+                f"| ingest | {workers} | {result.num_scenarios} | {dt:.2f} | {rate:.1f} | {rate / workers:.1f} | "
+                f"{result.store_bytes / input_bytes:.3f} |"
+            )
+        assert store is not None
+        reader = ScenarioStore(store)
+        ids = reader.ids("train")
+        for label, shuffle in (("load (store order)", False), ("load (shuffled)", True)):
+            reader = ScenarioStore(store)  # cold cache
+            t0 = time.perf_counter()
+            n = 0
+            for scenario in reader.batches("train", batch, device=device, ids=ids, shuffle=shuffle):
+                n += scenario.batch_size
+            if device == "cuda":
+                torch.cuda.synchronize()
+            dt = time.perf_counter() - t0
+            lines.append(f"| {label}, batch {batch} | 1 | {n} | {dt:.2f} | {n / dt:.1f} | {n / dt:.1f} | |")
+    return "\n".join(lines)

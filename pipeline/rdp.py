@@ -1,0 +1,90 @@
+"""Ramer–Douglas–Peucker simplification of many polylines at once, without recursion.
+
+Recursive RDP splits every interval at its farthest interior point while that distance exceeds
+epsilon; the splits of different intervals are independent. So all intervals of all polylines
+are refined together, one vectorised round per recursion depth:
+
+    keep = first and last point of every polyline
+    repeat: for each interval between consecutive kept points, d* = max distance of its interior
+            points to the segment; keep the first point reaching d* where d* > epsilon
+    until no interval splits
+
+Distance is to the segment (not the infinite line), as in GEOS/shapely `simplify`, so closed
+loops (first point == last point) simplify sensibly. The result equals recursive RDP.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance of points p (N, 2) to segments a-b (N, 2) each. Metres in, metres out."""
+    ab = b - a
+    ap = p - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    t = np.divide(np.einsum("ij,ij->i", ap, ab), denom, out=np.zeros_like(denom), where=denom > 0)
+    closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    return np.hypot(*(p - closest).T)
+
+
+def rdp_keep(points: np.ndarray, starts: np.ndarray, epsilon: float) -> np.ndarray:
+    """Which points RDP keeps.
+
+    points: (N, 2) float, polylines stored back to back.
+    starts: (N,) bool, True at the first point of each polyline (starts[0] must be True).
+    epsilon: tolerance in metres (a point is kept if it is farther than epsilon).
+    Returns keep: (N,) bool.
+    """
+    n = points.shape[0]
+    keep = np.zeros(n, dtype=bool)
+    if n == 0:
+        return keep
+    if not starts[0]:
+        raise ValueError("starts[0] must be True")
+    pts = points.astype(np.float64, copy=False)
+    ends = np.roll(starts, -1)
+    ends[-1] = True
+    keep |= starts | ends
+    index = np.arange(n)
+    while True:
+        kept = np.flatnonzero(keep)  # (K,) sorted
+        interval = np.searchsorted(kept, index, side="right") - 1  # interval id of each point
+        interior = ~keep
+        if not interior.any():
+            return keep
+        cand = np.flatnonzero(interior)
+        iv = interval[cand]
+        a, b = kept[iv], kept[iv + 1]
+        d = point_segment_distance(pts[cand], pts[a], pts[b])
+        best = np.full(kept.shape[0], -1.0)
+        np.maximum.at(best, iv, d)
+        split = (d == best[iv]) & (d > epsilon)
+        if not split.any():
+            return keep
+        # First point reaching the maximum in each interval (ties -> lowest index, as GEOS).
+        _, first = np.unique(iv[split], return_index=True)
+        keep[cand[np.flatnonzero(split)[first]]] = True
+
+
+def rdp_reference(points: np.ndarray, epsilon: float) -> np.ndarray:
+    """Plain recursive RDP of one polyline (test reference). Returns keep (N,) bool."""
+    n = len(points)
+    keep = np.zeros(n, dtype=bool)
+    if n == 0:
+        return keep
+    keep[0] = keep[-1] = True
+
+    def recurse(i: int, j: int) -> None:
+        if j - i < 2:
+            return
+        d = point_segment_distance(points[i + 1 : j], np.repeat(points[i : i + 1], j - i - 1, 0),
+                                   np.repeat(points[j : j + 1], j - i - 1, 0))  # fmt: skip
+        k = int(np.argmax(d))
+        if d[k] > epsilon:
+            keep[i + 1 + k] = True
+            recurse(i, i + 1 + k)
+            recurse(i + 1 + k, j)
+
+    recurse(0, n - 1)
+    return keep

@@ -1,0 +1,68 @@
+"""`ecd inspect`: counts, sizes, agent/type statistics and the manifest summary of a store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import polars as pl
+import pyarrow.parquet as pq
+
+from pipeline.errors import InputError
+from pipeline.ingest import read_manifest
+from pipeline.loader import padded_list
+
+_TYPE_NAMES = {1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
+
+
+def _mib(n: int) -> str:
+    return f"{n / 2**20:.2f} MiB"
+
+
+def describe(store: Path) -> str:
+    """A human-readable multi-line summary of the store."""
+    manifest = read_manifest(store)
+    if manifest is None:
+        raise InputError(f"{store}: not a scenario store (no manifest.json; was ingest interrupted?)")
+    lines = [f"store {store}  (format {manifest.get('format')}, schema v{manifest.get('schema_version')})"]
+    for split, entry in sorted(manifest["splits"].items()):
+        files = [str(store / s["path"]) for s in entry["shards"]]
+        ratio = entry["num_bytes"] / max(entry["input_bytes"], 1)
+        code = entry.get("code_version", {})
+        lines += [
+            "",
+            f"split={split}: {entry['num_scenarios']} scenarios in {len(files)} shards, "
+            f"{_mib(entry['num_bytes'])} ({ratio:.2f}x of {_mib(entry['input_bytes'])} TFRecord input), "
+            f"{entry['num_rejected']} rejected"
+            + (f" (see {entry['rejects_report']})" if entry["num_rejected"] else ""),
+            f"  inputs: {len(entry['inputs'])} files, {sum(x['records'] for x in entry['inputs'])} records; "
+            f"jobs: {entry['num_jobs']}; code {code.get('package')} git {str(code.get('git_commit'))[:10]}"
+            + (" (dirty)" if code.get("git_dirty") else ""),
+            f"  segments: {entry['config']['segments']}",
+        ]
+        if not files:
+            continue
+        frame = pl.scan_parquet(files).select(
+            "num_valid_current", "num_vehicles", "num_pedestrians", "num_cyclists", "num_roadgraph_points",
+            "sdc_speed_current", "sdc_route_length",
+            pl.col("route_seg_index").list.len().alias("route_segments"),
+            pl.col("edge_seg_index").list.len().alias("edge_segments"),
+        ).collect()  # fmt: skip
+        stats = frame.describe(percentiles=(0.5,))
+        lines.append("  per scenario (mean / min / median / max):")
+        for col in frame.columns:
+            row = {r["statistic"]: r[col] for r in stats.select("statistic", col).to_dicts()}
+            lines.append(
+                f"    {col:<22} {row['mean']:>10.2f} {row['min']:>10.2f} {row['50%']:>10.2f} {row['max']:>10.2f}"
+            )
+        totals = {name: 0 for name in _TYPE_NAMES.values()}
+        for path in files:
+            t = pq.read_table(path, columns=["object_type", "traj_valid", "num_steps"])
+            types, _ = padded_list(t.column("object_type"), fill=-1)  # (n, A)
+            n, a = types.shape
+            steps = int(t.column("num_steps")[0].as_py()) if n else 0
+            valid, _ = padded_list(t.column("traj_valid"), a * steps, False)
+            present = valid.reshape(n, a, steps).any(axis=-1)  # (n, A)
+            for code, name in _TYPE_NAMES.items():
+                totals[name] += int(((types == code) & present).sum())
+        lines.append("  objects valid at any step: " + ", ".join(f"{k} {v}" for k, v in totals.items()))
+    return "\n".join(lines)

@@ -1,0 +1,171 @@
+"""The Parquet scenario store's row schema: one row per scenario (docs/store.md).
+
+Per-object/per-step arrays are flattened row-major into list columns: `traj_x` holds (A, T)
+as A*T values, `rg_xyz` holds (R, 3) as 3*R values; the row's `num_objects`, `num_steps`,
+`num_roadgraph_points` and `num_traffic_lights` give the shapes back. Float columns are float32
+with the record's exact bits; 0/1 int64 features (valid flags) are stored as bool.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from pipeline.segments import SegmentConfig, road_edge_segments, route_segments
+from pipeline.womd import (
+    CURRENT_STEP,
+    NUM_STEPS,
+    PATH_FIELDS,
+    TL_FLOAT_FIELDS,
+    TL_INT_FIELDS,
+    TRACK_FLOAT_FIELDS,
+    WomdScenario,
+)
+
+SCHEMA_VERSION = 1
+
+_F32, _I64, _BOOL = pa.float32(), pa.int64(), pa.bool_()
+SEGMENT_FLOAT_FIELDS = ("x", "y", "width", "length", "yaw")
+
+
+def _list(t: pa.DataType) -> pa.DataType:
+    return pa.list_(t)
+
+
+def _fields() -> list[pa.Field]:
+    f = [
+        pa.field("scenario_id", pa.string(), nullable=False),
+        pa.field("source_file", pa.string(), nullable=False),
+        pa.field("source_record", _I64, nullable=False),
+        pa.field("num_objects", pa.int32(), nullable=False),
+        pa.field("num_steps", pa.int32(), nullable=False),
+        pa.field("num_roadgraph_points", pa.int32(), nullable=False),
+        pa.field("num_traffic_lights", pa.int32(), nullable=False),
+        pa.field("sdc_index", pa.int32(), nullable=False),
+        # Summary columns for queries (derived, cheap).
+        pa.field("num_valid_current", pa.int32(), nullable=False),
+        pa.field("num_vehicles", pa.int32(), nullable=False),
+        pa.field("num_pedestrians", pa.int32(), nullable=False),
+        pa.field("num_cyclists", pa.int32(), nullable=False),
+        pa.field("sdc_speed_current", _F32, nullable=False),
+        pa.field("sdc_route_length", _F32, nullable=False),
+        # Objects (A,).
+        pa.field("object_id", _list(_F32)),
+        pa.field("object_type", _list(_F32)),
+        pa.field("is_sdc", _list(_I64)),
+        pa.field("tracks_to_predict", _list(_I64)),
+        pa.field("objects_of_interest", _list(_I64)),
+        pa.field("difficulty_level", _list(_I64), nullable=True),
+    ]
+    # Tracks (A, T).
+    f += [pa.field(f"traj_{n}", _list(_F32)) for n in TRACK_FLOAT_FIELDS]
+    f += [pa.field("traj_valid", _list(_BOOL)), pa.field("traj_timestamp_micros", _list(_I64))]
+    # Roadgraph (R, 3) and (R,).
+    f += [
+        pa.field("rg_xyz", _list(_F32)),
+        pa.field("rg_dir", _list(_F32)),
+        pa.field("rg_id", _list(_I64)),
+        pa.field("rg_type", _list(_I64)),
+        pa.field("rg_valid", _list(_BOOL)),
+    ]
+    # Traffic lights (T, L); null when the record has none.
+    f += [pa.field(f"tl_{n}", _list(_BOOL if n == "valid" else _I64), nullable=True) for n in TL_INT_FIELDS]
+    f += [pa.field(f"tl_{n}", _list(_F32), nullable=True) for n in TL_FLOAT_FIELDS]
+    f += [pa.field("tl_timestamp_micros", _list(_I64), nullable=True)]
+    # Optional path samples (WOMD v1.3.1), flat as in the record.
+    f += [pa.field(f"path_{n}", _list(_F32 if k == "float" else _I64), nullable=True) for n, k in PATH_FIELDS.items()]
+    # Static rectangles in world frame (SPEC §3), from RDP at ingest.
+    f += [pa.field(f"route_seg_{n}", _list(_F32)) for n in SEGMENT_FLOAT_FIELDS]
+    f += [pa.field("route_seg_index", _list(pa.int32()))]
+    f += [pa.field(f"edge_seg_{n}", _list(_F32)) for n in SEGMENT_FLOAT_FIELDS]
+    f += [
+        pa.field("edge_seg_index", _list(pa.int32())),
+        pa.field("edge_seg_polyline_id", _list(_I64)),
+        pa.field("edge_seg_type", _list(_I64)),
+    ]
+    return f
+
+
+SCHEMA = pa.schema(_fields())
+
+
+def scenario_row(s: WomdScenario, source_file: str, source_record: int, cfg: SegmentConfig) -> dict:
+    """One scenario -> {column: scalar or 1-D numpy array} in SCHEMA order."""
+    sdc = s.sdc_index
+    valid_now = s.valid[:, CURRENT_STEP]
+    types_now = s.object_type[valid_now]
+    route, route_width = route_segments(s, cfg)
+    edges, edge_ids, edge_types = road_edge_segments(s, cfg)
+    row: dict = {
+        "scenario_id": s.scenario_id,
+        "source_file": source_file,
+        "source_record": source_record,
+        "num_objects": s.num_objects,
+        "num_steps": NUM_STEPS,
+        "num_roadgraph_points": int(s.rg_id.shape[0]),
+        "num_traffic_lights": 0 if s.tl is None else int(s.tl["state"].shape[1]),
+        "sdc_index": sdc,
+        "num_valid_current": int(valid_now.sum()),
+        "num_vehicles": int((types_now == 1).sum()),
+        "num_pedestrians": int((types_now == 2).sum()),
+        "num_cyclists": int((types_now == 3).sum()),
+        "sdc_speed_current": float(
+            np.hypot(s.tracks["velocity_x"][sdc, CURRENT_STEP], s.tracks["velocity_y"][sdc, CURRENT_STEP])
+        ),
+        "sdc_route_length": float(route.length.sum()),
+        "object_id": s.object_id,
+        "object_type": s.object_type,
+        "is_sdc": s.is_sdc,
+        "tracks_to_predict": s.tracks_to_predict,
+        "objects_of_interest": s.objects_of_interest,
+        "difficulty_level": s.difficulty_level,
+    }
+    for n in TRACK_FLOAT_FIELDS:
+        row[f"traj_{n}"] = s.tracks[n].ravel()
+    row["traj_valid"] = s.valid.ravel()
+    row["traj_timestamp_micros"] = s.timestamp_micros.ravel()
+    row.update(rg_xyz=s.rg_xyz.ravel(), rg_dir=s.rg_dir.ravel(), rg_id=s.rg_id, rg_type=s.rg_type, rg_valid=s.rg_valid)
+    for n in TL_INT_FIELDS + TL_FLOAT_FIELDS:
+        value = None if s.tl is None else s.tl[n].ravel()
+        row[f"tl_{n}"] = value.astype(bool) if (n == "valid" and value is not None) else value
+    row["tl_timestamp_micros"] = s.tl_timestamp_micros
+    for n in PATH_FIELDS:
+        row[f"path_{n}"] = s.paths.get(n)
+    n_route, n_edge = len(route), len(edges)
+    row.update(
+        route_seg_x=route.x, route_seg_y=route.y, route_seg_width=np.full(n_route, route_width, np.float32),
+        route_seg_length=route.length, route_seg_yaw=route.yaw, route_seg_index=np.arange(n_route, dtype=np.int32),
+        edge_seg_x=edges.x, edge_seg_y=edges.y, edge_seg_width=np.full(n_edge, cfg.edge_width, np.float32),
+        edge_seg_length=edges.length, edge_seg_yaw=edges.yaw, edge_seg_index=np.arange(n_edge, dtype=np.int32),
+        edge_seg_polyline_id=edge_ids, edge_seg_type=edge_types,
+    )  # fmt: skip
+    return row
+
+
+def _list_column(values: list, field: pa.Field) -> pa.Array:
+    """Rows of 1-D numpy arrays (or None) -> a ListArray built from one concatenated buffer."""
+    value_type = field.type.value_type
+    lengths = np.array([0 if v is None else len(v) for v in values], dtype=np.int32)
+    offsets = np.zeros(len(values) + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    parts = [v for v in values if v is not None]
+    np_dtype = value_type.to_pandas_dtype()
+    flat = np.concatenate(parts).astype(np_dtype, copy=False) if parts else np.zeros(0, np_dtype)
+    mask = np.array([v is None for v in values])
+    offsets_arr = pa.array(offsets, type=pa.int32())
+    arr = pa.ListArray.from_arrays(
+        offsets_arr, pa.array(flat, type=value_type), mask=pa.array(mask) if mask.any() else None
+    )
+    return arr.cast(field.type) if arr.type != field.type else arr
+
+
+def rows_to_table(rows: list[dict]) -> pa.Table:
+    """Rows from `scenario_row` -> a pa.Table with SCHEMA (empty table for no rows)."""
+    columns = []
+    for field in SCHEMA:
+        values = [r[field.name] for r in rows]
+        if pa.types.is_list(field.type):
+            columns.append(_list_column(values, field))
+        else:
+            columns.append(pa.array(values, type=field.type))
+    return pa.Table.from_arrays(columns, schema=SCHEMA)

@@ -1,0 +1,105 @@
+"""Resumption after a real kill, determinism across worker counts, and job arrays."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from pipeline.ingest import IngestConfig, run
+from pipeline.loader import ScenarioStore
+from pipeline.procedural import write_scenarios
+
+RECORDS, PER_SHARD = 150, 3
+
+
+@pytest.fixture(scope="module")
+def big_file(tmp_path_factory) -> Path:
+    return write_scenarios(tmp_path_factory.mktemp("big") / "big.tfrecord", RECORDS, seed=11, prefix="big")
+
+
+@pytest.fixture(scope="module")
+def reference(big_file, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ref") / "store"
+    run(IngestConfig(sources=(str(big_file),), out=out, records_per_shard=PER_SHARD))
+    return out
+
+
+def _shards(store: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted((store / "scenarios" / "split=train").glob("part-*.parquet"))}
+
+
+def _manifest_without_code(store: Path) -> dict:
+    m = json.loads((store / "manifest.json").read_text())
+    for entry in m["splits"].values():
+        entry.pop("code_version")
+    return m
+
+
+def _cmd(big_file: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "cli", "ingest", str(big_file), "--out", str(out),
+            "--records-per-shard", str(PER_SHARD)]  # fmt: skip
+
+
+def test_killed_ingest_resumes_to_the_same_store(big_file, reference, tmp_path):
+    out = tmp_path / "store"
+    proc = subprocess.Popen(_cmd(big_file, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    shard_dir = out / "scenarios" / "split=train"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if shard_dir.is_dir() and len(list(shard_dir.glob("part-*.parquet"))) >= 3:
+            break
+        time.sleep(0.005)
+    assert proc.poll() is None, "ingest finished before it could be killed; make the input larger"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_at_kill = len(list(shard_dir.glob("part-*.parquet")))
+    assert 3 <= done_at_kill < RECORDS // PER_SHARD
+    assert not (out / "manifest.json").exists()
+    with pytest.raises(Exception, match="no manifest"):
+        ScenarioStore(out)  # a half-made store is never read
+
+    res = subprocess.run(_cmd(big_file, out), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert f"({done_at_kill} already done)" in res.stdout
+    assert _shards(out) == _shards(reference)  # byte-identical shards
+    assert (
+        _manifest_without_code(out)["splits"]["train"]["shards"]
+        == _manifest_without_code(reference)["splits"]["train"]["shards"]
+    )
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
+
+
+def test_workers_do_not_change_the_store(big_file, reference, tmp_path):
+    out = tmp_path / "store"
+    run(IngestConfig(sources=(str(big_file),), out=out, records_per_shard=PER_SHARD), workers=2)
+    assert _shards(out) == _shards(reference)
+
+
+def test_rerun_of_a_finished_ingest_is_a_no_op(big_file, reference, tmp_path):
+    out = tmp_path / "store"
+    cfg = IngestConfig(sources=(str(big_file),), out=out, records_per_shard=PER_SHARD)
+    run(cfg)
+    before = _shards(out)
+    again = run(cfg)
+    assert again.units_done_before == again.num_shards and _shards(out) == before
+
+
+def test_job_array_builds_the_manifest_when_the_last_job_ends(tmp_path):
+    files = [write_scenarios(tmp_path / f"in-{i}.tfrecord", 4, seed=20 + i, prefix=f"f{i}") for i in range(3)]
+    out = tmp_path / "store"
+    srcs = tuple(str(f) for f in files)
+    first = run(IngestConfig(sources=srcs, out=out, shard_index=1, num_shards=2))
+    assert not first.finalized and not (out / "manifest.json").exists()
+    second = run(IngestConfig(sources=srcs, out=out, shard_index=0, num_shards=2))
+    assert second.finalized
+    store = ScenarioStore(out)
+    assert sorted(store.ids("train")) == sorted(f"f{i}-{k:05d}" for i in range(3) for k in range(4))
+    single = tmp_path / "single"
+    run(IngestConfig(sources=srcs, out=single))
+    assert _shards(out) == _shards(single)  # same units, same bytes, whoever wrote them
