@@ -9,26 +9,59 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from pipeline.errors import InputError
 from pipeline.ingest import IngestConfig, run
 from pipeline.loader import ScenarioStore
 from pipeline.tfrecord import TFRecordWriter, iter_records
-from pipeline.womd import decode_scenario, encode_scenario, fallback_scenario_id
+from pipeline.womd import WomdScenario, decode_scenario, encode_scenario, fallback_scenario_id
 
 
-def replicate(source: Path, records: int, out: Path) -> Path:
-    """Write `records` copies of the first record of `source`, each with its own scenario id."""
+def moved(s: WomdScenario, theta: float, dx: float, dy: float) -> WomdScenario:
+    """The same scenario rotated by theta [rad] about the origin and shifted by (dx, dy) [m].
+
+    Only valid entries move (padding keeps its values, as in real files), so copies are as
+    distinct to the compressor as different scenarios while every value stays realistic.
+    """
+    c, sn = np.float32(np.cos(theta)), np.float32(np.sin(theta))
+
+    def rot(x, y, valid, shift=True):
+        xr = np.where(valid, c * x - sn * y + (dx if shift else 0), x).astype(np.float32)
+        yr = np.where(valid, sn * x + c * y + (dy if shift else 0), y).astype(np.float32)
+        return xr, yr
+
+    tracks = dict(s.tracks)
+    tracks["x"], tracks["y"] = rot(s.tracks["x"], s.tracks["y"], s.valid)
+    tracks["velocity_x"], tracks["velocity_y"] = rot(s.tracks["velocity_x"], s.tracks["velocity_y"], s.valid, False)
+    for name in ("bbox_yaw", "vel_yaw"):
+        tracks[name] = np.where(s.valid, s.tracks[name] + np.float32(theta), s.tracks[name]).astype(np.float32)
+    rg_xyz, rg_dir = s.rg_xyz.copy(), s.rg_dir.copy()
+    rg_xyz[:, 0], rg_xyz[:, 1] = rot(s.rg_xyz[:, 0], s.rg_xyz[:, 1], s.rg_valid)
+    rg_dir[:, 0], rg_dir[:, 1] = rot(s.rg_dir[:, 0], s.rg_dir[:, 1], s.rg_valid, False)
+    tl = None
+    if s.tl is not None:
+        tl = dict(s.tl)
+        tl["x"], tl["y"] = rot(s.tl["x"], s.tl["y"], s.tl["valid"] == 1)
+    return dataclasses.replace(s, tracks=tracks, rg_xyz=rg_xyz, rg_dir=rg_dir, tl=tl)
+
+
+def replicate(source: Path, records: int, out: Path, seed: int = 0) -> Path:
+    """Write `records` copies of the first record of `source`, each with its own scenario id and
+    a random pose (`moved`), so that the store size is not flattered by identical rows."""
     if not source.is_file():
         raise InputError(f"{source}: benchmark source not found (pass --source)")
     first = next(iter(iter_records(source)), None)
     if first is None:
         raise InputError(f"{source}: no records")
     base = decode_scenario(first[1], fallback_scenario_id(source, 0))
+    rng = np.random.default_rng(seed)
     with TFRecordWriter(out) as w:
         for k in range(records):
-            w.write(encode_scenario(dataclasses.replace(base, scenario_id=f"{base.scenario_id}-{k:05d}")))
+            theta, dx, dy = rng.uniform(-np.pi, np.pi), *rng.uniform(-5000, 5000, 2)
+            copy = moved(base, theta, dx, dy)
+            w.write(encode_scenario(dataclasses.replace(copy, scenario_id=f"{base.scenario_id}-{k:05d}")))
     return out
 
 

@@ -146,7 +146,8 @@ def _decode_list(buf: bytes, start: int, end: int, kind: str) -> np.ndarray | li
                 s, e = value
                 chunks.append(decode_varints(memoryview(buf)[s:e]))
             elif wire == _VARINT:
-                chunks.append(np.array([value], dtype=np.uint64).view(np.int64))
+                # Keep the low 64 bits, as protobuf (and the packed path) do.
+                chunks.append(np.array([value & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64).view(np.int64))
             else:
                 raise ExampleDecodeError(f"int64 list value has wire type {wire}")
     dtype = np.float32 if kind == "float" else np.int64
@@ -193,8 +194,6 @@ def decode_example(buf: bytes) -> dict[str, Feature]:
         raise
     except (IndexError, ValueError) as exc:
         raise ExampleDecodeError(str(exc)) from None
-    if not features and len(buf) > 0:
-        raise ExampleDecodeError("no features")
     return features
 
 

@@ -7,8 +7,10 @@ padded arrays with one vectorised scatter per column, no Python loop over scenar
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
+import threading
+from collections import OrderedDict, deque
 from collections.abc import Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,27 +20,28 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 
+from pipeline.blob import decode_blob_column
 from pipeline.errors import InputError
 from pipeline.ingest import read_manifest
+from pipeline.store_schema import BLOB_DTYPES
 from sim.scenario import ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
 
-_TRAJ = ("traj_x", "traj_y", "traj_z", "traj_bbox_yaw", "traj_velocity_x", "traj_velocity_y",
-         "traj_length", "traj_width", "traj_height", "traj_valid", "traj_timestamp_micros")  # fmt: skip
-_OBJ = ("object_id", "object_type", "is_sdc", "tracks_to_predict", "objects_of_interest")
+_TRAJ = ("traj_x", "traj_y", "traj_z", "traj_bbox_yaw", "traj_velocity_x", "traj_velocity_y", "traj_valid")
+_OBJ = ("object_id", "object_type", "is_sdc", "tracks_to_predict", "objects_of_interest", "object_dims")
 _RG = ("rg_xyz", "rg_dir", "rg_type", "rg_id", "rg_valid")
 _TL = ("tl_state", "tl_x", "tl_y", "tl_z", "tl_id", "tl_valid")
 _SEG = ("x", "y", "width", "length", "yaw")
 LOAD_COLUMNS = (
-    ("scenario_id", "num_objects", "num_steps", "num_traffic_lights", "sdc_index")
+    ("scenario_id", "num_objects", "num_steps", "num_traffic_lights", "num_roadgraph_points", "sdc_index")
     + _TRAJ + _OBJ + _RG + _TL
     + tuple(f"route_seg_{n}" for n in _SEG) + ("route_seg_index",)
     + tuple(f"edge_seg_{n}" for n in _SEG) + ("edge_seg_index",)
 )  # fmt: skip
 
 
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap radians to [-pi, pi)."""
-    return (a + np.pi) % (2 * np.pi) - np.pi
+def _wrap_(a: torch.Tensor) -> torch.Tensor:
+    """Wrap radians to [-pi, pi), in place."""
+    return a.add_(math.pi).remainder_(2 * math.pi).sub_(math.pi)
 
 
 def padded_list(col: pa.ChunkedArray | pa.Array, width: int | None = None, fill=0) -> tuple[np.ndarray, np.ndarray]:
@@ -52,8 +55,15 @@ def padded_list(col: pa.ChunkedArray | pa.Array, width: int | None = None, fill=
     values = arr.values.slice(start, offsets[-1] - start).to_numpy(zero_copy_only=False)
     b = lengths.shape[0]
     w = int(lengths.max(initial=0)) if width is None else width
-    if width is None and b and (lengths == w).all():
-        return values.reshape(b, w), np.ones((b, w), dtype=bool)
+    if b and (lengths == lengths[0]).all():  # common case: one shape for the whole batch
+        n = int(lengths[0])
+        if n == w:  # copy: Arrow's buffers are read-only and must not back writable tensors
+            return values.reshape(b, w).copy(), np.ones((b, w), dtype=bool)
+        out = np.full((b, w), fill, dtype=values.dtype)
+        out[:, :n] = values.reshape(b, n)
+        mask = np.zeros((b, w), dtype=bool)
+        mask[:, :n] = True
+        return out, mask
     out = np.full((b, w), fill, dtype=values.dtype)
     mask = np.zeros((b, w), dtype=bool)
     rows = np.repeat(np.arange(b), lengths)
@@ -61,6 +71,11 @@ def padded_list(col: pa.ChunkedArray | pa.Array, width: int | None = None, fill=
     out[rows, pos] = values
     mask[rows, pos] = True
     return out, mask
+
+
+def _stack_tensor(parts: list[np.ndarray]) -> torch.Tensor:
+    """Stack (B, A, T) arrays on a new last axis into a new, writable tensor."""
+    return torch.from_numpy(np.stack(parts, axis=-1))
 
 
 def table_to_scenario(table: pa.Table, device: torch.device | str = "cpu") -> Scenario:
@@ -73,28 +88,22 @@ def table_to_scenario(table: pa.Table, device: torch.device | str = "cpu") -> Sc
     a = int(pc.max(table.column("num_objects")).as_py() or 0)
 
     def traj(name: str, fill=0) -> np.ndarray:
-        values, _ = padded_list(table.column(name), a * t, fill)
+        values, _ = decode_blob_column(table.column(name), BLOB_DTYPES[name], a * t, fill)
         return values.reshape(b, a, t)
 
     valid = traj("traj_valid", False)
-    xyz = np.stack([traj("traj_x"), traj("traj_y"), traj("traj_z")], axis=-1)
-    yaw = wrap_angle(traj("traj_bbox_yaw"))
-    vel = np.stack([traj("traj_velocity_x"), traj("traj_velocity_y")], axis=-1)
-    dims_steps = np.stack([traj("traj_length"), traj("traj_width"), traj("traj_height")], axis=-1)  # (B, A, T, 3)
-    count = valid.sum(axis=-1, keepdims=True)  # (B, A, 1)
-    dims = (np.where(valid[..., None], dims_steps, 0).sum(axis=2, dtype=np.float64) / np.maximum(count, 1)).astype(
-        np.float32
-    )
-    where_valid = lambda x: np.where(valid[..., None] if x.ndim == 4 else valid, x, 0)  # noqa: E731
+    invalid = torch.from_numpy(~valid)  # (B, A, T)
     log = Trajectory(
-        xyz=torch.from_numpy(where_valid(xyz).astype(np.float32)),
-        yaw=torch.from_numpy(where_valid(yaw).astype(np.float32)),
-        vel=torch.from_numpy(where_valid(vel).astype(np.float32)),
-        dims=torch.from_numpy(dims),
+        xyz=_stack_tensor([traj("traj_x"), traj("traj_y"), traj("traj_z")]).masked_fill_(invalid[..., None], 0),
+        yaw=_wrap_(torch.from_numpy(traj("traj_bbox_yaw"))).masked_fill_(invalid, 0),
+        vel=_stack_tensor([traj("traj_velocity_x"), traj("traj_velocity_y")]).masked_fill_(invalid[..., None], 0),
+        dims=torch.from_numpy(padded_list(table.column("object_dims"), 3 * a)[0].reshape(b, a, 3)),
         valid=torch.from_numpy(valid),
-        timestamp_micros=torch.from_numpy(where_valid(traj("traj_timestamp_micros")).astype(np.int64)),
     )
-    obj = {name: padded_list(table.column(name), a, -1 if name in ("object_id", "object_type") else 0) for name in _OBJ}
+    obj = {
+        name: padded_list(table.column(name), a, -1 if name in ("object_id", "object_type") else 0)
+        for name in _OBJ[:-1]
+    }
     slot = obj["object_id"][1]
     objects = ObjectMeta(
         object_id=torch.from_numpy(obj["object_id"][0].astype(np.int64)),
@@ -105,16 +114,17 @@ def table_to_scenario(table: pa.Table, device: torch.device | str = "cpu") -> Sc
         slot_valid=torch.from_numpy(slot & valid.any(axis=-1)),
         sdc_index=torch.from_numpy(table.column("sdc_index").to_numpy().astype(np.int64)),
     )
-    rg_valid, rg_mask = padded_list(table.column("rg_valid"), None, False)
-    r = rg_valid.shape[1]
-    rg_xyz, _ = padded_list(table.column("rg_xyz"), 3 * r)
-    rg_dir, _ = padded_list(table.column("rg_dir"), 3 * r)
+    r = int(pc.max(table.column("num_roadgraph_points")).as_py() or 0)
+
+    def blob(name: str, per_point: int = 1, fill=0) -> np.ndarray:
+        return decode_blob_column(table.column(name), BLOB_DTYPES[name], per_point * r, fill)[0]
+
     roadgraph = RoadGraph(
-        xyz=torch.from_numpy(rg_xyz.reshape(b, r, 3)),
-        dir=torch.from_numpy(rg_dir.reshape(b, r, 3)),
-        type=torch.from_numpy(padded_list(table.column("rg_type"), r)[0].astype(np.int64)),
-        id=torch.from_numpy(padded_list(table.column("rg_id"), r, -1)[0].astype(np.int64)),
-        valid=torch.from_numpy(rg_valid & rg_mask),
+        xyz=torch.from_numpy(blob("rg_xyz", 3).reshape(b, r, 3)),
+        dir=torch.from_numpy(blob("rg_dir", 3).reshape(b, r, 3)),
+        type=torch.from_numpy(blob("rg_type")),
+        id=torch.from_numpy(blob("rg_id", fill=-1)),
+        valid=torch.from_numpy(blob("rg_valid", fill=False)),
     )
     lights = int(pc.max(table.column("num_traffic_lights")).as_py() or 0)
 
@@ -177,6 +187,7 @@ class ScenarioStore:
         self._index: dict[str, tuple[list[Path], dict[str, _RowRef]]] = {}
         self._cache: OrderedDict[Path, pa.Table] = OrderedDict()
         self._cache_shards = cache_shards
+        self._lock = threading.Lock()
 
     @property
     def splits(self) -> list[str]:
@@ -199,13 +210,15 @@ class ScenarioStore:
         return list(self._split(split)[1])
 
     def _shard_table(self, path: Path) -> pa.Table:
-        if path in self._cache:
-            self._cache.move_to_end(path)
-            return self._cache[path]
-        table = pq.read_table(path, columns=list(LOAD_COLUMNS))
-        self._cache[path] = table
-        if len(self._cache) > self._cache_shards:
-            self._cache.popitem(last=False)
+        with self._lock:
+            if path in self._cache:
+                self._cache.move_to_end(path)
+                return self._cache[path]
+        table = pq.read_table(path, columns=list(LOAD_COLUMNS))  # outside the lock: reads overlap
+        with self._lock:
+            self._cache[path] = table
+            if len(self._cache) > self._cache_shards:
+                self._cache.popitem(last=False)
         return table
 
     def table(self, split: str, ids: Sequence[str]) -> pa.Table:
@@ -220,11 +233,17 @@ class ScenarioStore:
             by_shard.setdefault(ref.shard, []).append(pos)
         parts, order = [], []
         for shard, positions in by_shard.items():
-            rows = pa.array([refs[p].row for p in positions], type=pa.int64())
-            parts.append(self._shard_table(shards[shard]).take(rows))
+            rows = np.array([refs[p].row for p in positions], dtype=np.int64)
+            table = self._shard_table(shards[shard])
+            if (np.diff(rows) == 1).all():  # a run of consecutive rows (store order): zero-copy slice
+                parts.append(table.slice(int(rows[0]), len(rows)))
+            else:
+                parts.append(table.take(pa.array(rows)))
             order.extend(positions)
         table = pa.concat_tables(parts) if parts else self._shard_table(shards[0]).slice(0, 0)
-        return table.take(pa.array(np.argsort(order), type=pa.int64()))
+        if order != sorted(order):
+            table = table.take(pa.array(np.argsort(order), type=pa.int64()))
+        return table
 
     def load(self, split: str, ids: Sequence[str], device: torch.device | str = "cpu") -> Scenario:
         """Scenarios `ids` of `split` as one padded batch on `device`."""
@@ -238,11 +257,27 @@ class ScenarioStore:
         ids: Sequence[str] | None = None,
         shuffle: bool = False,
         seed: int = 0,
+        prefetch: int = 2,
     ) -> Iterator[Scenario]:
-        """Batches of `batch_size` scenarios (the last may be smaller), store order or shuffled."""
+        """Batches of `batch_size` scenarios (the last may be smaller), store order or shuffled.
+
+        `prefetch` threads prepare the next batches while the caller works on this one (Parquet
+        decoding and numpy copies release the GIL); 0 loads each batch on demand.
+        """
         chosen = list(ids) if ids is not None else self.ids(split)
         if shuffle:
             perm = np.random.default_rng(seed).permutation(len(chosen))
             chosen = [chosen[i] for i in perm]
-        for k in range(math.ceil(len(chosen) / batch_size)):
-            yield self.load(split, chosen[k * batch_size : (k + 1) * batch_size], device)
+        chunks = [chosen[k * batch_size : (k + 1) * batch_size] for k in range(math.ceil(len(chosen) / batch_size))]
+        if prefetch <= 0:
+            for chunk in chunks:
+                yield self.load(split, chunk, device)
+            return
+        with ThreadPoolExecutor(max_workers=prefetch, thread_name_prefix="ecd-loader") as pool:
+            pending: deque[Future[Scenario]] = deque()
+            for chunk in chunks:
+                pending.append(pool.submit(self.load, split, chunk, "cpu"))
+                if len(pending) > prefetch:
+                    yield pending.popleft().result().to(device)
+            while pending:
+                yield pending.popleft().result().to(device)

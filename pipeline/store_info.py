@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
+from pipeline.blob import decode_blob_column
 from pipeline.errors import InputError
 from pipeline.ingest import read_manifest
 from pipeline.loader import padded_list
@@ -60,7 +62,7 @@ def describe(store: Path) -> str:
             types, _ = padded_list(t.column("object_type"), fill=-1)  # (n, A)
             n, a = types.shape
             steps = int(t.column("num_steps")[0].as_py()) if n else 0
-            valid, _ = padded_list(t.column("traj_valid"), a * steps, False)
+            valid, _ = decode_blob_column(t.column("traj_valid"), np.bool_, a * steps, False)
             present = valid.reshape(n, a, steps).any(axis=-1)  # (n, A)
             for code, name in _TYPE_NAMES.items():
                 totals[name] += int(((types == code) & present).sum())

@@ -1,7 +1,9 @@
 """The Parquet scenario store's row schema: one row per scenario (docs/store.md).
 
-Per-object/per-step arrays are flattened row-major into list columns: `traj_x` holds (A, T)
-as A*T values, `rg_xyz` holds (R, 3) as 3*R values; the row's `num_objects`, `num_steps`,
+The large per-step and per-point arrays (`traj_*`: (A, T); `rg_*`: (R,) or (R, 3)) are
+byte-plane blobs (pipeline/blob.py), row-major: decoding a list column costs a Parquet level per
+element, a blob one reshape, and blobs compress better. Per-object metadata, traffic lights and
+segments are list columns; summaries are scalars. The row's `num_objects`, `num_steps`,
 `num_roadgraph_points` and `num_traffic_lights` give the shapes back. Float columns are float32
 with the record's exact bits; 0/1 int64 features (valid flags) are stored as bool.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
+from pipeline.blob import blob_array
 from pipeline.segments import SegmentConfig, road_edge_segments, route_segments
 from pipeline.womd import (
     CURRENT_STEP,
@@ -26,6 +29,13 @@ SCHEMA_VERSION = 1
 
 _F32, _I64, _BOOL = pa.float32(), pa.int64(), pa.bool_()
 SEGMENT_FLOAT_FIELDS = ("x", "y", "width", "length", "yaw")
+# Blob columns and the dtype of their values. traj_*: (A, T); rg_xyz, rg_dir: (R, 3); rg_*: (R,).
+BLOB_DTYPES = {
+    **{f"traj_{n}": np.float32 for n in TRACK_FLOAT_FIELDS},
+    "traj_valid": np.bool_,
+    "traj_timestamp_micros": np.int64,
+    "rg_xyz": np.float32, "rg_dir": np.float32, "rg_id": np.int64, "rg_type": np.int64, "rg_valid": np.bool_,
+}  # fmt: skip
 
 
 def _list(t: pa.DataType) -> pa.DataType:
@@ -56,18 +66,13 @@ def _fields() -> list[pa.Field]:
         pa.field("tracks_to_predict", _list(_I64)),
         pa.field("objects_of_interest", _list(_I64)),
         pa.field("difficulty_level", _list(_I64), nullable=True),
+        # (A, 3) length, width, height: mean over valid steps (Waymax's constant object size).
+        pa.field("object_dims", _list(_F32)),
     ]
     # Tracks (A, T).
-    f += [pa.field(f"traj_{n}", _list(_F32)) for n in TRACK_FLOAT_FIELDS]
-    f += [pa.field("traj_valid", _list(_BOOL)), pa.field("traj_timestamp_micros", _list(_I64))]
-    # Roadgraph (R, 3) and (R,).
-    f += [
-        pa.field("rg_xyz", _list(_F32)),
-        pa.field("rg_dir", _list(_F32)),
-        pa.field("rg_id", _list(_I64)),
-        pa.field("rg_type", _list(_I64)),
-        pa.field("rg_valid", _list(_BOOL)),
-    ]
+    f += [pa.field(name, pa.binary()) for name in BLOB_DTYPES if name.startswith("traj_")]
+    # Roadgraph (R, 3) and (R,): byte-plane blobs (pipeline/blob.py), dtypes in BLOB_DTYPES.
+    f += [pa.field(name, pa.binary()) for name in BLOB_DTYPES if name.startswith("rg_")]
     # Traffic lights (T, L); null when the record has none.
     f += [pa.field(f"tl_{n}", _list(_BOOL if n == "valid" else _I64), nullable=True) for n in TL_INT_FIELDS]
     f += [pa.field(f"tl_{n}", _list(_F32), nullable=True) for n in TL_FLOAT_FIELDS]
@@ -87,6 +92,14 @@ def _fields() -> list[pa.Field]:
 
 
 SCHEMA = pa.schema(_fields())
+
+
+def object_dims(s: WomdScenario) -> np.ndarray:
+    """(A, 3) float32 (length, width, height) averaged over each object's valid steps; 0 if never valid."""
+    dims = np.stack([s.tracks[n] for n in ("length", "width", "height")], axis=-1)  # (A, T, 3)
+    count = s.valid.sum(axis=1)[:, None]  # (A, 1)
+    total = np.where(s.valid[..., None], dims, 0).sum(axis=1, dtype=np.float64)  # (A, 3)
+    return (total / np.maximum(count, 1)).astype(np.float32)
 
 
 def scenario_row(s: WomdScenario, source_file: str, source_record: int, cfg: SegmentConfig) -> dict:
@@ -119,6 +132,7 @@ def scenario_row(s: WomdScenario, source_file: str, source_record: int, cfg: Seg
         "tracks_to_predict": s.tracks_to_predict,
         "objects_of_interest": s.objects_of_interest,
         "difficulty_level": s.difficulty_level,
+        "object_dims": object_dims(s).ravel(),
     }
     for n in TRACK_FLOAT_FIELDS:
         row[f"traj_{n}"] = s.tracks[n].ravel()
@@ -164,7 +178,9 @@ def rows_to_table(rows: list[dict]) -> pa.Table:
     columns = []
     for field in SCHEMA:
         values = [r[field.name] for r in rows]
-        if pa.types.is_list(field.type):
+        if field.name in BLOB_DTYPES:
+            columns.append(blob_array(values))
+        elif pa.types.is_list(field.type):
             columns.append(_list_column(values, field))
         else:
             columns.append(pa.array(values, type=field.type))

@@ -26,14 +26,13 @@ class _TensorTree:
 
 @dataclass(frozen=True)
 class Trajectory(_TensorTree):
-    """Logged object states per step."""
+    """Logged object states per step (the store also keeps timestamps, speed and vel_yaw)."""
 
     xyz: torch.Tensor  # (B, A, T, 3) float32, box centre [m]
     yaw: torch.Tensor  # (B, A, T) float32, bbox yaw wrapped to [-pi, pi) [rad]
     vel: torch.Tensor  # (B, A, T, 2) float32, velocity (vx, vy) [m/s]
     dims: torch.Tensor  # (B, A, 3) float32, (length, width, height) mean over valid steps [m]
     valid: torch.Tensor  # (B, A, T) bool
-    timestamp_micros: torch.Tensor  # (B, A, T) int64
 
     @property
     def speed(self) -> torch.Tensor:

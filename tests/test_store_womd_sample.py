@@ -6,9 +6,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from pipeline.blob import decode_blob
 from pipeline.example_proto import decode_example
 from pipeline.ingest import IngestConfig, run
 from pipeline.loader import ScenarioStore
+from pipeline.store_schema import BLOB_DTYPES
 from pipeline.tfrecord import iter_records
 from pipeline.womd import PERIODS, TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS
 
@@ -54,7 +56,8 @@ def test_stored_values_equal_record(sample_store, womd_sample):
     lo = 0
     for period, steps in PERIODS.items():
         for name in (*TRACK_FLOAT_FIELDS, "valid", "timestamp_micros"):
-            stored = col[f"traj_{name}"].reshape(a, t)[:, lo : lo + steps].ravel()
+            stored = decode_blob(col[f"traj_{name}"], BLOB_DTYPES[f"traj_{name}"])
+            stored = stored.reshape(a, t)[:, lo : lo + steps].ravel()
             src = feats[f"state/{period}/{name}"]
             if name == "valid":
                 stored = stored.astype(np.int64)
@@ -71,12 +74,10 @@ def test_stored_values_equal_record(sample_store, womd_sample):
         np.testing.assert_array_equal(_bits(col[f"object_{name}"].astype(np.float32)), _bits(feats[f"state/{name}"]))
     for name in ("is_sdc", "tracks_to_predict", "objects_of_interest", "difficulty_level"):
         np.testing.assert_array_equal(col[name], feats[f"state/{name}"])
-    for name in ("xyz", "dir"):
-        np.testing.assert_array_equal(
-            _bits(col[f"rg_{name}"].astype(np.float32)), _bits(feats[f"roadgraph_samples/{name}"])
-        )
-    for name in ("id", "type", "valid"):
-        np.testing.assert_array_equal(col[f"rg_{name}"].astype(np.int64), feats[f"roadgraph_samples/{name}"])
+    for name in ("xyz", "dir", "id", "type", "valid"):
+        stored = decode_blob(col[f"rg_{name}"], BLOB_DTYPES[f"rg_{name}"])
+        src = feats[f"roadgraph_samples/{name}"]
+        np.testing.assert_array_equal(_bits(stored.astype(src.dtype)), _bits(src), err_msg=name)
     ts = np.concatenate([feats[f"traffic_light_state/{p}/timestamp_micros"] for p in PERIODS])
     np.testing.assert_array_equal(col["tl_timestamp_micros"], ts)
     assert col["scenario_id"] == "a3bb37c25ce56418" and col["sdc_index"] == 8
