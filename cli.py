@@ -54,7 +54,7 @@ def _progress(description: str):
     return bar, update
 
 
-def ensure_default_data(data_dir: Path = DEFAULT_DATA) -> list[tuple[str, Path]]:
+def ensure_default_data(data_dir: Path) -> list[tuple[str, Path]]:
     """The embedded default TFRecords (generated on first use), as (split, path) pairs."""
     from pipeline.procedural import write_scenarios
 
@@ -89,6 +89,7 @@ def ingest(
     route_epsilon: Annotated[float, typer.Option(help="RDP tolerance for the SDC route [m].")] = 0.5,
     edge_epsilon: Annotated[float, typer.Option(help="RDP tolerance for road edges [m].")] = 0.5,
     max_segment_length: Annotated[float, typer.Option(help="Cut longer rectangles into pieces [m]; 0 = never.")] = 10.0,
+    default_data: Annotated[Path, typer.Option(help="Where the embedded default data is generated.")] = DEFAULT_DATA,
 ) -> None:
     """Convert WOMD tf.Example TFRecords into the Parquet scenario store (resumable)."""
     from pipeline.ingest import IngestConfig, run
@@ -101,7 +102,7 @@ def ingest(
         raise InputError(f"unknown compression {compression!r}; expected auto, none or gzip") from None
     segments = SegmentConfig(route_epsilon=route_epsilon, edge_epsilon=edge_epsilon,
                              max_segment_length=max_segment_length)  # fmt: skip
-    jobs = [(split, list(sources))] if sources else [(s, [str(p)]) for s, p in ensure_default_data()]
+    jobs = [(split, list(sources))] if sources else [(s, [str(p)]) for s, p in ensure_default_data(default_data)]
     for job_split, job_sources in jobs:
         cfg = IngestConfig(
             sources=tuple(job_sources), out=out, split=job_split, shard_index=shard_index, num_shards=num_shards,

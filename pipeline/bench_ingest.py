@@ -65,7 +65,7 @@ def replicate(source: Path, records: int, out: Path, seed: int = 0) -> Path:
     return out
 
 
-def run_bench(source: Path, records: int, worker_counts: list[int], batch: int, device: str) -> str:
+def run_bench(source: Path, records: int, worker_counts: list[int], batch: int, device: str, passes: int = 5) -> str:
     """Run the benchmark and return a Markdown report."""
     lines = [
         f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, "
@@ -91,16 +91,21 @@ def run_bench(source: Path, records: int, worker_counts: list[int], batch: int, 
                 f"{result.store_bytes / input_bytes:.3f} |"
             )
         assert store is not None
-        reader = ScenarioStore(store)
-        ids = reader.ids("train")
+        ids = ScenarioStore(store).ids("train")
         for label, shuffle in (("load (store order)", False), ("load (shuffled)", True)):
-            reader = ScenarioStore(store)  # cold cache
-            t0 = time.perf_counter()
-            n = 0
-            for scenario in reader.batches("train", batch, device=device, ids=ids, shuffle=shuffle):
-                n += scenario.batch_size
-            if device == "cuda":
-                torch.cuda.synchronize()
-            dt = time.perf_counter() - t0
-            lines.append(f"| {label}, batch {batch} | 1 | {n} | {dt:.2f} | {n / dt:.1f} | {n / dt:.1f} | |")
+            rates = []
+            for rep in range(passes):
+                reader = ScenarioStore(store)  # cold cache: every pass reads and decodes the shards again
+                t0 = time.perf_counter()
+                n = 0
+                for scenario in reader.batches("train", batch, device=device, ids=ids, shuffle=shuffle, seed=rep):
+                    n += scenario.batch_size
+                if device == "cuda":
+                    torch.cuda.synchronize()
+                rates.append(n / (time.perf_counter() - t0))
+            rate = float(np.median(rates))
+            lines.append(
+                f"| {label}, batch {batch} (median of {passes} passes) | 2 threads | {n} | {n / rate:.2f} | "
+                f"{rate:.1f} | {rate / 2:.1f} | |"
+            )
     return "\n".join(lines)

@@ -20,12 +20,12 @@ import numpy as np
 
 def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distance of points p (N, 2) to segments a-b (N, 2) each. Metres in, metres out."""
-    ab = b - a
-    ap = p - a
-    denom = np.einsum("ij,ij->i", ab, ab)
-    t = np.divide(np.einsum("ij,ij->i", ap, ab), denom, out=np.zeros_like(denom), where=denom > 0)
-    closest = a + np.clip(t, 0.0, 1.0)[:, None] * ab
-    return np.hypot(*(p - closest).T)
+    abx, aby = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    apx, apy = p[:, 0] - a[:, 0], p[:, 1] - a[:, 1]
+    denom = abx * abx + aby * aby
+    t = np.divide(apx * abx + apy * aby, denom, out=np.zeros_like(denom), where=denom > 0)
+    np.clip(t, 0.0, 1.0, out=t)
+    return np.hypot(apx - t * abx, apy - t * aby)
 
 
 def rdp_keep(points: np.ndarray, starts: np.ndarray, epsilon: float) -> np.ndarray:
@@ -35,6 +35,9 @@ def rdp_keep(points: np.ndarray, starts: np.ndarray, epsilon: float) -> np.ndarr
     starts: (N,) bool, True at the first point of each polyline (starts[0] must be True).
     epsilon: tolerance in metres (a point is kept if it is farther than epsilon).
     Returns keep: (N,) bool.
+
+    Only points of intervals that may still split stay active: an interval whose farthest
+    point is within epsilon is final, so total work is about N log N rather than N per round.
     """
     n = points.shape[0]
     keep = np.zeros(n, dtype=bool)
@@ -46,25 +49,22 @@ def rdp_keep(points: np.ndarray, starts: np.ndarray, epsilon: float) -> np.ndarr
     ends = np.roll(starts, -1)
     ends[-1] = True
     keep |= starts | ends
-    index = np.arange(n)
-    while True:
+    active = np.flatnonzero(~keep)  # (M,) interior points whose interval is not final yet
+    while active.size:
         kept = np.flatnonzero(keep)  # (K,) sorted
-        interval = np.searchsorted(kept, index, side="right") - 1  # interval id of each point
-        interior = ~keep
-        if not interior.any():
-            return keep
-        cand = np.flatnonzero(interior)
-        iv = interval[cand]
+        iv = np.searchsorted(kept, active, side="right") - 1  # interval of each active point
         a, b = kept[iv], kept[iv + 1]
-        d = point_segment_distance(pts[cand], pts[a], pts[b])
+        d = point_segment_distance(pts[active], pts[a], pts[b])
         best = np.full(kept.shape[0], -1.0)
         np.maximum.at(best, iv, d)
-        split = (d == best[iv]) & (d > epsilon)
-        if not split.any():
-            return keep
+        splits = best[iv] > epsilon  # (M,) the point's interval splits this round
+        chosen = splits & (d == best[iv])
         # First point reaching the maximum in each interval (ties -> lowest index, as GEOS).
-        _, first = np.unique(iv[split], return_index=True)
-        keep[cand[np.flatnonzero(split)[first]]] = True
+        _, first = np.unique(iv[chosen], return_index=True)
+        new = active[np.flatnonzero(chosen)[first]]
+        keep[new] = True
+        active = active[splits & ~keep[active]]
+    return keep
 
 
 def rdp_reference(points: np.ndarray, epsilon: float) -> np.ndarray:
