@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -113,8 +113,8 @@ def _state_dir(store: Path, split: str) -> Path:
     return store / "_ingest" / f"split={split}"
 
 
-def _job_name(cfg: IngestConfig) -> str:
-    return f"job-{cfg.shard_index:04d}-of-{cfg.num_shards:04d}"
+def _job_name(index: int, count: int) -> str:
+    return f"job-{index:04d}-of-{count:04d}"
 
 
 def read_manifest(store: Path) -> dict | None:
@@ -142,12 +142,12 @@ def _check_or_write_plan(cfg: IngestConfig, plan: dict) -> None:
     manifest = read_manifest(cfg.out)
     if manifest and cfg.split in manifest.get("splits", {}):
         done = manifest["splits"][cfg.split]
-        if done.get("plan_fingerprints", {}).get(_job_name(cfg)) != fingerprint(plan):
+        if done.get("plan_fingerprints", {}).get(_job_name(cfg.shard_index, cfg.num_shards)) != fingerprint(plan):
             raise InputError(
                 f"{cfg.out}: split '{cfg.split}' already exists with other inputs or settings; "
                 "ingest into a new --out (nothing was changed)"
             )
-    path = _state_dir(cfg.out, cfg.split) / f"{_job_name(cfg)}.plan.json"
+    path = _state_dir(cfg.out, cfg.split) / f"{_job_name(cfg.shard_index, cfg.num_shards)}.plan.json"
     if path.is_file():
         old = json.loads(path.read_text())
         if old != plan:
@@ -302,7 +302,7 @@ def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None
         for item, (_, _, spans, error) in zip(plan["inputs"], scans, strict=True)
     ]
     job = {"plan_fingerprint": fingerprint(plan), "inputs": inputs, "shards": shards}
-    write_json_atomic(_state_dir(cfg.out, cfg.split) / f"{_job_name(cfg)}.json", job)
+    write_json_atomic(_state_dir(cfg.out, cfg.split) / f"{_job_name(cfg.shard_index, cfg.num_shards)}.json", job)
     manifest = _finalize(cfg)
     return IngestResult(
         split=cfg.split,
@@ -321,10 +321,11 @@ def _finalize(cfg: IngestConfig) -> dict | None:
     state = _state_dir(cfg.out, cfg.split)
     jobs = []
     for i in range(cfg.num_shards):
-        path = state / f"job-{i:04d}-of-{cfg.num_shards:04d}.json"
+        name = _job_name(i, cfg.num_shards)
+        path = state / f"{name}.json"
         if not path.is_file():
             return None
-        jobs.append((f"job-{i:04d}-of-{cfg.num_shards:04d}", json.loads(path.read_text())))
+        jobs.append((name, json.loads(path.read_text())))
     shards = sorted((s for _, j in jobs for s in j["shards"]), key=lambda s: s["path"])
     inputs = sorted((x for _, j in jobs for x in j["inputs"]), key=lambda x: x["file_index"])
     rejects = [r for s in shards for r in s["rejects"]]
@@ -363,10 +364,3 @@ def _finalize(cfg: IngestConfig) -> dict | None:
     manifest["schema"] = {f.name: str(f.type) for f in SCHEMA}
     write_json_atomic(cfg.out / MANIFEST, manifest)
     return manifest
-
-
-def config_summary(cfg: IngestConfig) -> dict:
-    d = asdict(cfg)
-    d["out"] = str(cfg.out)
-    d["compression"] = cfg.compression.value
-    return d

@@ -25,17 +25,11 @@ PERIODS = {"past": NUM_PAST, "current": NUM_CURRENT, "future": NUM_FUTURE}
 TRACK_FLOAT_FIELDS = (
     "x", "y", "z", "bbox_yaw", "vel_yaw", "speed", "velocity_x", "velocity_y", "length", "width", "height",
 )  # fmt: skip
-TRACK_INT_FIELDS = ("valid", "timestamp_micros")
-OBJECT_FLOAT_FIELDS = ("id", "type")  # state/id, state/type: float32 [A]
-OBJECT_INT_FIELDS = ("is_sdc", "tracks_to_predict", "objects_of_interest")
-OPTIONAL_OBJECT_INT_FIELDS = ("difficulty_level",)
 ROADGRAPH_VEC_FIELDS = ("xyz", "dir")  # float32 [R, 3]
-ROADGRAPH_INT_FIELDS = ("id", "type", "valid")  # int64 [R, 1]
 TL_INT_FIELDS = ("state", "valid", "id")  # int64 [T, L]
 TL_FLOAT_FIELDS = ("x", "y", "z")  # float32 [T, L]
 PATH_FIELDS = {"xyz": "float", "valid": "int64", "id": "int64", "arc_length": "float", "on_route": "int64"}
 
-SDC_TYPES = {0: "unset", 1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
 ROAD_EDGE_TYPES = (15, 16)  # boundary, median: the only road edges that count for offroad
 
 
