@@ -22,8 +22,9 @@ app.add_typer(bench_app, name="bench")
 
 DEFAULT_DATA = Path("data/default")
 DEFAULT_STORE = Path("data/store")
-# Embedded default data: (split, file, scenario count, seed).
-DEFAULT_SPLITS = (("train", "train.tfrecord", 48, 1), ("val", "val.tfrecord", 16, 2))
+# Embedded default data (ecd synth): scenarios per split and seed.
+DEFAULT_COUNTS = {"train": 48, "val": 16}
+DEFAULT_SEED = 0
 
 
 def user_errors(fn):
@@ -40,12 +41,17 @@ def user_errors(fn):
     return wrapper
 
 
-def _progress(description: str):
-    """A rich progress bar callback `update(done, total)` (quiet when stderr is not a terminal)."""
+def _progress_bar():
+    """A rich progress display (quiet when stderr is not a terminal)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
-    bar = Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                   TimeRemainingColumn(), transient=False, disable=not sys.stderr.isatty())  # fmt: skip
+    return Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                    TimeRemainingColumn(), transient=False, disable=not sys.stderr.isatty())  # fmt: skip
+
+
+def _progress(description: str):
+    """A progress bar and its callback `update(done, total)`."""
+    bar = _progress_bar()
     task = bar.add_task(description, total=None)
 
     def update(done: int, total: int) -> None:
@@ -54,17 +60,52 @@ def _progress(description: str):
     return bar, update
 
 
-def ensure_default_data(data_dir: Path) -> list[tuple[str, Path]]:
-    """The embedded default TFRecords (generated on first use), as (split, path) pairs."""
-    from pipeline.procedural import write_scenarios
+def ensure_default_data(data_dir: Path, workers: int = 2) -> list[tuple[str, Path]]:
+    """The embedded default TFRecords (made by `ecd synth` on first use), as (split, path) pairs."""
+    from pipeline.synth.run import SynthConfig, summary_table
 
-    out = []
-    for split, name, count, seed in DEFAULT_SPLITS:
-        path = data_dir / name
-        if not path.is_file():
-            write_scenarios(path, count, seed, prefix=f"default-{split}")
-        out.append((split, path))
-    return out
+    cfg = SynthConfig(out=data_dir, train=DEFAULT_COUNTS["train"], val=DEFAULT_COUNTS["val"], seed=DEFAULT_SEED)
+    if not (data_dir / "summary.json").is_file():
+        typer.echo(f"generating the embedded default data in {data_dir} (ecd synth, once)")
+        typer.echo(summary_table(_run_synth(cfg, workers)))
+    return [(split, data_dir / f"{split}.tfrecord") for split in DEFAULT_COUNTS]
+
+
+def _run_synth(cfg, workers: int) -> dict:
+    from pipeline.synth.run import synth
+
+    bar = _progress_bar()
+    tasks: dict = {}
+
+    def progress(split: str, done: int, total: int) -> None:
+        if split not in tasks:
+            tasks[split] = bar.add_task(f"synth {split}", total=total)
+        bar.update(tasks[split], completed=done, total=total)
+
+    with bar:
+        return synth(cfg, workers=workers, progress=progress)
+
+
+@app.command("synth")
+@user_errors
+def synth_command(
+    out: Annotated[
+        Path, typer.Option(help="Output directory for train.tfrecord, val.tfrecord, summary.json.")
+    ] = DEFAULT_DATA,
+    train: Annotated[int, typer.Option(help="Training scenarios.")] = DEFAULT_COUNTS["train"],
+    val: Annotated[int, typer.Option(help="Validation scenarios (from other networks).")] = DEFAULT_COUNTS["val"],
+    families: Annotated[
+        str, typer.Option(help="Comma-separated network families.")
+    ] = "grid,roundabout,rural,highway,tjunction",
+    seed: Annotated[int, typer.Option(help="Seed: the same seed gives byte-identical files.")] = DEFAULT_SEED,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes (output is identical for any count).")] = 2,
+) -> None:
+    """Generate WOMD-format scenarios from SUMO traffic on generated road networks."""
+    from pipeline.synth.run import SynthConfig, summary_table
+
+    names = tuple(f.strip() for f in families.split(",") if f.strip())
+    cfg = SynthConfig(out=out, train=train, val=val, families=names, seed=seed)
+    typer.echo(summary_table(_run_synth(cfg, workers)))
 
 
 @app.command()
@@ -126,6 +167,26 @@ def inspect(store: Annotated[Path, typer.Argument(help="Store directory.")] = DE
     from pipeline.store_info import describe
 
     typer.echo(describe(store))
+
+
+@app.command()
+@user_errors
+def render(
+    store: Annotated[Path, typer.Argument(help="Store directory.")] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Split to draw from.")] = "val",
+    out: Annotated[Path, typer.Option(help="Directory for the PNGs.")] = Path("renders"),
+    ids: Annotated[str | None, typer.Option(help="Comma-separated scenario ids.")] = None,
+    match: Annotated[str | None, typer.Option(help="Regular expression the scenario id must contain.")] = None,
+    limit: Annotated[int | None, typer.Option(min=0, help="At most this many scenarios.")] = None,
+    t: Annotated[int, typer.Option(help="Step to draw (0..90; 10 is the current step).")] = 10,
+    view: Annotated[float, typer.Option(help="Half-width of the window around the SDC [m]; 0 = whole map.")] = 60.0,
+) -> None:
+    """Draw scenarios (roadgraph by type, agent boxes, SDC path) as PNGs."""
+    from pipeline.render import render_store
+
+    chosen = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
+    paths = render_store(store, split, out, ids=chosen, match=match, limit=limit, t=t, view=view or None)
+    typer.echo(f"wrote {len(paths)} PNGs to {out}")
 
 
 @bench_app.command("ingest")
