@@ -23,7 +23,7 @@ import torch
 from pipeline.blob import decode_blob_column
 from pipeline.errors import InputError
 from pipeline.ingest import read_manifest
-from pipeline.store_schema import BLOB_DTYPES
+from pipeline.store_schema import BLOB_DTYPES, SCHEMA
 from sim.scenario import ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
 
 _TRAJ = ("traj_x", "traj_y", "traj_z", "traj_bbox_yaw", "traj_velocity_x", "traj_velocity_y", "traj_valid")
@@ -183,6 +183,14 @@ class ScenarioStore:
         manifest = read_manifest(self.root)
         if manifest is None:
             raise InputError(f"{self.root}: not a scenario store (no manifest.json; was ingest interrupted?)")
+        expected = {f.name: str(f.type) for f in SCHEMA}
+        stored = manifest.get("schema", {})
+        if stored != expected:
+            column = next((n for n in expected if stored.get(n) != expected[n]), next(iter(stored), "?"))
+            raise InputError(
+                f"{self.root}: store schema differs from this ecd's (column {column!r}: {stored.get(column)} vs "
+                f"{expected.get(column)}); re-ingest it with this version"
+            )
         self.manifest = manifest
         self._index: dict[str, tuple[list[Path], dict[str, _RowRef]]] = {}
         self._cache: OrderedDict[Path, pa.Table] = OrderedDict()

@@ -121,3 +121,19 @@ def test_route_of_a_still_sdc_is_one_zero_length_segment():
     route, _ = route_segments(s, SegmentConfig())
     assert len(route) == 1 and route.length[0] == 0
     assert route.yaw[0] == np.float32(s.tracks["bbox_yaw"][sdc, CURRENT_STEP])
+
+
+def test_a_store_with_another_schema_is_refused(mixed, tmp_path):
+    import json
+    import shutil
+
+    from pipeline.errors import InputError
+
+    store, _ = mixed
+    copy = tmp_path / "old"
+    shutil.copytree(store.root, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["schema"]["traj_x"] = "list<element: float>"  # as written by an earlier layout
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match="column 'traj_x'"):
+        ScenarioStore(copy)
