@@ -23,7 +23,7 @@ app.add_typer(bench_app, name="bench")
 DEFAULT_DATA = Path("data/default")
 DEFAULT_STORE = Path("data/store")
 # Embedded default data (ecd synth): scenarios per split and seed.
-DEFAULT_COUNTS = {"train": 48, "val": 16}
+DEFAULT_COUNTS = {"train": 160, "val": 80}  # 16 scenarios per network run: every family in both splits
 DEFAULT_SEED = 0
 
 
@@ -180,13 +180,37 @@ def render(
     limit: Annotated[int | None, typer.Option(min=0, help="At most this many scenarios.")] = None,
     t: Annotated[int, typer.Option(help="Step to draw (0..90; 10 is the current step).")] = 10,
     view: Annotated[float, typer.Option(help="Half-width of the window around the SDC [m]; 0 = whole map.")] = 60.0,
+    grid: Annotated[Path | None, typer.Option(help="Instead: one PNG with a panel per group (see --group).")] = None,
+    group: Annotated[
+        str, typer.Option(help="With --grid: regex whose first group names a panel's group (first scenario each).")
+    ] = r"^synth-[a-z]+-([a-z]+)-",
 ) -> None:
     """Draw scenarios (roadgraph by type, agent boxes, SDC path) as PNGs."""
-    from pipeline.render import render_store
+    import re
+
+    from pipeline.loader import ScenarioStore
+    from pipeline.render import render_grid_png, render_store
 
     chosen = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
-    paths = render_store(store, split, out, ids=chosen, match=match, limit=limit, t=t, view=view or None)
-    typer.echo(f"wrote {len(paths)} PNGs to {out}")
+    if grid is None:
+        paths = render_store(store, split, out, ids=chosen, match=match, limit=limit, t=t, view=view or None)
+        typer.echo(f"wrote {len(paths)} PNGs to {out}")
+        return
+    try:
+        pattern = re.compile(group)
+    except re.error as exc:
+        raise InputError(f"--group is not a valid regular expression: {exc}") from None
+    reader = ScenarioStore(store)
+    firsts: dict[str, str] = {}
+    for sid in chosen or reader.ids(split):
+        m = pattern.search(sid)
+        if m and m.groups() and m.group(1) not in firsts:
+            firsts[m.group(1)] = sid
+    if not firsts:
+        raise InputError(f"no scenario id of split '{split}' matches --group {group!r}")
+    batch = reader.load(split, list(firsts.values()))
+    panels = [(batch, b, f"{name}: {sid}") for b, (name, sid) in enumerate(firsts.items())]
+    typer.echo(f"wrote {render_grid_png(panels, grid, t=t, view=view or None)}")
 
 
 @bench_app.command("ingest")
@@ -205,6 +229,18 @@ def bench_ingest(
 
     counts = [int(w) for w in workers.split(",") if w.strip()]
     typer.echo(run_bench(source, records, counts, batch, resolve_device(device)))
+
+
+@bench_app.command("synth")
+@user_errors
+def bench_synth(
+    scenarios: Annotated[int, typer.Option(min=1, help="Training scenarios per timed run (val: a quarter).")] = 64,
+    workers: Annotated[str, typer.Option(help="Comma-separated worker counts to time.")] = "1,2",
+) -> None:
+    """Time `ecd synth` end to end (scenarios/s, bytes per scenario) and per stage for each family."""
+    from pipeline.synth.bench import run_bench
+
+    typer.echo(run_bench(scenarios, [int(w) for w in workers.split(",") if w.strip()]))
 
 
 def resolve_device(name: str) -> str:

@@ -21,11 +21,14 @@ DOCS = Path(__file__).resolve().parents[1] / "docs" / "store.md"
 
 @pytest.fixture(scope="module")
 def default_store(tmp_path_factory) -> Path:
-    """`ecd ingest` with no source, as the README's main command runs it (in a scratch directory)."""
+    """`ecd ingest` with no source, as the README's main command runs it (scratch directory, and
+    one network run per split instead of the default's ten and five, to stay fast)."""
     work = tmp_path_factory.mktemp("work")
     data = work / "data" / "default"
     store = work / "store"
-    res = runner.invoke(app, ["ingest", "--out", str(store), "--default-data", str(data)])
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cli, "DEFAULT_COUNTS", {"train": 16, "val": 8})
+        res = runner.invoke(app, ["ingest", "--out", str(store), "--default-data", str(data)])
     assert res.exit_code == 0, res.output
     assert (data / "train.tfrecord").is_file() and (data / "val.tfrecord").is_file()
     return store
@@ -34,20 +37,24 @@ def default_store(tmp_path_factory) -> Path:
 def test_default_ingest_writes_train_and_val(default_store):
     store = ScenarioStore(default_store)
     assert store.splits == ["train", "val"]
-    counts = {split: n for split, _, n, _ in cli.DEFAULT_SPLITS}
-    assert len(store.ids("train")) == counts["train"] and len(store.ids("val")) == counts["val"]
+    assert len(store.ids("train")) == 16 and len(store.ids("val")) == 8
     assert not set(store.ids("train")) & set(store.ids("val"))
 
 
 def test_inspect_reports_counts_and_types(default_store):
     res = runner.invoke(app, ["inspect", str(default_store)])
     assert res.exit_code == 0, res.output
-    frame = pl.scan_parquet(str(default_store / "scenarios" / "split=train" / "*.parquet"))
-    vehicles = frame.select(pl.col("num_vehicles").sum()).collect().item()
-    assert re.search(r"split=train: 48 scenarios in 1 shards", res.output)
+    assert re.search(r"split=train: 16 scenarios in 1 shards", res.output)
     assert "per scenario (mean / min / median / max)" in res.output
-    total_valid = frame.select(pl.col("object_id").list.eval(pl.element() >= 0).list.sum().sum()).collect().item()
-    assert f"vehicle {total_valid}," in res.output and vehicles <= total_valid
+    # Object counts by type, from the store's list columns (synthetic slots are filled by objects
+    # that are valid in the window, so used slots = objects valid at some step).
+    frame = pl.scan_parquet(str(default_store / "scenarios" / "split=train" / "*.parquet"))
+    types = frame.select(pl.col("object_type").explode()).collect().to_series().to_list()
+    expect = ", ".join(
+        f"{name} {types.count(code)}" for code, name in ((1, "vehicle"), (2, "pedestrian"), (3, "cyclist"))
+    )
+    train_part = res.output.split("split=val")[0]
+    assert f"objects valid at any step: {expect}, other 0" in train_part
 
 
 def test_gzip_input_gives_the_same_rows(tmp_path, procedural_file):

@@ -1,0 +1,218 @@
+"""`ecd synth`: simulation runs -> scenarios -> `DIR/{train,val}.tfrecord` + `DIR/summary.json`.
+
+Run r of a split uses family `families[r % len(families)]` and a network seed derived from
+(seed, split, r), so train and val never share a map. Runs are processed in order and the
+first N scenarios (in run order) are kept, so the output does not depend on `workers`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import tempfile
+from collections import Counter
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.atomic import write_json_atomic
+from pipeline.errors import InputError
+from pipeline.provenance import code_version, fingerprint
+from pipeline.synth.networks import FAMILIES, build_demand, build_network, sumo_binary
+from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
+from pipeline.synth.scenarios import MANOEUVRES, WindowConfig, cut_scenarios
+from pipeline.synth.traffic import SimulationConfig, simulate
+from pipeline.tfrecord import TFRecordWriter
+from pipeline.womd import encode_scenario
+
+SPLIT_CODES = {"train": 0, "val": 1}
+SUMMARY = "summary.json"
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What `ecd synth` makes. Counts are scenarios per split."""
+
+    out: Path
+    train: int = 160
+    val: int = 80
+    families: tuple[str, ...] = FAMILIES
+    seed: int = 0
+    windows: WindowConfig = field(default_factory=lambda: WindowConfig(windows_per_run=16))
+    lane_change_duration_s: float = 3.0
+    max_windows_per_run: int = 16  # a run cuts ceil(N / families / sdcs_per_window) windows, at most this many
+    max_runs: int = 400  # per split
+
+    def validate(self) -> None:
+        unknown = [f for f in self.families if f not in FAMILIES]
+        if unknown:
+            raise InputError(f"unknown network family {unknown[0]!r}; expected some of {', '.join(FAMILIES)}")
+        if not self.families:
+            raise InputError("--families must name at least one family")
+        if self.train <= 0 or self.val <= 0:
+            raise InputError(f"--train and --val must be positive, got {self.train} and {self.val}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["out"] = str(self.out)
+        return d
+
+    def split_windows(self, count: int) -> WindowConfig:
+        """Windows per run for a split of `count` scenarios: enough that one run per family
+        suffices (so every family is in every split), capped by max_windows_per_run."""
+        per_run = math.ceil(count / len(self.families))
+        windows = min(self.max_windows_per_run, math.ceil(per_run / self.windows.sdcs_per_window))
+        return replace(self.windows, windows_per_run=max(1, min(windows, self.windows.windows_per_run)))
+
+
+def duration_s(w: WindowConfig) -> float:
+    """Simulated seconds a run needs for its windows (warm-up, windows, 1 s margin)."""
+    return w.warmup_s + (w.windows_per_run - 1) * w.window_spacing_s + 9.1 + 1.0
+
+
+@dataclass(frozen=True)
+class RunJob:
+    split: str
+    run: int
+    family: str
+    net_seed: int
+    windows: WindowConfig
+    lane_change_duration_s: float
+
+
+@dataclass
+class RunOutput:
+    split: str
+    run: int
+    family: str
+    net_seed: int
+    params: dict
+    records: list[bytes]
+    labels: list[dict]
+    dropped_overlap: int
+    dropped_offroad: int
+    windows_without_sdc: int
+
+
+def network_seed(seed: int, split: str, run: int) -> int:
+    """Seed of run `run`'s network: distinct streams per split, so no map is shared."""
+    return int(np.random.SeedSequence([seed, SPLIT_CODES[split], run]).generate_state(1)[0])
+
+
+def simulate_run(job: RunJob) -> RunOutput:
+    """Build one network and its demand, simulate, cut scenarios (runs in a worker process)."""
+    seconds = duration_s(job.windows)
+    work = Path(tempfile.mkdtemp(prefix=f"ecd-synth-{job.split}-{job.run:04d}-"))
+    try:
+        net = build_network(job.family, job.net_seed, work)
+        demand = build_demand(net, job.net_seed, seconds, work)
+        lanes = signal_lanes(net.net_path)
+        roadgraph = build_roadgraph(net.net_path, highway=net.highway)
+        sim = SimulationConfig(duration_s=seconds, lane_change_duration_s=job.lane_change_duration_s,
+                               seed=job.net_seed % 2**31)  # fmt: skip
+        log = simulate(net.net_path, demand.route_files, demand.additional_files, lanes, sim, sumo_binary("sumo"))
+        cut = cut_scenarios(log, roadgraph, family=job.family, split=job.split, run=job.run, seed=job.net_seed,
+                            cfg=job.windows)  # fmt: skip
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return RunOutput(
+        split=job.split, run=job.run, family=job.family, net_seed=job.net_seed, params=net.params,
+        records=[encode_scenario(s) for s in cut.scenarios], labels=cut.labels,
+        dropped_overlap=cut.dropped_overlap, dropped_offroad=cut.dropped_offroad,
+        windows_without_sdc=cut.windows_without_sdc,
+    )  # fmt: skip
+
+
+def _collect(split: str, count: int, cfg: SynthConfig, pool, progress) -> list[RunOutput]:
+    """Runs of `split` in order until `count` scenarios exist; extra scenarios of the last run are cut."""
+    outputs: list[RunOutput] = []
+    have, run = 0, 0
+    batch = max(1, getattr(pool, "_max_workers", 1))
+    while have < count:
+        if run >= cfg.max_runs:
+            raise InputError(f"split {split}: only {have} of {count} scenarios after {run} simulation runs")
+        windows = cfg.split_windows(count)
+        jobs = [
+            RunJob(split, r, cfg.families[r % len(cfg.families)], network_seed(cfg.seed, split, r), windows,
+                   cfg.lane_change_duration_s)
+            for r in range(run, run + batch)
+        ]  # fmt: skip
+        results = list(pool.map(simulate_run, jobs)) if pool else [simulate_run(j) for j in jobs]
+        for out in results:
+            if have >= count:
+                break
+            keep = min(len(out.records), count - have)
+            out.records, out.labels = out.records[:keep], out.labels[:keep]
+            outputs.append(out)
+            have += keep
+            if progress:
+                progress(split, have, count)
+        run += batch
+    return outputs
+
+
+def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int], None] | None = None) -> dict:
+    """Generate both splits; returns the summary (also written to DIR/summary.json, last)."""
+    cfg.validate()
+    sumo_binary("sumo")  # fail early with a clear message when SUMO is missing
+    try:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        probe = cfg.out / ".ecd-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"{cfg.out}: output directory is not writable ({exc.strerror})") from None
+    summary_path = cfg.out / SUMMARY
+    key = fingerprint({"config": cfg.to_dict(), "code": code_version().get("package")})
+    if summary_path.is_file():
+        old = json.loads(summary_path.read_text())
+        if old.get("fingerprint") == key and all((cfg.out / f"{s}.tfrecord").is_file() for s in SPLIT_CODES):
+            return old  # already made with the same config: nothing to do
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) if workers > 1 else None
+    try:
+        outputs = {split: _collect(split, getattr(cfg, split), cfg, pool, progress) for split in SPLIT_CODES}
+    finally:
+        if pool:
+            pool.shutdown(cancel_futures=True)
+    summary: dict = {"fingerprint": key, "config": cfg.to_dict(), "code_version": code_version(), "splits": {}}
+    for split, outs in outputs.items():
+        path = cfg.out / f"{split}.tfrecord"
+        with TFRecordWriter(path) as w:
+            for out in outs:
+                for record in out.records:
+                    w.write(record)
+        labels = [lab for out in outs for lab in out.labels]
+        dropped = sum(o.dropped_overlap + o.dropped_offroad for o in outs)
+        summary["splits"][split] = {
+            "file": path.name,
+            "bytes": path.stat().st_size,
+            "scenarios": len(labels),
+            "runs": len(outs),
+            "per_family": dict(sorted(Counter(lab["family"] for lab in labels).items())),
+            "manoeuvres": {m: sum(lab["manoeuvre"] == m for lab in labels) for m in MANOEUVRES},
+            "dropped_overlap": sum(o.dropped_overlap for o in outs),
+            "dropped_offroad": sum(o.dropped_offroad for o in outs),
+            "drop_rate": dropped / max(dropped + len(labels), 1),
+            "networks": [{"run": o.run, "family": o.family, "net_seed": o.net_seed, "params": o.params} for o in outs],
+            "scenarios_list": labels,
+        }
+    write_json_atomic(summary_path, summary)
+    return summary
+
+
+def summary_table(summary: dict) -> str:
+    """Per-family counts, drop rate and manoeuvre mix as text."""
+    lines = []
+    for split, s in summary["splits"].items():
+        fam = ", ".join(f"{k} {v}" for k, v in s["per_family"].items())
+        man = ", ".join(f"{k} {v}" for k, v in s["manoeuvres"].items() if v)
+        lines.append(
+            f"{split}: {s['scenarios']} scenarios from {s['runs']} networks ({fam}); dropped {s['dropped_overlap']} "
+            f"overlap + {s['dropped_offroad']} offroad (drop rate {100 * s['drop_rate']:.1f} %); manoeuvres: {man}"
+        )
+    return "\n".join(lines)
