@@ -31,8 +31,8 @@ def stage_times(family: str, seed: int, cfg: SynthConfig, work: Path) -> tuple[l
     rg = build_roadgraph(net.net_path, highway=net.highway)
     lanes = signal_lanes(net.net_path)
     marks.append(time.perf_counter())
-    log = simulate(net.net_path, demand.route_files, demand.additional_files, lanes,
-                   SimulationConfig(duration_s=duration_s(windows), seed=seed % 2**31), sumo_binary("sumo"))  # fmt: skip
+    sim = SimulationConfig(duration_s=duration_s(windows), seed=seed % 2**31)
+    log = simulate(net.net_path, demand.route_files, demand.additional_files, lanes, sim, sumo_binary("sumo"))
     marks.append(time.perf_counter())
     cut = cut_scenarios(log, rg, family=family, split="train", run=0, seed=seed, cfg=windows)
     marks.append(time.perf_counter())
