@@ -1,10 +1,10 @@
 """Small procedural WOMD-format scenarios: a curved multi-lane road with vehicles in lanes.
 
-This is the embedded default data until the SUMO-based generator lands (issue 3): every
-scenario is a real tf.Example in the SPEC §1 schema, written with ecd's own writer, so the
-default run goes through exactly the path that WOMD files take. Geometry: lanes follow a
-circular arc of random curvature; vehicles keep their lane at a constant speed with small
-accelerations; road edges (type 15) bound the carriageway with the drivable area on their left.
+Test fixtures that take milliseconds to make (the default data comes from `ecd synth`, which
+needs seconds per network): every scenario is a real tf.Example in the SPEC §1 schema, written
+with ecd's own writer. Geometry: lanes follow a circular arc of random curvature; vehicles keep
+their lane at a shared speed with a small acceleration; road edges (type 15) bound the
+carriageway with the drivable area on their left.
 """
 
 from __future__ import annotations
