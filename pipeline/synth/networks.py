@@ -790,7 +790,9 @@ class Demand:
 
 # Vehicle types. Sizes in metres; lane changes: SUMO's continuous lane change takes the
 # caller's --lanechange.duration; the lc* attributes make drivers change lanes for their route
-# early (lcStrategic), for speed (lcSpeedGain) and keep right (lcKeepRight).
+# early (lcStrategic), for speed (lcSpeedGain) and keep right (lcKeepRight). `impatience`: a
+# driver waiting at a stop sign accepts shorter gaps as the wait grows, so a busy major road
+# cannot hold a minor approach forever (SUMO runs with --time-to-teleport -1).
 _LC = 'lcStrategic="1.0" lcCooperative="1.0" lcSpeedGain="1.0" lcKeepRight="1.0" lcAssertive="1.0" impatience="0.5"'
 # Krauss (SUMO's default car-following model) with mild driver imperfection (sigma).
 _CF = 'carFollowModel="Krauss" sigma="0.2"'
@@ -844,8 +846,8 @@ def _vtypes_xml(family: str, truck_share: float, bus_share: float) -> str:
         lines += [
             f'    <vType id="bicycle" vClass="bicycle" {_CF} accel="1.2" decel="3.0"'
             ' emergencyDecel="5.0" tau="1.0" minGap="1.0" length="1.70" width="0.60" height="1.70"'
-            ' maxSpeed="6.5" speedFactor="normc(0.90,0.15,0.50,1.20)" lcStrategic="1.0" lcKeepRight="2.0" impatience="0.5"'
-            ' latAlignment="right"/>',
+            ' maxSpeed="6.5" speedFactor="normc(0.90,0.15,0.50,1.20)" lcStrategic="1.0" lcKeepRight="2.0"'
+            ' impatience="0.5" latAlignment="right"/>',
             '    <vType id="ped" vClass="pedestrian" length="0.30" width="0.50" height="1.75" minGap="0.25"'
             ' maxSpeed="2.0" speedFactor="normc(1.00,0.12,0.60,1.40)"/>',
         ]
@@ -908,7 +910,11 @@ def build_demand(net: Network, seed: int, duration_s: float, workdir: Path) -> D
     bike_q = float(rng.uniform(*spec["bike"])) if city else 0.0
     ped_q = float(rng.uniform(*spec["ped"])) if city else 0.0
 
-    road = sumolib.net.readNet(str(net.net_path))
+    try:
+        road = sumolib.net.readNet(str(net.net_path))
+    except Exception as exc:  # sumolib raises the XML parser's or OS errors
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"cannot read SUMO network {net.net_path}: {first}") from None
     src, dst, fill = {}, {}, {}
     inner_src, inner_dst = {}, {}
     entry_lanes = 0
@@ -956,7 +962,8 @@ def build_demand(net: Network, seed: int, duration_s: float, workdir: Path) -> D
     density = q / (mean_speed * 3.6 * 0.8) * (1.5 if city else 1.0)
     n_init = max(1, round(density * lane_km))
     params = {
-        "flow_per_entry_lane_vph": _r(q, 1),
+        "entry_flow_vph": _r(q, 1),
+        "entry_flow_per": "road" if spec.get("per_road") else "lane",
         "truck_share": _r(truck_share, 3),
         "bus_share": _r(bus_share, 3),
         "inner_share": _r(inner, 3),
