@@ -129,21 +129,27 @@ def simulate_run(job: RunJob) -> RunOutput:
 
 
 def _collect(split: str, count: int, cfg: SynthConfig, pool, progress) -> list[RunOutput]:
-    """Runs of `split` in order until `count` scenarios exist; extra scenarios of the last run are cut."""
+    """Runs of `split` in run order until `count` scenarios exist; extra scenarios are cut.
+
+    The first wave submits as many runs as a drop-free split needs, all at once, so that workers
+    never wait for a straggler; later waves (after drops) submit one run per worker.
+    """
+    windows = cfg.split_windows(count)
+    per_run = windows.windows_per_run * windows.sdcs_per_window
+    workers = max(1, getattr(pool, "_max_workers", 1))
     outputs: list[RunOutput] = []
     have, run = 0, 0
-    batch = max(1, getattr(pool, "_max_workers", 1))
+    wave = max(math.ceil(count / per_run), workers)
     while have < count:
         if run >= cfg.max_runs:
             raise InputError(f"split {split}: only {have} of {count} scenarios after {run} simulation runs")
-        windows = cfg.split_windows(count)
         jobs = [
             RunJob(split, r, cfg.families[r % len(cfg.families)], network_seed(cfg.seed, split, r), windows,
                    cfg.lane_change_duration_s)
-            for r in range(run, run + batch)
+            for r in range(run, min(run + wave, cfg.max_runs))
         ]  # fmt: skip
-        results = list(pool.map(simulate_run, jobs)) if pool else [simulate_run(j) for j in jobs]
-        for out in results:
+        results = pool.map(simulate_run, jobs) if pool else map(simulate_run, jobs)
+        for out in results:  # in run order, whatever order the workers finish in
             if have >= count:
                 break
             keep = min(len(out.records), count - have)
@@ -152,7 +158,8 @@ def _collect(split: str, count: int, cfg: SynthConfig, pool, progress) -> list[R
             have += keep
             if progress:
                 progress(split, have, count)
-        run += batch
+        run += len(jobs)
+        wave = workers
     return outputs
 
 
