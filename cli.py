@@ -23,7 +23,7 @@ app.add_typer(bench_app, name="bench")
 DEFAULT_DATA = Path("data/default")
 DEFAULT_STORE = Path("data/store")
 # Embedded default data (ecd synth): scenarios per split and seed.
-DEFAULT_COUNTS = {"train": 160, "val": 80}  # 16 scenarios per network run: every family in both splits
+DEFAULT_COUNTS = {"train": 160, "val": 80}  # one network run per family fills a split: all families in both
 DEFAULT_SEED = 0
 
 
