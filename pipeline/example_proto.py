@@ -197,8 +197,18 @@ def decode_example(buf: bytes) -> dict[str, Feature]:
     return features
 
 
+def _uvarint(n: int) -> bytes:
+    """One non-negative varint (tags and lengths; numpy per scalar would cost more than the data)."""
+    out = bytearray()
+    while n >= 0x80:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
 def _len_field(field: int, payload: bytes) -> bytes:
-    return encode_varints(np.array([(field << 3) | _LEN])) + encode_varints(np.array([len(payload)])) + payload
+    return _uvarint((field << 3) | _LEN) + _uvarint(len(payload)) + payload
 
 
 def encode_example(features: dict[str, np.ndarray | list[bytes] | bytes | Feature]) -> bytes:

@@ -12,7 +12,7 @@ import math
 import shutil
 import tempfile
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import write_json_atomic
+from pipeline.atomic import atomic_path, write_json_atomic
 from pipeline.errors import InputError
 from pipeline.provenance import code_version, fingerprint
 from pipeline.synth.networks import FAMILIES, build_demand, build_network, sumo_binary
@@ -83,6 +83,7 @@ class RunJob:
     net_seed: int
     windows: WindowConfig
     lane_change_duration_s: float
+    scratch: Path  # where the run's TFRecords go
 
 
 @dataclass
@@ -92,7 +93,8 @@ class RunOutput:
     family: str
     net_seed: int
     params: dict
-    records: list[bytes]
+    records_path: Path  # this run's scenarios as TFRecords (written by the worker: no bulk IPC)
+    record_bytes: list[int]  # framed size of each record in records_path, in order
     labels: list[dict]
     dropped_overlap: int
     dropped_offroad: int
@@ -118,49 +120,69 @@ def simulate_run(job: RunJob) -> RunOutput:
         log = simulate(net.net_path, demand.route_files, demand.additional_files, lanes, sim, sumo_binary("sumo"))
         cut = cut_scenarios(log, roadgraph, family=job.family, split=job.split, run=job.run, seed=job.net_seed,
                             cfg=job.windows)  # fmt: skip
+        records_path = job.scratch / f"{job.split}-{job.run:04d}.tfrecord"
+        records_path.parent.mkdir(parents=True, exist_ok=True)
+        sizes = []
+        with TFRecordWriter(records_path) as w:
+            for scenario in cut.scenarios:
+                data = encode_scenario(scenario)
+                w.write(data)
+                sizes.append(len(data) + 16)  # 12-byte header + data + 4-byte CRC
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return RunOutput(
         split=job.split, run=job.run, family=job.family, net_seed=job.net_seed, params=net.params,
-        records=[encode_scenario(s) for s in cut.scenarios], labels=cut.labels,
+        records_path=records_path, record_bytes=sizes, labels=cut.labels,
         dropped_overlap=cut.dropped_overlap, dropped_offroad=cut.dropped_offroad,
         windows_without_sdc=cut.windows_without_sdc,
     )  # fmt: skip
 
 
-def _collect(split: str, count: int, cfg: SynthConfig, pool, progress) -> list[RunOutput]:
-    """Runs of `split` in run order until `count` scenarios exist; extra scenarios are cut.
-
-    The first wave submits as many runs as a drop-free split needs, all at once, so that workers
-    never wait for a straggler; later waves (after drops) submit one run per worker.
-    """
+def _jobs(split: str, count: int, cfg: SynthConfig, start: int, n: int) -> list[RunJob]:
+    """Runs start..start+n-1 of a split (at most max_runs in all)."""
     windows = cfg.split_windows(count)
-    per_run = windows.windows_per_run * windows.sdcs_per_window
+    return [
+        RunJob(split, r, cfg.families[r % len(cfg.families)], network_seed(cfg.seed, split, r), windows,
+               cfg.lane_change_duration_s, cfg.out / ".runs")
+        for r in range(start, min(start + n, cfg.max_runs))
+    ]  # fmt: skip
+
+
+def _first_wave(split: str, count: int, cfg: SynthConfig, workers: int) -> list[RunJob]:
+    """As many runs as a drop-free split needs (at least one per worker)."""
+    windows = cfg.split_windows(count)
+    return _jobs(
+        split, count, cfg, 0, max(math.ceil(count / (windows.windows_per_run * windows.sdcs_per_window)), workers)
+    )
+
+
+def _collect(split: str, count: int, cfg: SynthConfig, pool, progress, first: tuple[list[RunJob], Iterator]) -> list:
+    """RunOutputs of `split` in run order until `count` scenarios exist; extra scenarios are cut.
+
+    `first` is the already submitted first wave (its jobs and results iterator); later waves
+    (needed only after drops) submit one run per worker.
+    """
     workers = max(1, getattr(pool, "_max_workers", 1))
     outputs: list[RunOutput] = []
-    have, run = 0, 0
-    wave = max(math.ceil(count / per_run), workers)
-    while have < count:
-        if run >= cfg.max_runs:
-            raise InputError(f"split {split}: only {have} of {count} scenarios after {run} simulation runs")
-        jobs = [
-            RunJob(split, r, cfg.families[r % len(cfg.families)], network_seed(cfg.seed, split, r), windows,
-                   cfg.lane_change_duration_s)
-            for r in range(run, min(run + wave, cfg.max_runs))
-        ]  # fmt: skip
-        results = pool.map(simulate_run, jobs) if pool else map(simulate_run, jobs)
+    have = 0
+    jobs, results = first
+    while True:
         for out in results:  # in run order, whatever order the workers finish in
             if have >= count:
                 break
-            keep = min(len(out.records), count - have)
-            out.records, out.labels = out.records[:keep], out.labels[:keep]
+            keep = min(len(out.record_bytes), count - have)
+            out.record_bytes, out.labels = out.record_bytes[:keep], out.labels[:keep]
             outputs.append(out)
             have += keep
             if progress:
                 progress(split, have, count)
-        run += len(jobs)
-        wave = workers
-    return outputs
+        if have >= count:
+            return outputs
+        run = jobs[-1].run + 1 if jobs else 0
+        if run >= cfg.max_runs:
+            raise InputError(f"split {split}: only {have} of {count} scenarios after {run} simulation runs")
+        jobs = _jobs(split, count, cfg, run, workers)
+        results = pool.map(simulate_run, jobs) if pool else map(simulate_run, jobs)
 
 
 def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int], None] | None = None) -> dict:
@@ -180,19 +202,28 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
         old = json.loads(summary_path.read_text())
         if old.get("fingerprint") == key and all((cfg.out / f"{s}.tfrecord").is_file() for s in SPLIT_CODES):
             return old  # already made with the same config: nothing to do
+    shutil.rmtree(cfg.out / ".runs", ignore_errors=True)  # scratch of an interrupted earlier call
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) if workers > 1 else None
     try:
-        outputs = {split: _collect(split, getattr(cfg, split), cfg, pool, progress) for split in SPLIT_CODES}
+        # Submit the first waves of both splits before reading any result, so that no worker idles
+        # at the boundary between splits (a single worker evaluates lazily and stops when full).
+        first = {}
+        for split in SPLIT_CODES:
+            jobs = _first_wave(split, getattr(cfg, split), cfg, workers)
+            first[split] = (jobs, pool.map(simulate_run, jobs) if pool else map(simulate_run, jobs))
+        outputs = {
+            split: _collect(split, getattr(cfg, split), cfg, pool, progress, first[split]) for split in SPLIT_CODES
+        }
     finally:
         if pool:
             pool.shutdown(cancel_futures=True)
     summary: dict = {"fingerprint": key, "config": cfg.to_dict(), "code_version": code_version(), "splits": {}}
     for split, outs in outputs.items():
         path = cfg.out / f"{split}.tfrecord"
-        with TFRecordWriter(path) as w:
-            for out in outs:
-                for record in out.records:
-                    w.write(record)
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            for out in outs:  # the kept records of each run, framed bytes copied as they are
+                with open(out.records_path, "rb") as src:
+                    f.write(src.read(sum(out.record_bytes)))
         labels = [lab for out in outs for lab in out.labels]
         dropped = sum(o.dropped_overlap + o.dropped_offroad for o in outs)
         summary["splits"][split] = {
@@ -209,6 +240,7 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
             "scenarios_list": labels,
         }
     write_json_atomic(summary_path, summary)
+    shutil.rmtree(cfg.out / ".runs", ignore_errors=True)
     return summary
 
 

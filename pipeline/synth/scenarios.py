@@ -29,7 +29,7 @@ class WindowConfig:
     warmup_s: float = 40.0  # let traffic fill the network before the first window
     window_spacing_s: float = 10.0  # start times of successive windows
     windows_per_run: int = 8
-    sdcs_per_window: int = 2  # different SDCs in the same time window (each its own scenario)
+    sdcs_per_window: int = 3  # different SDCs in the same time window (each its own scenario)
     sdc_attempts_per_window: int = 6  # candidates tried per window (gate drops count against it)
     object_slots: int = 128  # SDC included (WOMD: 128)
     object_radius: float = 80.0  # objects farther from the SDC at the current step are left out
