@@ -13,10 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+import torch
 
 from pipeline.synth.roadgraph import SynthRoadgraph
 from pipeline.synth.traffic import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, TrafficLog
 from pipeline.womd import CURRENT_STEP, NUM_STEPS, TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario
+from sim.overlap import box_corners as sim_box_corners
+from sim.overlap import boxes_overlap as sim_boxes_overlap
 
 MANOEUVRES = ("stationary", "left_turn", "right_turn", "lane_change", "stop", "slow", "straight")
 _STEP_MICROS = 100_000
@@ -51,28 +54,17 @@ class CutResult:
 
 
 def box_corners(x, y, yaw, length, width) -> np.ndarray:
-    """Corners (..., 4, 2) of oriented boxes, counter-clockwise from front-left."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = 0.5 * np.asarray(length), 0.5 * np.asarray(width)
-    local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64)  # (4, 2) in (l, w) units
-    lx = local[:, 0] * hl[..., None]
-    ly = local[:, 1] * hw[..., None]
-    cx = np.asarray(x)[..., None] + lx * c[..., None] - ly * s[..., None]
-    cy = np.asarray(y)[..., None] + lx * s[..., None] + ly * c[..., None]
-    return np.stack([cx, cy], axis=-1)
+    """Corners (..., 4, 2) of oriented boxes (numpy in and out; the geometry is sim.overlap's)."""
+    t = [torch.as_tensor(np.asarray(v, dtype=np.float64)) for v in (x, y, yaw, length, width)]
+    t[3], t[4] = torch.broadcast_to(t[3], t[0].shape), torch.broadcast_to(t[4], t[0].shape)
+    return sim_box_corners(*t).numpy()
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Separating-axis test of box corners a, b (..., 4, 2): True where they overlap (> 0 area).
-
-    Axes: the edge normals of both boxes; boxes that only touch are not overlapping.
-    """
-    edges = np.concatenate([a[..., [1, 2], :] - a[..., [0, 1], :], b[..., [1, 2], :] - b[..., [0, 1], :]], axis=-2)
-    axes = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)  # (..., 4, 2) normals
-    pa = np.einsum("...kd,...jd->...kj", axes, a)  # (..., 4 axes, 4 corners)
-    pb = np.einsum("...kd,...jd->...kj", axes, b)
-    separated = (pa.max(-1) <= pb.min(-1)) | (pb.max(-1) <= pa.min(-1))  # (..., 4)
-    return ~separated.any(-1)
+    """Separating-axis test of box corners a, b (..., 4, 2): True where they overlap (> 0 area)."""
+    return sim_boxes_overlap(
+        torch.tensor(np.asarray(a)), torch.tensor(np.asarray(b))
+    ).numpy()  # copies: inputs may be read-only views
 
 
 # --------------------------------------------------------------------------- manoeuvres
