@@ -67,13 +67,18 @@ def bicycle_forward(s: KinematicState, action: torch.Tensor, dt: float = DT) -> 
 
 
 def bicycle_inverse(
-    s: KinematicState, nxt: KinematicState, valid: torch.Tensor, nxt_valid: torch.Tensor, dt: float = DT
+    s: KinematicState,
+    nxt: KinematicState,
+    valid: torch.Tensor,
+    nxt_valid: torch.Tensor,
+    dt: float = DT,
+    clip: bool = True,
 ) -> torch.Tensor:
     """Action (..., 2) that takes state `s` towards the logged next state `nxt` (expert actions).
 
     a = (v' − v)/dt; the next heading is atan2(vy', vx') unless v' ≤ 0.6 m/s (then nxt.yaw, the
     box yaw); κ = wrap(yaw' − yaw)/(v·dt + ½·a·dt²), 0 when v < 0.6 or v' < 0.6; 0 where either
-    step is invalid; clipped to the action range.
+    step is invalid; clipped to the action range (unless clip=False: kinematic infeasibility).
     """
     v, v_next = s.speed, nxt.speed
     a = (v_next - v) / dt
@@ -84,7 +89,7 @@ def bicycle_inverse(
     kappa = torch.where(moving, wrap_angle(yaw_next - s.yaw) / safe_arc, torch.zeros_like(arc))
     both = valid & nxt_valid
     action = torch.stack([torch.where(both, a, 0.0), torch.where(both, kappa, 0.0)], dim=-1)
-    return clip_bicycle(action)
+    return clip_bicycle(action) if clip else action
 
 
 # --------------------------------------------------------------------------- delta waypoints
