@@ -24,24 +24,20 @@ from pipeline.blob import decode_blob_column
 from pipeline.errors import InputError
 from pipeline.ingest import read_manifest
 from pipeline.store_schema import BLOB_DTYPES, SCHEMA
+from sim.dynamics import wrap_angle
 from sim.scenario import ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
 
 _TRAJ = ("traj_x", "traj_y", "traj_z", "traj_bbox_yaw", "traj_velocity_x", "traj_velocity_y", "traj_valid")
-_OBJ = ("object_id", "object_type", "is_sdc", "tracks_to_predict", "objects_of_interest", "object_dims")
+_OBJ = ("object_id", "object_type", "is_sdc", "tracks_to_predict", "objects_of_interest")
 _RG = ("rg_xyz", "rg_dir", "rg_type", "rg_id", "rg_valid")
 _TL = ("tl_state", "tl_x", "tl_y", "tl_z", "tl_id", "tl_valid")
 _SEG = ("x", "y", "width", "length", "yaw")
 LOAD_COLUMNS = (
     ("scenario_id", "num_objects", "num_steps", "num_traffic_lights", "num_roadgraph_points", "sdc_index")
-    + _TRAJ + _OBJ + _RG + _TL
+    + _TRAJ + _OBJ + ("object_dims",) + _RG + _TL
     + tuple(f"route_seg_{n}" for n in _SEG) + ("route_seg_index",)
     + tuple(f"edge_seg_{n}" for n in _SEG) + ("edge_seg_index",)
 )  # fmt: skip
-
-
-def _wrap_(a: torch.Tensor) -> torch.Tensor:
-    """Wrap radians to [-pi, pi), in place."""
-    return a.add_(math.pi).remainder_(2 * math.pi).sub_(math.pi)
 
 
 def padded_list(col: pa.ChunkedArray | pa.Array, width: int | None = None, fill=0) -> tuple[np.ndarray, np.ndarray]:
@@ -95,15 +91,12 @@ def table_to_scenario(table: pa.Table, device: torch.device | str = "cpu") -> Sc
     invalid = torch.from_numpy(~valid)  # (B, A, T)
     log = Trajectory(
         xyz=_stack_tensor([traj("traj_x"), traj("traj_y"), traj("traj_z")]).masked_fill_(invalid[..., None], 0),
-        yaw=_wrap_(torch.from_numpy(traj("traj_bbox_yaw"))).masked_fill_(invalid, 0),
+        yaw=wrap_angle(torch.from_numpy(traj("traj_bbox_yaw"))).masked_fill_(invalid, 0),
         vel=_stack_tensor([traj("traj_velocity_x"), traj("traj_velocity_y")]).masked_fill_(invalid[..., None], 0),
         dims=torch.from_numpy(padded_list(table.column("object_dims"), 3 * a)[0].reshape(b, a, 3)),
         valid=torch.from_numpy(valid),
     )
-    obj = {
-        name: padded_list(table.column(name), a, -1 if name in ("object_id", "object_type") else 0)
-        for name in _OBJ[:-1]
-    }
+    obj = {name: padded_list(table.column(name), a, -1 if name in ("object_id", "object_type") else 0) for name in _OBJ}
     slot = obj["object_id"][1]
     objects = ObjectMeta(
         object_id=torch.from_numpy(obj["object_id"][0].astype(np.int64)),

@@ -32,6 +32,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PolyCollection
@@ -44,6 +45,7 @@ from pipeline.atomic import atomic_path
 from pipeline.errors import InputError
 from pipeline.loader import ScenarioStore
 from pipeline.womd import CURRENT_STEP
+from sim.overlap import box_corners
 from sim.scenario import Scenario
 
 DT = 0.1  # s between steps (10 Hz)
@@ -142,15 +144,6 @@ def roadgraph_polylines(scenario: Scenario, b: int) -> dict[int, list[np.ndarray
     return {int(k): [pieces[i] for i in order[s:e]] for k, s, e in zip(uniq, starts, bounds, strict=True)}
 
 
-def _box_corners(xy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """(n, 2), (n,), (n,), (n,) -> (n, 4, 2) corners: front-left, rear-left, rear-right, front-right."""
-    local = np.array([[0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5], [0.5, -0.5]])  # (4, 2) in units of (l, w)
-    lx = local[None, :, 0] * length[:, None]  # (n, 4)
-    ly = local[None, :, 1] * width[:, None]
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    return np.stack([xy[:, None, 0] + c * lx - s * ly, xy[:, None, 1] + s * lx + c * ly], axis=-1)
-
-
 def _check(scenario: Scenario, b: int, t: int, view: float | None) -> None:
     if not 0 <= b < scenario.batch_size:
         raise IndexError(f"scenario index {b} outside the batch of {scenario.batch_size}")
@@ -241,7 +234,8 @@ def _draw_objects(ax: Axes, scenario: Scenario, b: int, t: int, entries: dict) -
     face = rgba.copy()
     face[:, 3] = BOX_FACE_ALPHA
     widths = np.where(is_sdc, 2.0, 0.9)
-    boxes = _box_corners(centre, yaw, dims[:, 0], dims[:, 1])  # (n, 4, 2)
+    t64 = lambda v: torch.from_numpy(np.ascontiguousarray(v, dtype=np.float64))  # noqa: E731
+    boxes = box_corners(t64(centre[:, 0]), t64(centre[:, 1]), t64(yaw), t64(dims[:, 0]), t64(dims[:, 1])).numpy()
     ax.add_collection(PolyCollection(boxes, facecolors=face, edgecolors=rgba, linewidths=widths, zorder=5.0,
                                      gid="objects"))  # fmt: skip
     # heading tick: from the centre through the front edge, a little beyond it (1 m for the SDC)

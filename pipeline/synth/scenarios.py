@@ -229,11 +229,10 @@ def cut_scenarios(
     """All scenarios of one simulation run, in window order (deterministic in (log, seed, run))."""
     rng = np.random.default_rng([seed, run, 0x5C])
     result = CutResult([], [], 0, 0, 0)
-    step_of = lambda s: round(s / log.dt)  # noqa: E731
     used: set[int] = set()
     is_car = np.array([c == "passenger" for c in log.vclass], bool)
     for w in range(cfg.windows_per_run):
-        start = step_of(cfg.warmup_s + w * cfg.window_spacing_s)
+        start = round((cfg.warmup_s + w * cfg.window_spacing_s) / log.dt)
         steps = np.arange(start, start + NUM_STEPS)
         if steps[-1] >= log.num_steps:
             break

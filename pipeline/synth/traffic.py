@@ -124,8 +124,7 @@ def simulate(
     lane_index: dict[str, int] = {}
     rows: list[tuple[int, int, float, float, float, float, int]] = []  # step, k, fx, fy, angle, speed, lane
     tls_ids = sorted({s.tls_id for s in signal_lanes})
-    signals = np.zeros((0, len(signal_lanes)), np.int64)
-    sig_rows = []
+    sig_rows: list[list[int]] = []  # (S, L) one row per step
     steps = round(cfg.duration_s / cfg.step_length_s)
     try:
         for step in range(steps):
@@ -156,8 +155,7 @@ def simulate(
     finally:
         with contextlib.suppress(Exception):
             ls.close()
-    if sig_rows:
-        signals = np.asarray(sig_rows, dtype=np.int64).reshape(steps, len(signal_lanes))
+    signals = np.asarray(sig_rows, dtype=np.int64).reshape(steps, len(signal_lanes))
     return _assemble(rows, steps, ids, vclass, dims, lane_index, signals, signal_lanes, cfg.step_length_s)
 
 
