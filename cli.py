@@ -62,10 +62,10 @@ def _progress(description: str):
 
 def ensure_default_data(data_dir: Path, workers: int = 2) -> list[tuple[str, Path]]:
     """The embedded default TFRecords (made by `ecd synth` on first use), as (split, path) pairs."""
-    from pipeline.synth.run import SynthConfig, summary_table
+    from pipeline.synth.run import SynthConfig, summary_table, synth_is_current
 
     cfg = SynthConfig(out=data_dir, train=DEFAULT_COUNTS["train"], val=DEFAULT_COUNTS["val"], seed=DEFAULT_SEED)
-    if not (data_dir / "summary.json").is_file():
+    if not synth_is_current(cfg):
         typer.echo(f"generating the embedded default data in {data_dir} (ecd synth, once)")
         typer.echo(summary_table(_run_synth(cfg, workers)))
     return [(split, data_dir / f"{split}.tfrecord") for split in DEFAULT_COUNTS]

@@ -23,3 +23,44 @@ def womd_sample() -> Path:
 def procedural_file(tmp_path_factory) -> Path:
     """Twelve procedural scenarios in one uncompressed TFRecord."""
     return write_scenarios(tmp_path_factory.mktemp("proc") / "proc.tfrecord", 12, seed=7, prefix="proc")
+
+
+@pytest.fixture(scope="session")
+def synth_dir(tmp_path_factory) -> Path:
+    """The small synthetic data set (tests/synthkit.py): 5 train + 2 val scenarios, every family."""
+    from synthkit import small_synth_config
+
+    from pipeline.synth.run import synth
+
+    out = tmp_path_factory.mktemp("synth")
+    synth(small_synth_config(out), workers=2)
+    return out
+
+
+@pytest.fixture(scope="session")
+def synth_store(synth_dir, tmp_path_factory) -> Path:
+    """synth_dir ingested into a store (splits train and val)."""
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    store = tmp_path_factory.mktemp("store") / "store"
+    for split in ("train", "val"):
+        res = CliRunner().invoke(
+            app, ["ingest", str(synth_dir / f"{split}.tfrecord"), "--out", str(store), "--split", split]
+        )
+        assert res.exit_code == 0, res.output
+    return store
+
+
+@pytest.fixture(scope="session")
+def womd_store(womd_sample, tmp_path_factory) -> Path:
+    """The real WOMD sample ingested as split val."""
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    store = tmp_path_factory.mktemp("wstore") / "store"
+    res = CliRunner().invoke(app, ["ingest", str(womd_sample), "--out", str(store), "--split", "val"])
+    assert res.exit_code == 0, res.output
+    return store

@@ -5,50 +5,27 @@ from __future__ import annotations
 import json
 import xml.etree.ElementTree as ET
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 import shapely
 from shapely.geometry import Polygon
+from synthkit import small_synth_config as _small_cfg
 from typer.testing import CliRunner
 
 from cli import app
 from pipeline.loader import ScenarioStore
 from pipeline.synth.networks import FAMILIES, build_demand, build_network, sumo_binary
 from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
-from pipeline.synth.run import SynthConfig, network_seed, synth
+from pipeline.synth.run import network_seed, synth
 from pipeline.synth.scenarios import WindowConfig, _gate, box_corners, boxes_overlap, cut_scenarios
 from pipeline.synth.traffic import SimulationConfig, TrafficLog, simulate, sumo_to_womd_pose
 from pipeline.tfrecord import iter_records
 from pipeline.womd import CURRENT_STEP, decode_scenario
 
 runner = CliRunner()
-# Small but complete: one scenario per run, every family in train.
+# Small but complete: one scenario per run, every family in train (fixtures in conftest.py).
 SMALL = ["--train", "5", "--val", "2", "--seed", "3"]
-SMALL_WINDOWS = WindowConfig(warmup_s=30.0, windows_per_run=1, sdcs_per_window=1)
-
-
-def _small_cfg(out: Path, **kw) -> SynthConfig:
-    return SynthConfig(out=out, train=5, val=2, seed=3, windows=SMALL_WINDOWS, **kw)
-
-
-@pytest.fixture(scope="module")
-def synth_dir(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("synth")
-    synth(_small_cfg(out), workers=2)
-    return out
-
-
-@pytest.fixture(scope="module")
-def synth_store(synth_dir, tmp_path_factory) -> Path:
-    store = tmp_path_factory.mktemp("store") / "store"
-    for split in ("train", "val"):
-        res = runner.invoke(
-            app, ["ingest", str(synth_dir / f"{split}.tfrecord"), "--out", str(store), "--split", split]
-        )
-        assert res.exit_code == 0, res.output
-    return store
 
 
 def test_every_family_ingests_with_the_womd_schema(synth_dir, synth_store):
@@ -106,6 +83,7 @@ def _log(x, y, yaw, dims, valid=None) -> TrafficLog:
         ids=[f"o{i}" for i in range(k)], vclass=["passenger"] * k, womd_type=np.ones(k, np.int64),
         dims=np.asarray(dims, np.float32), x=x.astype(np.float32), y=y.astype(np.float32),
         yaw=yaw.astype(np.float32), speed=np.ones_like(x, np.float32),
+        vx=np.cos(yaw).astype(np.float32), vy=np.sin(yaw).astype(np.float32),
         valid=np.ones_like(x, bool) if valid is None else valid, lane=np.zeros_like(x, np.int32),
         lane_ids=["e_0"], signals=np.zeros((steps, 0), np.int64), signal_lanes=[], dt=0.1,
     )  # fmt: skip

@@ -32,6 +32,9 @@ from pipeline.womd import encode_scenario
 
 SPLIT_CODES = {"train": 0, "val": 1}
 SUMMARY = "summary.json"
+# Bumped whenever the same config makes different scenarios (2: geometric velocities), so that
+# stale data made by an older ecd is regenerated rather than reused.
+SYNTH_FORMAT = 2
 
 
 @dataclass(frozen=True)
@@ -185,6 +188,21 @@ def _collect(split: str, count: int, cfg: SynthConfig, pool, progress, first: tu
         results = pool.map(simulate_run, jobs) if pool else map(simulate_run, jobs)
 
 
+def _fingerprint(cfg: SynthConfig) -> str:
+    return fingerprint({"config": cfg.to_dict(), "code": code_version().get("package"), "format": SYNTH_FORMAT})
+
+
+def synth_is_current(cfg: SynthConfig) -> bool:
+    """cfg.out holds both splits made by this config and this synth format."""
+    path = cfg.out / SUMMARY
+    if not path.is_file() or not all((cfg.out / f"{s}.tfrecord").is_file() for s in SPLIT_CODES):
+        return False
+    try:
+        return json.loads(path.read_text()).get("fingerprint") == _fingerprint(cfg)
+    except (OSError, ValueError):
+        return False
+
+
 def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Generate both splits; returns the summary (also written to DIR/summary.json, last)."""
     cfg.validate()
@@ -197,11 +215,9 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
     except OSError as exc:
         raise InputError(f"{cfg.out}: output directory is not writable ({exc.strerror})") from None
     summary_path = cfg.out / SUMMARY
-    key = fingerprint({"config": cfg.to_dict(), "code": code_version().get("package")})
-    if summary_path.is_file():
-        old = json.loads(summary_path.read_text())
-        if old.get("fingerprint") == key and all((cfg.out / f"{s}.tfrecord").is_file() for s in SPLIT_CODES):
-            return old  # already made with the same config: nothing to do
+    key = _fingerprint(cfg)
+    if synth_is_current(cfg):
+        return json.loads(summary_path.read_text())  # already made with the same config: nothing to do
     shutil.rmtree(cfg.out / ".runs", ignore_errors=True)  # scratch of an interrupted earlier call
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) if workers > 1 else None
     try:

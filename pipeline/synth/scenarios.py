@@ -143,15 +143,16 @@ def _scenario(
         tracks[name][:n] = np.where(valid[:n], values.T, -1.0)
 
     yaw = log.yaw[steps][:, members]
-    speed = log.speed[steps][:, members]
+    vx, vy = log.vx[steps][:, members], log.vy[steps][:, members]
+    speed = np.hypot(vx, vy)
     put("x", log.x[steps][:, members])
     put("y", log.y[steps][:, members])
     put("z", np.zeros_like(yaw))
     put("bbox_yaw", yaw)
-    put("vel_yaw", yaw)
+    put("vel_yaw", np.where(speed > 0.1, np.arctan2(vy, vx), yaw))
     put("speed", speed)
-    put("velocity_x", speed * np.cos(yaw))
-    put("velocity_y", speed * np.sin(yaw))
+    put("velocity_x", vx)
+    put("velocity_y", vy)
     for k, name in enumerate(("length", "width", "height")):
         put(name, np.broadcast_to(log.dims[members, k], yaw.shape))
     object_id = np.full(a, -1.0, np.float32)

@@ -5,7 +5,11 @@ SUMO conventions converted here to WOMD's (SPEC §1):
   WOMD wants the box centre: centre = front − (length / 2)·(cos yaw, sin yaw).
 - SUMO's angle is in degrees clockwise from north (+y); WOMD's yaw is radians counter-clockwise
   from +x: yaw = wrap(π/2 − radians(angle)).
-- Velocity is speed along the heading: (vx, vy) = speed·(cos yaw, sin yaw).
+- Velocity is the box centre's geometric velocity, as a tracker would estimate it (WOMD's are
+  estimates too): the central difference of centre positions, one-sided at a track's ends.
+  SUMO's own speed is a lane-coordinate speed; on curved multi-lane edges SUMO gives all lanes
+  one length, so it differs from the geometric speed by up to ~25 % (SUMO docs,
+  "Length-Geometry-mismatch"), and logs built from it are not kinematically consistent.
 Lane changes take `lane_change_duration_s` (SUMO's continuous lane change), so positions never
 jump sideways, and SUMO turns the vehicle's angle with the lateral motion.
 """
@@ -48,7 +52,9 @@ class TrafficLog:
     x: np.ndarray  # (S, K) float32 box centre [m]
     y: np.ndarray  # (S, K) float32
     yaw: np.ndarray  # (S, K) float32 [rad], CCW from +x, in [-pi, pi)
-    speed: np.ndarray  # (S, K) float32 [m/s]
+    speed: np.ndarray  # (S, K) float32, SUMO's lane-coordinate speed [m/s]
+    vx: np.ndarray  # (S, K) float32, geometric velocity of the box centre [m/s]
+    vy: np.ndarray  # (S, K) float32
     valid: np.ndarray  # (S, K) bool: in the simulation at that step
     lane: np.ndarray  # (S, K) int32 index into lane_ids, -1 for persons / unknown
     lane_ids: list[str]
@@ -166,6 +172,27 @@ def _register(index: dict[str, int], ids: list[str], oid: str) -> None:
     ids.append(oid)
 
 
+def centre_velocity(x, y, yaw, speed, valid, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """(vx, vy) (S, K): central differences of (x, y) where both neighbours are valid, one-sided
+    differences at a track's ends, speed along the heading for single-step tracks."""
+    xy = np.stack([x, y], -1).astype(np.float64)  # (S, K, 2)
+    prev_ok = np.zeros_like(valid)
+    next_ok = np.zeros_like(valid)
+    prev_ok[1:] = valid[1:] & valid[:-1]
+    next_ok[:-1] = valid[:-1] & valid[1:]
+    back = np.zeros_like(xy)
+    fwd = np.zeros_like(xy)
+    back[1:] = (xy[1:] - xy[:-1]) / dt
+    fwd[:-1] = (xy[1:] - xy[:-1]) / dt
+    heading = speed[..., None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    vel = np.where(
+        (prev_ok & next_ok)[..., None], 0.5 * (back + fwd),
+        np.where(next_ok[..., None], fwd, np.where(prev_ok[..., None], back, heading)),
+    )  # fmt: skip
+    vel = np.where(valid[..., None], vel, 0.0).astype(np.float32)
+    return vel[..., 0], vel[..., 1]
+
+
 def _assemble(rows, steps, ids, vclass, dims, lane_index, signals, signal_lanes, dt) -> TrafficLog:
     k = len(ids)
     dims_arr = np.asarray(dims, dtype=np.float32).reshape(k, 3)
@@ -185,7 +212,9 @@ def _assemble(rows, steps, ids, vclass, dims, lane_index, signals, signal_lanes,
         dtype=np.int64,
     )
     lane_ids = [name for name, _ in sorted(lane_index.items(), key=lambda kv: kv[1])]
+    vx, vy = centre_velocity(x, y, yaw, speed, valid, dt)
     return TrafficLog(
-        ids=ids, vclass=vclass, womd_type=womd_type, dims=dims_arr, x=x, y=y, yaw=yaw, speed=speed, valid=valid,
+        ids=ids, vclass=vclass, womd_type=womd_type, dims=dims_arr, x=x, y=y, yaw=yaw, speed=speed, vx=vx, vy=vy,
+        valid=valid,
         lane=lane, lane_ids=lane_ids, signals=signals, signal_lanes=signal_lanes, dt=dt,
     )  # fmt: skip
