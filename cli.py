@@ -213,6 +213,62 @@ def render(
     typer.echo(f"wrote {render_grid_png(panels, grid, t=t, view=view or None)}")
 
 
+ROLLOUT_PLANNERS = ("expert", "constant-velocity")
+
+
+@app.command()
+@user_errors
+def rollout(
+    store: Annotated[Path, typer.Argument(help="Store directory.")] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Split of the scenario.")] = "val",
+    scenario: Annotated[str | None, typer.Option(help="Scenario id (default: the split's first).")] = None,
+    planner: Annotated[str, typer.Option(help="expert or constant-velocity.")] = "expert",
+    dynamics: Annotated[str, typer.Option(help="SDC dynamics: bicycle or delta.")] = "bicycle",
+    agents: Annotated[str, typer.Option(help="Other objects: log (replay) or reactive (IDM).")] = "log",
+    out: Annotated[Path, typer.Option(help="Output: .gif (animation) or .png (4 frames, 2 x 2).")] = Path(
+        "renders/rollout.gif"
+    ),
+    view: Annotated[float, typer.Option(min=1.0, help="Half-width of the window around the SDC [m].")] = 45.0,
+    every: Annotated[int, typer.Option(min=1, help="GIF: draw every n-th step.")] = 2,
+    dpi: Annotated[int, typer.Option(min=20, help="Resolution (7.2 x 5.4 inch frames).")] = 80,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "cpu",
+) -> None:
+    """Simulate one scenario in closed loop and render it (boxes, road edges, metric flags)."""
+    from pipeline.loader import ScenarioStore
+    from pipeline.render_rollout import render_rollout
+    from sim.config import SimConfig
+    from sim.env import Simulator
+    from sim.rollout import constant_velocity_policy, episode_flags, expert_policy
+    from sim.rollout import rollout as run_rollout
+
+    if planner not in ROLLOUT_PLANNERS:
+        raise InputError(f"unknown planner {planner!r}; expected one of {', '.join(ROLLOUT_PLANNERS)}")
+    if planner == "constant-velocity" and dynamics != "bicycle":
+        raise InputError("constant-velocity is a bicycle planner; use --dynamics bicycle")
+    cfg = SimConfig(dynamics=dynamics, agents=agents)
+    reader = ScenarioStore(store)
+    sid = scenario or reader.ids(split)[0]
+    sc = reader.load(split, [sid], device=resolve_device(device))
+    policy = expert_policy if planner == "expert" else constant_velocity_policy
+    result = run_rollout(Simulator(sc, cfg), policy, record=True)
+    flags = {k: v[0].item() for k, v in episode_flags(result.final).items()}
+    title = f"{sid}  {planner} ({dynamics}, {agents} agents)"
+    path = render_rollout(sc.to("cpu"), _cpu_rollout(result), 0, out, title=title, every=every, view=view, dpi=dpi)
+    summary = ", ".join(f"{k}={flags[k]:.3g}" if isinstance(flags[k], float) else f"{k}={flags[k]}" for k in flags)
+    typer.echo(f"wrote {path}: {summary}")
+
+
+def _cpu_rollout(result):
+    from dataclasses import replace
+
+    trace = result.trace
+    moved = {k: getattr(trace, k).cpu() for k in ("xyz", "yaw", "valid", "t")}
+    return replace(
+        result, final=result.final.to("cpu"), steps={k: v.cpu() for k, v in result.steps.items()},
+        trace=replace(trace, **moved),
+    )  # fmt: skip
+
+
 @bench_app.command("ingest")
 @user_errors
 def bench_ingest(
@@ -241,6 +297,59 @@ def bench_synth(
     from pipeline.synth.bench import run_bench
 
     typer.echo(run_bench(scenarios, [int(w) for w in workers.split(",") if w.strip()]))
+
+
+@bench_app.command("sim")
+@user_errors
+def bench_sim(
+    store: Annotated[
+        Path, typer.Option(help="Scenario store (default: the embedded data, ingested on first use).")
+    ] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Split whose scenarios are tiled to each batch size.")] = "train",
+    batch: Annotated[str, typer.Option(help="Comma-separated batch sizes B.")] = "16,64,256,1024",
+    agents: Annotated[str, typer.Option(help="Comma-separated agent settings: log, reactive.")] = "log,reactive",
+    slots: Annotated[str, typer.Option(help="Comma-separated object-slot counts (padded).")] = "128",
+    edge_cache: Annotated[
+        str, typer.Option(help="Comma-separated road-edge cache sizes (points per scenario).")
+    ] = "512",
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "cpu",
+) -> None:
+    """Simulator throughput (scenario-steps/s, object-steps/s) and peak memory per configuration."""
+    from sim.bench import run_bench
+    from sim.config import AGENTS
+
+    ints = lambda text, name: _int_list(text, name)  # noqa: E731
+    agent_list = [a.strip() for a in agents.split(",") if a.strip()]
+    bad = [a for a in agent_list if a not in AGENTS]
+    if bad or not agent_list:
+        raise InputError(f"--agents: unknown setting {bad[0] if bad else agents!r}; expected log or reactive")
+    _ensure_store(store)
+    typer.echo(
+        run_bench(
+            store, split, ints(batch, "--batch"), agent_list, ints(slots, "--slots"), ints(edge_cache, "--edge-cache"),
+            resolve_device(device),
+        )
+    )  # fmt: skip
+
+
+def _int_list(text: str, name: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"{name}: expected comma-separated positive integers, got {text!r}") from None
+    if not values or min(values) <= 0:
+        raise InputError(f"{name}: expected comma-separated positive integers, got {text!r}")
+    return values
+
+
+def _ensure_store(store: Path) -> None:
+    """The default store path is filled from the embedded data on first use; others must exist."""
+    if (store / "manifest.json").is_file():
+        return
+    if store != DEFAULT_STORE:
+        raise InputError(f"{store}: not a scenario store (no manifest.json); run `ecd ingest` first")
+    typer.echo(f"{store}: ingesting the embedded default data first")
+    ingest(sources=None, out=store)
 
 
 def resolve_device(name: str) -> str:

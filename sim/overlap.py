@@ -30,3 +30,23 @@ def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     pb = axes @ b.transpose(-1, -2)
     separated = (pa.amax(-1) <= pb.amin(-1)) | (pb.amax(-1) <= pa.amin(-1))  # (..., 4)
     return ~separated.any(-1)
+
+
+def overlapping_objects(xy: torch.Tensor, yaw: torch.Tensor, length: torch.Tensor, width: torch.Tensor, valid):
+    """(B, A) bool: the valid object overlaps another valid object (xy (B, A, 2), others (B, A)).
+
+    A bounding-circle test (necessary for overlap) selects the candidate pairs; the separating
+    axis test runs only on those.
+    """
+    b, a = valid.shape
+    radius = 0.5 * torch.hypot(length, width)
+    dist = torch.linalg.vector_norm(xy[:, :, None] - xy[:, None, :], dim=-1)
+    pair = valid[:, :, None] & valid[:, None, :] & (dist < radius[:, :, None] + radius[:, None, :])
+    pair &= torch.triu(torch.ones(a, a, dtype=torch.bool, device=xy.device), diagonal=1)[None]
+    bi, i, j = torch.nonzero(pair, as_tuple=True)
+    corners = box_corners(xy[..., 0], xy[..., 1], yaw, length, width)
+    hit = boxes_overlap(corners[bi, i], corners[bi, j])
+    out = torch.zeros(b * a, dtype=torch.bool, device=xy.device)
+    out[(bi * a + i)[hit]] = True
+    out[(bi * a + j)[hit]] = True
+    return out.view(b, a)

@@ -1,0 +1,126 @@
+"""`ecd bench sim`: closed-loop simulator throughput (scenario-steps/s) and peak memory.
+
+Each configuration runs in a fresh subprocess (so peak RSS belongs to it alone): it loads
+scenarios from a store, tiles them to batch size B, fits object slots to a fixed count (padding,
+or keeping the SDC and the objects nearest to it), warms up,
+then times reset + 80 steps of the bicycle expert with every SDC metric computed each step
+(episodes do not end at arrival, so every scenario takes all 80 steps).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import resource
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+
+@dataclass(frozen=True)
+class Case:
+    store: str
+    split: str
+    batch: int
+    agents: str
+    slots: int
+    edge_cache: int
+    device: str
+    repeats: int = 2
+
+
+def _peak_mb(device: str) -> float:
+    if device == "cuda":
+        return torch.cuda.max_memory_allocated() / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+
+def run_case(case: Case) -> dict:
+    from pipeline.loader import ScenarioStore
+    from sim.batching import fit_objects, tile
+    from sim.config import SimConfig
+    from sim.env import Simulator
+    from sim.rollout import expert_policy, rollout
+
+    store = ScenarioStore(case.store)
+    base = store.load(case.split, store.ids(case.split))
+    base_rss = _peak_mb("cpu")
+    sc = fit_objects(tile(base, case.batch), case.slots).to(case.device)
+    cfg = SimConfig(agents=case.agents, end_on_arrival=False, edge_cache_size=case.edge_cache)
+    sync = torch.cuda.synchronize if case.device == "cuda" else (lambda: None)
+    if case.device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    t0 = time.perf_counter()
+    sim = Simulator(sc, cfg)
+    state = sim.reset()
+    sync()
+    setup = time.perf_counter() - t0
+    for _ in range(3):  # warm-up
+        state, _ = sim.step(state, sim.expert_action(state))
+    best = float("inf")
+    for _ in range(case.repeats):
+        sync()
+        t0 = time.perf_counter()
+        r = rollout(sim, expert_policy)
+        sync()
+        best = min(best, time.perf_counter() - t0)
+    steps = int(r.steps["active"].sum())
+    rg = base.roadgraph.valid.sum(1).float().mean().item()
+    return {
+        **asdict(case),
+        "scenario_steps_per_s": steps / best,
+        "object_steps_per_s": steps * case.slots / best,
+        "step_ms": 1000 * best / r.steps["active"].shape[1],
+        "setup_s": setup,
+        "peak_mb": _peak_mb(case.device) - (0 if case.device == "cuda" else base_rss),
+        "mean_roadgraph_points": rg,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def _in_subprocess(case: Case) -> dict:
+    code = (
+        "import json, sys; from sim.bench import Case, run_case; "
+        "print(json.dumps(run_case(Case(**json.loads(sys.argv[1])))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(asdict(case))], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark case {case} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run_bench(
+    store: Path,
+    split: str,
+    batches: list[int],
+    agents: list[str],
+    slots: list[int],
+    edge_caches: list[int],
+    device: str,
+) -> str:
+    rows = []
+    for a in agents:
+        for s in slots:
+            for k in edge_caches:
+                for b in batches:
+                    rows.append(_in_subprocess(Case(str(store), split, b, a, s, k, device)))
+    cpu = platform.processor() or platform.machine()
+    lines = [
+        f"ecd bench sim: {store} split={split}, device={device} ({cpu}, {rows[0]['threads']} torch threads)",
+        "bicycle expert, all SDC metrics every step, 80 steps per episode, best of 2 rollouts",
+        "",
+        "| agents | slots | edge cache | B | scenario-steps/s | object-steps/s | ms/step | setup s | peak MB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['agents']} | {r['slots']} | {r['edge_cache']} | {r['batch']} | {r['scenario_steps_per_s']:,.0f} | "
+            f"{r['object_steps_per_s']:,.0f} | {r['step_ms']:.1f} | {r['setup_s']:.2f} | {r['peak_mb']:,.0f} |"
+        )
+    lines.append("")
+    lines.append(f"mean roadgraph points per scenario: {rows[0]['mean_roadgraph_points']:,.0f}")
+    return "\n".join(lines)

@@ -1,0 +1,62 @@
+"""Simulator configuration: every choice the SPEC leaves open is a field here, with its default."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from pipeline.errors import InputError
+from sim.edges import DEFAULT_CACHE_SIZE
+from sim.idm import IdmParams
+from sim.shift import ShiftConfig
+
+DYNAMICS = ("bicycle", "delta")
+AGENTS = ("log", "reactive")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """R = w_speed·R_speed + w_offroad·R_offroad + w_collision·R_collision + w_wrongway·R_wrongway.
+
+    R_speed = 1 − min(|v_log(t) − v(t)| / speed_scale, 1) ∈ [0, 1] (ecd's bounded form of the
+    paper's l1 speed difference: 1 when matching the logged speed, 0 beyond speed_scale m/s off;
+    0 where the log is invalid). The other terms are 0/1 per step.
+    """
+
+    w_speed: float = 1.0
+    w_offroad: float = -1.0
+    w_collision: float = -1.0
+    w_wrongway: float = -1.0
+    speed_scale: float = 5.0  # m/s
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    dynamics: str = "bicycle"  # SDC action space: "bicycle" (a, κ) or "delta" (Δx, Δy, Δyaw)
+    agents: str = "log"  # non-SDC objects: "log" replay or "reactive" IDM route following
+    idm: IdmParams = field(default_factory=IdmParams)
+    shift: ShiftConfig = field(default_factory=ShiftConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    first_step: int = 10  # t of the first controlled step (log copied for 0..first_step)
+    last_step: int = 90  # episodes end at t = last_step at the latest
+    arrival_progress: float = 0.9  # arrival: PR > this with no collision and no offroad so far
+    end_on_arrival: bool = True  # evaluation: an episode ends at arrival (SPEC)
+    end_on_collision: bool = False  # PPO may prefer to end episodes at the first collision
+    end_on_offroad: bool = False
+    edge_cache_size: int = DEFAULT_CACHE_SIZE  # road-edge points kept per scenario (sim/edges.py)
+
+    def __post_init__(self) -> None:
+        if self.dynamics not in DYNAMICS:
+            raise InputError(f"unknown dynamics {self.dynamics!r}; expected one of {', '.join(DYNAMICS)}")
+        if self.agents not in AGENTS:
+            raise InputError(f"unknown agents {self.agents!r}; expected one of {', '.join(AGENTS)}")
+        if not 0 <= self.first_step < self.last_step:
+            raise InputError(f"need 0 <= first_step < last_step, got {self.first_step}, {self.last_step}")
+        if self.idm.lookahead <= 1.0:
+            raise InputError(f"IDM look-ahead must exceed 1 m, got {self.idm.lookahead}")
+
+    @property
+    def action_dim(self) -> int:
+        return 2 if self.dynamics == "bicycle" else 3
+
+    def to_dict(self) -> dict:
+        return asdict(self)

@@ -1,0 +1,98 @@
+"""Closed-loop rollouts and episode aggregation (AR, OR, CR, PR).
+
+A policy is any callable (simulator, state) -> action (B, action_dim). `rollout` steps until every
+scenario of the batch has ended (one host sync per step for that check) and stacks the per-step
+outputs; with record=True it also keeps every object's pose per step (for rendering only).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from sim.env import SimState, Simulator, StepOutput
+
+Policy = Callable[[Simulator, SimState], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Recorded poses, S+1 states (initial state first)."""
+
+    xyz: torch.Tensor  # (B, A, S+1, 3)
+    yaw: torch.Tensor  # (B, A, S+1)
+    valid: torch.Tensor  # (B, A, S+1)
+    t: torch.Tensor  # (B, S+1)
+
+
+@dataclass(frozen=True)
+class Rollout:
+    final: SimState
+    steps: dict[str, torch.Tensor]  # StepOutput fields stacked on dim 1: (B, S)
+    trace: Trace | None
+
+
+def expert_policy(sim: Simulator, state: SimState) -> torch.Tensor:
+    return sim.expert_action(state)
+
+
+def constant_velocity_policy(sim: Simulator, state: SimState) -> torch.Tensor:
+    """Bicycle action (0, 0): keep speed and curvature-free heading (SPEC reference planner)."""
+    return torch.zeros(sim.batch, sim.config.action_dim, dtype=state.yaw.dtype, device=state.yaw.device)
+
+
+def rollout(sim: Simulator, policy: Policy, state: SimState | None = None, record: bool = False) -> Rollout:
+    state = sim.reset() if state is None else state
+    horizon = sim.config.last_step - sim.config.first_step
+    outputs: list[StepOutput] = []
+    poses = [(state.xyz, state.yaw, state.valid, state.t)] if record else []
+    for _ in range(horizon):
+        if bool(state.done.all()):
+            break
+        state, out = sim.step(state, policy(sim, state))
+        outputs.append(out)
+        if record:
+            poses.append((state.xyz, state.yaw, state.valid, state.t))
+    names = StepOutput.__dataclass_fields__.keys()
+    steps = {n: torch.stack([getattr(o, n) for o in outputs], dim=1) for n in names} if outputs else {}
+    trace = None
+    if record:
+        xyz, yaw, valid, t = zip(*poses, strict=True)
+        trace = Trace(torch.stack(xyz, 2), torch.stack(yaw, 2), torch.stack(valid, 2), torch.stack(t, 1))
+    return Rollout(state, steps, trace)
+
+
+def episode_flags(state: SimState) -> dict[str, torch.Tensor]:
+    """Per-episode results (B,) from a final state."""
+    steps = state.steps.clamp(min=1)
+    return {
+        "arrived": state.arrived,
+        "offroad": state.offroad,
+        "collision": state.collision,
+        "progress": state.progress,
+        "wrong_way": state.wrong_way,
+        "infeasible": state.infeasible,
+        "arrival_step": state.arrival_step,
+        "first_offroad": state.first_offroad,
+        "first_collision": state.first_collision,
+        "steps": state.steps,
+        "mean_log_divergence": state.log_div_sum / steps,
+        "reward": state.reward_sum,
+    }
+
+
+def rates(flags: dict[str, torch.Tensor]) -> dict[str, float]:
+    """AR, OR, CR, PR in percent over the episodes given."""
+    n = flags["arrived"].numel()
+    if n == 0:
+        return {"AR": float("nan"), "OR": float("nan"), "CR": float("nan"), "PR": float("nan"), "episodes": 0}
+    pct = lambda v: 100.0 * float(v.to(torch.float64).mean())  # noqa: E731
+    return {
+        "AR": pct(flags["arrived"]),
+        "OR": pct(flags["offroad"]),
+        "CR": pct(flags["collision"]),
+        "PR": pct(flags["progress"]),
+        "episodes": n,
+    }
