@@ -6,6 +6,7 @@ User errors (bad data, bad options, missing stores) print one line `error: ...` 
 from __future__ import annotations
 
 import functools
+import json
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -184,14 +185,25 @@ def render(
     group: Annotated[
         str, typer.Option(help="With --grid: regex whose first group names a panel's group (first scenario each).")
     ] = r"^synth-[a-z]+-([a-z]+)-",
+    run: Annotated[
+        Path | None, typer.Option(help="Instead: re-simulate episodes of this `ecd eval` output and animate them.")
+    ] = None,
+    failed: Annotated[bool, typer.Option(help="With --run: only episodes with a collision or offroad.")] = False,
+    format: Annotated[str, typer.Option(help="With --run: gif (animation) or png (4 frames, 2 x 2).")] = "gif",
 ) -> None:
-    """Draw scenarios (roadgraph by type, agent boxes, SDC path) as PNGs."""
+    """Draw scenarios (roadgraph by type, agent boxes, SDC path) as PNGs, or episodes of an eval run."""
     import re
 
     from pipeline.loader import ScenarioStore
     from pipeline.render import render_grid_png, render_store
 
     chosen = [i.strip() for i in ids.split(",") if i.strip()] if ids else None
+    if run is not None:
+        from pipeline.render_rollout import render_episodes
+
+        paths = render_episodes(run, out, chosen, failed, limit, format)
+        typer.echo(f"wrote {len(paths)} {format.upper()}s to {out}")
+        return
     if grid is None:
         paths = render_store(store, split, out, ids=chosen, match=match, limit=limit, t=t, view=view or None)
         typer.echo(f"wrote {len(paths)} PNGs to {out}")
@@ -211,6 +223,102 @@ def render(
     batch = reader.load(split, list(firsts.values()))
     panels = [(batch, b, f"{name}: {sid}") for b, (name, sid) in enumerate(firsts.items())]
     typer.echo(f"wrote {render_grid_png(panels, grid, t=t, view=view or None)}")
+
+
+@app.command("eval")
+@user_errors
+def eval_command(
+    store: Annotated[Path, typer.Option(help="Scenario store.")] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Split to evaluate.")] = "val",
+    planner: Annotated[str, typer.Option(help="Comma-separated planners: expert, constant-velocity, idm.")] = "expert",
+    dynamics: Annotated[
+        str | None, typer.Option(help="SDC dynamics bicycle|delta (default per planner: expert delta, others bicycle).")
+    ] = None,
+    agents: Annotated[str, typer.Option(help="Other objects: log (replay) or reactive (IDM).")] = "log",
+    shift: Annotated[str, typer.Option(help="Ego-Shifting: none, axis, yaw or both.")] = "none",
+    max_xy: Annotated[float, typer.Option(help="Largest xy shift [m] (default: the paper's LIGHT, 1 m).")] = 1.0,
+    max_yaw: Annotated[float, typer.Option(help="Largest yaw shift [deg] (default: LIGHT, 4 deg).")] = 4.0,
+    seed: Annotated[int, typer.Option(help="Shift seed: the same seed gives every planner the same shifts.")] = 0,
+    sweep: Annotated[
+        bool, typer.Option(help="Run the paper's grid of max yaw x max xy and draw sweep.png/svg.")
+    ] = False,
+    sweep_xy: Annotated[str, typer.Option(help="--sweep: max xy values [m].")] = "0,1,2,3,4,5",
+    sweep_yaw: Annotated[str, typer.Option(help="--sweep: max yaw values [deg].")] = "0,4,8,15,20",
+    limit: Annotated[int | None, typer.Option(min=1, help="Only the split's first N scenarios.")] = None,
+    batch: Annotated[int, typer.Option(min=1, help="Scenarios simulated together.")] = 64,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    out: Annotated[Path, typer.Option(help="Output directory (resumes when re-run with the same arguments).")] = Path(
+        "runs/eval"
+    ),
+) -> None:
+    """Closed-loop evaluation: episodes.parquet and AR/OR/CR/PR with 95 % intervals per planner and setting."""
+    import math
+
+    from pipeline.evaluate import (
+        EvalPlan,
+        PlannerSpec,
+        check_agents,
+        evaluate,
+        make_setting,
+        markdown_table,
+        parse_float_list,
+        sweep_settings,
+    )  # fmt: skip
+    from sim.planners import make_planner
+    from sim.shift import SHIFT_MODES, ShiftConfig
+
+    names = [p.strip() for p in planner.split(",") if p.strip()]
+    if not names:
+        raise InputError("--planner: name at least one planner")
+    specs = tuple(PlannerSpec(p.name, p.dynamics) for p in (make_planner(n, dynamics) for n in names))
+    check_agents(agents)
+    if shift not in SHIFT_MODES:
+        raise InputError(f"unknown shift {shift!r}; expected one of {', '.join(SHIFT_MODES)}")
+    if sweep:
+        xs, ys = parse_float_list(sweep_xy, "--sweep-xy"), parse_float_list(sweep_yaw, "--sweep-yaw")
+        for y in ys:  # validate every magnitude before running anything
+            ShiftConfig(mode="yaw", max_yaw=math.radians(y))
+        for x in xs:
+            ShiftConfig(mode="axis", max_xy=x)
+        settings = tuple(sweep_settings(agents, xs, ys, seed))
+    else:
+        settings = (make_setting(agents, shift, max_xy, max_yaw, seed),)
+    plan = EvalPlan(store, split, specs, settings, limit, batch, sweep)
+    bar = _progress_bar()
+    tasks: dict = {}
+
+    def progress(label: str, done: int, total: int) -> None:
+        if label not in tasks:
+            tasks[label] = bar.add_task(label, total=total)
+        bar.update(tasks[label], completed=done, total=total)
+
+    with bar:
+        rows = evaluate(plan, out, resolve_device(device), progress)
+    typer.echo(markdown_table(rows))
+    timing = json.loads((out / "timing.json").read_text())
+    rate = timing["episodes"] / timing["seconds"] if timing["seconds"] else float("nan")
+    typer.echo(f"{timing['episodes']} episodes simulated in {timing['seconds']:.1f} s ({rate:.1f} episodes/s)")
+    typer.echo(f"wrote {out}/episodes.parquet, summary.md/csv/json" + (", sweep.png/svg" if sweep else ""))
+
+
+@app.command()
+@user_errors
+def report(
+    runs: Annotated[list[Path], typer.Argument(help="`ecd eval` output directories.")],
+    baseline: Annotated[
+        str | None,
+        typer.Option(help="Planner (name or name-dynamics) the others are compared with; default: the first."),
+    ] = None,
+    out: Annotated[Path | None, typer.Option(help="Also write the table to OUT.md and OUT.csv.")] = None,
+) -> None:
+    """Merge evaluation runs into one table with paired differences to a baseline."""
+    from pipeline.report import compare, load_groups, markdown, write_report
+
+    rows = compare(load_groups(runs), baseline)
+    typer.echo(markdown(rows))
+    if out is not None:
+        md, csv = write_report(rows, out)
+        typer.echo(f"wrote {md} and {csv}")
 
 
 ROLLOUT_PLANNERS = ("expert", "constant-velocity")

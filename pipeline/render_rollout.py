@@ -102,10 +102,27 @@ def _frame(sc: Scenario, sim_sc: Scenario, rollout: Rollout, b: int, k: int, vie
     return img
 
 
+def _strip_frames(rollout: Rollout, b: int, last: int) -> list[int]:
+    """Four recorded states: start, just before and at the first collision/offroad, end (or thirds)."""
+    final = rollout.final
+    events = [int(v[b]) for v in (final.first_collision, final.first_offroad) if int(v[b]) >= 0]
+    if events:
+        k = min(events) - int(rollout.trace.t[b, 0])
+        frames = [0, max(1, k - 10), k, last]
+        if len(set(frames)) == 4:
+            return frames
+    return (
+        sorted({0, last // 3, (2 * last) // 3, last} | set(range(4)))[:4]
+        if last < 3
+        else [0, last // 3, (2 * last) // 3, last]
+    )
+
+
 def render_rollout(
     sc: Scenario, rollout: Rollout, b: int, out: Path, *, title: str, every: int = 2, view: float = 45.0, dpi: int = 80
 ) -> Path:
-    """Write scenario b's rollout as out (.gif: animation, .png: 4 frames in a 2 x 2 grid); returns out."""
+    """Write scenario b's rollout as out (.gif: animation; .png: 4 frames in a 2 x 2 grid: the
+    start, 1 s before the first collision or offroad, that step, and the end); returns out."""
     out = Path(out)
     if out.suffix.lower() not in (".gif", ".png"):
         raise InputError(f"{out}: rollout output must end in .gif or .png")
@@ -116,7 +133,7 @@ def render_rollout(
         if ks[-1] != last:
             ks.append(last)
     else:
-        ks = sorted({0, last // 3, (2 * last) // 3, last})
+        ks = _strip_frames(rollout, b, last)
     frames = [_frame(sc, sim_sc, rollout, b, k, view, title, dpi) for k in ks]
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out) as tmp:
@@ -127,3 +144,77 @@ def render_rollout(
             grid = np.concatenate([np.concatenate(frames[:2], axis=1), np.concatenate(frames[2:], axis=1)], axis=0)
             Image.fromarray(grid).save(tmp, format="PNG", optimize=True)
     return out
+
+
+def render_episodes(
+    run_dir: Path, out_dir: Path, ids: list[str] | None, failed: bool, limit: int | None, fmt: str, device: str = "cpu"
+) -> list[Path]:
+    """Re-simulate chosen episodes of an `ecd eval` output directory and render each (deterministic:
+    the same planner, dynamics, agents and shift give the same episode)."""
+    import json
+    import math
+
+    import pyarrow.parquet as pq
+
+    from pipeline.evaluate import make_setting
+    from pipeline.loader import ScenarioStore
+    from pipeline.render import png_name
+    from sim.config import SimConfig
+    from sim.env import Simulator
+    from sim.planners import make_planner
+    from sim.rollout import rollout as run_rollout
+    from sim.shift import ShiftConfig
+
+    run_dir = Path(run_dir)
+    cfg_path, ep_path = run_dir / "config.json", run_dir / "episodes.parquet"
+    if not cfg_path.is_file() or not ep_path.is_file():
+        raise InputError(f"{run_dir}: not an ecd eval output directory (needs config.json and episodes.parquet)")
+    if fmt not in ("gif", "png"):
+        raise InputError(f"unknown format {fmt!r}; expected gif or png")
+    config = json.loads(cfg_path.read_text())
+    rows = pq.read_table(ep_path).to_pylist()
+    if ids:
+        known = {r["scenario_id"] for r in rows}
+        missing = [i for i in ids if i not in known]
+        if missing:
+            raise InputError(f"{run_dir}: no episode of scenario {missing[0]!r}")
+        rows = [r for r in rows if r["scenario_id"] in ids]
+    if failed:
+        rows = [r for r in rows if r["collision"] or r["offroad"]]
+    rows = rows[:limit] if limit is not None else rows
+    reader = ScenarioStore(config["store"])
+    extra = {
+        (s["agents"], s["mode"], s["max_xy"], round(s["max_yaw_deg"], 6), s["seed"]): s for s in config["settings"]
+    }
+    paths: list[Path] = []
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["planner"], r["dynamics"], r["agents"], r["setting"]), []).append(r)
+    out_dir = Path(out_dir)
+    for (planner_name, dynamics, agents, _), members in groups.items():
+        first = members[0]
+        setting = make_setting(agents, first["shift_mode"], first["max_xy"], first["max_yaw_deg"], first["seed"])
+        key = (
+            agents,
+            setting.shift.mode,
+            setting.shift.max_xy,
+            round(math.degrees(setting.shift.max_yaw), 6),
+            first["seed"],
+        )
+        if key in extra:  # the run's own sigma and retries
+            s = extra[key]
+            setting = type(setting)(agents, ShiftConfig(
+                mode=setting.shift.mode, max_xy=setting.shift.max_xy, max_yaw=setting.shift.max_yaw, seed=first["seed"],
+                sigma_fraction=s["sigma_fraction"], max_retries=s["max_retries"],
+            ))  # fmt: skip
+        planner = make_planner(planner_name, dynamics)
+        sc = reader.load(config["split"], [m["scenario_id"] for m in members], device=device)
+        sim = Simulator(sc, SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift))
+        result = run_rollout(sim, planner.act, record=True)
+        for b, m in enumerate(members):
+            if bool(result.final.collision[b]) != m["collision"] or bool(result.final.offroad[b]) != m["offroad"]:
+                raise RuntimeError(f"re-simulating {m['scenario_id']} does not reproduce the run's episode")
+            name = f"{png_name(m['scenario_id'])}__{planner_name}-{dynamics}__{m['setting']}.{fmt}"
+            title = f"{m['scenario_id']}  {planner_name} ({dynamics}), {setting.label}"
+            paths.append(render_rollout(sc, result, b, out_dir / name, title=title))
+    return paths

@@ -1,0 +1,310 @@
+"""`ecd eval`: closed-loop evaluation of planners over a store split, with Ego-Shifting settings.
+
+An evaluation is a set of *runs*, one per (planner, setting), where a setting is the agents
+(log replay or reactive IDM) and one Ego-Shift (mode, max xy, max yaw, seed). Each run rolls out
+every chosen scenario in batches and yields one row per episode. Output directory:
+
+    OUT/config.json          resolved configuration, store manifest hash, code version
+    OUT/episodes.parquet     every episode of every run (one row each)
+    OUT/summary.{md,csv,json} AR, OR, CR, PR [%] with 95 % confidence intervals, per run
+    OUT/sweep.{png,svg}      with --sweep: each metric against shift magnitude, per planner
+    OUT/runs/KEY/            one finished run: episodes.parquet + summary.json (written last)
+
+Runs are written atomically as they finish; a re-run with the same arguments skips the runs
+already done (an interrupted sweep resumes from the finished settings), and one with different
+arguments into the same directory is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import re
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from pipeline.atomic import atomic_path, write_json_atomic
+from pipeline.errors import InputError
+from pipeline.loader import ScenarioStore
+from pipeline.provenance import code_version, fingerprint
+from pipeline.stats import Estimate, mean_interval, wilson
+from sim.config import AGENTS, SimConfig
+from sim.env import Simulator
+from sim.planners import Planner, make_planner
+from sim.rollout import episode_flags, rollout
+from sim.shift import ShiftConfig
+
+METRICS = ("AR", "OR", "CR", "PR")
+FLAG_OF = {"AR": "arrived", "OR": "offroad", "CR": "collision"}
+DEFAULT_SWEEP_XY = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0)  # m (paper)
+DEFAULT_SWEEP_YAW = (0.0, 4.0, 8.0, 15.0, 20.0)  # degrees (paper)
+
+
+@dataclass(frozen=True)
+class Setting:
+    agents: str
+    shift: ShiftConfig
+
+    @property
+    def label(self) -> str:
+        return f"{self.agents} agents, shift {self.shift.label}"
+
+    @property
+    def slug(self) -> str:
+        s = self.shift
+        if not s.active:
+            return f"{self.agents}__none"
+        return f"{self.agents}__{s.mode}-xy{s.max_xy:g}-yaw{math.degrees(s.max_yaw):g}-seed{s.seed}"
+
+
+@dataclass(frozen=True)
+class PlannerSpec:
+    name: str
+    dynamics: str
+
+    @property
+    def slug(self) -> str:
+        return f"{self.name}-{self.dynamics}"
+
+
+def make_setting(agents: str, mode: str, xy: float, yaw_deg: float, seed: int) -> Setting:
+    """A setting whose unused magnitudes are 0 (so `none` and `axis` runs never show a yaw)."""
+    xy = xy if mode in ("axis", "both") else 0.0
+    yaw_deg = yaw_deg if mode in ("yaw", "both") else 0.0
+    if mode != "none" and xy == 0 and yaw_deg == 0:
+        mode = "none"
+    return Setting(agents, ShiftConfig(mode=mode, max_xy=xy, max_yaw=math.radians(yaw_deg), seed=seed))
+
+
+def _setting_for(agents: str, xy: float, yaw_deg: float, seed: int) -> Setting:
+    mode = "none" if xy == 0 and yaw_deg == 0 else "axis" if yaw_deg == 0 else "yaw" if xy == 0 else "both"
+    return make_setting(agents, mode, xy, yaw_deg, seed)
+
+
+def sweep_settings(agents: str, xy: Sequence[float], yaw_deg: Sequence[float], seed: int) -> list[Setting]:
+    """The grid max yaw x max xy (paper: {0, 4, 8, 15, 20} deg x {0..5} m)."""
+    return [_setting_for(agents, x, y, seed) for y in yaw_deg for x in xy]
+
+
+def store_hash(store: Path) -> str:
+    path = Path(store) / "manifest.json"
+    if not path.is_file():
+        raise InputError(f"{store}: not a scenario store (no manifest.json); run `ecd ingest` first")
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+# --------------------------------------------------------------------------- one run
+
+
+def run_episodes(
+    reader: ScenarioStore,
+    split: str,
+    ids: list[str],
+    planner: Planner,
+    setting: Setting,
+    batch_size: int,
+    device: str,
+    progress: Callable[[int], None] | None = None,
+) -> pa.Table:
+    """Roll out every scenario of `ids` once; one row per episode."""
+    cfg = SimConfig(dynamics=planner.dynamics, agents=setting.agents, shift=setting.shift)
+    cols: dict[str, list] = {}
+    for batch in reader.batches(split, batch_size, device=device, ids=ids):
+        sim = Simulator(batch, cfg)
+        result = rollout(sim, planner.act)
+        flags = {k: v.cpu().numpy() for k, v in episode_flags(result.final).items()}
+        shift = result.final.shift.cpu().numpy()
+        part = {
+            "scenario_id": list(batch.scenario_id),
+            "planner": [planner.name] * batch.batch_size,
+            "dynamics": [planner.dynamics] * batch.batch_size,
+            "agents": [setting.agents] * batch.batch_size,
+            "shift_mode": [setting.shift.mode if setting.shift.active else "none"] * batch.batch_size,
+            "max_xy": [setting.shift.max_xy] * batch.batch_size,
+            "max_yaw_deg": [round(math.degrees(setting.shift.max_yaw), 9)] * batch.batch_size,
+            "seed": [setting.shift.seed] * batch.batch_size,
+            "setting": [setting.slug] * batch.batch_size,
+            "shift_dx": shift[:, 0].tolist(),
+            "shift_dy": shift[:, 1].tolist(),
+            "shift_dyaw": shift[:, 2].tolist(),
+            "shift_draw": result.final.shift_draw.cpu().tolist(),
+            **{k: v.tolist() for k, v in flags.items()},
+        }
+        for k, v in part.items():
+            cols.setdefault(k, []).extend(v)
+        if progress:
+            progress(batch.batch_size)
+    return pa.table(cols)
+
+
+def summarize(episodes: pa.Table) -> dict[str, Estimate]:
+    """AR, OR, CR, PR in percent with 95 % intervals (Wilson for rates, normal for mean PR)."""
+    n = episodes.num_rows
+    out = {m: wilson(int(np.sum(episodes.column(FLAG_OF[m]).to_numpy())), n).scaled(100) for m in FLAG_OF}
+    out["PR"] = mean_interval(episodes.column("progress").to_numpy()).scaled(100)
+    return {m: out[m] for m in METRICS}
+
+
+def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate]) -> dict:
+    s = setting.shift
+    row = {
+        "planner": planner.name, "dynamics": planner.dynamics, "agents": setting.agents,
+        "shift": s.mode if s.active else "none", "max_xy": s.max_xy, "max_yaw_deg": round(math.degrees(s.max_yaw), 9),
+        "seed": s.seed, "episodes": est["AR"].n,
+    }  # fmt: skip
+    for m, e in est.items():
+        row[m], row[f"{m}_low"], row[f"{m}_high"] = round(e.value, 4), round(e.low, 4), round(e.high, 4)
+    return row
+
+
+# --------------------------------------------------------------------------- an evaluation
+
+
+@dataclass(frozen=True)
+class EvalPlan:
+    store: Path
+    split: str
+    planners: tuple[PlannerSpec, ...]
+    settings: tuple[Setting, ...]
+    limit: int | None
+    batch: int
+    sweep: bool
+
+    def to_dict(self) -> dict:
+        return {
+            "store": str(self.store), "split": self.split,
+            "planners": [{"name": p.name, "dynamics": p.dynamics} for p in self.planners],
+            "settings": [
+                {"agents": s.agents, "mode": s.shift.mode, "max_xy": s.shift.max_xy,
+                 "max_yaw_deg": math.degrees(s.shift.max_yaw), "seed": s.shift.seed,
+                 "sigma_fraction": s.shift.sigma_fraction, "max_retries": s.shift.max_retries}
+                for s in self.settings
+            ],
+            "limit": self.limit, "sweep": self.sweep,
+        }  # fmt: skip
+
+
+def _check_out(out: Path, key: str) -> None:
+    cfg = out / "config.json"
+    if cfg.is_file():
+        old = json.loads(cfg.read_text())
+        if old.get("fingerprint") != key:
+            raise InputError(f"{out}: holds an evaluation with different arguments; choose another --out")
+    elif out.exists() and any(out.iterdir()):
+        raise InputError(f"{out}: exists and is not an ecd evaluation directory; choose another --out")
+
+
+def evaluate(
+    plan: EvalPlan, out: Path, device: str, progress: Callable[[str, int, int], None] | None = None
+) -> list[dict]:
+    """Run every (planner, setting) of the plan into `out`; returns the summary rows."""
+    reader = ScenarioStore(plan.store)
+    if plan.split not in reader.splits:
+        have = ", ".join(reader.splits) or "none"
+        raise InputError(f"{plan.store}: no split {plan.split!r} (the store has {have})")
+    ids = reader.ids(plan.split)[: plan.limit] if plan.limit is not None else reader.ids(plan.split)
+    if not ids:
+        raise InputError(f"{plan.store}: split {plan.split!r} has no scenarios to evaluate")
+    manifest = store_hash(plan.store)
+    # The batch size and device do not change results: they stay out of the fingerprint.
+    key = fingerprint({"plan": plan.to_dict(), "ids": ids, "manifest": manifest})
+    out = Path(out)
+    _check_out(out, key)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "config.json", {
+        "fingerprint": key, **plan.to_dict(), "scenarios": len(ids), "store_manifest_sha256": manifest,
+        "code_version": code_version(), "batch": plan.batch, "device": device,
+    })  # fmt: skip
+    rows, tables, timings = [], [], []
+    runs = [(p, s) for p in plan.planners for s in plan.settings]
+    for spec, setting in runs:
+        run_dir = out / "runs" / f"{spec.slug}__{setting.slug}"
+        done = run_dir / "summary.json"
+        if done.is_file():
+            table = pq.read_table(run_dir / "episodes.parquet")
+        else:
+            planner = make_planner(spec.name, spec.dynamics)
+            counter = [0]
+
+            def tick(n: int, _label=f"{spec.slug} {setting.slug}", _counter=counter) -> None:
+                _counter[0] += n
+                if progress:
+                    progress(_label, _counter[0], len(ids))
+
+            start = time.perf_counter()
+            table = run_episodes(reader, plan.split, ids, planner, setting, plan.batch, device, tick)
+            seconds = time.perf_counter() - start
+            run_dir.mkdir(parents=True, exist_ok=True)
+            with atomic_path(run_dir / "episodes.parquet") as tmp:
+                pq.write_table(table, tmp)
+            timing = {"seconds": round(seconds, 3), "episodes_per_s": round(table.num_rows / seconds, 2)}
+            write_json_atomic(done, {**_summary_row(spec, setting, summarize(table)), **timing})  # last: marks it done
+        row = _summary_row(spec, setting, summarize(table))
+        timings.append(json.loads(done.read_text()).get("seconds", math.nan))
+        rows.append(row)
+        tables.append(table)
+    all_episodes = pa.concat_tables(tables)
+    with atomic_path(out / "episodes.parquet") as tmp:
+        pq.write_table(all_episodes, tmp)
+    write_summaries(out, rows)
+    if plan.sweep:
+        from pipeline.sweep_plot import plot_sweep
+
+        plot_sweep(rows, out / "sweep")
+    write_json_atomic(out / "timing.json", {"runs": len(rows), "episodes": all_episodes.num_rows,
+                                            "seconds": round(float(np.nansum(timings)), 3)})  # fmt: skip
+    return rows
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _fmt(row: dict, m: str) -> str:
+    return f"{row[m]:.2f} [{row[m + '_low']:.2f}, {row[m + '_high']:.2f}]"
+
+
+def markdown_table(rows: list[dict]) -> str:
+    head = ("planner", "dynamics", "agents", "shift", "max xy [m]", "max yaw [deg]", "episodes") + tuple(
+        f"{m} [%]" for m in METRICS
+    )
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append(
+            f"| {r['planner']} | {r['dynamics']} | {r['agents']} | {r['shift']} | {r['max_xy']:g} | "
+            f"{r['max_yaw_deg']:g} | {r['episodes']} | " + " | ".join(_fmt(r, m) for m in METRICS) + " |"
+        )
+    lines.append("")
+    lines.append("95 % confidence intervals in brackets: Wilson for AR, OR, CR; normal approximation for mean PR.")
+    return "\n".join(lines) + "\n"
+
+
+def write_summaries(out: Path, rows: list[dict]) -> None:
+    write_json_atomic(out / "summary.json", {"runs": rows})
+    with atomic_path(out / "summary.md") as tmp:
+        tmp.write_text(markdown_table(rows))
+    with atomic_path(out / "summary.csv") as tmp:
+        pacsv.write_csv(pa.Table.from_pylist(rows), tmp)
+
+
+def parse_float_list(text: str, name: str) -> list[float]:
+    try:
+        values = [float(v) for v in re.split(r"[,\s]+", text.strip()) if v]
+    except ValueError:
+        raise InputError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    if not values or any(v < 0 or not math.isfinite(v) for v in values):
+        raise InputError(f"{name}: expected comma-separated non-negative numbers, got {text!r}")
+    return values
+
+
+def check_agents(agents: str) -> str:
+    if agents not in AGENTS:
+        raise InputError(f"unknown agents {agents!r}; expected one of {', '.join(AGENTS)}")
+    return agents

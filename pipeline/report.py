@@ -1,0 +1,165 @@
+"""`ecd report`: one comparison table from several evaluation runs, with paired differences.
+
+Rows are (planner, dynamics, agents, shift setting) groups of episodes from the given `ecd eval`
+output directories. Within each setting (agents + shift), the baseline row (the first given, or
+`--baseline`) is compared with every other row on the episodes both share: same scenario id,
+and the same applied shift (checked: shifts are a function of scenario, seed and setting only, so
+a mismatch means the runs are not comparable and is reported as an error). Differences are
+means of per-episode differences with 95 % intervals (pipeline/stats.py); "n.s." marks those
+whose interval contains 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from pipeline.atomic import atomic_path
+from pipeline.errors import InputError
+from pipeline.evaluate import FLAG_OF, METRICS, summarize
+from pipeline.stats import paired_difference
+
+
+@dataclass
+class Group:
+    source: str
+    planner: str
+    dynamics: str
+    agents: str
+    setting: str
+    shift: str
+    max_xy: float
+    max_yaw_deg: float
+    episodes: pa.Table
+
+    @property
+    def name(self) -> str:
+        return f"{self.planner}-{self.dynamics}"
+
+
+def load_groups(run_dirs: list[Path]) -> list[Group]:
+    groups: list[Group] = []
+    for d in run_dirs:
+        path = Path(d) / "episodes.parquet"
+        if not path.is_file():
+            raise InputError(f"{d}: not an ecd eval output directory (no episodes.parquet)")
+        try:
+            table = pq.read_table(path)
+        except Exception as exc:
+            raise InputError(f"{path}: unreadable episodes table ({exc})") from None
+        keys = ("planner", "dynamics", "agents", "setting")
+        missing = [k for k in (*keys, "scenario_id", "progress", *FLAG_OF.values()) if k not in table.column_names]
+        if missing:
+            raise InputError(f"{path}: missing column {missing[0]!r}")
+        combos = table.select(list(keys)).to_pylist()
+        for combo in dict.fromkeys(tuple(c.values()) for c in combos):
+            mask = np.ones(table.num_rows, bool)
+            for k, v in zip(keys, combo, strict=True):
+                mask &= table.column(k).to_numpy(zero_copy_only=False) == v
+            part = table.filter(pa.array(mask))
+            first = part.slice(0, 1).to_pylist()[0]
+            groups.append(Group(str(d), *combo, first["shift_mode"], first["max_xy"], first["max_yaw_deg"], part))
+    if not groups:
+        raise InputError("no episodes in the given run directories")
+    return groups
+
+
+def _paired(base: Group, other: Group) -> dict[str, object]:
+    a = {sid: i for i, sid in enumerate(base.episodes.column("scenario_id").to_pylist())}
+    b_ids = other.episodes.column("scenario_id").to_pylist()
+    pairs = [(a[sid], j) for j, sid in enumerate(b_ids) if sid in a]
+    if not pairs:
+        return {m: None for m in METRICS} | {"paired": 0}
+    ia, ib = (np.array(x) for x in zip(*pairs, strict=True))
+    for col in ("shift_dx", "shift_dy", "shift_dyaw"):
+        if col in base.episodes.column_names and col in other.episodes.column_names:
+            sa = base.episodes.column(col).to_numpy()[ia]
+            sb = other.episodes.column(col).to_numpy()[ib]
+            if not np.array_equal(sa, sb):
+                raise InputError(
+                    f"{other.source}: {other.name} and {base.name} ({base.setting}) faced different shifts; "
+                    "their episodes cannot be paired"
+                )
+    out: dict[str, object] = {"paired": len(pairs)}
+    for m in METRICS:
+        col = "progress" if m == "PR" else FLAG_OF[m]
+        va = base.episodes.column(col).to_numpy().astype(np.float64)[ia] * 100
+        vb = other.episodes.column(col).to_numpy().astype(np.float64)[ib] * 100
+        out[m] = paired_difference(vb, va)
+    return out
+
+
+def compare(groups: list[Group], baseline: str | None = None) -> list[dict]:
+    """One row per group: estimates, and differences to its setting's baseline group."""
+    rows = []
+    settings = list(dict.fromkeys((g.agents, g.setting) for g in groups))
+    for agents, setting in settings:
+        members = [g for g in groups if (g.agents, g.setting) == (agents, setting)]
+        if baseline is not None:
+            chosen = [g for g in members if baseline in (g.planner, g.name)]
+            if not chosen:
+                names = ", ".join(sorted({g.name for g in groups}))
+                raise InputError(f"--baseline {baseline!r} matches no run (runs: {names})")
+            base = chosen[0]
+        else:
+            base = members[0]
+        for g in members:
+            est = summarize(g.episodes)
+            row = {
+                "planner": g.planner, "dynamics": g.dynamics, "agents": g.agents, "shift": g.shift,
+                "max_xy": g.max_xy, "max_yaw_deg": g.max_yaw_deg, "episodes": g.episodes.num_rows,
+                "baseline": base.name,
+            }  # fmt: skip
+            for m, e in est.items():
+                row[m], row[f"{m}_low"], row[f"{m}_high"] = e.value, e.low, e.high
+            diffs = None if g is base else _paired(base, g)
+            row["paired"] = None if diffs is None else diffs["paired"]
+            for m in METRICS:
+                d = None if diffs is None else diffs[m]
+                row[f"d{m}"] = None if d is None else d.diff
+                row[f"d{m}_low"] = None if d is None else d.low
+                row[f"d{m}_high"] = None if d is None else d.high
+                row[f"d{m}_significant"] = None if d is None else d.significant
+            rows.append(row)
+    return rows
+
+
+def _diff(row: dict, m: str) -> str:
+    if row[f"d{m}"] is None:
+        return "—" if row["paired"] is None else "no shared episodes"
+    mark = "" if row[f"d{m}_significant"] else " n.s."
+    return f"{row[f'd{m}']:+.2f} [{row[f'd{m}_low']:+.2f}, {row[f'd{m}_high']:+.2f}]{mark}"
+
+
+def markdown(rows: list[dict]) -> str:
+    head = ["planner", "dynamics", "agents", "shift", "xy [m]", "yaw [deg]", "episodes"]
+    head += [f"{m} [%]" for m in METRICS] + [f"Δ{m} vs baseline" for m in METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        est = [f"{r[m]:.2f} [{r[m + '_low']:.2f}, {r[m + '_high']:.2f}]" for m in METRICS]
+        base = r["planner"] + "-" + r["dynamics"] == r["baseline"]
+        diffs = ["baseline"] * len(METRICS) if base else [_diff(r, m) for m in METRICS]
+        cells = [r["planner"], r["dynamics"], r["agents"], r["shift"], f"{r['max_xy']:g}", f"{r['max_yaw_deg']:g}"]
+        lines.append("| " + " | ".join([*cells, str(r["episodes"]), *est, *diffs]) + " |")
+    lines += [
+        "",
+        "Estimates in percent with 95 % intervals (Wilson for AR/OR/CR, normal for mean PR). Δ: paired "
+        "difference to the setting's baseline over the same scenarios and shifts (percentage points, "
+        "95 % interval); n.s. = not significant (interval contains 0).",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(rows: list[dict], out: Path) -> tuple[Path, Path]:
+    md, csv = Path(out).with_suffix(".md"), Path(out).with_suffix(".csv")
+    md.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(md) as tmp:
+        tmp.write_text(markdown(rows))
+    with atomic_path(csv) as tmp:
+        pacsv.write_csv(pa.Table.from_pylist(rows), tmp)
+    return md, csv

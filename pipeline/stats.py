@@ -1,0 +1,72 @@
+"""Confidence intervals for episode rates and paired differences (95 % by default).
+
+- A rate (AR, OR, CR: share of episodes with a flag): Wilson score interval, which stays inside
+  [0, 1] and behaves at 0 % and 100 % (where the normal approximation gives a zero-width interval).
+- A mean (PR: mean final progress): mean ± z·s/√n (normal approximation), clipped to [0, 1].
+- A paired difference of two planners on the same episodes (same scenarios, same shifts): mean of
+  the per-episode differences ± z·s_d/√n; "significant" when the interval excludes 0. For binary
+  flags this is the normal approximation of McNemar's test; with no discordant pair the
+  difference is exactly 0 and not significant.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class Estimate:
+    value: float
+    low: float
+    high: float
+    n: int
+
+    def scaled(self, k: float) -> Estimate:
+        return Estimate(self.value * k, self.low * k, self.high * k, self.n)
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> Estimate:
+    if n == 0:
+        return Estimate(math.nan, math.nan, math.nan, 0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return Estimate(p, max(0.0, centre - half), min(1.0, centre + half), n)
+
+
+def mean_interval(values: np.ndarray, z: float = Z95, lo: float = 0.0, hi: float = 1.0) -> Estimate:
+    v = np.asarray(values, dtype=np.float64)
+    n = v.size
+    if n == 0:
+        return Estimate(math.nan, math.nan, math.nan, 0)
+    m = float(v.mean())
+    half = z * float(v.std(ddof=1)) / math.sqrt(n) if n > 1 else 0.0
+    return Estimate(m, max(lo, m - half), min(hi, m + half), n)
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    diff: float  # mean of (a - b)
+    low: float
+    high: float
+    n: int
+
+    @property
+    def significant(self) -> bool:
+        return self.n > 1 and (self.low > 0 or self.high < 0)
+
+
+def paired_difference(a: np.ndarray, b: np.ndarray, z: float = Z95) -> PairedDifference:
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    n = d.size
+    if n == 0:
+        return PairedDifference(math.nan, math.nan, math.nan, 0)
+    m = float(d.mean())
+    half = z * float(d.std(ddof=1)) / math.sqrt(n) if n > 1 else 0.0
+    return PairedDifference(m, m - half, m + half, n)

@@ -1,0 +1,107 @@
+"""The planner interface and the three reference planners that need no training.
+
+A planner sees the simulator (scenario tensors, configuration) and the current state of a batch
+and returns one action per scenario, (B, d) on the state's device, in its own action space
+(`dynamics`: "bicycle" (a, κ) or "delta" (Δx, Δy, Δyaw)); the simulator must be built with the
+same dynamics. Learned planners (model/) implement the same two members and tokenise the state.
+
+- `expert`: inverse dynamics from the simulated SDC state at t to the log at t + 1 (SPEC); with
+  delta dynamics it reproduces the log exactly.
+- `constant-velocity`: bicycle action (0, 0) at every step.
+- `idm`: the IDM law (SPEC §2) applied to the SDC along its logged route: the SDC's arc length on
+  the route (tracked by the simulator) advances by (v + v_new)/2·dt, and the action is the inverse
+  dynamics from the current state to the route pose there (heading from the log). Leads are
+  found as for IDM agents (look-ahead box, sim/idm.py). Default dynamics: bicycle, which matches
+  the route's speed and heading without teleporting; with delta dynamics the planner puts the SDC
+  on the route pose itself (a perfect path follower that undoes any Ego-Shift in one step).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+
+from pipeline.errors import InputError
+from sim.dynamics import KinematicState, bicycle_inverse, delta_inverse
+from sim.env import SimState, Simulator
+from sim.idm import IdmParams, build_paths, find_leads, idm_step, path_pose
+
+REFERENCE_PLANNERS = ("expert", "constant-velocity", "idm")
+DEFAULT_DYNAMICS = {"expert": "delta", "constant-velocity": "bicycle", "idm": "bicycle"}
+
+
+class Planner(Protocol):
+    name: str
+    dynamics: str
+
+    def act(self, sim: Simulator, state: SimState) -> torch.Tensor:  # (B, d)
+        ...
+
+
+class ExpertPlanner:
+    def __init__(self, dynamics: str = "delta") -> None:
+        self.name, self.dynamics = "expert", dynamics
+
+    def act(self, sim: Simulator, state: SimState) -> torch.Tensor:
+        return sim.expert_action(state)
+
+
+class ConstantVelocityPlanner:
+    def __init__(self, dynamics: str = "bicycle") -> None:
+        if dynamics != "bicycle":
+            raise InputError("constant-velocity is a bicycle planner (action (0, 0)); use --dynamics bicycle")
+        self.name, self.dynamics = "constant-velocity", dynamics
+
+    def act(self, sim: Simulator, state: SimState) -> torch.Tensor:
+        return torch.zeros(sim.batch, 2, dtype=state.yaw.dtype, device=state.yaw.device)
+
+
+class IdmPlanner:
+    def __init__(self, dynamics: str = "bicycle", params: IdmParams | None = None) -> None:
+        self.name, self.dynamics = "idm", dynamics
+        self.params = params or IdmParams()
+        self._paths: dict[int, object] = {}
+
+    def _route(self, sim: Simulator):
+        """The SDC's logged route as a one-object Paths (B, 1, T), cached per simulator."""
+        key = id(sim)
+        if key not in self._paths:
+            self._paths = {key: build_paths(sim.sdc_xy[:, None], sim.sdc_yaw[:, None], sim.sdc_valid[:, None])}
+        return self._paths[key]
+
+    def act(self, sim: Simulator, state: SimState) -> torch.Tensor:
+        paths = self._route(sim)
+        b = sim.bidx
+        follower = sim.sdc_onehot
+        has, gap, v_lead = find_leads(
+            state.xyz[..., :2], state.yaw, state.vel, sim.length, sim.width, state.valid, follower,
+            self.params.lookahead,
+        )  # fmt: skip
+        cur = sim.sdc_state(state)
+        v = cur.speed
+        pick = lambda t: t[b, sim.sdc][:, None]  # noqa: E731
+        s_new, v_new = idm_step(
+            state.route_s[:, None], v[:, None], paths, pick(has), pick(gap), pick(v_lead), self.params
+        )
+        xy, yaw = path_pose(paths, s_new)  # (B, 1, 2), (B, 1)
+        x, y, yaw, v_new = xy[:, 0, 0], xy[:, 0, 1], yaw[:, 0], v_new[:, 0]
+        target = KinematicState(x, y, yaw, v_new * torch.cos(yaw), v_new * torch.sin(yaw))
+        ok = torch.ones_like(state.done)
+        if self.dynamics == "bicycle":
+            return bicycle_inverse(cur, target, ok, ok)
+        return delta_inverse(cur, target, ok, ok)
+
+
+def make_planner(name: str, dynamics: str | None = None) -> Planner:
+    """A reference planner by name; dynamics defaults to the planner's own (expert: delta)."""
+    if name not in REFERENCE_PLANNERS:
+        raise InputError(f"unknown planner {name!r}; expected one of {', '.join(REFERENCE_PLANNERS)} (or a checkpoint)")
+    dyn = dynamics or DEFAULT_DYNAMICS[name]
+    if dyn not in ("bicycle", "delta"):
+        raise InputError(f"unknown dynamics {dyn!r}; expected bicycle or delta")
+    if name == "expert":
+        return ExpertPlanner(dyn)
+    if name == "constant-velocity":
+        return ConstantVelocityPlanner(dyn)
+    return IdmPlanner(dyn)
