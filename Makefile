@@ -15,10 +15,12 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The main job on the embedded default data: ingest it into data/store, then inspect the store.
+# The main job on the embedded default data: ingest it into data/store, inspect the store, and
+# evaluate the reference planners in closed loop (runs/reference: episodes and summary tables).
 run: $(STAMP)
 	$(BIN)/ecd ingest --out data/store
 	$(BIN)/ecd inspect data/store
+	$(BIN)/ecd eval --store data/store --split val --planner expert,constant-velocity,idm --agents reactive --out runs/reference
 
 test: $(STAMP)
 	$(BIN)/pytest -m "not slow" -q
