@@ -321,6 +321,36 @@ def report(
         typer.echo(f"wrote {md} and {csv}")
 
 
+@app.command()
+@user_errors
+def tokenise(
+    store: Annotated[Path, typer.Option(help="Scenario store.")] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Split to tokenise.")] = "train",
+    dynamics: Annotated[str, typer.Option(help="Action space of the expert labels: bicycle or waypoints.")] = "bicycle",
+    subset: Annotated[Path | None, typer.Option(help="Subset manifest (JSON with 'ids', or one id per line).")] = None,
+    out: Annotated[Path | None, typer.Option(help="Output directory (default STORE/tokens/SPLIT-DYNAMICS).")] = None,
+    chunk: Annotated[int, typer.Option(min=1, help="Scenarios per shard.")] = 32,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "cpu",
+) -> None:
+    """Replay logs and write tokenised Parquet shards (tokens, mask, expert action per scenario-step)."""
+    from pipeline.tokenise import tokenise_store
+
+    target = out or default_token_dir(store, split, dynamics, subset)
+    bar, update = _progress(f"tokenise {split} ({dynamics})")
+    with bar:
+        man = tokenise_store(store, split, dynamics, target, subset, chunk, resolve_device(device), update)
+    typer.echo(
+        f"{target}: {man['total_rows']} samples from {man['scenarios']} scenarios in {len(man['shards'])} shards"
+    )
+
+
+def default_token_dir(store: Path, split: str, dynamics: str, subset: Path | None) -> Path:
+    import hashlib
+
+    tag = f"-{hashlib.sha256(str(Path(subset).resolve()).encode()).hexdigest()[:8]}" if subset else ""
+    return Path(store) / "tokens" / f"{split}-{dynamics}{tag}"
+
+
 ROLLOUT_PLANNERS = ("expert", "constant-velocity")
 
 

@@ -1,0 +1,193 @@
+"""Observation tokens (SPEC §3): one rectangle per token, in the SDC's frame, batched.
+
+Every token is 7 numbers `[type, x, y, w, h, yaw, attr]` in the SDC frame at the current step
+(x forward, y left; metres, radians). The layout is fixed and declared once (`TokenLayout`):
+
+    [ego (bicycle only)] [route x max_route] [road x max_road] [agent x max_agents]
+
+- route: the SDC's logged route rectangles (RDP at ingest, `Scenario.route`), width = SDC width,
+  h = segment length, attr = segment index; the segment nearest to the SDC (by centre) and the
+  ones after it, keeping `route_behind` before it, in route order, at most max_route (20).
+- road: road-edge rectangles (types 15/16, width 0.5 m) whose centre lies in the field of view
+  |x| <= fov_x (40 m), |y| <= fov_y (10 m), the max_road (40) nearest first, attr = segment index.
+- agent: other valid objects with their centre in the field of view, nearest first (at most
+  max_agents = 128): [x, y, width, length, yaw, speed].
+- ego: [0, 0, width, length, 0, speed].
+
+Empty slots are zeros with mask False; the mask, never the values, says what is padding.
+`tokenise` is the one batched function behind both `ecd tokenise` (offline shards) and online
+observations in the simulator (`observe`); ties in distance keep slot order (stable sorts).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+
+from sim.dynamics import wrap_angle
+from sim.scenario import RectSegments, _TensorTree
+
+TOKEN_TYPES = {"route": 0, "road": 1, "agent": 2, "ego": 3}
+TOKEN_WIDTH = 7  # type, x, y, w, h, yaw, attr
+LAYOUT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class TokenLayout:
+    ego: bool = True  # bicycle: with the ego token; waypoints: without (SPEC)
+    max_route: int = 20
+    max_road: int = 40
+    max_agents: int = 128
+    fov_x: float = 40.0  # m, half-length of the field of view along x
+    fov_y: float = 10.0  # m, half-width along y
+    route_behind: int = 1  # route segments kept before the nearest one
+    version: int = LAYOUT_VERSION
+
+    @classmethod
+    def for_dynamics(cls, dynamics: str, **kw) -> TokenLayout:
+        return cls(ego=dynamics == "bicycle", **kw)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {"ego": int(self.ego), "route": self.max_route, "road": self.max_road, "agent": self.max_agents}
+
+    @property
+    def num_tokens(self) -> int:
+        return sum(self.counts.values())
+
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, n in self.counts.items():
+            out[name] = slice(start, start + n)
+            start += n
+        return out
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Tokens(_TensorTree):
+    values: torch.Tensor  # (B, N, 7) float32
+    mask: torch.Tensor  # (B, N) bool, True = a real token
+
+
+def _to_frame(x, y, yaw, ex, ey, eyaw):
+    """(x', y', yaw') of world poses (B, K) in the frames of (ex, ey, eyaw) (B,)."""
+    c, s = torch.cos(eyaw)[:, None], torch.sin(eyaw)[:, None]
+    dx, dy = x - ex[:, None], y - ey[:, None]
+    return c * dx + s * dy, -s * dx + c * dy, wrap_angle(yaw - eyaw[:, None])
+
+
+def _nearest(dist: torch.Tensor, keep: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(index (B, k), valid (B, k)): up to k kept entries by increasing distance, ties by slot."""
+    order = torch.sort(dist.masked_fill(~keep, float("inf")), dim=1, stable=True).indices
+    return _fit(order, keep, k)
+
+
+def _pack(kind: str, parts: list[torch.Tensor], valid: torch.Tensor) -> torch.Tensor:
+    """(B, K, 7) tokens of one type from six (B, K) attributes; zeros where not valid."""
+    t = torch.full_like(parts[0], float(TOKEN_TYPES[kind]))
+    tok = torch.stack([t, *parts], dim=-1)
+    return torch.where(valid[..., None], tok, torch.zeros_like(tok))
+
+
+def tokenise(
+    layout: TokenLayout,
+    ego_pose: torch.Tensor,
+    ego_size: torch.Tensor,
+    ego_speed: torch.Tensor,
+    route: RectSegments,
+    road_edges: RectSegments,
+    obj_pose: torch.Tensor,
+    obj_size: torch.Tensor,
+    obj_speed: torch.Tensor,
+    obj_valid: torch.Tensor,
+) -> Tokens:
+    """Tokens of B scenes.
+
+    ego_pose (B, 3) world x, y, yaw; ego_size (B, 2) length, width; ego_speed (B,);
+    route, road_edges: world-frame rectangles (B, S|E, 5) (x, y, width, length, yaw);
+    obj_pose (B, A, 3), obj_size (B, A, 2) length, width, obj_speed (B, A), obj_valid (B, A)
+    (the SDC itself must be marked invalid here).
+    """
+    ex, ey, eyaw = ego_pose.unbind(-1)
+    parts: list[tuple[torch.Tensor, torch.Tensor]] = []  # (tokens (B, K, 7), valid (B, K)) per type
+    if layout.ego:
+        b = ego_pose.shape[0]
+        zero = torch.zeros(b, 1, dtype=ego_pose.dtype, device=ego_pose.device)
+        ego = [zero, zero, ego_size[:, 1:2], ego_size[:, 0:1], zero, ego_speed[:, None]]
+        on = torch.ones(b, 1, dtype=torch.bool, device=ego_pose.device)
+        parts.append((_pack("ego", ego, on), on))
+
+    # Route: from the segment nearest to the SDC on, in route order.
+    r = route.rect
+    rx, ry, ryaw = _to_frame(r[..., 0], r[..., 1], r[..., 4], ex, ey, eyaw)
+    dist = torch.hypot(rx, ry).masked_fill(~route.valid, float("inf"))
+    nearest = torch.gather(route.index, 1, dist.argmin(dim=1, keepdim=True))  # (B, 1)
+    keep = route.valid & (route.index >= nearest - layout.route_behind)
+    rank = torch.cumsum(keep.long(), dim=1) - 1
+    keep &= rank < layout.max_route
+    # Order kept segments by rank: a stable sort of (not kept, rank) puts them first in order.
+    order = torch.sort(torch.where(keep, rank, rank.new_full((), 1 << 30)), dim=1, stable=True).indices
+    order, ok = _fit(order, keep, layout.max_route)
+    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
+    parts.append(
+        (_pack("route", [g(rx), g(ry), g(r[..., 2]), g(r[..., 3]), g(ryaw), g(route.index).to(rx.dtype)], ok), ok)
+    )
+
+    # Road edges: centre in the field of view, nearest first.
+    e = road_edges.rect
+    qx, qy, qyaw = _to_frame(e[..., 0], e[..., 1], e[..., 4], ex, ey, eyaw)
+    inside = road_edges.valid & (qx.abs() <= layout.fov_x) & (qy.abs() <= layout.fov_y)
+    order, ok = _nearest(torch.hypot(qx, qy), inside, layout.max_road)
+    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
+    road = [g(qx), g(qy), g(e[..., 2]), g(e[..., 3]), g(qyaw), g(road_edges.index).to(qx.dtype)]
+    parts.append((_pack("road", road, ok), ok))
+
+    # Agents: centre in the field of view, nearest first.
+    ax, ay, ayaw = _to_frame(obj_pose[..., 0], obj_pose[..., 1], obj_pose[..., 2], ex, ey, eyaw)
+    inside = obj_valid & (ax.abs() <= layout.fov_x) & (ay.abs() <= layout.fov_y)
+    order, ok = _nearest(torch.hypot(ax, ay), inside, layout.max_agents)
+    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
+    agent = [g(ax), g(ay), g(obj_size[..., 1]), g(obj_size[..., 0]), g(ayaw), g(obj_speed)]
+    parts.append((_pack("agent", agent, ok), ok))
+
+    values = torch.cat([p for p, _ in parts], dim=1).to(torch.float32)
+    mask = torch.cat([m for _, m in parts], dim=1)
+    return Tokens(values, mask)
+
+
+def _fit(order: torch.Tensor, keep: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """First k entries of `order` (B, n) and whether each is kept, padded to k."""
+    n = order.shape[1]
+    order = order[:, : min(k, n)]
+    ok = torch.gather(keep, 1, order)
+    if n < k:
+        order = torch.cat([order, order.new_zeros(order.shape[0], k - n)], dim=1)
+        ok = torch.cat([ok, ok.new_zeros(ok.shape[0], k - n)], dim=1)
+    return order, ok
+
+
+def observe(sim, state, layout: TokenLayout) -> Tokens:
+    """Online observation of the simulator state (sim.env.Simulator, sim.env.SimState)."""
+    b, s = sim.bidx, sim.sdc
+    ego_pose = torch.stack([state.xyz[b, s, 0], state.xyz[b, s, 1], state.yaw[b, s]], dim=-1)
+    ego_size = torch.stack([sim.length[b, s], sim.width[b, s]], dim=-1)
+    speed = torch.linalg.vector_norm(state.vel, dim=-1)  # (B, A)
+    obj_pose = torch.cat([state.xyz[..., :2], state.yaw[..., None]], dim=-1)
+    obj_size = torch.stack([sim.length, sim.width], dim=-1)
+    sc = sim.scenario
+    return tokenise(
+        layout, ego_pose, ego_size, speed[b, s], sc.route, sc.road_edges, obj_pose, obj_size, speed,
+        state.valid & ~sim.sdc_onehot,
+    )  # fmt: skip
+
+
+def layout_matches(a: dict, b: dict) -> bool:
+    """Whether two layout dicts describe the same tokens (float fields compared exactly)."""
+    return all(
+        a.get(k) == b.get(k) or (isinstance(a.get(k), float) and math.isclose(a[k], b[k])) for k in set(a) | set(b)
+    )

@@ -1,0 +1,215 @@
+"""`ecd tokenise`: replay logs in the simulator and write tokenised Parquet shards for IL.
+
+For every scenario of the split (or of a subset manifest) the log is replayed in the simulator
+(delta dynamics driven by the delta expert, which reproduces the log exactly; other objects on
+log replay), and at every step t = 10..89 where the SDC's log is valid at t and t + 1 one row is
+written: the observation tokens of the state (model/tokens.py, the same function the simulator's
+online observations use), their mask, and the expert action from the dynamics inverse applied to
+the log from t to t + 1 (sim/expert.py) in the requested action space.
+
+    OUT/plan.json              what is being written (fingerprint of store, ids, layout, dynamics)
+    OUT/part-00000.parquet ... one shard per chunk of scenarios (written atomically)
+    OUT/manifest.json          written last: shards, rows, layout, dynamics, code version
+
+Re-running with the same arguments resumes (finished shards are kept); other arguments into the
+same directory are refused.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from model.tokens import TOKEN_WIDTH, TokenLayout, observe
+from pipeline.atomic import atomic_path, write_json_atomic
+from pipeline.errors import InputError
+from pipeline.evaluate import store_hash
+from pipeline.loader import ScenarioStore
+from pipeline.provenance import code_version, fingerprint
+from sim.config import SimConfig
+from sim.env import Simulator
+from sim.expert import log_actions
+
+FORMAT = "ecd-tokens"
+ACTION_SPACES = {"bicycle": "bicycle", "waypoints": "delta"}  # CLI name -> simulator dynamics
+ACTION_NAMES = {"bicycle": ("accel", "curvature"), "waypoints": ("dx", "dy", "dyaw")}
+
+
+@dataclass(frozen=True)
+class TokenShards:
+    """Tokenised samples loaded in memory (M rows)."""
+
+    tokens: torch.Tensor  # (M, N, 7) float32
+    mask: torch.Tensor  # (M, N) bool
+    action: torch.Tensor  # (M, d) float32
+    scenario_id: list[str]
+    t: torch.Tensor  # (M,) int64
+    manifest: dict
+
+
+def read_subset(path: Path) -> list[str]:
+    """Scenario ids of a subset manifest (JSON with "ids", or one id per line)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: subset manifest not found")
+    text = path.read_text()
+    try:
+        data = json.loads(text)
+        ids = data["ids"] if isinstance(data, dict) else data
+    except (ValueError, KeyError, TypeError):
+        ids = [line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")]
+    if not ids or not all(isinstance(i, str) for i in ids):
+        raise InputError(f"{path}: subset manifest holds no scenario ids")
+    return list(ids)
+
+
+def _schema(layout: TokenLayout, d: int) -> pa.Schema:
+    n = layout.num_tokens
+    return pa.schema([
+        ("scenario_id", pa.string()), ("t", pa.int16()),
+        ("tokens", pa.list_(pa.float32(), n * TOKEN_WIDTH)), ("mask", pa.list_(pa.bool_(), n)),
+        ("action", pa.list_(pa.float32(), d)),
+    ])  # fmt: skip
+
+
+def tokenise_chunk(reader: ScenarioStore, split: str, ids: list[str], action_space: str, layout: TokenLayout, device):
+    """pa.Table of every valid (scenario, t) row of the scenarios `ids`."""
+    sc = reader.load(split, ids, device=device)
+    sim = Simulator(sc, SimConfig(dynamics="delta", agents="log", end_on_arrival=False))
+    actions, ok = log_actions(sc.log, ACTION_SPACES[action_space])  # (B, A, T-1, d), (B, A, T-1)
+    b, s = sim.bidx, sim.sdc
+    sdc_actions, sdc_ok = actions[b, s], ok[b, s]  # (B, T-1, d), (B, T-1)
+    state = sim.reset()
+    cols: dict[str, list] = {"scenario_id": [], "t": [], "tokens": [], "mask": [], "action": []}
+    for t in range(sim.config.first_step, sim.config.last_step):
+        tok = observe(sim, state, layout)
+        rows = sdc_ok[:, t].cpu().numpy()
+        cols["scenario_id"] += [sid for sid, keep in zip(sc.scenario_id, rows, strict=True) if keep]
+        cols["t"].append(np.full(int(rows.sum()), t, np.int16))
+        cols["tokens"].append(tok.values.cpu().numpy()[rows].reshape(int(rows.sum()), -1))
+        cols["mask"].append(tok.mask.cpu().numpy()[rows])
+        cols["action"].append(sdc_actions[:, t].cpu().numpy().astype(np.float32)[rows])
+        state, _ = sim.step(state, sim.expert_action(state))
+    schema = _schema(layout, sdc_actions.shape[-1])
+
+    def fixed(arrays: list[np.ndarray], typ: pa.DataType) -> pa.Array:
+        flat = np.concatenate(arrays).reshape(-1)
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=typ.value_type), typ.list_size)
+
+    return pa.table(
+        [
+            pa.array(cols["scenario_id"], pa.string()), pa.array(np.concatenate(cols["t"]), pa.int16()),
+            fixed(cols["tokens"], schema.field("tokens").type), fixed(cols["mask"], schema.field("mask").type),
+            fixed(cols["action"], schema.field("action").type),
+        ],
+        schema=schema,
+    )  # fmt: skip
+
+
+def tokenise_store(
+    store: Path,
+    split: str,
+    action_space: str,
+    out: Path,
+    subset: Path | None = None,
+    chunk: int = 32,
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Write the shards and manifest; returns the manifest."""
+    if action_space not in ACTION_SPACES:
+        raise InputError(f"unknown dynamics {action_space!r}; expected bicycle or waypoints")
+    reader = ScenarioStore(store)
+    if split not in reader.splits:
+        raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
+    ids = reader.ids(split)
+    if subset is not None:
+        wanted = read_subset(subset)
+        known = set(ids)
+        missing = [i for i in wanted if i not in known]
+        if missing:
+            raise InputError(f"{subset}: scenario id {missing[0]!r} is not in split {split!r} of {store}")
+        ids = wanted
+    layout = TokenLayout.for_dynamics(ACTION_SPACES[action_space])
+    chunks = [ids[i : i + chunk] for i in range(0, len(ids), chunk)]
+    plan = {
+        "format": FORMAT, "store": str(store), "split": split, "store_manifest_sha256": store_hash(store),
+        "subset": str(subset) if subset else None, "dynamics": action_space,
+        "sim_dynamics": ACTION_SPACES[action_space], "action_names": list(ACTION_NAMES[action_space]),
+        "layout": layout.to_dict(), "chunks": chunks,
+    }  # fmt: skip
+    key = fingerprint(plan)
+    out = Path(out)
+    plan_path = out / "plan.json"
+    if plan_path.is_file():
+        if json.loads(plan_path.read_text()).get("fingerprint") != key:
+            raise InputError(f"{out}: holds tokens made with different arguments; choose another --out")
+    elif out.exists() and any(out.iterdir()):
+        raise InputError(f"{out}: exists and is not an ecd token directory; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(plan_path, {**plan, "fingerprint": key})
+    rows = []
+    for k, part_ids in enumerate(chunks):
+        path = out / f"part-{k:05d}.parquet"
+        if not path.is_file():
+            table = tokenise_chunk(reader, split, part_ids, action_space, layout, device)
+            with atomic_path(path) as tmp:
+                pq.write_table(table, tmp, compression="zstd")
+        rows.append(pq.read_metadata(path).num_rows)
+        if progress:
+            progress(k + 1, len(chunks))
+    manifest = {
+        **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
+        "shards": [f"part-{k:05d}.parquet" for k in range(len(chunks))], "rows": rows, "total_rows": sum(rows),
+        "code_version": code_version(),
+    }  # fmt: skip
+    write_json_atomic(out / "manifest.json", manifest)
+    return manifest
+
+
+def read_manifest(path: Path) -> dict:
+    man = Path(path) / "manifest.json"
+    if not man.is_file():
+        raise InputError(f"{path}: no tokenised shards (manifest.json missing; run `ecd tokenise`)")
+    data = json.loads(man.read_text())
+    if data.get("format") != FORMAT:
+        raise InputError(f"{man}: not an ecd token manifest")
+    return data
+
+
+def load_shards(path: Path, ids: set[str] | None = None) -> TokenShards:
+    """All rows (optionally of the scenarios `ids`) into memory."""
+    manifest = read_manifest(path)
+    layout = TokenLayout(**manifest["layout"])
+    n = layout.num_tokens
+    tokens, masks, actions, sids, ts = [], [], [], [], []
+    for name in manifest["shards"]:
+        file = Path(path) / name
+        try:
+            table = pq.read_table(file)
+        except Exception as exc:  # any Parquet failure: a bad (truncated, foreign) file
+            raise InputError(f"{file}: unreadable token shard ({exc})") from None
+        if ids is not None:
+            keep = np.isin(table.column("scenario_id").to_numpy(zero_copy_only=False), list(ids))
+            table = table.filter(pa.array(keep))
+        tokens.append(_flat(table, "tokens").reshape(-1, n, TOKEN_WIDTH))
+        masks.append(_flat(table, "mask").reshape(-1, n))
+        actions.append(_flat(table, "action").reshape(table.num_rows, -1))
+        sids += table.column("scenario_id").to_pylist()
+        ts.append(table.column("t").to_numpy())
+    cat = lambda parts, dtype: torch.from_numpy(np.concatenate(parts).astype(dtype))  # noqa: E731
+    return TokenShards(
+        cat(tokens, np.float32), cat(masks, bool), cat(actions, np.float32), sids, cat(ts, np.int64), manifest
+    )
+
+
+def _flat(table: pa.Table, column: str) -> np.ndarray:
+    """The values of a fixed-size-list column as one flat numpy array."""
+    return table.column(column).combine_chunks().values.to_numpy(zero_copy_only=False)

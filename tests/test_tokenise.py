@@ -1,0 +1,100 @@
+"""`ecd tokenise`: offline shards equal online observations; labels; resume; bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+from model.tokens import TokenLayout, observe
+from pipeline.loader import ScenarioStore
+from pipeline.tokenise import load_shards
+from sim.config import SimConfig
+from sim.env import Simulator
+from sim.expert import log_actions
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module", params=["bicycle", "waypoints"])
+def shards(request, synth_store, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tok") / request.param
+    res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--split", "train", "--dynamics", request.param,
+                              "--out", str(out), "--chunk", "2"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    return request.param, out
+
+
+def test_offline_shards_equal_online_observations(synth_store, shards):
+    dynamics, out = shards
+    data = load_shards(out)
+    layout = TokenLayout(**data.manifest["layout"])
+    assert layout.ego == (dynamics == "bicycle") and data.tokens.shape[1:] == (layout.num_tokens, 7)
+    store = ScenarioStore(synth_store)
+    ids = store.ids("train")
+    # Replay one scenario at a time (a different batch than the shards were made with).
+    for sid in ids[:3]:
+        sc = store.load("train", [sid])
+        sim = Simulator(sc, SimConfig(dynamics="delta", end_on_arrival=False))
+        state = sim.reset()
+        rows = {int(t): i for i, (s, t) in enumerate(zip(data.scenario_id, data.t.tolist(), strict=True)) if s == sid}
+        assert len(rows) == 80
+        actions, _ = log_actions(sc.log, "bicycle" if dynamics == "bicycle" else "delta")
+        for t in range(10, 90):
+            tok = observe(sim, state, layout)
+            i = rows[t]
+            assert torch.equal(data.tokens[i], tok.values[0]) and torch.equal(data.mask[i], tok.mask[0])
+            assert torch.equal(data.action[i], actions[0, int(sim.sdc[0]), t])
+            state, _ = sim.step(state, sim.expert_action(state))
+    assert data.action.shape[1] == (2 if dynamics == "bicycle" else 3)
+
+
+def test_resume_and_refusals(synth_store, shards, tmp_path):
+    dynamics, out = shards
+    before = {p.name: p.read_bytes() for p in out.glob("part-*.parquet")}
+    (out / "part-00001.parquet").unlink()
+    (out / "manifest.json").unlink()
+    args = [
+        "tokenise",
+        "--store",
+        str(synth_store),
+        "--split",
+        "train",
+        "--dynamics",
+        dynamics,
+        "--out",
+        str(out),
+        "--chunk",
+        "2",
+    ]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert {p.name: p.read_bytes() for p in out.glob("part-*.parquet")} == before
+    assert json.loads((out / "manifest.json").read_text())["total_rows"] == 5 * 80
+    res = runner.invoke(app, [*args[:-2], "--chunk", "3"])
+    assert res.exit_code == 2 and "different arguments" in res.output
+
+
+def test_subset_and_bad_input(synth_store, tmp_path):
+    ids = ScenarioStore(synth_store).ids("train")
+    subset = tmp_path / "subset.json"
+    subset.write_text(json.dumps({"ids": ids[:2]}))
+    out = tmp_path / "t"
+    res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--subset", str(subset), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert set(load_shards(out).scenario_id) == set(ids[:2])
+    subset.write_text(json.dumps({"ids": [ids[0], "no-such-scenario"]}))
+    for args, msg in (
+        (["--subset", str(subset)], "no-such-scenario"),
+        (["--subset", str(tmp_path / "missing.json")], "not found"),
+        (["--dynamics", "rocket"], "unknown dynamics"),
+        (["--split", "test"], "no split"),
+    ):
+        res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--out", str(tmp_path / "x"), *args])
+        assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
+    (out / "part-00000.parquet").write_bytes(b"PAR1 truncated")
+    with pytest.raises(Exception, match="unreadable token shard"):
+        load_shards(out)
