@@ -230,7 +230,9 @@ def render(
 def eval_command(
     store: Annotated[Path, typer.Option(help="Scenario store.")] = DEFAULT_STORE,
     split: Annotated[str, typer.Option(help="Split to evaluate.")] = "val",
-    planner: Annotated[str, typer.Option(help="Comma-separated planners: expert, constant-velocity, idm.")] = "expert",
+    planner: Annotated[
+        str, typer.Option(help="Comma-separated planners: expert, constant-velocity, idm, or checkpoint directories.")
+    ] = "expert",
     dynamics: Annotated[
         str | None, typer.Option(help="SDC dynamics bicycle|delta (default per planner: expert delta, others bicycle).")
     ] = None,
@@ -262,15 +264,15 @@ def eval_command(
         make_setting,
         markdown_table,
         parse_float_list,
+        resolve_planner,
         sweep_settings,
     )  # fmt: skip
-    from sim.planners import make_planner
     from sim.shift import SHIFT_MODES, ShiftConfig
 
     names = [p.strip() for p in planner.split(",") if p.strip()]
     if not names:
         raise InputError("--planner: name at least one planner")
-    specs = tuple(PlannerSpec(p.name, p.dynamics) for p in (make_planner(n, dynamics) for n in names))
+    specs = tuple(PlannerSpec(n, resolve_planner(n, dynamics).dynamics) for n in names)
     check_agents(agents)
     if shift not in SHIFT_MODES:
         raise InputError(f"unknown shift {shift!r}; expected one of {', '.join(SHIFT_MODES)}")

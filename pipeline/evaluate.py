@@ -38,7 +38,7 @@ from pipeline.provenance import code_version, fingerprint
 from pipeline.stats import Estimate, mean_interval, wilson
 from sim.config import AGENTS, SimConfig
 from sim.env import Simulator
-from sim.planners import Planner, make_planner
+from sim.planners import REFERENCE_PLANNERS, Planner, make_planner
 from sim.rollout import episode_flags, rollout
 from sim.shift import ShiftConfig
 
@@ -67,12 +67,13 @@ class Setting:
 
 @dataclass(frozen=True)
 class PlannerSpec:
-    name: str
+    name: str  # a reference planner's name or a checkpoint directory
     dynamics: str
 
     @property
     def slug(self) -> str:
-        return f"{self.name}-{self.dynamics}"
+        label = self.name if self.name in REFERENCE_PLANNERS else "ckpt-" + re.sub(r"[^A-Za-z0-9._-]+", "_", self.name)
+        return f"{label}-{self.dynamics}"
 
 
 def make_setting(agents: str, mode: str, xy: float, yaw_deg: float, seed: int) -> Setting:
@@ -104,6 +105,19 @@ def store_hash(store: Path) -> str:
 # --------------------------------------------------------------------------- one run
 
 
+def resolve_planner(name: str, dynamics: str | None = None) -> Planner:
+    """A reference planner by name, or a trained checkpoint directory."""
+    if name in REFERENCE_PLANNERS:
+        return make_planner(name, dynamics)
+    from model.checkpoint import LearnedPlanner, is_checkpoint
+
+    if is_checkpoint(name):
+        return LearnedPlanner(Path(name), dynamics)
+    if Path(name).exists():
+        raise InputError(f"{name}: not a checkpoint (needs config.json and model.pt)")
+    return make_planner(name, dynamics)  # the unknown-planner error
+
+
 def run_episodes(
     reader: ScenarioStore,
     split: str,
@@ -113,8 +127,10 @@ def run_episodes(
     batch_size: int,
     device: str,
     progress: Callable[[int], None] | None = None,
+    planner_spec: str | None = None,
 ) -> pa.Table:
-    """Roll out every scenario of `ids` once; one row per episode."""
+    """Roll out every scenario of `ids` once; one row per episode. planner_spec: how the planner
+    was named (a reference name or a checkpoint path), kept so episodes can be re-simulated."""
     cfg = SimConfig(dynamics=planner.dynamics, agents=setting.agents, shift=setting.shift)
     cols: dict[str, list] = {}
     for batch in reader.batches(split, batch_size, device=device, ids=ids):
@@ -125,6 +141,7 @@ def run_episodes(
         part = {
             "scenario_id": list(batch.scenario_id),
             "planner": [planner.name] * batch.batch_size,
+            "planner_spec": [planner_spec or planner.name] * batch.batch_size,
             "dynamics": [planner.dynamics] * batch.batch_size,
             "agents": [setting.agents] * batch.batch_size,
             "shift_mode": [setting.shift.mode if setting.shift.active else "none"] * batch.batch_size,
@@ -231,7 +248,7 @@ def evaluate(
         if done.is_file():
             table = pq.read_table(run_dir / "episodes.parquet")
         else:
-            planner = make_planner(spec.name, spec.dynamics)
+            planner = resolve_planner(spec.name, spec.dynamics)
             counter = [0]
 
             def tick(n: int, _label=f"{spec.slug} {setting.slug}", _counter=counter) -> None:
@@ -240,7 +257,7 @@ def evaluate(
                     progress(_label, _counter[0], len(ids))
 
             start = time.perf_counter()
-            table = run_episodes(reader, plan.split, ids, planner, setting, plan.batch, device, tick)
+            table = run_episodes(reader, plan.split, ids, planner, setting, plan.batch, device, tick, spec.name)
             seconds = time.perf_counter() - start
             run_dir.mkdir(parents=True, exist_ok=True)
             with atomic_path(run_dir / "episodes.parquet") as tmp:

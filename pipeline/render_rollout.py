@@ -156,12 +156,11 @@ def render_episodes(
 
     import pyarrow.parquet as pq
 
-    from pipeline.evaluate import make_setting
+    from pipeline.evaluate import make_setting, resolve_planner
     from pipeline.loader import ScenarioStore
     from pipeline.render import png_name
     from sim.config import SimConfig
     from sim.env import Simulator
-    from sim.planners import make_planner
     from sim.rollout import rollout as run_rollout
     from sim.shift import ShiftConfig
 
@@ -207,7 +206,7 @@ def render_episodes(
                 mode=setting.shift.mode, max_xy=setting.shift.max_xy, max_yaw=setting.shift.max_yaw, seed=first["seed"],
                 sigma_fraction=s["sigma_fraction"], max_retries=s["max_retries"],
             ))  # fmt: skip
-        planner = make_planner(planner_name, dynamics)
+        planner = resolve_planner(first.get("planner_spec", planner_name), dynamics)
         sc = reader.load(config["split"], [m["scenario_id"] for m in members], device=device)
         sim = Simulator(sc, SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift))
         result = run_rollout(sim, planner.act, record=True)

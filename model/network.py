@@ -1,0 +1,140 @@
+"""The EasyChauffeur network (SPEC §4): rectangle tokens -> BERT-mini scene encoder -> MLP heads.
+
+- Embedding: one linear layer per token type maps the 6 attributes (x, y, w, h, yaw, attr; each
+  divided by a fixed scale, `ATTRIBUTE_SCALE`) to the hidden size, plus a learned type embedding;
+  LayerNorm and dropout as in BERT.
+- Encoder: a learnable query (CLS) token followed by the scene tokens through a post-LN
+  transformer encoder (GELU, dropout 0.1); padding is masked out of attention. The CLS output is
+  the scene latent (used by SNE-Sampling).
+- IL head: an MLP with one hidden layer of 256 to the action (bicycle: a, κ; waypoints: Δx, Δy,
+  Δyaw). Its outputs are multiplied by `ACTION_SCALE` (a parameterisation that keeps the last
+  layer's outputs near unit size; losses are in action units).
+- PPO heads: policy MLP (2 hidden layers of 64) to Beta(α, β) per action dimension with
+  α, β = softplus(·) + 1 (CaRL's +1: unimodal, no mass piling at the bounds), mapped to the action
+  range; deterministic action = the Beta mean. Value MLP (2 hidden layers of 64) to one number.
+
+Presets by name: `paper` (BERT-mini: 4 layers, hidden 256, 4 heads, FFN 1024) and `tiny`
+(2 layers, hidden 64, 2 heads, FFN 128) for CPU runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from model.tokens import TOKEN_TYPES, TokenLayout
+
+ATTRIBUTE_SCALE = (20.0, 20.0, 5.0, 10.0, math.pi, 10.0)  # x, y [m], w, h [m], yaw [rad], attr (index or m/s)
+ACTION_SPACES = ("bicycle", "waypoints")
+ACTION_DIM = {"bicycle": 2, "waypoints": 3}
+ACTION_SCALE = {"bicycle": (2.0, 0.05), "waypoints": (2.0, 0.05, 0.05)}
+ACTION_LOW = {"bicycle": (-6.0, -0.3), "waypoints": (-6.0, -6.0, -math.pi)}
+ACTION_HIGH = {"bicycle": (6.0, 0.3), "waypoints": (6.0, 6.0, math.pi)}
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    layers: int
+    hidden: int
+    heads: int
+    ffn: int
+    dropout: float = 0.1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    "paper": EncoderConfig(layers=4, hidden=256, heads=4, ffn=1024),
+    "tiny": EncoderConfig(layers=2, hidden=64, heads=2, ffn=128),
+}
+
+
+def compact(values: torch.Tensor, mask: torch.Tensor, layout: TokenLayout) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop the token slots that are padding in every sample of the batch.
+
+    Within each type the tokenizer fills slots from the first on, so each type's block is cut to
+    the largest count in the batch. Masked tokens take no part in attention, so the encoder's
+    output is unchanged (up to floating-point summation order).
+    """
+    keep = []
+    for sl in layout.slices().values():
+        if sl.stop == sl.start:
+            continue
+        n = int(mask[:, sl].sum(1).max()) if mask.shape[0] else 0
+        keep.append(torch.arange(sl.start, sl.start + max(n, 0), device=values.device))
+    idx = torch.cat(keep) if keep else torch.zeros(0, dtype=torch.long, device=values.device)
+    return values[:, idx], mask[:, idx]
+
+
+class SceneEncoder(nn.Module):
+    def __init__(self, cfg: EncoderConfig) -> None:
+        super().__init__()
+        h = cfg.hidden
+        self.embed = nn.ModuleList(nn.Linear(6, h) for _ in TOKEN_TYPES)
+        self.type_embed = nn.Embedding(len(TOKEN_TYPES), h)
+        self.query = nn.Parameter(torch.randn(1, 1, h) * 0.02)
+        self.norm = nn.LayerNorm(h)
+        self.drop = nn.Dropout(cfg.dropout)
+        layer = nn.TransformerEncoderLayer(
+            h, cfg.heads, cfg.ffn, cfg.dropout, activation="gelu", batch_first=True, norm_first=False
+        )
+        self.encoder = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
+        self.register_buffer("scale", torch.tensor(ATTRIBUTE_SCALE), persistent=False)
+
+    def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Scene latent (B, hidden) of tokens values (B, N, 7), mask (B, N)."""
+        types = values[..., 0].long().clamp(0, len(TOKEN_TYPES) - 1)  # (B, N)
+        attrs = values[..., 1:] / self.scale  # (B, N, 6)
+        per_type = torch.stack([e(attrs) for e in self.embed], dim=2)  # (B, N, T, H)
+        x = torch.gather(per_type, 2, types[..., None, None].expand(-1, -1, 1, per_type.shape[-1]))[:, :, 0]
+        x = x + self.type_embed(types)
+        x = torch.cat([self.query.expand(x.shape[0], -1, -1), x], dim=1)  # (B, 1 + N, H)
+        pad = torch.cat([torch.zeros_like(mask[:, :1]), ~mask], dim=1)  # True = ignore
+        x = self.drop(self.norm(x))
+        return self.encoder(x, src_key_padding_mask=pad)[:, 0]
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.GELU())
+    return nn.Sequential(*layers)
+
+
+class EasyChauffeur(nn.Module):
+    """Encoder + IL head (+ PPO policy and value heads)."""
+
+    def __init__(self, preset: str, action_space: str) -> None:
+        super().__init__()
+        cfg = PRESETS[preset]
+        d = ACTION_DIM[action_space]
+        self.preset, self.action_space = preset, action_space
+        self.encoder = SceneEncoder(cfg)
+        self.il_head = _mlp([cfg.hidden, 256, d])
+        self.policy_head = _mlp([cfg.hidden, 64, 64, 2 * d])
+        self.value_head = _mlp([cfg.hidden, 64, 64, 1])
+        self.register_buffer("action_scale", torch.tensor(ACTION_SCALE[action_space]), persistent=False)
+        self.register_buffer("low", torch.tensor(ACTION_LOW[action_space]), persistent=False)
+        self.register_buffer("high", torch.tensor(ACTION_HIGH[action_space]), persistent=False)
+
+    def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """IL action (B, d) in action units."""
+        return self.il_head(self.encoder(values, mask)) * self.action_scale
+
+    def policy(self, latent: torch.Tensor) -> torch.distributions.Beta:
+        """Beta distribution over [0, 1]^d (map with `to_action`)."""
+        alpha, beta = (nn.functional.softplus(self.policy_head(latent)) + 1.0).chunk(2, dim=-1)
+        return torch.distributions.Beta(alpha, beta)
+
+    def value(self, latent: torch.Tensor) -> torch.Tensor:
+        return self.value_head(latent)[..., 0]
+
+    def to_action(self, unit: torch.Tensor) -> torch.Tensor:
+        """[0, 1]^d -> the action range."""
+        return self.low + unit * (self.high - self.low)
