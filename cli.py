@@ -272,7 +272,7 @@ def eval_command(
     names = [p.strip() for p in planner.split(",") if p.strip()]
     if not names:
         raise InputError("--planner: name at least one planner")
-    specs = tuple(PlannerSpec(n, resolve_planner(n, dynamics).dynamics) for n in names)
+    specs = tuple(PlannerSpec(n, p.dynamics, p.name) for n, p in ((n, resolve_planner(n, dynamics)) for n in names))
     check_agents(agents)
     if shift not in SHIFT_MODES:
         raise InputError(f"unknown shift {shift!r}; expected one of {', '.join(SHIFT_MODES)}")
@@ -332,25 +332,88 @@ def tokenise(
     subset: Annotated[Path | None, typer.Option(help="Subset manifest (JSON with 'ids', or one id per line).")] = None,
     out: Annotated[Path | None, typer.Option(help="Output directory (default STORE/tokens/SPLIT-DYNAMICS).")] = None,
     chunk: Annotated[int, typer.Option(min=1, help="Scenarios per shard.")] = 32,
+    ego_token: Annotated[
+        bool, typer.Option(help="Waypoints: include the ego token (SPEC omits it; see docs/model.md).")
+    ] = True,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "cpu",
 ) -> None:
     """Replay logs and write tokenised Parquet shards (tokens, mask, expert action per scenario-step)."""
     from pipeline.tokenise import tokenise_store
 
-    target = out or default_token_dir(store, split, dynamics, subset)
+    if dynamics == "bicycle" and not ego_token:
+        raise InputError("--no-ego-token is for waypoints only (the bicycle model always has the ego token)")
+    target = out or default_token_dir(store, split, dynamics, subset, ego_token)
     bar, update = _progress(f"tokenise {split} ({dynamics})")
     with bar:
-        man = tokenise_store(store, split, dynamics, target, subset, chunk, resolve_device(device), update)
+        man = tokenise_store(store, split, dynamics, target, subset, chunk, resolve_device(device), update, ego_token)
     typer.echo(
         f"{target}: {man['total_rows']} samples from {man['scenarios']} scenarios in {len(man['shards'])} shards"
     )
 
 
-def default_token_dir(store: Path, split: str, dynamics: str, subset: Path | None) -> Path:
+def default_token_dir(store: Path, split: str, dynamics: str, subset: Path | None, ego_token: bool = True) -> Path:
     import hashlib
 
     tag = f"-{hashlib.sha256(str(Path(subset).resolve()).encode()).hexdigest()[:8]}" if subset else ""
-    return Path(store) / "tokens" / f"{split}-{dynamics}{tag}"
+    return Path(store) / "tokens" / f"{split}-{dynamics}{'' if ego_token else '-noego'}{tag}"
+
+
+@app.command()
+@user_errors
+def train(
+    policy: Annotated[str, typer.Option(help="Training method: il (behaviour cloning).")] = "il",
+    dynamics: Annotated[str, typer.Option(help="Action space: bicycle or waypoints.")] = "bicycle",
+    store: Annotated[Path, typer.Option(help="Scenario store.")] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Training split.")] = "train",
+    subset: Annotated[Path | None, typer.Option(help="Subset manifest of training scenario ids.")] = None,
+    tokens: Annotated[
+        Path | None, typer.Option(help="Tokenised shards (default STORE/tokens/SPLIT-DYNAMICS, made if missing).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/il"),
+    preset: Annotated[str, typer.Option(help="Model size: paper (BERT-mini) or tiny (CPU).")] = "paper",
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
+    epochs: Annotated[int, typer.Option(help="Passes over the training samples.")] = 5,
+    batch_size: Annotated[int, typer.Option(help="Samples per optimiser step per process (paper: 6 x 500).")] = 3000,
+    weights: Annotated[str | None, typer.Option(help="L1 weights per action dimension (default: the paper's).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation and sample order.")] = 0,
+    val_every: Annotated[int, typer.Option(min=0, help="Closed-loop validation every n epochs (0: never).")] = 1,
+    val_split: Annotated[str, typer.Option(help="Validation split.")] = "val",
+    val_limit: Annotated[int | None, typer.Option(min=1, help="Validate on the first N scenarios only.")] = None,
+    val_agents: Annotated[str, typer.Option(help="Validation agents: log or reactive.")] = "log",
+    max_minutes: Annotated[float | None, typer.Option(help="Stop (and save) after this many minutes.")] = None,
+    ego_token: Annotated[bool, typer.Option(help="Waypoints: tokens with the ego token (SPEC omits it).")] = True,
+    resume: Annotated[bool, typer.Option(help="Continue the run in --out with the same configuration.")] = False,
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+) -> None:
+    """Train the planner (IL: weighted L1 on expert actions); single process or torchrun (DDP)."""
+    from pipeline.evaluate import check_agents, parse_float_list
+    from pipeline.train_il import ILConfig, train_il
+
+    if policy != "il":
+        raise InputError(f"unknown policy {policy!r}; this version trains: il")
+    check_agents(val_agents)
+    w = tuple(parse_float_list(weights, "--weights")) if weights else ()
+    cfg = ILConfig(
+        dynamics=dynamics, preset=preset, lr=lr, epochs=epochs, batch_size=batch_size, weights=w, seed=seed,
+        val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents, max_minutes=max_minutes,
+        ego_token=ego_token,
+    )  # fmt: skip
+    token_dir = tokens or default_token_dir(store, split, dynamics, subset, ego_token)
+    bar = _progress_bar()
+    task = bar.add_task(f"train il-{dynamics} ({preset})", total=None)
+
+    def progress(done: int, total: int, loss: float) -> None:
+        bar.update(task, completed=done, total=total, description=f"train il-{dynamics} ({preset}) loss {loss:.4f}")
+
+    with bar:
+        summary = train_il(cfg, store, token_dir, out, resume, resolve_device(device), progress, split, subset)
+    val = summary.get("validation")
+    tail = (
+        f"; validation AR {float(val['AR']):.1f} %, OR {float(val['OR']):.1f} %, CR {float(val['CR']):.1f} %"
+        if val
+        else ""
+    )
+    typer.echo(f"{out}: {summary['steps']} steps, {summary['samples']} samples in {summary['seconds']:.0f} s{tail}")
 
 
 ROLLOUT_PLANNERS = ("expert", "constant-velocity")

@@ -104,18 +104,24 @@ def load_trainer(path: Path) -> dict:
 
 
 class LearnedPlanner:
-    """A trained checkpoint as a planner: tokenise the state, run the IL head."""
+    """A trained network as a planner: tokenise the state, run the IL head."""
 
-    def __init__(self, path: Path, dynamics: str | None = None, device: str | torch.device | None = None) -> None:
-        self.path = Path(path)
-        self.model, self.layout, self.config = load_model(self.path, device or "cpu")
-        self.dynamics = self.config["dynamics"]
-        if dynamics is not None and dynamics != self.dynamics:
+    def __init__(self, model: EasyChauffeur, layout: TokenLayout, name: str) -> None:
+        self.model, self.layout, self.name = model, layout, name
+        self.dynamics = SIM_DYNAMICS[model.action_space]
+
+    @classmethod
+    def load(cls, path: Path, dynamics: str | None = None, device: str | torch.device = "cpu") -> LearnedPlanner:
+        model, layout, config = load_model(Path(path), device)
+        path = Path(path)
+        run = path.parent.name if path.name == "checkpoint" else path.name  # RUN/checkpoint -> RUN
+        planner = cls(model, layout, f"{config.get('policy', 'il')}-{config['action_space']}:{run}")
+        if dynamics is not None and dynamics != planner.dynamics:
             raise InputError(
-                f"{path}: checkpoint acts in {self.config['action_space']} ({self.dynamics} dynamics), "
+                f"{path}: checkpoint acts in {config['action_space']} ({planner.dynamics} dynamics), "
                 f"not {dynamics}; leave --dynamics out"
             )
-        self.name = f"{self.config.get('policy', 'il')}:{self.path.name}"
+        return planner
 
     @torch.no_grad()
     def act(self, sim, state) -> torch.Tensor:
@@ -124,6 +130,10 @@ class LearnedPlanner:
         device = state.yaw.device
         if next(self.model.parameters()).device != device:
             self.model.to(device)
+        was_training = self.model.training
+        self.model.eval()
         tok = observe(sim, state, self.layout)
         values, mask = compact(tok.values, tok.mask, self.layout)
-        return self.model(values, mask).to(state.yaw.dtype)
+        action = self.model(values, mask).to(state.yaw.dtype)
+        self.model.train(was_training)
+        return action

@@ -49,7 +49,7 @@ class EncoderConfig:
 
 PRESETS = {
     "paper": EncoderConfig(layers=4, hidden=256, heads=4, ffn=1024),
-    "tiny": EncoderConfig(layers=2, hidden=64, heads=2, ffn=128),
+    "tiny": EncoderConfig(layers=2, hidden=64, heads=2, ffn=128, dropout=0.0),
 }
 
 

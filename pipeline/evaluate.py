@@ -69,6 +69,11 @@ class Setting:
 class PlannerSpec:
     name: str  # a reference planner's name or a checkpoint directory
     dynamics: str
+    label: str | None = None  # how tables name it (the planner's own name); default: name
+
+    @property
+    def display(self) -> str:
+        return self.label or self.name
 
     @property
     def slug(self) -> str:
@@ -112,7 +117,7 @@ def resolve_planner(name: str, dynamics: str | None = None) -> Planner:
     from model.checkpoint import LearnedPlanner, is_checkpoint
 
     if is_checkpoint(name):
-        return LearnedPlanner(Path(name), dynamics)
+        return LearnedPlanner.load(Path(name), dynamics)
     if Path(name).exists():
         raise InputError(f"{name}: not a checkpoint (needs config.json and model.pt)")
     return make_planner(name, dynamics)  # the unknown-planner error
@@ -173,7 +178,7 @@ def summarize(episodes: pa.Table) -> dict[str, Estimate]:
 def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate]) -> dict:
     s = setting.shift
     row = {
-        "planner": planner.name, "dynamics": planner.dynamics, "agents": setting.agents,
+        "planner": planner.display, "dynamics": planner.dynamics, "agents": setting.agents,
         "shift": s.mode if s.active else "none", "max_xy": s.max_xy, "max_yaw_deg": round(math.degrees(s.max_yaw), 9),
         "seed": s.seed, "episodes": est["AR"].n,
     }  # fmt: skip
@@ -198,7 +203,7 @@ class EvalPlan:
     def to_dict(self) -> dict:
         return {
             "store": str(self.store), "split": self.split,
-            "planners": [{"name": p.name, "dynamics": p.dynamics} for p in self.planners],
+            "planners": [{"name": p.name, "dynamics": p.dynamics, "label": p.display} for p in self.planners],
             "settings": [
                 {"agents": s.agents, "mode": s.shift.mode, "max_xy": s.shift.max_xy,
                  "max_yaw_deg": math.degrees(s.shift.max_yaw), "seed": s.shift.seed,

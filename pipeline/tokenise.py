@@ -122,6 +122,7 @@ def tokenise_store(
     chunk: int = 32,
     device: str = "cpu",
     progress: Callable[[int, int], None] | None = None,
+    ego_token: bool = True,
 ) -> dict:
     """Write the shards and manifest; returns the manifest."""
     if action_space not in ACTION_SPACES:
@@ -137,7 +138,7 @@ def tokenise_store(
         if missing:
             raise InputError(f"{subset}: scenario id {missing[0]!r} is not in split {split!r} of {store}")
         ids = wanted
-    layout = TokenLayout.for_dynamics(ACTION_SPACES[action_space])
+    layout = TokenLayout.for_dynamics(ACTION_SPACES[action_space], ego_token=ego_token)
     chunks = [ids[i : i + chunk] for i in range(0, len(ids), chunk)]
     plan = {
         "format": FORMAT, "store": str(store), "split": split, "store_manifest_sha256": store_hash(store),

@@ -1,0 +1,316 @@
+"""`ecd train --policy il`: behaviour cloning of the EasyChauffeur planner on tokenised shards.
+
+Loss (SPEC §5): weighted L1 between predicted and expert actions, w = (1, 5) for bicycle (a, κ)
+and (1, 50, 50) for waypoints (Δx, Δy, Δyaw); Adam, lr 1e-4, no decay, 5 epochs, 3,000 samples
+per optimiser step per process (ecd's reading of "scenarios per batch 500, batch size 6").
+
+Runs on one process or many (`torchrun`, DistributedDataParallel; gloo on CPU, nccl on CUDA):
+every epoch draws one seeded permutation of the samples, each rank takes every world-th sample
+of it (the same number on every rank), and gradients are averaged. Rank 0 writes:
+
+    RUN/config.json              resolved configuration, data manifest, code version
+    RUN/losses.csv               epoch, step, samples seen, loss and per-dimension L1
+    RUN/validation.csv           epoch, step, AR, OR, CR, PR of closed-loop validation
+    RUN/curves.png               training loss and validation AR
+    RUN/checkpoint/              the latest checkpoint (atomic; `ecd eval --planner RUN/checkpoint`)
+    RUN/ranks/rank-K.json        each rank's final weight digest (identical across ranks)
+
+`--resume` continues from RUN/checkpoint with the same configuration (a changed one is refused).
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from model.checkpoint import LearnedPlanner, load_trainer, save_checkpoint
+from model.network import ACTION_DIM, PRESETS, EasyChauffeur, compact
+from model.tokens import LAYOUT_VERSION, TokenLayout
+from pipeline.atomic import atomic_path, write_json_atomic
+from pipeline.errors import InputError
+from pipeline.provenance import code_version, fingerprint
+
+DEFAULT_WEIGHTS = {"bicycle": (1.0, 5.0), "waypoints": (1.0, 50.0, 50.0)}
+
+
+@dataclass(frozen=True)
+class ILConfig:
+    dynamics: str = "bicycle"  # action space: bicycle or waypoints
+    preset: str = "paper"
+    lr: float = 1e-4
+    epochs: int = 5
+    batch_size: int = 3000  # samples per optimiser step per process
+    weights: tuple[float, ...] = ()  # empty: the paper's for the action space
+    seed: int = 0
+    val_every: int = 1  # closed-loop validation every n epochs (0: never)
+    val_split: str = "val"
+    val_limit: int | None = None
+    val_agents: str = "log"
+    max_minutes: float | None = None  # stop (and save) after this much training time
+    ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.dynamics == "bicycle" and not self.ego_token:
+            raise InputError("--no-ego-token is for waypoints only (the bicycle model always has the ego token)")
+        if self.dynamics not in DEFAULT_WEIGHTS:
+            raise InputError(f"unknown dynamics {self.dynamics!r}; expected bicycle or waypoints")
+        if self.preset not in PRESETS:
+            raise InputError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
+        if self.weights and len(self.weights) != ACTION_DIM[self.dynamics]:
+            raise InputError(f"--weights needs {ACTION_DIM[self.dynamics]} numbers for {self.dynamics}")
+        if self.lr <= 0 or self.epochs < 1 or self.batch_size < 1:
+            raise InputError("--lr must be > 0, --epochs and --batch-size >= 1")
+
+    @property
+    def loss_weights(self) -> tuple[float, ...]:
+        return self.weights or DEFAULT_WEIGHTS[self.dynamics]
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["weights"] = list(self.loss_weights)
+        return d
+
+
+@dataclass
+class Dist:
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            torch.distributed.barrier()
+
+
+def init_distributed(device: str) -> Dist:
+    """One process, or the process group torchrun describes in the environment."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return Dist(0, 1, torch.device(device))
+    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    if device == "cuda":
+        torch.cuda.set_device(local)
+        dev = torch.device("cuda", local)
+    else:
+        dev = torch.device("cpu")
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if device == "cuda" else "gloo")
+    return Dist(rank, world, dev)
+
+
+def weight_digest(model: nn.Module) -> str:
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def weighted_l1(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(loss, per-dimension mean |error| (d,)): mean over the batch of Σ_d w_d·|pred_d − target_d|."""
+    err = (pred - target).abs()
+    return (err * weights).sum(-1).mean(), err.mean(0).detach()
+
+
+def _append_csv(path: Path, rows: list[dict]) -> None:
+    new = not path.is_file()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        if new:
+            w.writeheader()
+        w.writerows(rows)
+
+
+def _plot(run: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    losses = list(csv.DictReader((run / "losses.csv").open())) if (run / "losses.csv").is_file() else []
+    val = list(csv.DictReader((run / "validation.csv").open())) if (run / "validation.csv").is_file() else []
+    fig = Figure(figsize=(10, 3.4), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    a, b = fig.subplots(1, 2)
+    if losses:
+        a.plot([int(r["samples"]) for r in losses], [float(r["loss"]) for r in losses], lw=0.8)
+    a.set_xlabel("training samples")
+    a.set_ylabel("weighted L1 loss")
+    a.set_yscale("log")
+    a.grid(alpha=0.3)
+    if val:
+        x = [int(r["samples"]) for r in val]
+        for m, c in (("AR", "#2ca02c"), ("OR", "#d62728"), ("CR", "#9467bd")):
+            b.plot(x, [float(r[m]) for r in val], marker="o", ms=3, color=c, label=m)
+        b.legend(fontsize=8)
+    b.set_xlabel("training samples")
+    b.set_ylabel("closed-loop validation [%]")
+    b.grid(alpha=0.3)
+    with atomic_path(run / "curves.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+
+
+def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: Path, device) -> dict:
+    from pipeline.evaluate import Setting, run_episodes, summarize
+    from pipeline.loader import ScenarioStore
+    from sim.shift import ShiftConfig
+
+    reader = ScenarioStore(store)
+    ids = reader.ids(cfg.val_split)
+    ids = ids[: cfg.val_limit] if cfg.val_limit else ids
+    planner = LearnedPlanner(model, layout, "il")
+    table = run_episodes(reader, cfg.val_split, ids, planner, Setting(cfg.val_agents, ShiftConfig()), 64, str(device))
+    return {m: round(e.value, 4) for m, e in summarize(table).items()} | {"episodes": table.num_rows}
+
+
+def train_il(
+    cfg: ILConfig,
+    store: Path,
+    tokens_dir: Path,
+    out: Path,
+    resume: bool = False,
+    device: str = "cpu",
+    progress: Callable[[int, int, float], None] | None = None,
+    split: str = "train",
+    subset: Path | None = None,
+) -> dict:
+    """Train; returns the final summary (also RUN/summary.json). Tokenises `split` (or the
+    subset) into tokens_dir first when it holds no shards yet."""
+    from pipeline.evaluate import store_hash
+    from pipeline.tokenise import load_shards, read_manifest, tokenise_store
+
+    dist = init_distributed(device)
+    if dist.main and not (Path(tokens_dir) / "manifest.json").is_file():
+        tokenise_store(store, split, cfg.dynamics, tokens_dir, subset, ego_token=cfg.ego_token)
+    dist.barrier()
+    manifest = read_manifest(tokens_dir)
+    if subset is not None and manifest.get("subset") != str(subset):
+        raise InputError(f"{tokens_dir}: tokens were made for subset {manifest.get('subset')}, not {subset}")
+    if manifest["dynamics"] != cfg.dynamics:
+        raise InputError(f"{tokens_dir}: tokens carry {manifest['dynamics']} actions, the model is {cfg.dynamics}")
+    try:
+        layout = TokenLayout(**manifest["layout"])
+    except TypeError as exc:
+        raise InputError(f"{tokens_dir}: unknown token layout ({exc})") from None
+    if layout.version != LAYOUT_VERSION:
+        raise InputError(f"{tokens_dir}: token layout version {layout.version}, this ecd reads {LAYOUT_VERSION}")
+    if layout.ego != cfg.ego_token:
+        raise InputError(f"{tokens_dir}: tokens {'with' if layout.ego else 'without'} the ego token do not match --"
+                         f"{'' if cfg.ego_token else 'no-'}ego-token")  # fmt: skip
+    key = fingerprint({"config": cfg.to_dict(), "tokens": manifest["fingerprint"], "store": store_hash(store)})
+    out = Path(out)
+    cfg_path = out / "config.json"
+    if cfg_path.is_file():
+        old = json.loads(cfg_path.read_text())
+        if not resume:
+            raise InputError(f"{out}: holds a training run; pass --resume to continue it or choose another --out")
+        if old.get("fingerprint") != key:
+            raise InputError(f"{out}: --resume with a different configuration or data (the run's config.json differs)")
+    elif resume:
+        raise InputError(f"{out}: nothing to resume (no config.json)")
+    elif out.exists() and any(out.iterdir()):
+        raise InputError(f"{out}: exists and is not an ecd training run; choose another --out")
+    dist.barrier()
+
+    data = load_shards(tokens_dir)
+    if data.tokens.shape[0] < dist.world:
+        raise InputError(f"{tokens_dir}: {data.tokens.shape[0]} samples are too few for {dist.world} processes")
+    torch.manual_seed(cfg.seed)
+    model = EasyChauffeur(cfg.preset, cfg.dynamics).to(dist.device)
+    for head in (model.policy_head, model.value_head):  # PPO heads: not trained by IL
+        head.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    epoch0, step, samples = 0, 0, 0
+    if resume:
+        from model.checkpoint import load_model
+
+        loaded, _, _ = load_model(out / "checkpoint")
+        model.load_state_dict(loaded.state_dict())
+        trainer = load_trainer(out / "checkpoint")
+        opt.load_state_dict(trainer["optimizer"])
+        epoch0, step, samples = int(trainer["epoch"]), int(trainer["step"]), int(trainer["samples"])
+    if dist.main:
+        out.mkdir(parents=True, exist_ok=True)
+        if not resume:
+            write_json_atomic(cfg_path, {
+                "fingerprint": key, "policy": "il", "config": cfg.to_dict(), "store": str(store),
+                "tokens": str(tokens_dir), "token_manifest": {k: manifest[k] for k in ("fingerprint", "split", "subset",
+                "scenarios", "total_rows", "store_manifest_sha256")}, "world_size": dist.world,
+                "code_version": code_version(), "layout": layout.to_dict(),
+            })  # fmt: skip
+    net = nn.parallel.DistributedDataParallel(model) if dist.world > 1 else model
+    weights = torch.tensor(cfg.loss_weights, device=dist.device)
+    m = data.tokens.shape[0]
+    per_rank = m // dist.world
+    steps_per_epoch = math.ceil(per_rank / cfg.batch_size)
+    start = time.perf_counter()
+    stopped = False
+    done_epochs = epoch0
+    for epoch in range(epoch0, cfg.epochs):
+        g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
+        perm = torch.randperm(m, generator=g)[: per_rank * dist.world]
+        mine = perm[dist.rank :: dist.world]
+        model.train()
+        rows = []
+        for k in range(steps_per_epoch):
+            idx = mine[k * cfg.batch_size : (k + 1) * cfg.batch_size]
+            values, mask = compact(data.tokens[idx], data.mask[idx], layout)
+            pred = net(values.to(dist.device), mask.to(dist.device))
+            loss, per_dim = weighted_l1(pred, data.action[idx].to(dist.device), weights)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            samples += len(idx) * dist.world
+            rows.append({"epoch": epoch, "step": step, "samples": samples, "loss": float(loss.detach()),
+                         **{f"l1_{i}": float(v) for i, v in enumerate(per_dim)}})  # fmt: skip
+            if progress and dist.main:
+                progress(epoch * steps_per_epoch + k + 1, cfg.epochs * steps_per_epoch, float(loss.detach()))
+            if cfg.max_minutes is not None:
+                over = torch.tensor([float((time.perf_counter() - start) / 60 >= cfg.max_minutes)])
+                if dist.world > 1:  # every rank stops at the same step
+                    torch.distributed.all_reduce(over, op=torch.distributed.ReduceOp.MAX)
+                if over.item() > 0:
+                    stopped = True
+                    break
+        done_epochs = epoch + 1
+        if dist.main:
+            _append_csv(out / "losses.csv", rows)
+            if cfg.val_every and (done_epochs % cfg.val_every == 0 or done_epochs == cfg.epochs or stopped):
+                val = _validate(model, layout, cfg, store, dist.device)
+                _append_csv(out / "validation.csv", [{"epoch": epoch, "step": step, "samples": samples, **val}])
+            trainer = {"optimizer": opt.state_dict(), "epoch": done_epochs, "step": step, "samples": samples}
+            info = {"policy": "il", "epoch": done_epochs, "step": step, "samples": samples, "run": str(out),
+                    "fingerprint": key}  # fmt: skip
+            save_checkpoint(out / "checkpoint", model, layout, info, trainer)
+            _plot(out)
+        dist.barrier()
+        if stopped:
+            break
+    digest = weight_digest(model)
+    (out / "ranks").mkdir(parents=True, exist_ok=True)
+    write_json_atomic(
+        out / "ranks" / f"rank-{dist.rank}.json", {"rank": dist.rank, "world": dist.world, "sha256": digest}
+    )
+    seconds = round(time.perf_counter() - start, 2)
+    summary = {"epochs": done_epochs, "steps": step, "samples": samples, "seconds": seconds,
+               "stopped_early": stopped, "weights_sha256": digest}  # fmt: skip
+    if dist.main:
+        if (out / "validation.csv").is_file():
+            summary["validation"] = list(csv.DictReader((out / "validation.csv").open()))[-1]
+        write_json_atomic(out / "summary.json", summary)
+    dist.barrier()
+    return summary

@@ -1,0 +1,151 @@
+"""IL training: loss, compaction, checkpoints, learning, resume, DDP with 2 gloo processes, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+from model.checkpoint import LearnedPlanner, load_model, save_checkpoint
+from model.network import EasyChauffeur, compact
+from model.tokens import TokenLayout
+from pipeline.errors import InputError
+from pipeline.tokenise import load_shards
+from pipeline.train_il import ILConfig, weighted_l1
+
+runner = CliRunner()
+TINY = ["--preset", "tiny", "--batch-size", "64", "--lr", "1e-3", "--device", "cpu", "--val-limit", "2"]
+
+
+def _tokens(store, tmp_path_factory, dynamics):
+    out = tmp_path_factory.mktemp("tok") / dynamics
+    res = runner.invoke(app, ["tokenise", "--store", str(store), "--dynamics", dynamics, "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def tokens(synth_store, tmp_path_factory):
+    return _tokens(synth_store, tmp_path_factory, "bicycle")
+
+
+@pytest.fixture(scope="module")
+def waypoint_tokens(synth_store, tmp_path_factory):
+    return _tokens(synth_store, tmp_path_factory, "waypoints")
+
+
+def test_weighted_l1_by_hand():
+    pred = torch.tensor([[1.0, 0.1], [0.0, -0.2]])
+    target = torch.tensor([[0.5, 0.0], [1.0, 0.0]])
+    loss, per_dim = weighted_l1(pred, target, torch.tensor([1.0, 5.0]))
+    assert float(loss) == pytest.approx(((0.5 + 5 * 0.1) + (1.0 + 5 * 0.2)) / 2)
+    assert per_dim.tolist() == pytest.approx([0.75, 0.15])
+
+
+def test_compaction_does_not_change_the_output(tokens):
+    data = load_shards(tokens)
+    layout = TokenLayout(**data.manifest["layout"])
+    model = EasyChauffeur("tiny", "bicycle").eval()
+    v, m = data.tokens[:64], data.mask[:64]
+    cv, cm = compact(v, m, layout)
+    assert cv.shape[1] < v.shape[1] / 2
+    with torch.no_grad():
+        assert torch.allclose(model(v, m), model(cv, cm), atol=1e-5)
+
+
+def test_checkpoint_round_trip_and_corruption(tmp_path):
+    model = EasyChauffeur("tiny", "waypoints").eval()
+    layout = TokenLayout.for_dynamics("delta")
+    path = save_checkpoint(tmp_path / "ckpt", model, layout, {"policy": "il"})
+    loaded, lay, cfg = load_model(path)
+    assert lay == layout and cfg["dynamics"] == "delta"
+    x = torch.randn(3, layout.num_tokens, 7)
+    x[..., 0] = torch.randint(0, 3, (3, layout.num_tokens)).float()
+    m = torch.rand(3, layout.num_tokens) > 0.3
+    with torch.no_grad():
+        assert torch.equal(model(x, m), loaded(x, m))
+    with pytest.raises(InputError, match="leave --dynamics out"):
+        LearnedPlanner.load(path, "bicycle")
+    (path / "model.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError, match="corrupt or incompatible"):
+        load_model(path)
+    (path / "config.json").write_text("{")
+    with pytest.raises(InputError, match="corrupt checkpoint config"):
+        load_model(path)
+
+
+def test_training_learns_and_writes_a_run(synth_store, waypoint_tokens, tmp_path):
+    run = tmp_path / "run"
+    res = runner.invoke(app, ["train", "--store", str(synth_store), "--tokens", str(waypoint_tokens), "--out", str(run),
+                              "--dynamics", "waypoints", "--epochs", "12", *TINY, "--val-every", "6"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    for name in ("config.json", "losses.csv", "validation.csv", "curves.png", "summary.json", "checkpoint/model.pt"):
+        assert (run / name).is_file(), name
+    losses = [float(line.split(",")[3]) for line in (run / "losses.csv").read_text().splitlines()[1:]]
+    assert len(losses) == 12 * 7  # 400 samples, batch 64: 7 steps per epoch
+    # It learns: the last epoch beats the best constant prediction (per-dimension median, for L1).
+    y = load_shards(waypoint_tokens).action
+    constant = float((torch.tensor([1.0, 50.0, 50.0]) * (y - y.median(0).values).abs().mean(0)).sum())
+    print("loss first/last epoch, best constant:", sum(losses[:7]) / 7, sum(losses[-7:]) / 7, constant)
+    assert sum(losses[-7:]) / 7 < 0.5 * constant
+    assert len((run / "validation.csv").read_text().splitlines()) == 3  # header + epochs 6 and 12
+    ckpt = str(run / "checkpoint")
+    res = runner.invoke(app, ["eval", "--store", str(synth_store), "--split", "val", "--planner", ckpt,
+                              "--out", str(tmp_path / "ev"), "--device", "cpu"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "| il-waypoints:run | delta |" in res.output, res.output
+
+
+def test_resume_continues_and_refuses_changes(synth_store, tokens, tmp_path):
+    run = tmp_path / "run"
+    base = ["train", "--store", str(synth_store), "--tokens", str(tokens), "--out", str(run), *TINY, "--val-every", "0"]
+    assert runner.invoke(app, [*base, "--epochs", "1"]).exit_code == 0
+    res = runner.invoke(app, [*base, "--epochs", "1"])
+    assert res.exit_code == 2 and "--resume" in res.output
+    res = runner.invoke(app, [*base, "--epochs", "1", "--resume", "--lr", "0.1"])
+    assert res.exit_code == 2 and "different configuration" in res.output
+    # Resuming the same configuration after it finished continues nothing; a new epoch count is a
+    # different configuration, so resume is for interrupted runs: emulate one by rewinding.
+    trainer = torch.load(run / "checkpoint" / "trainer.pt", weights_only=True)
+    assert trainer["epoch"] == 1 and trainer["step"] == 7
+    res = runner.invoke(app, [*base, "--epochs", "1", "--resume"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((run / "summary.json").read_text())["steps"] == 7  # already done: nothing more
+
+
+def test_bad_input(synth_store, tokens, tmp_path):
+    for args, msg in (
+        (["--dynamics", "waypoints", "--tokens", str(tokens)], "carry bicycle actions"),
+        (["--no-ego-token"], "waypoints only"),
+        (["--policy", "ppo"], "unknown policy"),
+        (["--preset", "huge"], "unknown preset"),
+        (["--weights", "1,2,3"], "needs 2 numbers"),
+        (["--tokens", str(tmp_path / "none"), "--subset", str(tmp_path / "missing.json")], "not found"),
+    ):
+        res = runner.invoke(app, ["train", "--store", str(synth_store), "--out", str(tmp_path / "r"), *TINY, *args])
+        assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, (args, res.output)
+    assert ILConfig().loss_weights == (1.0, 5.0) and ILConfig(dynamics="waypoints").loss_weights == (1.0, 50.0, 50.0)
+
+
+def test_two_gloo_processes_end_with_identical_weights(synth_store, tokens, tmp_path):
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "cli",
+           "train", "--store", str(synth_store), "--tokens", str(tokens), "--out", str(run), "--epochs", "2",
+           *TINY, "--val-every", "0"]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    digests = [json.loads((run / "ranks" / f"rank-{r}.json").read_text()) for r in (0, 1)]
+    assert digests[0]["world"] == 2 and digests[0]["sha256"] == digests[1]["sha256"]
+    # Training happened: 400 samples, 2 ranks x 64 per step -> 4 steps per epoch.
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["steps"] == 8 and summary["samples"] == 8 * 128 - 2 * (4 * 128 - 400)
+    init = EasyChauffeur("tiny", "bicycle")
+    trained, _, _ = load_model(run / "checkpoint")
+    assert not torch.equal(init.encoder.query, trained.encoder.query)
