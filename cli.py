@@ -416,6 +416,23 @@ def train(
     typer.echo(f"{out}: {summary['steps']} steps, {summary['samples']} samples in {summary['seconds']:.0f} s{tail}")
 
 
+@app.command()
+@user_errors
+def sample(
+    method: Annotated[str, typer.Option(help="Sampling method: random.")] = "random",
+    k: Annotated[int, typer.Option(help="Scenarios to choose.")] = 400,
+    store: Annotated[Path, typer.Option(help="Scenario store.")] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Split to choose from.")] = "train",
+    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    out: Annotated[Path, typer.Option(help="Subset manifest to write (JSON).")] = Path("runs/subset.json"),
+) -> None:
+    """Write a subset manifest of K training scenarios (for --subset)."""
+    from pipeline.sample import write_subset
+
+    man = write_subset(store, split, method, k, seed, out)
+    typer.echo(f"wrote {out}: {len(man['ids'])} of split {split!r} ({method}, seed {seed})")
+
+
 ROLLOUT_PLANNERS = ("expert", "constant-velocity")
 
 
@@ -533,6 +550,28 @@ def bench_sim(
             resolve_device(device),
         )
     )  # fmt: skip
+
+
+@bench_app.command("model")
+@user_errors
+def bench_model(
+    store: Annotated[Path, typer.Option(help="Scenario store.")] = DEFAULT_STORE,
+    split: Annotated[str, typer.Option(help="Split to tokenise and train on.")] = "train",
+    batch: Annotated[int, typer.Option(min=1, help="Scenarios for the online tokeniser.")] = 256,
+    preset: Annotated[str, typer.Option(help="Comma-separated model presets.")] = "tiny,paper",
+    train_batch: Annotated[str, typer.Option(help="Comma-separated training batch sizes.")] = "256,1024",
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "cpu",
+) -> None:
+    """Tokeniser (online, offline) and IL training throughput."""
+    from model.bench import run_bench
+    from model.network import PRESETS
+
+    presets = [p.strip() for p in preset.split(",") if p.strip()]
+    bad = [p for p in presets if p not in PRESETS]
+    if bad or not presets:
+        raise InputError(f"--preset: unknown preset {bad[0] if bad else preset!r}; expected {', '.join(PRESETS)}")
+    _ensure_store(store)
+    typer.echo(run_bench(store, split, batch, presets, _int_list(train_batch, "--train-batch"), resolve_device(device)))
 
 
 def _int_list(text: str, name: str) -> list[int]:

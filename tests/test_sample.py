@@ -1,0 +1,41 @@
+"""`ecd sample --method random` and `ecd bench model`."""
+
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from cli import app
+from pipeline.loader import ScenarioStore
+from pipeline.sample import random_subset
+
+runner = CliRunner()
+
+
+def test_random_subset_is_a_pure_function():
+    ids = [f"s{i:03d}" for i in range(100)]
+    a, b = random_subset(ids, 10, 3), random_subset(ids, 10, 3)
+    assert a == b and len(set(a)) == 10 and a == sorted(a)
+    assert random_subset(ids, 10, 4) != a
+    assert random_subset(ids, 100, 0) == ids
+
+
+def test_sample_command(synth_store, tmp_path):
+    out = tmp_path / "subset.json"
+    res = runner.invoke(app, ["sample", "--store", str(synth_store), "--k", "3", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    man = json.loads(out.read_text())
+    assert len(man["ids"]) == 3 and set(man["ids"]) <= set(ScenarioStore(synth_store).ids("train"))
+    for args, msg in ((["--k", "99"], "--k must be"), (["--method", "sne"], "unknown sampling method")):
+        res = runner.invoke(app, ["sample", "--store", str(synth_store), "--out", str(out), *args])
+        assert res.exit_code == 2 and msg in res.output
+
+
+def test_bench_model_prints_the_table(synth_store):
+    res = runner.invoke(app, ["bench", "model", "--store", str(synth_store), "--batch", "4", "--preset", "tiny",
+                              "--train-batch", "16"])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "tokenise online" in res.output and "train tiny" in res.output
+    res = runner.invoke(app, ["bench", "model", "--store", str(synth_store), "--preset", "giant"])
+    assert res.exit_code == 2 and "unknown preset" in res.output
