@@ -12,10 +12,10 @@ mkdir -p $R
 for a in log reactive; do
   $ECD eval --store $S --split val --planner expert,constant-velocity,idm --agents $a --out $R/ref-$a --device cpu
 done
-# IL, both action spaces, tiny preset, ~16 CPU minutes each
+# IL, both action spaces, tiny preset, ~14 CPU minutes each
 for d in waypoints bicycle; do
   $ECD train --policy il --dynamics $d --store $S --preset tiny --batch-size 128 --lr 5e-4 --epochs 100 \
-      --max-minutes 16 --val-every 1 --out $R/il-$d --device cpu
+      --max-minutes 14 --val-every 1 --out $R/il-$d --device cpu
   for a in log reactive; do
     $ECD eval --store $S --split val --planner $R/il-$d/checkpoint --agents $a --out $R/eval-il-$d-$a --device cpu
   done

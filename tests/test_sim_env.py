@@ -258,3 +258,18 @@ def test_fit_objects_keeps_the_sdc_and_its_nearest_objects(synth):
     ]
     for name in ("collision", "offroad", "progress", "steps"):
         assert torch.allclose(same[0][name].double(), same[1][name].double(), atol=1e-5), name
+
+
+def test_synthetic_roadgraphs_have_no_near_duplicate_points(synth_store):
+    """Near-duplicate points (float32 rounding of restored vertices) gave a meaningless `dir`
+    that flipped the offroad sign next to them; synth drops points within 1 mm of the previous."""
+    for split in ("train", "val"):
+        rg = _load(synth_store, split).roadgraph
+        step = torch.linalg.vector_norm(rg.xyz[:, 1:, :2] - rg.xyz[:, :-1, :2], dim=-1)
+        same = (rg.id[:, 1:] == rg.id[:, :-1]) & rg.valid[:, 1:] & rg.valid[:, :-1]
+        assert not ((step < 1e-3) & same).any()
+        # Every point but a polyline's last has a unit direction.
+        last = torch.ones_like(rg.valid)
+        last[:, :-1] = ~same
+        norm = torch.linalg.vector_norm(rg.dir[..., :2], dim=-1)
+        assert torch.allclose(norm[rg.valid & ~last], torch.ones(()), atol=1e-4)

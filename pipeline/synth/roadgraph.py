@@ -88,6 +88,7 @@ MOTOR_CLASSES = frozenset(
 RURAL_SPEED = 20.0  # m/s: two-way roads at least this fast (off the highway) get a broken single yellow
 MEDIAN_SEARCH = 20.0  # m: how far across the boundary a median's other carriageway may be
 MEDIAN_STEP = 0.25  # m: sampling step of that search
+MIN_POINT_GAP = 1e-3  # m: consecutive roadgraph points closer than this are merged
 MEDIAN_HEADING_DOT = -0.5  # opposite directions: dot product of the two lane headings below this
 MIN_RUN_LENGTH = 2.0  # m: shorter runs of one road-edge type are absorbed by their neighbours
 CORNER_COS = math.cos(math.radians(20.0))  # vertices turning more than this are kept when resampling
@@ -212,13 +213,12 @@ def _shape(lane) -> np.ndarray:
 # Polyline geometry
 
 
-def _dedupe(pts: np.ndarray) -> np.ndarray:
-    """Drop consecutive repeated points."""
+def _dedupe(pts: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """Drop points within `tol` m of the point before them."""
     if len(pts) < 2:
         return pts
     step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], step > 1e-9])
-    return pts[keep]
+    return pts[np.concatenate([[True], step > tol])]
 
 
 def _resample(pts: np.ndarray, spacing: float) -> np.ndarray:
@@ -324,6 +324,9 @@ class _Polylines:
 
     def add(self, pts: np.ndarray, rg_type: int, *, resample: bool = True) -> None:
         pts = _resample(pts, self.spacing) if resample else np.asarray(pts, dtype=np.float64)
+        # Points within MIN_POINT_GAP of the previous one (float32 rounding of restored vertices)
+        # would give a meaningless `dir` and flip the offroad sign next to them: drop them.
+        pts = _dedupe(pts, MIN_POINT_GAP)
         if len(pts) == 0:
             return
         self.parts.append(pts)

@@ -33,8 +33,8 @@ from pipeline.womd import encode_scenario
 SPLIT_CODES = {"train": 0, "val": 1}
 SUMMARY = "summary.json"
 # Bumped whenever the same config makes different scenarios (2: geometric velocities), so that
-# stale data made by an older ecd is regenerated rather than reused.
-SYNTH_FORMAT = 2
+# stale data made by an older ecd is regenerated rather than reused (3: no near-duplicate roadgraph points).
+SYNTH_FORMAT = 3
 
 
 @dataclass(frozen=True)
