@@ -433,17 +433,16 @@ def sample(
     typer.echo(f"wrote {out}: {len(man['ids'])} of split {split!r} ({method}, seed {seed})")
 
 
-ROLLOUT_PLANNERS = ("expert", "constant-velocity")
-
-
 @app.command()
 @user_errors
 def rollout(
     store: Annotated[Path, typer.Argument(help="Store directory.")] = DEFAULT_STORE,
     split: Annotated[str, typer.Option(help="Split of the scenario.")] = "val",
     scenario: Annotated[str | None, typer.Option(help="Scenario id (default: the split's first).")] = None,
-    planner: Annotated[str, typer.Option(help="expert or constant-velocity.")] = "expert",
-    dynamics: Annotated[str, typer.Option(help="SDC dynamics: bicycle or delta.")] = "bicycle",
+    planner: Annotated[str, typer.Option(help="expert, constant-velocity, idm or a checkpoint directory.")] = "expert",
+    dynamics: Annotated[
+        str | None, typer.Option(help="SDC dynamics bicycle|delta (default: the planner's own; expert: delta).")
+    ] = None,
     agents: Annotated[str, typer.Option(help="Other objects: log (replay) or reactive (IDM).")] = "log",
     out: Annotated[Path, typer.Option(help="Output: .gif (animation) or .png (4 frames, 2 x 2).")] = Path(
         "renders/rollout.gif"
@@ -454,25 +453,23 @@ def rollout(
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "cpu",
 ) -> None:
     """Simulate one scenario in closed loop and render it (boxes, road edges, metric flags)."""
+    from pipeline.evaluate import check_agents, resolve_planner
     from pipeline.loader import ScenarioStore
     from pipeline.render_rollout import render_rollout
     from sim.config import SimConfig
     from sim.env import Simulator
-    from sim.rollout import constant_velocity_policy, episode_flags, expert_policy
+    from sim.rollout import episode_flags
     from sim.rollout import rollout as run_rollout
 
-    if planner not in ROLLOUT_PLANNERS:
-        raise InputError(f"unknown planner {planner!r}; expected one of {', '.join(ROLLOUT_PLANNERS)}")
-    if planner == "constant-velocity" and dynamics != "bicycle":
-        raise InputError("constant-velocity is a bicycle planner; use --dynamics bicycle")
-    cfg = SimConfig(dynamics=dynamics, agents=agents)
+    chosen = resolve_planner(planner, dynamics)
+    check_agents(agents)
+    cfg = SimConfig(dynamics=chosen.dynamics, agents=agents)
     reader = ScenarioStore(store)
     sid = scenario or reader.ids(split)[0]
     sc = reader.load(split, [sid], device=resolve_device(device))
-    policy = expert_policy if planner == "expert" else constant_velocity_policy
-    result = run_rollout(Simulator(sc, cfg), policy, record=True)
+    result = run_rollout(Simulator(sc, cfg), chosen.act, record=True)
     flags = {k: v[0].item() for k, v in episode_flags(result.final).items()}
-    title = f"{sid}  {planner} ({dynamics}, {agents} agents)"
+    title = f"{sid}  {chosen.name} ({chosen.dynamics}, {agents} agents)"
     path = render_rollout(sc.to("cpu"), _cpu_rollout(result), 0, out, title=title, every=every, view=view, dpi=dpi)
     summary = ", ".join(f"{k}={flags[k]:.3g}" if isinstance(flags[k], float) else f"{k}={flags[k]}" for k in flags)
     typer.echo(f"wrote {path}: {summary}")

@@ -73,6 +73,7 @@ def test_rollout_command(synth_store, tmp_path):
         (["--dynamics", "tank"], "unknown dynamics"),
         (["--agents", "ghosts"], "unknown agents"),
         (["--planner", "constant-velocity", "--dynamics", "delta"], "bicycle planner"),
+        (["--planner", str(tmp_path)], "not a checkpoint"),
     ):
         res = runner.invoke(app, ["rollout", str(synth_store), "--out", str(tmp_path / "x.gif"), *args])
         assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
