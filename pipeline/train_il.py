@@ -13,6 +13,7 @@ of it (the same number on every rank), and gradients are averaged. Rank 0 writes
     RUN/validation.csv           epoch, step, AR, OR, CR, PR of closed-loop validation
     RUN/curves.png               training loss and validation AR
     RUN/checkpoint/              the latest checkpoint (atomic; `ecd eval --planner RUN/checkpoint`)
+    RUN/best/                    the checkpoint with the best closed-loop validation AR so far
     RUN/ranks/rank-K.json        each rank's final weight digest (identical across ranks)
 
 `--resume` continues from RUN/checkpoint with the same configuration (a changed one is refused).
@@ -163,6 +164,12 @@ def _plot(run: Path) -> None:
         fig.savefig(tmp, format="png", dpi=110)
 
 
+def _best_ar(run: Path) -> float:
+    """Validation AR of RUN/best (-1 if none yet)."""
+    path = run / "best" / "config.json"
+    return float(json.loads(path.read_text())["validation"]["AR"]) if path.is_file() else -1.0
+
+
 def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: Path, device) -> dict:
     from pipeline.evaluate import Setting, run_episodes, summarize
     from pipeline.loader import ScenarioStore
@@ -289,6 +296,7 @@ def train_il(
         done_epochs = epoch + 1
         if dist.main:
             _append_csv(out / "losses.csv", rows)
+            val = None
             if cfg.val_every and (done_epochs % cfg.val_every == 0 or done_epochs == cfg.epochs or stopped):
                 val = _validate(model, layout, cfg, store, dist.device)
                 _append_csv(out / "validation.csv", [{"epoch": epoch, "step": step, "samples": samples, **val}])
@@ -296,6 +304,8 @@ def train_il(
             info = {"policy": "il", "epoch": done_epochs, "step": step, "samples": samples, "run": str(out),
                     "fingerprint": key}  # fmt: skip
             save_checkpoint(out / "checkpoint", model, layout, info, trainer)
+            if val is not None and val["AR"] > _best_ar(out):  # the best validation AR so far
+                save_checkpoint(out / "best", model, layout, {**info, "validation": val})
             _plot(out)
         dist.barrier()
         if stopped:

@@ -85,7 +85,15 @@ def test_training_learns_and_writes_a_run(synth_store, waypoint_tokens, tmp_path
     res = runner.invoke(app, ["train", "--store", str(synth_store), "--tokens", str(waypoint_tokens), "--out", str(run),
                               "--dynamics", "waypoints", "--epochs", "12", *TINY, "--val-every", "6"])  # fmt: skip
     assert res.exit_code == 0, res.output
-    for name in ("config.json", "losses.csv", "validation.csv", "curves.png", "summary.json", "checkpoint/model.pt"):
+    for name in (
+        "config.json",
+        "losses.csv",
+        "validation.csv",
+        "curves.png",
+        "summary.json",
+        "checkpoint/model.pt",
+        "best/model.pt",
+    ):
         assert (run / name).is_file(), name
     losses = [float(line.split(",")[3]) for line in (run / "losses.csv").read_text().splitlines()[1:]]
     assert len(losses) == 12 * 7  # 400 samples, batch 64: 7 steps per epoch
