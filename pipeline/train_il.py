@@ -42,6 +42,7 @@ from pipeline.errors import InputError
 from pipeline.provenance import code_version, fingerprint
 
 DEFAULT_WEIGHTS = {"bicycle": (1.0, 5.0), "waypoints": (1.0, 50.0, 50.0)}
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,8 @@ class ILConfig:
     dynamics: str = "bicycle"  # action space: bicycle or waypoints
     preset: str = "paper"
     lr: float = 1e-4
+    lr_schedule: str = "constant"  # constant (paper) or cosine (to 0 over all epochs' steps)
+    warmup_steps: int = 0  # linear warm-up from 0 to lr over this many optimiser steps
     epochs: int = 5
     batch_size: int = 3000  # samples per optimiser step per process
     weights: tuple[float, ...] = ()  # empty: the paper's for the action space
@@ -72,6 +75,10 @@ class ILConfig:
             raise InputError(f"--weights needs {ACTION_DIM[self.dynamics]} numbers for {self.dynamics}")
         if self.lr <= 0 or self.epochs < 1 or self.batch_size < 1:
             raise InputError("--lr must be > 0, --epochs and --batch-size >= 1")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise InputError(f"unknown --lr-schedule {self.lr_schedule!r}; expected one of {', '.join(LR_SCHEDULES)}")
+        if self.warmup_steps < 0:
+            raise InputError("--warmup-steps must be >= 0")
 
     @property
     def loss_weights(self) -> tuple[float, ...]:
@@ -120,6 +127,17 @@ def weight_digest(model: nn.Module) -> str:
         h.update(k.encode())
         h.update(v.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
+
+
+def lr_at(cfg: ILConfig, step: int, total_steps: int) -> float:
+    """Learning rate of optimiser step `step` (0-based) of `total_steps`: linear warm-up, then
+    constant (the paper) or cosine decay to 0 at the last step. A pure function of the step, so a
+    resumed run continues the same schedule."""
+    warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
+    if cfg.lr_schedule == "constant":
+        return cfg.lr * warm
+    frac = min(1.0, step / max(1, total_steps - 1))
+    return cfg.lr * warm * 0.5 * (1.0 + math.cos(math.pi * frac))
 
 
 def weighted_l1(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -277,12 +295,15 @@ def train_il(
             values, mask = compact(data.tokens[idx], data.mask[idx], layout)
             pred = net(values.to(dist.device), mask.to(dist.device))
             loss, per_dim = weighted_l1(pred, data.action[idx].to(dist.device), weights)
+            lr = lr_at(cfg, step, cfg.epochs * steps_per_epoch)
+            for group in opt.param_groups:
+                group["lr"] = lr
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             step += 1
             samples += len(idx) * dist.world
-            rows.append({"epoch": epoch, "step": step, "samples": samples, "loss": float(loss.detach()),
+            rows.append({"epoch": epoch, "step": step, "samples": samples, "lr": lr, "loss": float(loss.detach()),
                          **{f"l1_{i}": float(v) for i, v in enumerate(per_dim)}})  # fmt: skip
             if progress and dist.main:
                 progress(epoch * steps_per_epoch + k + 1, cfg.epochs * steps_per_epoch, float(loss.detach()))

@@ -17,7 +17,7 @@ from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout
 from pipeline.errors import InputError
 from pipeline.tokenise import load_shards
-from pipeline.train_il import ILConfig, weighted_l1
+from pipeline.train_il import ILConfig, lr_at, weighted_l1
 
 runner = CliRunner()
 TINY = ["--preset", "tiny", "--batch-size", "64", "--lr", "1e-3", "--device", "cpu", "--val-limit", "2"]
@@ -46,6 +46,18 @@ def test_weighted_l1_by_hand():
     loss, per_dim = weighted_l1(pred, target, torch.tensor([1.0, 5.0]))
     assert float(loss) == pytest.approx(((0.5 + 5 * 0.1) + (1.0 + 5 * 0.2)) / 2)
     assert per_dim.tolist() == pytest.approx([0.75, 0.15])
+
+
+def test_learning_rate_schedules_by_hand():
+    const = ILConfig(lr=1e-3)
+    assert [lr_at(const, s, 5) for s in range(5)] == [1e-3] * 5  # the paper: no decay
+    cos = ILConfig(lr=1e-3, lr_schedule="cosine")
+    # cos schedule over 5 steps: 0.5 (1 + cos(pi s / 4)) at s = 0, 2, 4
+    assert [lr_at(cos, s, 5) for s in (0, 2, 4)] == pytest.approx([1e-3, 0.5e-3, 0.0])
+    warm = ILConfig(lr=1e-3, warmup_steps=4)
+    assert [lr_at(warm, s, 10) for s in range(5)] == pytest.approx([0.25e-3, 0.5e-3, 0.75e-3, 1e-3, 1e-3])
+    with pytest.raises(InputError, match="lr-schedule"):
+        ILConfig(lr_schedule="step")
 
 
 def test_compaction_does_not_change_the_output(tokens):
