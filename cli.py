@@ -372,7 +372,7 @@ def train(
     out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/il"),
     preset: Annotated[str, typer.Option(help="Model size: paper (BERT-mini) or tiny (CPU).")] = "paper",
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
-    lr_schedule: Annotated[str, typer.Option(help="constant (paper) or cosine (decay to 0 over --epochs).")] = "constant",
+    lr_schedule: Annotated[str, typer.Option(help="constant (paper) or cosine (to 0 over --epochs).")] = "constant",
     warmup_steps: Annotated[int, typer.Option(help="Linear learning-rate warm-up steps.")] = 0,
     epochs: Annotated[int, typer.Option(help="Passes over the training samples.")] = 5,
     batch_size: Annotated[int, typer.Option(help="Samples per optimiser step per process (paper: 6 x 500).")] = 3000,
@@ -396,7 +396,8 @@ def train(
     check_agents(val_agents)
     w = tuple(parse_float_list(weights, "--weights")) if weights else ()
     cfg = ILConfig(
-        dynamics=dynamics, preset=preset, lr=lr, lr_schedule=lr_schedule, warmup_steps=warmup_steps, epochs=epochs, batch_size=batch_size, weights=w, seed=seed,
+        dynamics=dynamics, preset=preset, lr=lr, lr_schedule=lr_schedule, warmup_steps=warmup_steps, epochs=epochs,
+        batch_size=batch_size, weights=w, seed=seed,
         val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents, max_minutes=max_minutes,
         ego_token=ego_token,
     )  # fmt: skip
