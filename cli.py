@@ -377,6 +377,9 @@ def train(
     epochs: Annotated[int, typer.Option(help="Passes over the training samples.")] = 5,
     batch_size: Annotated[int, typer.Option(help="Samples per optimiser step per process (paper: 6 x 500).")] = 3000,
     weights: Annotated[str | None, typer.Option(help="L1 weights per action dimension (default: the paper's).")] = None,
+    loss_units: Annotated[
+        str, typer.Option(help="Weights apply to normalized actions (range -> [-1, 1]) or raw ones.")
+    ] = "normalized",
     seed: Annotated[int, typer.Option(help="Seed of initialisation and sample order.")] = 0,
     val_every: Annotated[int, typer.Option(min=0, help="Closed-loop validation every n epochs (0: never).")] = 1,
     val_split: Annotated[str, typer.Option(help="Validation split.")] = "val",
@@ -397,7 +400,7 @@ def train(
     w = tuple(parse_float_list(weights, "--weights")) if weights else ()
     cfg = ILConfig(
         dynamics=dynamics, preset=preset, lr=lr, lr_schedule=lr_schedule, warmup_steps=warmup_steps, epochs=epochs,
-        batch_size=batch_size, weights=w, seed=seed,
+        batch_size=batch_size, weights=w, loss_units=loss_units, seed=seed,
         val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents, max_minutes=max_minutes,
         ego_token=ego_token,
     )  # fmt: skip

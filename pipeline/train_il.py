@@ -3,6 +3,9 @@
 Loss (SPEC §5): weighted L1 between predicted and expert actions, w = (1, 5) for bicycle (a, κ)
 and (1, 50, 50) for waypoints (Δx, Δy, Δyaw); Adam, lr 1e-4, no decay, 5 epochs, 3,000 samples
 per optimiser step per process (ecd's reading of "scenarios per batch 500, batch size 6").
+By default the weights apply to actions normalised to [-1, 1] by their ranges (Waymax's
+`normalize_actions`; ecd's reading, docs/model.md): in raw units w_κ/w_a = 5·6/0.3 = 100, where
+raw units (1, 5) leave the curvature unlearnt. `loss_units="raw"` weights the raw actions.
 
 Runs on one process or many (`torchrun`, DistributedDataParallel; gloo on CPU, nccl on CUDA):
 every epoch draws one seeded permutation of the samples, each rank takes every world-th sample
@@ -31,17 +34,19 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
 from model.checkpoint import LearnedPlanner, load_trainer, save_checkpoint
-from model.network import ACTION_DIM, PRESETS, EasyChauffeur, compact
+from model.network import ACTION_DIM, ACTION_HIGH, ACTION_LOW, PRESETS, EasyChauffeur, compact
 from model.tokens import LAYOUT_VERSION, TokenLayout
 from pipeline.atomic import atomic_path, write_json_atomic
 from pipeline.errors import InputError
 from pipeline.provenance import code_version, fingerprint
 
 DEFAULT_WEIGHTS = {"bicycle": (1.0, 5.0), "waypoints": (1.0, 50.0, 50.0)}
+LOSS_UNITS = ("normalized", "raw")
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -55,6 +60,7 @@ class ILConfig:
     epochs: int = 5
     batch_size: int = 3000  # samples per optimiser step per process
     weights: tuple[float, ...] = ()  # empty: the paper's for the action space
+    loss_units: str = "normalized"  # weights apply to actions / half their range, or to raw actions
     seed: int = 0
     val_every: int = 1  # closed-loop validation every n epochs (0: never)
     val_split: str = "val"
@@ -75,6 +81,8 @@ class ILConfig:
             raise InputError(f"--weights needs {ACTION_DIM[self.dynamics]} numbers for {self.dynamics}")
         if self.lr <= 0 or self.epochs < 1 or self.batch_size < 1:
             raise InputError("--lr must be > 0, --epochs and --batch-size >= 1")
+        if self.loss_units not in LOSS_UNITS:
+            raise InputError(f"unknown --loss-units {self.loss_units!r}; expected one of {', '.join(LOSS_UNITS)}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise InputError(f"unknown --lr-schedule {self.lr_schedule!r}; expected one of {', '.join(LR_SCHEDULES)}")
         if self.warmup_steps < 0:
@@ -84,9 +92,18 @@ class ILConfig:
     def loss_weights(self) -> tuple[float, ...]:
         return self.weights or DEFAULT_WEIGHTS[self.dynamics]
 
+    @property
+    def raw_loss_weights(self) -> tuple[float, ...]:
+        """The weights per raw action unit: w_d / (half the range of dimension d) if normalised."""
+        if self.loss_units == "raw":
+            return tuple(self.loss_weights)
+        half = [(h - lo) / 2 for lo, h in zip(ACTION_LOW[self.dynamics], ACTION_HIGH[self.dynamics], strict=True)]
+        return tuple(w / r for w, r in zip(self.loss_weights, half, strict=True))
+
     def to_dict(self) -> dict:
         d = asdict(self)
         d["weights"] = list(self.loss_weights)
+        d["raw_weights"] = list(self.raw_loss_weights)
         return d
 
 
@@ -165,7 +182,13 @@ def _plot(run: Path) -> None:
     FigureCanvasAgg(fig)
     a, b = fig.subplots(1, 2)
     if losses:
-        a.plot([int(r["samples"]) for r in losses], [float(r["loss"]) for r in losses], lw=0.8)
+        x, y = np.array([int(r["samples"]) for r in losses]), np.array([float(r["loss"]) for r in losses])
+        a.plot(x, y, lw=0.5, color="#1f77b4", alpha=0.35, label="per step")
+        k = max(1, min(len(y) // 20, 200))  # moving mean over k steps
+        if k > 1:
+            a.plot(x[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"), lw=1.5, color="#1f77b4",
+                   label=f"mean of {k} steps")  # fmt: skip
+        a.legend(fontsize=8)
     a.set_xlabel("training samples")
     a.set_ylabel("weighted L1 loss")
     a.set_yscale("log")
@@ -277,7 +300,7 @@ def train_il(
                 "code_version": code_version(), "layout": layout.to_dict(),
             })  # fmt: skip
     net = nn.parallel.DistributedDataParallel(model) if dist.world > 1 else model
-    weights = torch.tensor(cfg.loss_weights, device=dist.device)
+    weights = torch.tensor(cfg.raw_loss_weights, device=dist.device)
     m = data.tokens.shape[0]
     per_rank = m // dist.world
     steps_per_epoch = math.ceil(per_rank / cfg.batch_size)

@@ -1,30 +1,48 @@
 #!/usr/bin/env bash
 # The IL experiments of docs/results.md on the synthetic benchmark (data/bench-store: 1,600 train,
 # 200 val scenarios from `ecd synth --out data/bench --train 1600 --val 200 --seed 1`), CPU only.
+# Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [ablation] [fractions] [shift]
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/bench-store
 R=runs/bench
+STEPS=${*:-refs il ablation fractions shift}
 mkdir -p $R
 [ -f $S/manifest.json ] || { $ECD synth --out data/bench --train 1600 --val 200 --seed 1
   $ECD ingest data/bench/train.tfrecord --out $S --split train; $ECD ingest data/bench/val.tfrecord --out $S --split val; }
-# reference planners
-for a in log reactive; do
-  $ECD eval --store $S --split val --planner expert,constant-velocity,idm --agents $a --out $R/ref-$a --device cpu
-done
-# IL, both action spaces, tiny preset, cosine decay over 10 epochs (~18 CPU minutes each)
-for d in waypoints bicycle; do
-  $ECD train --policy il --dynamics $d --store $S --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine \
-      --epochs 10 --max-minutes 20 --val-every 1 --out $R/il-$d --device cpu
+# a training run (tiny preset, batch 128, lr 5e-4 with cosine decay) and its evaluation in both agent settings
+il() {  # il OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
+  local out=$1 d=$2 epochs=$3 val=$4; shift 4
+  [ -f $R/$out/summary.json ] || $ECD train --policy il --dynamics $d --store $S --preset tiny --batch-size 128 \
+      --lr 5e-4 --lr-schedule cosine --epochs $epochs --max-minutes 20 --val-every $val --out $R/$out --device cpu "$@"
   for a in log reactive; do
-    $ECD eval --store $S --split val --planner $R/il-$d/checkpoint --agents $a --out $R/eval-il-$d-$a --device cpu
+    $ECD eval --store $S --split val --planner $R/$out/checkpoint --agents $a --out $R/eval-$out-$a --device cpu
   done
-done
-# AR against the fraction of training data (waypoints; ~2,500-3,000 optimiser steps each)
-for spec in "160 25" "400 10" "800 5" "1600 3"; do
-  set -- $spec
-  $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json
-  $ECD train --policy il --dynamics waypoints --store $S --subset $R/subset-$1.json --preset tiny --batch-size 128 \
-      --lr 5e-4 --lr-schedule cosine --epochs $2 --val-every 0 --out $R/frac-$1 --device cpu
-  $ECD eval --store $S --split val --planner $R/frac-$1/checkpoint --agents log --out $R/eval-frac-$1 --device cpu
-done
+}
+for step in $STEPS; do case $step in
+refs)  # reference planners
+  for a in log reactive; do
+    $ECD eval --store $S --split val --planner expert,constant-velocity,idm --agents $a --out $R/ref-$a --device cpu
+  done ;;
+il)  # both action spaces, the default loss (the paper's weights on normalised actions), 10 epochs (~16 CPU min each)
+  il il-bicycle bicycle 10 1
+  il il-waypoints waypoints 10 1 ;;
+ablation)  # the paper's weights on raw actions
+  il il-bicycle-raw bicycle 10 1 --loss-units raw
+  il il-waypoints-raw waypoints 10 1 --loss-units raw ;;
+fractions)  # AR against the fraction of training data (waypoints; 320,000-384,000 samples each)
+  for spec in "160 25" "400 10" "800 5" "1600 3"; do
+    set -- $spec
+    $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json
+    [ -f $R/frac-$1/summary.json ] || $ECD train --policy il --dynamics waypoints --store $S --subset $R/subset-$1.json \
+        --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $2 --val-every 0 --out $R/frac-$1 --device cpu
+    $ECD eval --store $S --split val --planner $R/frac-$1/checkpoint --agents log --out $R/eval-frac-$1 --device cpu
+  done ;;
+shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents
+  for m in "light 1 4" "heavy 5 20"; do
+    set -- $m
+    $ECD eval --store $S --split val --planner expert,constant-velocity,idm,$R/il-bicycle/checkpoint,$R/il-waypoints/checkpoint \
+        --agents reactive --shift both --max-xy $2 --max-yaw $3 --out $R/shift-$1 --device cpu
+  done ;;
+*) echo "unknown step $step" >&2; exit 2 ;;
+esac; done

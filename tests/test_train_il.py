@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -46,6 +47,16 @@ def test_weighted_l1_by_hand():
     loss, per_dim = weighted_l1(pred, target, torch.tensor([1.0, 5.0]))
     assert float(loss) == pytest.approx(((0.5 + 5 * 0.1) + (1.0 + 5 * 0.2)) / 2)
     assert per_dim.tolist() == pytest.approx([0.75, 0.15])
+
+
+def test_loss_weights_in_normalized_and_raw_units():
+    # normalised actions: error / half range; bicycle ranges a in [-6, 6], kappa in [-0.3, 0.3]
+    assert ILConfig(dynamics="bicycle").raw_loss_weights == pytest.approx((1 / 6, 5 / 0.3))
+    assert ILConfig(dynamics="waypoints").raw_loss_weights == pytest.approx((1 / 6, 50 / 6, 50 / math.pi))
+    assert ILConfig(dynamics="bicycle", loss_units="raw").raw_loss_weights == (1.0, 5.0)
+    assert ILConfig(dynamics="bicycle", weights=(2.0, 3.0), loss_units="raw").raw_loss_weights == (2.0, 3.0)
+    with pytest.raises(InputError, match="loss-units"):
+        ILConfig(loss_units="percent")
 
 
 def test_learning_rate_schedules_by_hand():
