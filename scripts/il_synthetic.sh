@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The IL experiments of docs/results.md on the synthetic benchmark (data/bench-store: 1,600 train,
 # 200 val scenarios from `ecd synth --out data/bench --train 1600 --val 200 --seed 1`), CPU only.
-# Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [ablation] [fractions] [shift]
+# Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [ablation] [fractions] [fractions-long] [shift]
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/bench-store
@@ -37,6 +37,14 @@ fractions)  # AR against the fraction of training data (waypoints; 320,000-384,0
     [ -f $R/frac-$1/summary.json ] || $ECD train --policy il --dynamics waypoints --store $S --subset $R/subset-$1.json \
         --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $2 --val-every 0 --out $R/frac-$1 --device cpu
     $ECD eval --store $S --split val --planner $R/frac-$1/checkpoint --agents log --out $R/eval-frac-$1 --device cpu
+  done ;;
+fractions-long)  # the same subsets at the main runs' 10,000 optimiser steps (1,600: il-waypoints itself)
+  for k in ${FRACTIONS_LONG:-160 400 800}; do  # epochs = 10 x 1600 / K
+    set -- $k $((16000 / k))
+    [ -f $R/frac-long-$1/summary.json ] || $ECD train --policy il --dynamics waypoints --store $S \
+        --subset $R/subset-$1.json --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $2 \
+        --val-every 0 --out $R/frac-long-$1 --device cpu
+    $ECD eval --store $S --split val --planner $R/frac-long-$1/checkpoint --agents log --out $R/eval-frac-long-$1 --device cpu
   done ;;
 shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents
   for m in "light 1 4" "heavy 5 20"; do

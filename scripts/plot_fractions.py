@@ -1,9 +1,11 @@
-"""AR (and OR, CR) against the fraction of training data, from `ecd eval` runs of IL checkpoints.
+"""AR and OR against the fraction of training data, from `ecd eval` runs of IL checkpoints.
 
     .venv/bin/python scripts/plot_fractions.py runs/bench 1600 docs/img/il_fraction.png
 
-reads RUNS/eval-frac-K/summary.json for every K (scenarios in the subset) and plots each metric
-with its 95 % interval against K / TOTAL.
+Two series of scripts/il_synthetic.sh, each at equal optimiser steps across fractions:
+RUNS/eval-frac-K (2,500-3,000 steps) and RUNS/eval-frac-long-K (10,000 steps; the full data set's
+point is the main run, RUNS/eval-il-waypoints-log). K = scenarios in the subset, x = K / TOTAL;
+shaded: 95 % intervals. Prints the points as a markdown table.
 """
 
 from __future__ import annotations
@@ -16,30 +18,55 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 
+def _summary(run: Path) -> dict:
+    return json.loads((run / "summary.json").read_text())["runs"][0]
+
+
+def _series(runs: Path, prefix: str, total: int, full: Path | None) -> list[tuple[int, dict]]:
+    points = {
+        int(d.name.rsplit("-", 1)[1]): _summary(d)
+        for d in runs.glob(f"{prefix}-*")
+        if d.name[len(prefix) + 1 :].isdigit()
+    }
+    if full is not None and full.is_dir() and total not in points:
+        points[total] = _summary(full)
+    return sorted(points.items())
+
+
 def main(runs: Path, total: int, out: Path) -> None:
-    points = []
-    for d in sorted(runs.glob("eval-frac-*"), key=lambda p: int(p.name.rsplit("-", 1)[1])):
-        row = json.loads((d / "summary.json").read_text())["runs"][0]
-        points.append((int(d.name.rsplit("-", 1)[1]) / total, row))
-    fig = Figure(figsize=(6.4, 3.6), constrained_layout=True)
+    series = {
+        "2,500-3,000 optimiser steps": _series(runs, "eval-frac", total, None),
+        "10,000 optimiser steps": _series(runs, "eval-frac-long", total, runs / "eval-il-waypoints-log"),
+    }
+    fig = Figure(figsize=(10, 3.6), constrained_layout=True)
     FigureCanvasAgg(fig)
-    ax = fig.subplots()
-    for m, c in (("AR", "#2ca02c"), ("OR", "#d62728"), ("CR", "#9467bd")):
-        x = [100 * f for f, _ in points]
-        ax.plot(x, [r[m] for _, r in points], marker="o", color=c, label=m)
-        ax.fill_between(x, [r[f"{m}_low"] for _, r in points], [r[f"{m}_high"] for _, r in points], color=c, alpha=0.15)
-    ax.set_xscale("log")
-    ax.set_xticks([100 * f for f, _ in points], [f"{100 * f:g} %" for f, _ in points])
-    ax.set_xlabel(f"fraction of the {total} training scenarios")
-    ax.set_ylabel("closed loop, log replay [%]")
-    ax.set_title("IL-waypoints (tiny) against training data, equal optimiser steps", fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    axes = fig.subplots(1, 2)
+    for (label, points), style in zip(series.items(), ("--", "-"), strict=True):
+        if not points:
+            continue
+        x = [100 * k / total for k, _ in points]
+        for ax, m, c in ((axes[0], "AR", "#2ca02c"), (axes[1], "OR", "#d62728")):
+            ax.plot(x, [r[m] for _, r in points], style, marker="o", color=c, label=label)
+            lo, hi = [r[f"{m}_low"] for _, r in points], [r[f"{m}_high"] for _, r in points]
+            ax.fill_between(x, lo, hi, color=c, alpha=0.12)
+    ticks = sorted({k for points in series.values() for k, _ in points})
+    for ax, m in zip(axes, ("AR", "OR"), strict=True):
+        ax.set_xscale("log")
+        ax.set_xticks([100 * k / total for k in ticks], [f"{100 * k / total:g} %" for k in ticks])
+        ax.minorticks_off()
+        ax.set_xlabel(f"fraction of the {total} training scenarios")
+        ax.set_ylabel(f"{m}, closed loop, log replay [%]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle("IL-waypoints (tiny) against training data", fontsize=10)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    for f, r in points:
-        ar = f"AR {r['AR']:.2f} [{r['AR_low']:.2f}, {r['AR_high']:.2f}]"
-        print(f"{100 * f:6.1f} %  {ar}  OR {r['OR']:.2f}  CR {r['CR']:.2f}")
+    print("| budget | scenarios | fraction | AR [%] | OR [%] | CR [%] | PR [%] |")
+    print("|---|---|---|---|---|---|---|")
+    for label, points in series.items():
+        for k, r in points:
+            cells = [f"{r[m]:.1f} [{r[f'{m}_low']:.1f}, {r[f'{m}_high']:.1f}]" for m in ("AR", "OR", "CR", "PR")]
+            print(f"| {label} | {k} | {100 * k / total:g} % | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ def test_offline_shards_equal_online_observations(synth_store, shards):
     dynamics, out = shards
     data = load_shards(out)
     layout = TokenLayout(**data.manifest["layout"])
-    assert layout.ego == (dynamics == "bicycle") and data.tokens.shape[1:] == (layout.num_tokens, 7)
+    assert layout.ego and data.tokens.shape[1:] == (layout.num_tokens, 7)  # ego token for both by default
     store = ScenarioStore(synth_store)
     ids = store.ids("train")
     # Replay one scenario at a time (a different batch than the shards were made with).
@@ -50,6 +50,26 @@ def test_offline_shards_equal_online_observations(synth_store, shards):
             assert torch.equal(data.action[i], actions[0, int(sim.sdc[0]), t])
             state, _ = sim.step(state, sim.expert_action(state))
     assert data.action.shape[1] == (2 if dynamics == "bicycle" else 3)
+
+
+def test_waypoint_tokens_without_the_ego_token(synth_store, shards, tmp_path):
+    """--no-ego-token gives the SPEC's waypoint layout: the same tokens less the ego slot."""
+    dynamics, out = shards
+    if dynamics != "waypoints":
+        pytest.skip("the ego token is optional for waypoints only")
+    sid = ScenarioStore(synth_store).ids("train")[0]
+    subset = tmp_path / "one.json"
+    subset.write_text(json.dumps({"ids": [sid]}))
+    bare = tmp_path / "bare"
+    res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--dynamics", "waypoints", "--subset",
+                              str(subset), "--no-ego-token", "--out", str(bare)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    without, with_ego = load_shards(bare), load_shards(out)
+    layout = TokenLayout(**without.manifest["layout"])
+    assert not layout.ego and without.tokens.shape[1:] == (layout.num_tokens, 7) == (188, 7)
+    rows = [i for i, s in enumerate(with_ego.scenario_id) if s == sid]
+    assert torch.equal(without.tokens, with_ego.tokens[rows, 1:]) and torch.equal(without.mask, with_ego.mask[rows, 1:])
+    assert torch.equal(without.action, with_ego.action[rows])
 
 
 def test_resume_and_refusals(synth_store, shards, tmp_path):
