@@ -12,7 +12,7 @@ every epoch draws one seeded permutation of the samples, each rank takes every w
 of it (the same number on every rank), and gradients are averaged. Rank 0 writes:
 
     RUN/config.json              resolved configuration, data manifest, code version
-    RUN/losses.csv               epoch, step, samples seen, loss and per-dimension L1
+    RUN/losses.csv               epoch, step, samples seen, lr, loss and per-dimension L1
     RUN/validation.csv           epoch, step, AR, OR, CR, PR of closed-loop validation
     RUN/curves.png               training loss and validation AR
     RUN/checkpoint/              the latest checkpoint (atomic; `ecd eval --planner RUN/checkpoint`)
