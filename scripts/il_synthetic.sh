@@ -6,7 +6,7 @@ set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/bench-store
 R=runs/bench
-STEPS=${*:-refs il ablation fractions shift}
+STEPS=${*:-refs il ablation fractions fractions-long shift}
 mkdir -p $R
 [ -f $S/manifest.json ] || { $ECD synth --out data/bench --train 1600 --val 200 --seed 1
   $ECD ingest data/bench/train.tfrecord --out $S --split train; $ECD ingest data/bench/val.tfrecord --out $S --split val; }
