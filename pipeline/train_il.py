@@ -304,6 +304,7 @@ def train_il(
     m = data.tokens.shape[0]
     per_rank = m // dist.world
     steps_per_epoch = math.ceil(per_rank / cfg.batch_size)
+    total_steps = cfg.epochs * steps_per_epoch
     start = time.perf_counter()
     stopped = False
     done_epochs = epoch0
@@ -318,7 +319,7 @@ def train_il(
             values, mask = compact(data.tokens[idx], data.mask[idx], layout)
             pred = net(values.to(dist.device), mask.to(dist.device))
             loss, per_dim = weighted_l1(pred, data.action[idx].to(dist.device), weights)
-            lr = lr_at(cfg, step, cfg.epochs * steps_per_epoch)
+            lr = lr_at(cfg, step, total_steps)
             for group in opt.param_groups:
                 group["lr"] = lr
             opt.zero_grad(set_to_none=True)
@@ -326,10 +327,11 @@ def train_il(
             opt.step()
             step += 1
             samples += len(idx) * dist.world
-            rows.append({"epoch": epoch, "step": step, "samples": samples, "lr": lr, "loss": float(loss.detach()),
+            loss_value = float(loss.detach())  # one device sync per step
+            rows.append({"epoch": epoch, "step": step, "samples": samples, "lr": lr, "loss": loss_value,
                          **{f"l1_{i}": float(v) for i, v in enumerate(per_dim)}})  # fmt: skip
             if progress and dist.main:
-                progress(epoch * steps_per_epoch + k + 1, cfg.epochs * steps_per_epoch, float(loss.detach()))
+                progress(epoch * steps_per_epoch + k + 1, total_steps, loss_value)
             if cfg.max_minutes is not None:
                 over = torch.tensor([float((time.perf_counter() - start) / 60 >= cfg.max_minutes)])
                 if dist.world > 1:  # every rank stops at the same step

@@ -10,11 +10,16 @@ STEPS=${*:-refs il ablation fractions fractions-long shift}
 mkdir -p $R
 [ -f $S/manifest.json ] || { $ECD synth --out data/bench --train 1600 --val 200 --seed 1
   $ECD ingest data/bench/train.tfrecord --out $S --split train; $ECD ingest data/bench/val.tfrecord --out $S --split val; }
-# a training run (tiny preset, batch 128, lr 5e-4 with cosine decay) and its evaluation in both agent settings
-il() {  # il OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
+# the training recipe (tiny preset, batch 128, lr 5e-4 with cosine decay); a finished run is skipped
+train() {  # train OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
   local out=$1 d=$2 epochs=$3 val=$4; shift 4
   [ -f $R/$out/summary.json ] || $ECD train --policy il --dynamics $d --store $S --preset tiny --batch-size 128 \
-      --lr 5e-4 --lr-schedule cosine --epochs $epochs --max-minutes 20 --val-every $val --out $R/$out --device cpu "$@"
+      --lr 5e-4 --lr-schedule cosine --epochs $epochs --val-every $val --out $R/$out --device cpu "$@"
+}
+# a run with the issue's 20-minute cap and its evaluation in both agent settings
+il() {  # il OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
+  local out=$1
+  train "$@" --max-minutes 20
   for a in log reactive; do
     $ECD eval --store $S --split val --planner $R/$out/checkpoint --agents $a --out $R/eval-$out-$a --device cpu
   done
@@ -34,16 +39,14 @@ fractions)  # AR against the fraction of training data (waypoints; 320,000-384,0
   for spec in "160 25" "400 10" "800 5" "1600 3"; do
     set -- $spec
     $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json
-    [ -f $R/frac-$1/summary.json ] || $ECD train --policy il --dynamics waypoints --store $S --subset $R/subset-$1.json \
-        --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $2 --val-every 0 --out $R/frac-$1 --device cpu
+    train frac-$1 waypoints $2 0 --subset $R/subset-$1.json
     $ECD eval --store $S --split val --planner $R/frac-$1/checkpoint --agents log --out $R/eval-frac-$1 --device cpu
   done ;;
 fractions-long)  # the same subsets at the main runs' 10,000 optimiser steps (1,600: il-waypoints itself)
   for k in ${FRACTIONS_LONG:-160 400 800}; do  # epochs = 10 x 1600 / K
     set -- $k $((16000 / k))
-    [ -f $R/frac-long-$1/summary.json ] || $ECD train --policy il --dynamics waypoints --store $S \
-        --subset $R/subset-$1.json --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $2 \
-        --val-every 0 --out $R/frac-long-$1 --device cpu
+    [ -f $R/subset-$1.json ] || $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json  # as in fractions
+    train frac-long-$1 waypoints $2 0 --subset $R/subset-$1.json
     $ECD eval --store $S --split val --planner $R/frac-long-$1/checkpoint --agents log --out $R/eval-frac-long-$1 --device cpu
   done ;;
 shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents

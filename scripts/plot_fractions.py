@@ -23,11 +23,9 @@ def _summary(run: Path) -> dict:
 
 
 def _series(runs: Path, prefix: str, total: int, full: Path | None) -> list[tuple[int, dict]]:
-    points = {
-        int(d.name.rsplit("-", 1)[1]): _summary(d)
-        for d in runs.glob(f"{prefix}-*")
-        if d.name[len(prefix) + 1 :].isdigit()
-    }
+    # RUNS/PREFIX-K with K all digits ("eval-frac-*" also matches "eval-frac-long-K")
+    suffix = {d: d.name[len(prefix) + 1 :] for d in runs.glob(f"{prefix}-*")}
+    points = {int(k): _summary(d) for d, k in suffix.items() if k.isdigit()}
     if full is not None and full.is_dir() and total not in points:
         points[total] = _summary(full)
     return sorted(points.items())
