@@ -5,7 +5,10 @@
     CKPT/trainer.pt    optimiser, step, epoch and RNG states (for --resume; weights_only too)
 
 A checkpoint is written into a temporary sibling directory and renamed into place, so a reader
-never sees a half-written one. `LearnedPlanner` plugs a checkpoint into the evaluator.
+never sees a half-written one. `model/planner.py` plugs a checkpoint into the evaluator.
+
+Checkpoints written before the `Dynamics` vocabulary name the action space "waypoints"; they are
+read as `delta` (the same action space).
 """
 
 from __future__ import annotations
@@ -18,13 +21,14 @@ from pathlib import Path
 
 import torch
 
-from model.network import ACTION_SPACES, EasyChauffeur
-from model.tokens import LAYOUT_VERSION, TokenLayout, observe
-from pipeline.errors import InputError
+from model.network import EasyChauffeur
+from model.tokens import LAYOUT_VERSION, TokenLayout
+from sim.dynamics import Dynamics
+from sim.errors import UserError
 
 FORMAT = "ecd-checkpoint"
 VERSION = 1
-SIM_DYNAMICS = {"bicycle": "bicycle", "waypoints": "delta"}
+_LEGACY_ACTION_SPACES = {"bicycle": Dynamics.BICYCLE, "waypoints": Dynamics.DELTA}  # format 1 before `dynamics`
 
 
 def save_checkpoint(path: Path, model: EasyChauffeur, layout: TokenLayout, info: dict, trainer: dict | None = None):
@@ -34,8 +38,9 @@ def save_checkpoint(path: Path, model: EasyChauffeur, layout: TokenLayout, info:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
     try:
         config = {
-            "format": FORMAT, "version": VERSION, "preset": model.preset, "action_space": model.action_space,
-            "dynamics": SIM_DYNAMICS[model.action_space], "layout": layout.to_dict(), **info,
+            "format": FORMAT, "version": VERSION, "preset": model.preset, "dropout": model.dropout,
+            "dynamics": model.dynamics.value,
+            "layout": layout.to_dict(), **info,
         }  # fmt: skip
         torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, tmp / "model.pt")
         if trainer is not None:
@@ -62,78 +67,55 @@ def read_config(path: Path) -> dict:
     path = Path(path)
     cfg_path = path / "config.json"
     if not cfg_path.is_file() or not (path / "model.pt").is_file():
-        raise InputError(f"{path}: not a checkpoint (needs config.json and model.pt)")
+        raise UserError(f"{path}: not a checkpoint (needs config.json and model.pt)")
     try:
         config = json.loads(cfg_path.read_text())
     except ValueError as exc:
-        raise InputError(f"{cfg_path}: corrupt checkpoint config ({exc})") from None
+        raise UserError(f"{cfg_path}: corrupt checkpoint config ({exc})") from None
     if config.get("format") != FORMAT:
-        raise InputError(f"{cfg_path}: not an ecd checkpoint (format {config.get('format')!r})")
-    if config.get("action_space") not in ACTION_SPACES:
-        raise InputError(f"{cfg_path}: unknown action space {config.get('action_space')!r}")
+        raise UserError(f"{cfg_path}: not an ecd checkpoint (format {config.get('format')!r})")
+    legacy = config.pop("action_space", None)
+    if legacy is not None:
+        if legacy not in _LEGACY_ACTION_SPACES:
+            raise UserError(f"{cfg_path}: unknown action space {legacy!r}")
+        config["dynamics"] = _LEGACY_ACTION_SPACES[legacy].value
+    try:
+        config["dynamics"] = Dynamics(config.get("dynamics"))
+    except ValueError:
+        raise UserError(f"{cfg_path}: unknown dynamics {config.get('dynamics')!r}") from None
     return config
+
+
+def load_layout(layout: dict, source: Path | str) -> TokenLayout:
+    """The token layout recorded in a checkpoint or a token manifest, checked against this ecd."""
+    try:
+        out = TokenLayout(**layout)
+    except TypeError as exc:
+        raise UserError(f"{source}: unknown token layout ({exc})") from None
+    if out.version != LAYOUT_VERSION:
+        raise UserError(f"{source}: token layout version {out.version}, this ecd reads version {LAYOUT_VERSION}")
+    return out
 
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[EasyChauffeur, TokenLayout, dict]:
     config = read_config(path)
-    model = EasyChauffeur(config["preset"], config["action_space"])
+    model = EasyChauffeur(config["preset"], config["dynamics"], config.get("dropout"))
     try:
         state = torch.load(Path(path) / "model.pt", map_location="cpu", weights_only=True)
         model.load_state_dict(state)
     except Exception as exc:  # a truncated file, foreign pickles, mismatched tensors
-        raise InputError(
+        raise UserError(
             f"{path}/model.pt: corrupt or incompatible checkpoint weights ({str(exc).splitlines()[0]})"
         ) from None
-    try:
-        layout = TokenLayout(**config["layout"])
-    except TypeError as exc:
-        raise InputError(f"{path}/config.json: unknown token layout ({exc})") from None
-    if layout.version != LAYOUT_VERSION:
-        raise InputError(f"{path}: token layout version {layout.version}, this ecd reads version {LAYOUT_VERSION}")
+    layout = load_layout(config["layout"], Path(path) / "config.json")
     return model.to(device).eval(), layout, config
 
 
 def load_trainer(path: Path) -> dict:
     file = Path(path) / "trainer.pt"
     if not file.is_file():
-        raise InputError(f"{path}: no trainer state to resume from")
+        raise UserError(f"{path}: no trainer state to resume from")
     try:
         return torch.load(file, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise InputError(f"{file}: corrupt trainer state ({str(exc).splitlines()[0]})") from None
-
-
-class LearnedPlanner:
-    """A trained network as a planner: tokenise the state, run the IL head."""
-
-    def __init__(self, model: EasyChauffeur, layout: TokenLayout, name: str) -> None:
-        self.model, self.layout, self.name = model, layout, name
-        self.dynamics = SIM_DYNAMICS[model.action_space]
-
-    @classmethod
-    def load(cls, path: Path, dynamics: str | None = None, device: str | torch.device = "cpu") -> LearnedPlanner:
-        model, layout, config = load_model(Path(path), device)
-        path = Path(path)
-        run = path.parent.name if path.name == "checkpoint" else path.name  # RUN/checkpoint -> RUN
-        planner = cls(model, layout, f"{config.get('policy', 'il')}-{config['action_space']}:{run}")
-        if dynamics is not None and dynamics != planner.dynamics:
-            raise InputError(
-                f"{path}: checkpoint acts in {config['action_space']} ({planner.dynamics} dynamics), "
-                f"not {dynamics}; leave --dynamics out"
-            )
-        return planner
-
-    @torch.no_grad()
-    def act(self, sim, state) -> torch.Tensor:
-        from model.network import compact
-
-        device = state.yaw.device
-        if next(self.model.parameters()).device != device:
-            self.model.to(device)
-        was_training = self.model.training
-        self.model.eval()
-        tok = observe(sim, state, self.layout)
-        values, mask = compact(tok.values, tok.mask, self.layout)
-        action = self.model(values, mask).to(state.yaw.dtype)
-        self.model.train(was_training)
-        return action
+        raise UserError(f"{file}: corrupt trainer state ({str(exc).splitlines()[0]})") from None

@@ -6,8 +6,8 @@
 - Encoder: a learnable query (CLS) token followed by the scene tokens through a post-LN
   transformer encoder (GELU, dropout 0.1); padding is masked out of attention. The CLS output is
   the scene latent (used by SNE-Sampling).
-- IL head: an MLP with one hidden layer of 256 to the action (bicycle: a, κ; waypoints: Δx, Δy,
-  Δyaw). Its outputs are multiplied by `ACTION_SCALE` (a parameterisation that keeps the last
+- IL head: an MLP with one hidden layer of 256 to the action (bicycle: a, κ; delta, the paper's
+  waypoints: Δx, Δy, Δyaw). Its outputs are multiplied by `ACTION_SCALE` (a parameterisation that keeps the last
   layer's outputs near unit size; losses are in action units).
 - PPO heads: policy MLP (2 hidden layers of 64) to Beta(α, β) per action dimension with
   α, β = softplus(·) + 1 (CaRL's +1: unimodal, no mass piling at the bounds), mapped to the action
@@ -20,19 +20,17 @@ Presets by name: `paper` (BERT-mini: 4 layers, hidden 256, 4 heads, FFN 1024) an
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import nn
 
 from model.tokens import TOKEN_TYPES, TokenLayout
+from sim.dynamics import Dynamics
 
 ATTRIBUTE_SCALE = (20.0, 20.0, 5.0, 10.0, math.pi, 10.0)  # x, y [m], w, h [m], yaw [rad], attr (index or m/s)
-ACTION_SPACES = ("bicycle", "waypoints")
-ACTION_DIM = {"bicycle": 2, "waypoints": 3}
-ACTION_SCALE = {"bicycle": (2.0, 0.05), "waypoints": (2.0, 0.05, 0.05)}
-ACTION_LOW = {"bicycle": (-6.0, -0.3), "waypoints": (-6.0, -6.0, -math.pi)}
-ACTION_HIGH = {"bicycle": (6.0, 0.3), "waypoints": (6.0, 6.0, math.pi)}
+# IL head output scale per action dimension (a parameterisation; bounds come from `Dynamics`).
+ACTION_SCALE = {Dynamics.BICYCLE: (2.0, 0.05), Dynamics.DELTA: (2.0, 0.05, 0.05)}
 
 
 @dataclass(frozen=True)
@@ -110,18 +108,19 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 class EasyChauffeur(nn.Module):
     """Encoder + IL head (+ PPO policy and value heads)."""
 
-    def __init__(self, preset: str, action_space: str) -> None:
+    def __init__(self, preset: str, dynamics: Dynamics | str, dropout: float | None = None) -> None:
         super().__init__()
-        cfg = PRESETS[preset]
-        d = ACTION_DIM[action_space]
-        self.preset, self.action_space = preset, action_space
+        cfg = PRESETS[preset] if dropout is None else replace(PRESETS[preset], dropout=dropout)
+        dynamics = Dynamics.parse(dynamics)
+        d = dynamics.action_dim
+        self.preset, self.dynamics, self.dropout = preset, dynamics, cfg.dropout
         self.encoder = SceneEncoder(cfg)
         self.il_head = _mlp([cfg.hidden, 256, d])
         self.policy_head = _mlp([cfg.hidden, 64, 64, 2 * d])
         self.value_head = _mlp([cfg.hidden, 64, 64, 1])
-        self.register_buffer("action_scale", torch.tensor(ACTION_SCALE[action_space]), persistent=False)
-        self.register_buffer("low", torch.tensor(ACTION_LOW[action_space]), persistent=False)
-        self.register_buffer("high", torch.tensor(ACTION_HIGH[action_space]), persistent=False)
+        self.register_buffer("action_scale", torch.tensor(ACTION_SCALE[dynamics]), persistent=False)
+        self.register_buffer("low", torch.tensor(dynamics.action_low), persistent=False)
+        self.register_buffer("high", torch.tensor(dynamics.action_high), persistent=False)
 
     def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """IL action (B, d) in action units."""

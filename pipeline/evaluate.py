@@ -17,13 +17,12 @@ arguments into the same directory is refused.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import re
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,26 +30,32 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from pipeline.atomic import atomic_path, write_json_atomic
-from pipeline.errors import InputError
-from pipeline.loader import ScenarioStore
-from pipeline.provenance import code_version, fingerprint
-from pipeline.stats import Estimate, mean_interval, wilson
-from sim.config import AGENTS, SimConfig
+from model.checkpoint import is_checkpoint
+from model.planner import LearnedPlanner
+from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.errors import InputError
+from pipeline.util.outdir import claim_output_dir
+from pipeline.util.progress import Progress
+from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.stats import Estimate, mean_interval, wilson
+from pipeline.viz.sweep import plot_sweep
+from sim.config import Agents, SimConfig
+from sim.dynamics import Dynamics
 from sim.env import Simulator
 from sim.planners import REFERENCE_PLANNERS, Planner, make_planner
-from sim.rollout import episode_flags, rollout
-from sim.shift import ShiftConfig
+from sim.rollout import EPISODE_METRICS, episode_flags, rollout
+from sim.shift import ShiftConfig, ShiftMode
 
-METRICS = ("AR", "OR", "CR", "PR")
-FLAG_OF = {"AR": "arrived", "OR": "offroad", "CR": "collision"}
+METRICS = tuple(EPISODE_METRICS)  # AR, OR, CR, PR
+RATE_FLAGS = {m: f for m, f in EPISODE_METRICS.items() if m != "PR"}  # rates with Wilson intervals
 DEFAULT_SWEEP_XY = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0)  # m (paper)
 DEFAULT_SWEEP_YAW = (0.0, 4.0, 8.0, 15.0, 20.0)  # degrees (paper)
 
 
 @dataclass(frozen=True)
 class Setting:
-    agents: str
+    agents: Agents
     shift: ShiftConfig
 
     @property
@@ -68,7 +73,7 @@ class Setting:
 @dataclass(frozen=True)
 class PlannerSpec:
     name: str  # a reference planner's name or a checkpoint directory
-    dynamics: str
+    dynamics: Dynamics
     label: str | None = None  # how tables name it (the planner's own name); default: name
 
     @property
@@ -81,8 +86,9 @@ class PlannerSpec:
         return f"{label}-{self.dynamics}"
 
 
-def make_setting(agents: str, mode: str, xy: float, yaw_deg: float, seed: int) -> Setting:
+def make_setting(agents: Agents | str, mode: ShiftMode | str, xy: float, yaw_deg: float, seed: int) -> Setting:
     """A setting whose unused magnitudes are 0 (so `none` and `axis` runs never show a yaw)."""
+    agents, mode = Agents.parse(agents), ShiftMode.parse(mode)
     xy = xy if mode in ("axis", "both") else 0.0
     yaw_deg = yaw_deg if mode in ("yaw", "both") else 0.0
     if mode != "none" and xy == 0 and yaw_deg == 0:
@@ -100,22 +106,13 @@ def sweep_settings(agents: str, xy: Sequence[float], yaw_deg: Sequence[float], s
     return [_setting_for(agents, x, y, seed) for y in yaw_deg for x in xy]
 
 
-def store_hash(store: Path) -> str:
-    path = Path(store) / "manifest.json"
-    if not path.is_file():
-        raise InputError(f"{store}: not a scenario store (no manifest.json); run `ecd ingest` first")
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 # --------------------------------------------------------------------------- one run
 
 
-def resolve_planner(name: str, dynamics: str | None = None) -> Planner:
+def resolve_planner(name: str, dynamics: Dynamics | str | None = None) -> Planner:
     """A reference planner by name, or a trained checkpoint directory."""
     if name in REFERENCE_PLANNERS:
         return make_planner(name, dynamics)
-    from model.checkpoint import LearnedPlanner, is_checkpoint
-
     if is_checkpoint(name):
         return LearnedPlanner.load(Path(name), dynamics)
     if Path(name).exists():
@@ -140,15 +137,15 @@ def run_episodes(
     cols: dict[str, list] = {}
     for batch in reader.batches(split, batch_size, device=device, ids=ids):
         sim = Simulator(batch, cfg)
-        result = rollout(sim, planner.act)
+        result = rollout(sim, planner)
         flags = {k: v.cpu().numpy() for k, v in episode_flags(result.final).items()}
         shift = result.final.shift.cpu().numpy()
         part = {
             "scenario_id": list(batch.scenario_id),
             "planner": [planner.name] * batch.batch_size,
             "planner_spec": [planner_spec or planner.name] * batch.batch_size,
-            "dynamics": [planner.dynamics] * batch.batch_size,
-            "agents": [setting.agents] * batch.batch_size,
+            "dynamics": [str(planner.dynamics)] * batch.batch_size,
+            "agents": [str(setting.agents)] * batch.batch_size,
             "shift_mode": [setting.shift.mode if setting.shift.active else "none"] * batch.batch_size,
             "max_xy": [setting.shift.max_xy] * batch.batch_size,
             "max_yaw_deg": [round(math.degrees(setting.shift.max_yaw), 9)] * batch.batch_size,
@@ -170,15 +167,15 @@ def run_episodes(
 def summarize(episodes: pa.Table) -> dict[str, Estimate]:
     """AR, OR, CR, PR in percent with 95 % intervals (Wilson for rates, normal for mean PR)."""
     n = episodes.num_rows
-    out = {m: wilson(int(np.sum(episodes.column(FLAG_OF[m]).to_numpy())), n).scaled(100) for m in FLAG_OF}
-    out["PR"] = mean_interval(episodes.column("progress").to_numpy()).scaled(100)
+    out = {m: wilson(int(np.sum(episodes.column(f).to_numpy())), n).scaled(100) for m, f in RATE_FLAGS.items()}
+    out["PR"] = mean_interval(episodes.column(EPISODE_METRICS["PR"]).to_numpy()).scaled(100)
     return {m: out[m] for m in METRICS}
 
 
 def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate]) -> dict:
     s = setting.shift
     row = {
-        "planner": planner.display, "dynamics": planner.dynamics, "agents": setting.agents,
+        "planner": planner.display, "dynamics": str(planner.dynamics), "agents": str(setting.agents),
         "shift": s.mode if s.active else "none", "max_xy": s.max_xy, "max_yaw_deg": round(math.degrees(s.max_yaw), 9),
         "seed": s.seed, "episodes": est["AR"].n,
     }  # fmt: skip
@@ -203,9 +200,9 @@ class EvalPlan:
     def to_dict(self) -> dict:
         return {
             "store": str(self.store), "split": self.split,
-            "planners": [{"name": p.name, "dynamics": p.dynamics, "label": p.display} for p in self.planners],
+            "planners": [{"name": p.name, "dynamics": str(p.dynamics), "label": p.display} for p in self.planners],
             "settings": [
-                {"agents": s.agents, "mode": s.shift.mode, "max_xy": s.shift.max_xy,
+                {"agents": str(s.agents), "mode": str(s.shift.mode), "max_xy": s.shift.max_xy,
                  "max_yaw_deg": math.degrees(s.shift.max_yaw), "seed": s.shift.seed,
                  "sigma_fraction": s.shift.sigma_fraction, "max_retries": s.shift.max_retries}
                 for s in self.settings
@@ -214,19 +211,62 @@ class EvalPlan:
         }  # fmt: skip
 
 
-def _check_out(out: Path, key: str) -> None:
-    cfg = out / "config.json"
-    if cfg.is_file():
-        old = json.loads(cfg.read_text())
-        if old.get("fingerprint") != key:
-            raise InputError(f"{out}: holds an evaluation with different arguments; choose another --out")
-    elif out.exists() and any(out.iterdir()):
-        raise InputError(f"{out}: exists and is not an ecd evaluation directory; choose another --out")
+@dataclass(frozen=True)
+class EvalConfig:
+    """`ecd eval`: what to evaluate (planners x settings) on which data, and where to write it."""
+
+    store: Path
+    out: Path
+    split: str = "val"
+    planners: tuple[str, ...] = ("expert",)  # reference planner names or checkpoint directories
+    dynamics: Dynamics | None = None  # default: each planner's own (expert: delta, others: bicycle)
+    agents: Agents = Agents.LOG
+    shift: ShiftMode = ShiftMode.NONE
+    max_xy: float = 1.0  # m (the paper's LIGHT)
+    max_yaw_deg: float = 4.0  # deg (LIGHT)
+    seed: int = 0  # the same seed gives every planner the same shifts
+    sweep: bool = False  # the grid sweep_yaw x sweep_xy instead of one shift
+    sweep_xy: tuple[float, ...] = field(default=DEFAULT_SWEEP_XY)
+    sweep_yaw: tuple[float, ...] = field(default=DEFAULT_SWEEP_YAW)
+    limit: int | None = None  # only the split's first N scenarios
+    batch: int = 64  # scenarios simulated together (does not change results)
+    device: str = "cpu"
+
+    def plan(self) -> EvalPlan:
+        if not self.planners:
+            raise InputError("--planner: name at least one planner")
+        specs = []
+        for name in self.planners:
+            p = resolve_planner(name, self.dynamics)
+            specs.append(PlannerSpec(name, p.dynamics, p.name))
+        if self.sweep:
+            for y in self.sweep_yaw:  # validate every magnitude before running anything
+                ShiftConfig(mode="yaw", max_yaw=math.radians(y))
+            for x in self.sweep_xy:
+                ShiftConfig(mode="axis", max_xy=x)
+            settings = tuple(sweep_settings(self.agents, self.sweep_xy, self.sweep_yaw, self.seed))
+        else:
+            settings = (make_setting(self.agents, self.shift, self.max_xy, self.max_yaw_deg, self.seed),)
+        return EvalPlan(self.store, self.split, tuple(specs), settings, self.limit, self.batch, self.sweep)
 
 
-def evaluate(
-    plan: EvalPlan, out: Path, device: str, progress: Callable[[str, int, int], None] | None = None
-) -> list[dict]:
+def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
+    """Evaluate into cfg.out (resuming finished runs); returns the summary rows."""
+    return evaluate(cfg.plan(), cfg.out, cfg.device, progress)
+
+
+def report(rows: list[dict], out: Path) -> str:
+    timing = json.loads((Path(out) / "timing.json").read_text())
+    rate = timing["episodes"] / timing["seconds"] if timing["seconds"] else float("nan")
+    sweep = ", sweep.png/svg" if (Path(out) / "sweep.png").is_file() else ""
+    return (
+        markdown_table(rows)
+        + f"{timing['episodes']} episodes simulated in {timing['seconds']:.1f} s ({rate:.1f} episodes/s)\n"
+        + f"wrote {out}/episodes.parquet, summary.md/csv/json{sweep}"
+    )
+
+
+def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None = None) -> list[dict]:
     """Run every (planner, setting) of the plan into `out`; returns the summary rows."""
     reader = ScenarioStore(plan.store)
     if plan.split not in reader.splits:
@@ -239,7 +279,7 @@ def evaluate(
     # The batch size and device do not change results: they stay out of the fingerprint.
     key = fingerprint({"plan": plan.to_dict(), "ids": ids, "manifest": manifest})
     out = Path(out)
-    _check_out(out, key)
+    claim_output_dir(out, "config.json", key, "an evaluation")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", {
         "fingerprint": key, **plan.to_dict(), "scenarios": len(ids), "store_manifest_sha256": manifest,
@@ -278,8 +318,6 @@ def evaluate(
         pq.write_table(all_episodes, tmp)
     write_summaries(out, rows)
     if plan.sweep:
-        from pipeline.sweep_plot import plot_sweep
-
         plot_sweep(rows, out / "sweep")
     write_json_atomic(out / "timing.json", {"runs": len(rows), "episodes": all_episodes.num_rows,
                                             "seconds": round(float(np.nansum(timings)), 3)})  # fmt: skip
@@ -314,19 +352,3 @@ def write_summaries(out: Path, rows: list[dict]) -> None:
         tmp.write_text(markdown_table(rows))
     with atomic_path(out / "summary.csv") as tmp:
         pacsv.write_csv(pa.Table.from_pylist(rows), tmp)
-
-
-def parse_float_list(text: str, name: str) -> list[float]:
-    try:
-        values = [float(v) for v in re.split(r"[,\s]+", text.strip()) if v]
-    except ValueError:
-        raise InputError(f"{name}: expected comma-separated numbers, got {text!r}") from None
-    if not values or any(v < 0 or not math.isfinite(v) for v in values):
-        raise InputError(f"{name}: expected comma-separated non-negative numbers, got {text!r}")
-    return values
-
-
-def check_agents(agents: str) -> str:
-    if agents not in AGENTS:
-        raise InputError(f"unknown agents {agents!r}; expected one of {', '.join(AGENTS)}")
-    return agents

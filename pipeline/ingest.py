@@ -1,366 +1,61 @@
-"""`ecd ingest`: WOMD TFRecords -> Parquet scenario store (one row per scenario).
+"""`ecd ingest`: WOMD TFRecords (or, given no source, the embedded default data) -> the store.
 
-Layout written (docs/store.md):
-    STORE/scenarios/split=<split>/part-<file>-<chunk>.parquet   one unit of work each
-    STORE/_ingest/split=<split>/job-<i>-of-<n>.plan.json        config + inputs of a job
-    STORE/_ingest/split=<split>/job-<i>-of-<n>.json             what a finished job wrote
-    STORE/rejects/split=<split>.jsonl                           records skipped by --skip-bad
-    STORE/manifest.json                                         written last, per split
-
-A unit is up to `records_per_shard` consecutive records of one input file; its shard is
-written to a temp name and renamed, with its rejects in the Parquet footer metadata. A unit
-whose shard exists is done, so a killed run resumes where it stopped and gives the same bytes.
-Multi-machine ingest is a job array: job i of n takes the input files with index % n == i.
+The work itself is pipeline/store/ingest.py (resumable units, atomic shards, manifest last);
+this stage chooses the jobs: the given sources into one split, or the default data's train and
+val splits.
 """
 
 from __future__ import annotations
 
-import json
-from collections.abc import Callable
-from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass, field
-from multiprocessing import get_context
+from dataclasses import dataclass, replace
 from pathlib import Path
 
-import pyarrow as pa
-import pyarrow.parquet as pq
-
-from pipeline.atomic import atomic_path, remove_stale_temps, write_json_atomic
-from pipeline.errors import InputError, RecordLocation
-from pipeline.provenance import code_version, fingerprint
-from pipeline.segments import SegmentConfig
-from pipeline.store_schema import SCHEMA, SCHEMA_VERSION, rows_to_table, scenario_row
-from pipeline.tfrecord import Compression, RecordSpan, expand_sources, open_records, read_span, scan_records
-from pipeline.womd import decode_scenario, fallback_scenario_id
-
-MANIFEST = "manifest.json"
-SPLITS = ("train", "val", "test")
-_META_UNIT = b"ecd.unit"
-_META_REJECTS = b"ecd.rejects"
+from pipeline.store.ingest import IngestConfig, IngestResult
+from pipeline.store.ingest import run as ingest_split
+from pipeline.synthesize import ensure_default_data
+from pipeline.util.defaults import DEFAULT_DATA, DEFAULT_STORE
+from pipeline.util.errors import InputError
+from pipeline.util.progress import Progress
 
 
 @dataclass(frozen=True)
-class IngestConfig:
-    """Everything that determines the store's content (workers do not: any count gives the same bytes)."""
-
-    sources: tuple[str, ...]
-    out: Path
-    split: str = "train"
-    shard_index: int = 0
-    num_shards: int = 1
-    records_per_shard: int = 64
-    skip_bad: bool = False
-    compression: Compression = Compression.AUTO
-    segments: SegmentConfig = field(default_factory=SegmentConfig)
-    row_group_size: int = 16
-    parquet_compression: str = "zstd"
-    parquet_compression_level: int = 3
-
-    def validate(self) -> None:
-        if self.split not in SPLITS:
-            raise InputError(f"unknown split {self.split!r}; expected one of {', '.join(SPLITS)}")
-        if self.num_shards < 1 or not 0 <= self.shard_index < self.num_shards:
-            raise InputError(f"--shard-index must be in [0, --num-shards), got {self.shard_index} of {self.num_shards}")
-        if self.records_per_shard < 1 or self.row_group_size < 1:
-            raise InputError("--records-per-shard and --row-group-size must be positive")
-        if self.segments.route_epsilon < 0 or self.segments.edge_epsilon < 0 or self.segments.max_segment_length < 0:
-            raise InputError("RDP tolerances and --max-segment-length must be >= 0")
-
-    def content_config(self) -> dict:
-        """The part of the config that defines shard content (recorded, compared on resume)."""
-        return {
-            "split": self.split, "records_per_shard": self.records_per_shard, "skip_bad": self.skip_bad,
-            "compression": self.compression.value, "segments": self.segments.to_dict(),
-            "row_group_size": self.row_group_size, "parquet_compression": self.parquet_compression,
-            "parquet_compression_level": self.parquet_compression_level, "schema_version": SCHEMA_VERSION,
-        }  # fmt: skip
+class IngestStageConfig:
+    store: IngestConfig  # sources () = the embedded default data (both splits; its split is ignored)
+    workers: int = 1
+    default_data: Path = DEFAULT_DATA
 
 
-@dataclass(frozen=True)
-class Unit:
-    """Records [first, first + len(spans)) of input file `file_index`, written as one shard."""
-
-    file_index: int
-    chunk: int
-    path: str
-    spans: tuple[RecordSpan, ...]
-    tail_error: InputError | None  # a truncation found by the scan right after these spans
-
-    @property
-    def shard_name(self) -> str:
-        return f"part-{self.file_index:05d}-{self.chunk:05d}.parquet"
-
-
-@dataclass
-class IngestResult:
-    """What `run` did (for the CLI's summary line)."""
-
-    split: str
-    num_scenarios: int
-    num_rejected: int
-    num_shards: int
-    units_done_before: int
-    store_bytes: int
-    finalized: bool
-    manifest: dict | None
-
-
-def split_dir(store: Path, split: str) -> Path:
-    return store / "scenarios" / f"split={split}"
-
-
-def _state_dir(store: Path, split: str) -> Path:
-    return store / "_ingest" / f"split={split}"
-
-
-def _job_name(index: int, count: int) -> str:
-    return f"job-{index:04d}-of-{count:04d}"
-
-
-def read_manifest(store: Path) -> dict | None:
-    path = Path(store) / MANIFEST
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(f"{path}: unreadable store manifest ({exc})") from None
-
-
-def _plan(cfg: IngestConfig, files: list[Path]) -> dict:
-    inputs = [
-        {"file_index": i, "path": str(p), "bytes": p.stat().st_size}
-        for i, p in enumerate(files)
-        if i % cfg.num_shards == cfg.shard_index
-    ]
-    return {"config": cfg.content_config(), "all_inputs": [str(p) for p in files], "inputs": inputs,
-            "shard_index": cfg.shard_index, "num_shards": cfg.num_shards}  # fmt: skip
-
-
-def _check_or_write_plan(cfg: IngestConfig, plan: dict) -> None:
-    """A resumed job must have the same plan; a different one would mix two stores."""
-    manifest = read_manifest(cfg.out)
-    if manifest and cfg.split in manifest.get("splits", {}):
-        done = manifest["splits"][cfg.split]
-        if done.get("plan_fingerprints", {}).get(_job_name(cfg.shard_index, cfg.num_shards)) != fingerprint(plan):
-            raise InputError(
-                f"{cfg.out}: split '{cfg.split}' already exists with other inputs or settings; "
-                "ingest into a new --out (nothing was changed)"
-            )
-    path = _state_dir(cfg.out, cfg.split) / f"{_job_name(cfg.shard_index, cfg.num_shards)}.plan.json"
-    if path.is_file():
-        old = json.loads(path.read_text())
-        if old != plan:
-            diff = next((k for k in ("all_inputs", "inputs", "config") if old.get(k) != plan.get(k)), "config")
-            raise InputError(
-                f"{cfg.out}: an unfinished ingest of split '{cfg.split}' used different {diff}; "
-                "re-run it with the same sources and options, or use a new --out (nothing was changed)"
-            )
+def run(cfg: IngestStageConfig, progress: Progress | None = None) -> list[IngestResult]:
+    """Ingest every job; returns one result per split written."""
+    base = cfg.store
+    if base.sources:
+        jobs = [base]
     else:
-        write_json_atomic(path, plan)
+        jobs = [replace(base, sources=(str(p),), split=s) for s, p in ensure_default_data(cfg.default_data, progress)]
+    results = []
+    for job in jobs:
+        update = (lambda done, total, _s=job.split: progress(f"ingest {_s}", done, total)) if progress else None
+        results.append(ingest_split(job, workers=cfg.workers, progress=update))
+    return results
 
 
-def _scan(job: tuple[int, str, Compression]) -> tuple[int, list[RecordSpan], InputError | None]:
-    index, path, compression = job
-    spans, error = scan_records(path, compression)
-    return index, spans, error
+def report(out: Path, results: list[IngestResult]) -> str:
+    lines = []
+    for r in results:
+        state = "manifest written" if r.finalized else "waiting for the other jobs of the array"
+        lines.append(
+            f"{out}: split={r.split}: {r.num_scenarios} scenarios, {r.num_rejected} rejected, {r.num_shards} shards "
+            f"({r.units_done_before} already done), {r.store_bytes / 2**20:.2f} MiB; {state}"
+        )
+    return "\n".join(lines)
 
 
-def _units(scans: list[tuple[int, str, list[RecordSpan], InputError | None]], per_shard: int) -> list[Unit]:
-    units = []
-    for file_index, path, spans, error in scans:
-        chunks = [tuple(spans[i : i + per_shard]) for i in range(0, len(spans), per_shard)] or [()]
-        for c, chunk in enumerate(chunks):
-            units.append(Unit(file_index, c, path, chunk, error if c == len(chunks) - 1 else None))
-    return units
-
-
-def _reject(location: RecordLocation, err: InputError) -> dict:
-    return {"file": location.path, "record": location.record, "offset": location.offset,
-            "feature": err.feature, "error": err.reason}  # fmt: skip
-
-
-def process_unit(unit: Unit, cfg: IngestConfig) -> tuple[str, int, int]:
-    """Decode, validate and convert a unit's records; write its shard atomically.
-
-    Returns (shard name, rows, rejects). Raises InputError on the first bad record unless
-    cfg.skip_bad, in which case bad records are listed in the shard's footer metadata.
-    """
-    rows, rejects = [], []
-    if unit.spans:
-        with open_records(unit.path, cfg.compression) as f:
-            for span in unit.spans:
-                where = RecordLocation(unit.path, span.index, span.offset)
-                try:
-                    data = read_span(f, unit.path, span)
-                    scenario = decode_scenario(data, fallback_scenario_id(unit.path, span.index))
-                    rows.append(scenario_row(scenario, unit.path, span.index, cfg.segments))
-                except InputError as err:
-                    err = err if err.location is not None else err.at(where)
-                    if not cfg.skip_bad:
-                        raise err from None
-                    rejects.append(_reject(err.location or where, err))
-    if unit.tail_error is not None:
-        if not cfg.skip_bad:
-            raise unit.tail_error
-        rejects.append(_reject(unit.tail_error.location or RecordLocation(unit.path), unit.tail_error))
-    table = rows_to_table(rows)
-    meta = {
-        _META_UNIT: json.dumps(
-            {
-                "file_index": unit.file_index,
-                "chunk": unit.chunk,
-                "path": unit.path,
-                "first_record": unit.spans[0].index if unit.spans else None,
-                "num_records": len(unit.spans),
-            },
-            sort_keys=True,
-        ).encode(),
-        _META_REJECTS: json.dumps(rejects, sort_keys=True).encode(),
-    }
-    table = table.replace_schema_metadata(meta)
-    target = split_dir(cfg.out, cfg.split) / unit.shard_name
-    with atomic_path(target) as tmp:
-        pq.write_table(
-            table, tmp, row_group_size=cfg.row_group_size, compression=cfg.parquet_compression,
-            compression_level=cfg.parquet_compression_level, use_dictionary=["scenario_id", "source_file"],
-            write_statistics=["scenario_id", "num_objects", "num_valid_current"],
-            use_byte_stream_split=[f.name for f in SCHEMA if _is_float_list(f)],
-        )  # fmt: skip
-    return unit.shard_name, len(rows), len(rejects)
-
-
-def _is_float_list(f: pa.Field) -> bool:
-    return pa.types.is_list(f.type) and pa.types.is_float32(f.type.value_type)
-
-
-def _shard_record(path: Path) -> dict:
-    md = pq.read_metadata(path)
-    kv = md.metadata or {}
-    return {
-        "path": str(path.relative_to(path.parent.parent.parent)),
-        "rows": md.num_rows,
-        "bytes": path.stat().st_size,
-        "unit": json.loads(kv[_META_UNIT]),
-        "rejects": json.loads(kv[_META_REJECTS]),
-    }
-
-
-def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None] | None = None) -> IngestResult:
-    """Ingest this job's share of cfg.sources. `progress(done_records, total_records)` is optional."""
-    cfg.validate()
-    files = expand_sources(list(cfg.sources))
-    plan = _plan(cfg, files)
-    _check_or_write_plan(cfg, plan)
-    out_dir = split_dir(cfg.out, cfg.split)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    mine = [(item["file_index"], item["path"]) for item in plan["inputs"]]
-    for file_index, _ in mine:
-        remove_stale_temps(out_dir, prefix=f"part-{file_index:05d}-")
-
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) if workers > 1 else None
-    try:
-        scan_jobs = [(i, p, cfg.compression) for i, p in mine]
-        scanned = list(pool.map(_scan, scan_jobs)) if pool else [_scan(j) for j in scan_jobs]
-        scans = []
-        for (i, path), (_, spans, error) in zip(mine, scanned, strict=True):
-            if error is not None and not cfg.skip_bad:
-                raise error
-            scans.append((i, path, spans, error))
-        units = _units(scans, cfg.records_per_shard)
-        todo = [u for u in units if not (out_dir / u.shard_name).is_file()]
-        total = sum(len(u.spans) for u in units)
-        done = total - sum(len(u.spans) for u in todo)
-        if progress:
-            progress(done, total)
-        if pool:
-            futures: dict[Future, Unit] = {pool.submit(process_unit, u, cfg): u for u in todo}
-            pending = set(futures)
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                for fut in finished:
-                    if fut.exception() is not None:
-                        for other in pending:
-                            other.cancel()
-                        raise fut.exception()  # type: ignore[misc]
-                    done += len(futures[fut].spans)
-                    if progress:
-                        progress(done, total)
-        else:
-            for u in todo:
-                process_unit(u, cfg)
-                done += len(u.spans)
-                if progress:
-                    progress(done, total)
-    finally:
-        if pool:
-            pool.shutdown(wait=True, cancel_futures=True)
-
-    shards = [_shard_record(out_dir / u.shard_name) for u in units]
-    inputs = [
-        {**item, "records": len(spans), "truncated": error is not None}
-        for item, (_, _, spans, error) in zip(plan["inputs"], scans, strict=True)
-    ]
-    job = {"plan_fingerprint": fingerprint(plan), "inputs": inputs, "shards": shards}
-    write_json_atomic(_state_dir(cfg.out, cfg.split) / f"{_job_name(cfg.shard_index, cfg.num_shards)}.json", job)
-    manifest = _finalize(cfg)
-    return IngestResult(
-        split=cfg.split,
-        num_scenarios=sum(s["rows"] for s in shards),
-        num_rejected=sum(len(s["rejects"]) for s in shards),
-        num_shards=len(shards),
-        units_done_before=len(units) - len(todo),
-        store_bytes=sum(s["bytes"] for s in shards),
-        finalized=manifest is not None,
-        manifest=manifest,
-    )
-
-
-def _finalize(cfg: IngestConfig) -> dict | None:
-    """When every job of the array has finished: check ids, write rejects and the manifest."""
-    state = _state_dir(cfg.out, cfg.split)
-    jobs = []
-    for i in range(cfg.num_shards):
-        name = _job_name(i, cfg.num_shards)
-        path = state / f"{name}.json"
-        if not path.is_file():
-            return None
-        jobs.append((name, json.loads(path.read_text())))
-    shards = sorted((s for _, j in jobs for s in j["shards"]), key=lambda s: s["path"])
-    inputs = sorted((x for _, j in jobs for x in j["inputs"]), key=lambda x: x["file_index"])
-    rejects = [r for s in shards for r in s["rejects"]]
-    seen: dict[str, str] = {}
-    for s in shards:
-        ids = pq.read_table(cfg.out / s["path"], columns=["scenario_id", "source_file", "source_record"])
-        for sid, src, rec in zip(*(ids.column(c).to_pylist() for c in ids.column_names), strict=True):
-            if sid in seen:
-                raise InputError(
-                    f"{src}: record {rec}: duplicate scenario id {sid!r} (first seen in {seen[sid]}); "
-                    "the store keeps its shards but has no manifest for this split"
-                )
-            seen[sid] = f"{src} record {rec}"
-    rejects_path = Path("rejects") / f"split={cfg.split}.jsonl"
-    with atomic_path(cfg.out / rejects_path) as tmp:
-        tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rejects))
-    entry = {
-        "num_scenarios": len(seen),
-        "num_rejected": len(rejects),
-        "num_bytes": sum(s["bytes"] for s in shards),
-        "shards": [{k: s[k] for k in ("path", "rows", "bytes")} for s in shards],
-        "inputs": inputs,
-        "input_bytes": sum(x["bytes"] for x in inputs),
-        "rejects_report": str(rejects_path),
-        "config": cfg.content_config(),
-        "num_jobs": cfg.num_shards,
-        "plan_fingerprints": {name: j["plan_fingerprint"] for name, j in jobs},
-        "code_version": code_version(),
-    }
-    manifest = read_manifest(cfg.out) or {
-        "format": "ecd-scenario-store",
-        "schema_version": SCHEMA_VERSION,
-        "splits": {},
-    }
-    manifest["splits"][cfg.split] = entry
-    manifest["schema"] = {f.name: str(f.type) for f in SCHEMA}
-    write_json_atomic(cfg.out / MANIFEST, manifest)
-    return manifest
+def ensure_store(store: Path, progress: Progress | None = None) -> Path:
+    """The default store path is filled from the embedded data on first use; others must exist."""
+    if (Path(store) / "manifest.json").is_file():
+        return store
+    if Path(store) != DEFAULT_STORE:
+        raise InputError(f"{store}: not a scenario store (no manifest.json); run `ecd ingest` first")
+    print(f"{store}: ingesting the embedded default data first", flush=True)
+    run(IngestStageConfig(IngestConfig(sources=(), out=Path(store))), progress)
+    return store

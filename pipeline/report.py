@@ -5,7 +5,7 @@ output directories. Within each setting (agents + shift), the baseline row (the 
 `--baseline`) is compared with every other row on the episodes both share: same scenario id,
 and the same applied shift (checked: shifts are a function of scenario, seed and setting only, so
 a mismatch means the runs are not comparable and is reported as an error). Differences are
-means of per-episode differences with 95 % intervals (pipeline/stats.py); "n.s." marks those
+means of per-episode differences with 95 % intervals (pipeline/util/stats.py); "n.s." marks those
 whose interval contains 0.
 """
 
@@ -19,10 +19,11 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from pipeline.atomic import atomic_path
-from pipeline.errors import InputError
-from pipeline.evaluate import FLAG_OF, METRICS, summarize
-from pipeline.stats import paired_difference
+from pipeline.evaluate import METRICS, summarize
+from pipeline.util.atomic import atomic_path
+from pipeline.util.errors import InputError
+from pipeline.util.stats import paired_difference
+from sim.rollout import EPISODE_METRICS
 
 
 @dataclass
@@ -53,7 +54,8 @@ def load_groups(run_dirs: list[Path]) -> list[Group]:
         except Exception as exc:
             raise InputError(f"{path}: unreadable episodes table ({exc})") from None
         keys = ("planner", "dynamics", "agents", "setting")
-        missing = [k for k in (*keys, "scenario_id", "progress", *FLAG_OF.values()) if k not in table.column_names]
+        need = (*keys, "scenario_id", *EPISODE_METRICS.values())
+        missing = [k for k in need if k not in table.column_names]
         if missing:
             raise InputError(f"{path}: missing column {missing[0]!r}")
         combos = table.select(list(keys)).to_pylist()
@@ -87,7 +89,7 @@ def _paired(base: Group, other: Group) -> dict[str, object]:
                 )
     out: dict[str, object] = {"paired": len(pairs)}
     for m in METRICS:
-        col = "progress" if m == "PR" else FLAG_OF[m]
+        col = EPISODE_METRICS[m]
         va = base.episodes.column(col).to_numpy().astype(np.float64)[ia] * 100
         vb = other.episodes.column(col).to_numpy().astype(np.float64)[ib] * 100
         out[m] = paired_difference(vb, va)
@@ -163,3 +165,20 @@ def write_report(rows: list[dict], out: Path) -> tuple[Path, Path]:
     with atomic_path(csv) as tmp:
         pacsv.write_csv(pa.Table.from_pylist(rows), tmp)
     return md, csv
+
+
+@dataclass(frozen=True)
+class ReportConfig:
+    runs: tuple[Path, ...]  # `ecd eval` output directories
+    baseline: str | None = None  # planner (name or name-dynamics) compared with the others; default: the first
+    out: Path | None = None  # also write OUT.md and OUT.csv
+
+
+def run(cfg: ReportConfig) -> str:
+    """The comparison table (markdown), written to cfg.out too when given."""
+    rows = compare(load_groups(list(cfg.runs)), cfg.baseline)
+    text = markdown(rows)
+    if cfg.out is not None:
+        md, csv = write_report(rows, cfg.out)
+        text += f"wrote {md} and {csv}\n"
+    return text.rstrip("\n")

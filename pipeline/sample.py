@@ -8,16 +8,29 @@ is the next stage: SPEC §6.)
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import write_json_atomic
-from pipeline.errors import InputError
-from pipeline.evaluate import store_hash
-from pipeline.loader import ScenarioStore
+from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.util.atomic import write_json_atomic
+from pipeline.util.errors import InputError
 
-METHODS = ("random",)
+
+class Method(StrEnum):
+    RANDOM = "random"
+
+
+@dataclass(frozen=True)
+class SampleConfig:
+    store: Path
+    out: Path  # the subset manifest (JSON)
+    method: Method = Method.RANDOM
+    k: int = 400
+    split: str = "train"
+    seed: int = 0
 
 
 def random_subset(ids: list[str], k: int, seed: int) -> list[str]:
@@ -29,13 +42,16 @@ def random_subset(ids: list[str], k: int, seed: int) -> list[str]:
     return [ids[i] for i in chosen]
 
 
-def write_subset(store: Path, split: str, method: str, k: int, seed: int, out: Path) -> dict:
-    if method not in METHODS:
-        raise InputError(f"unknown sampling method {method!r}; this version has: {', '.join(METHODS)}")
-    ids = ScenarioStore(store).ids(split)
+def run(cfg: SampleConfig) -> dict:
+    """Write the subset manifest; returns it."""
+    ids = ScenarioStore(cfg.store).ids(cfg.split)
     manifest = {
-        "method": method, "k": k, "seed": seed, "store": str(store), "split": split,
-        "store_manifest_sha256": store_hash(store), "ids": random_subset(ids, k, seed),
+        "method": str(cfg.method), "k": cfg.k, "seed": cfg.seed, "store": str(cfg.store), "split": cfg.split,
+        "store_manifest_sha256": store_hash(cfg.store), "ids": random_subset(ids, cfg.k, cfg.seed),
     }  # fmt: skip
-    write_json_atomic(Path(out), manifest)
+    write_json_atomic(Path(cfg.out), manifest)
     return manifest
+
+
+def report(cfg: SampleConfig, manifest: dict) -> str:
+    return f"wrote {cfg.out}: {len(manifest['ids'])} of split {cfg.split!r} ({cfg.method}, seed {cfg.seed})"

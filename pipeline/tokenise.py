@@ -17,8 +17,8 @@ same directory are refused.
 
 from __future__ import annotations
 
+import hashlib
 import json
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,19 +27,46 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from model.checkpoint import load_layout
 from model.tokens import TOKEN_WIDTH, TokenLayout, observe
-from pipeline.atomic import atomic_path, write_json_atomic
-from pipeline.errors import InputError
-from pipeline.evaluate import store_hash
-from pipeline.loader import ScenarioStore
-from pipeline.provenance import code_version, fingerprint
+from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.errors import InputError
+from pipeline.util.outdir import claim_output_dir
+from pipeline.util.progress import Progress, report
+from pipeline.util.provenance import code_version, fingerprint
 from sim.config import SimConfig
+from sim.dynamics import Dynamics
 from sim.env import Simulator
 from sim.expert import log_actions
 
 FORMAT = "ecd-tokens"
-ACTION_SPACES = {"bicycle": "bicycle", "waypoints": "delta"}  # CLI name -> simulator dynamics
-ACTION_NAMES = {"bicycle": ("accel", "curvature"), "waypoints": ("dx", "dy", "dyaw")}
+
+
+@dataclass(frozen=True)
+class TokeniseConfig:
+    store: Path
+    split: str = "train"
+    dynamics: Dynamics = Dynamics.BICYCLE  # action space of the expert labels
+    subset: Path | None = None  # subset manifest (JSON with "ids", or one id per line)
+    out: Path | None = None  # default: STORE/tokens/SPLIT-DYNAMICS[-noego][-SUBSETHASH]
+    chunk: int = 32  # scenarios per shard
+    ego_token: bool = True  # delta: include the ego token (SPEC omits it; docs/model.md)
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
+        if self.dynamics is Dynamics.BICYCLE and not self.ego_token:
+            raise InputError("--no-ego-token is for delta only (the bicycle model always has the ego token)")
+
+    @property
+    def target(self) -> Path:
+        return self.out or default_token_dir(self.store, self.split, self.dynamics, self.subset, self.ego_token)
+
+
+def default_token_dir(store: Path, split: str, dynamics: Dynamics, subset: Path | None, ego_token: bool = True) -> Path:
+    tag = f"-{hashlib.sha256(str(Path(subset).resolve()).encode()).hexdigest()[:8]}" if subset else ""
+    return Path(store) / "tokens" / f"{split}-{dynamics}{'' if ego_token else '-noego'}{tag}"
 
 
 @dataclass(frozen=True)
@@ -79,11 +106,11 @@ def _schema(layout: TokenLayout, d: int) -> pa.Schema:
     ])  # fmt: skip
 
 
-def tokenise_chunk(reader: ScenarioStore, split: str, ids: list[str], action_space: str, layout: TokenLayout, device):
+def tokenise_chunk(reader: ScenarioStore, split: str, ids: list[str], dynamics: Dynamics, layout: TokenLayout, device):
     """pa.Table of every valid (scenario, t) row of the scenarios `ids`."""
     sc = reader.load(split, ids, device=device)
-    sim = Simulator(sc, SimConfig(dynamics="delta", agents="log", end_on_arrival=False))
-    actions, ok = log_actions(sc.log, ACTION_SPACES[action_space])  # (B, A, T-1, d), (B, A, T-1)
+    sim = Simulator(sc, SimConfig(dynamics=Dynamics.DELTA, agents="log", end_on_arrival=False))
+    actions, ok = log_actions(sc.log, dynamics)  # (B, A, T-1, d), (B, A, T-1)
     b, s = sim.bidx, sim.sdc
     sdc_actions, sdc_ok = actions[b, s], ok[b, s]  # (B, T-1, d), (B, T-1)
     state = sim.reset()
@@ -113,20 +140,9 @@ def tokenise_chunk(reader: ScenarioStore, split: str, ids: list[str], action_spa
     )  # fmt: skip
 
 
-def tokenise_store(
-    store: Path,
-    split: str,
-    action_space: str,
-    out: Path,
-    subset: Path | None = None,
-    chunk: int = 32,
-    device: str = "cpu",
-    progress: Callable[[int, int], None] | None = None,
-    ego_token: bool = True,
-) -> dict:
-    """Write the shards and manifest; returns the manifest."""
-    if action_space not in ACTION_SPACES:
-        raise InputError(f"unknown dynamics {action_space!r}; expected bicycle or waypoints")
+def run(cfg: TokeniseConfig, progress: Progress | None = None) -> dict:
+    """Write the shards and manifest into cfg.target (resuming finished shards); returns the manifest."""
+    store, split, subset, dynamics, out = cfg.store, cfg.split, cfg.subset, cfg.dynamics, Path(cfg.target)
     reader = ScenarioStore(store)
     if split not in reader.splits:
         raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
@@ -138,34 +154,27 @@ def tokenise_store(
         if missing:
             raise InputError(f"{subset}: scenario id {missing[0]!r} is not in split {split!r} of {store}")
         ids = wanted
-    layout = TokenLayout.for_dynamics(ACTION_SPACES[action_space], ego_token=ego_token)
-    chunks = [ids[i : i + chunk] for i in range(0, len(ids), chunk)]
+    layout = TokenLayout.for_dynamics(dynamics, ego_token=cfg.ego_token)
+    chunks = [ids[i : i + cfg.chunk] for i in range(0, len(ids), cfg.chunk)]
     plan = {
         "format": FORMAT, "store": str(store), "split": split, "store_manifest_sha256": store_hash(store),
-        "subset": str(subset) if subset else None, "dynamics": action_space,
-        "sim_dynamics": ACTION_SPACES[action_space], "action_names": list(ACTION_NAMES[action_space]),
+        "subset": str(subset) if subset else None, "dynamics": str(dynamics),
+        "action_names": list(dynamics.action_names),
         "layout": layout.to_dict(), "chunks": chunks,
     }  # fmt: skip
     key = fingerprint(plan)
-    out = Path(out)
-    plan_path = out / "plan.json"
-    if plan_path.is_file():
-        if json.loads(plan_path.read_text()).get("fingerprint") != key:
-            raise InputError(f"{out}: holds tokens made with different arguments; choose another --out")
-    elif out.exists() and any(out.iterdir()):
-        raise InputError(f"{out}: exists and is not an ecd token directory; choose another --out")
+    claim_output_dir(out, "plan.json", key, "tokens")
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(plan_path, {**plan, "fingerprint": key})
+    write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
     rows = []
     for k, part_ids in enumerate(chunks):
         path = out / f"part-{k:05d}.parquet"
         if not path.is_file():
-            table = tokenise_chunk(reader, split, part_ids, action_space, layout, device)
+            table = tokenise_chunk(reader, split, part_ids, dynamics, layout, cfg.device)
             with atomic_path(path) as tmp:
                 pq.write_table(table, tmp, compression="zstd")
         rows.append(pq.read_metadata(path).num_rows)
-        if progress:
-            progress(k + 1, len(chunks))
+        report(progress, f"tokenise {split} ({dynamics})", k + 1, len(chunks))
     manifest = {
         **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
         "shards": [f"part-{k:05d}.parquet" for k in range(len(chunks))], "rows": rows, "total_rows": sum(rows),
@@ -182,14 +191,18 @@ def read_manifest(path: Path) -> dict:
     data = json.loads(man.read_text())
     if data.get("format") != FORMAT:
         raise InputError(f"{man}: not an ecd token manifest")
+    try:
+        data["dynamics"] = Dynamics(data.get("dynamics"))
+    except ValueError:
+        raise InputError(f"{man}: unknown dynamics {data.get('dynamics')!r} (an older ecd's? re-tokenise)") from None
+    data["layout"] = load_layout(data.get("layout", {}), man)
     return data
 
 
 def load_shards(path: Path, ids: set[str] | None = None) -> TokenShards:
     """All rows (optionally of the scenarios `ids`) into memory."""
     manifest = read_manifest(path)
-    layout = TokenLayout(**manifest["layout"])
-    n = layout.num_tokens
+    n = manifest["layout"].num_tokens
     tokens, masks, actions, sids, ts = [], [], [], [], []
     for name in manifest["shards"]:
         file = Path(path) / name

@@ -19,7 +19,10 @@ of it (the same number on every rank), and gradients are averaged. Rank 0 writes
     RUN/best/                    the checkpoint with the best closed-loop validation AR so far
     RUN/ranks/rank-K.json        each rank's final weight digest (identical across ranks)
 
-`--resume` continues from RUN/checkpoint with the same configuration (a changed one is refused).
+`--resume` continues from RUN/checkpoint with the same configuration (a changed one is refused),
+from the optimiser step where the run stopped, with the RNG states saved there: an interrupted and
+resumed run ends with the same weights as an uninterrupted one. How long one invocation runs
+(`max_minutes`, `stop_after_steps`) is not part of the configuration.
 """
 
 from __future__ import annotations
@@ -30,61 +33,101 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from model.checkpoint import LearnedPlanner, load_trainer, save_checkpoint
-from model.network import ACTION_DIM, ACTION_HIGH, ACTION_LOW, PRESETS, EasyChauffeur, compact
-from model.tokens import LAYOUT_VERSION, TokenLayout
-from pipeline.atomic import atomic_path, write_json_atomic
-from pipeline.errors import InputError
-from pipeline.provenance import code_version, fingerprint
+from model.checkpoint import load_model, load_trainer, save_checkpoint
+from model.network import PRESETS, EasyChauffeur, compact
+from model.planner import LearnedPlanner
+from model.tokens import TokenLayout
+from pipeline.evaluate import Setting, run_episodes, summarize
+from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.tokenise import TokeniseConfig, load_shards, read_manifest
+from pipeline.tokenise import run as tokenise
+from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.errors import InputError
+from pipeline.util.outdir import claim_output_dir
+from pipeline.util.progress import Progress
+from pipeline.util.provenance import code_version, fingerprint
+from sim.config import Agents
+from sim.dynamics import Dynamics
+from sim.shift import ShiftConfig
 
-DEFAULT_WEIGHTS = {"bicycle": (1.0, 5.0), "waypoints": (1.0, 50.0, 50.0)}
-LOSS_UNITS = ("normalized", "raw")
-LR_SCHEDULES = ("constant", "cosine")
+DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
+
+
+class Policy(StrEnum):
+    IL = "il"  # behaviour cloning (this module); PPO lands next
+
+
+class LossUnits(StrEnum):
+    NORMALIZED = "normalized"  # weights apply to actions / half their range (Waymax's normalize_actions)
+    RAW = "raw"
+
+
+class LrSchedule(StrEnum):
+    CONSTANT = "constant"  # the paper
+    COSINE = "cosine"  # to 0 over all epochs' steps
+
+
+@dataclass(frozen=True)
+class RunControl:
+    """Where the data and run live and how long this invocation may go: not part of the training
+    configuration's fingerprint (a resumed run may change them)."""
+
+    store: Path
+    out: Path
+    split: str = "train"
+    subset: Path | None = None
+    tokens: Path | None = None  # default STORE/tokens/SPLIT-DYNAMICS (made if missing)
+    resume: bool = False
+    device: str = "cpu"
+    max_minutes: float | None = None  # stop (and save) after this much training time
+    stop_after_steps: int | None = None  # stop (and save) after this many optimiser steps in this invocation
 
 
 @dataclass(frozen=True)
 class ILConfig:
-    dynamics: str = "bicycle"  # action space: bicycle or waypoints
+    dynamics: Dynamics = Dynamics.BICYCLE
     preset: str = "paper"
     lr: float = 1e-4
-    lr_schedule: str = "constant"  # constant (paper) or cosine (to 0 over all epochs' steps)
+    lr_schedule: LrSchedule = LrSchedule.CONSTANT
     warmup_steps: int = 0  # linear warm-up from 0 to lr over this many optimiser steps
     epochs: int = 5
     batch_size: int = 3000  # samples per optimiser step per process
     weights: tuple[float, ...] = ()  # empty: the paper's for the action space
-    loss_units: str = "normalized"  # weights apply to actions / half their range, or to raw actions
+    loss_units: LossUnits = LossUnits.NORMALIZED
     seed: int = 0
     val_every: int = 1  # closed-loop validation every n epochs (0: never)
     val_split: str = "val"
     val_limit: int | None = None
-    val_agents: str = "log"
-    max_minutes: float | None = None  # stop (and save) after this much training time
+    val_agents: Agents = Agents.LOG
     ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
+    dropout: float | None = None  # override the preset's dropout (None: the preset's)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.dynamics == "bicycle" and not self.ego_token:
-            raise InputError("--no-ego-token is for waypoints only (the bicycle model always has the ego token)")
-        if self.dynamics not in DEFAULT_WEIGHTS:
-            raise InputError(f"unknown dynamics {self.dynamics!r}; expected bicycle or waypoints")
+        object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
+        object.__setattr__(self, "val_agents", Agents.parse(self.val_agents))
+        if self.dynamics is Dynamics.BICYCLE and not self.ego_token:
+            raise InputError("--no-ego-token is for delta only (the bicycle model always has the ego token)")
         if self.preset not in PRESETS:
             raise InputError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
-        if self.weights and len(self.weights) != ACTION_DIM[self.dynamics]:
-            raise InputError(f"--weights needs {ACTION_DIM[self.dynamics]} numbers for {self.dynamics}")
+        if self.weights and len(self.weights) != self.dynamics.action_dim:
+            raise InputError(f"--weights needs {self.dynamics.action_dim} numbers for {self.dynamics}")
         if self.lr <= 0 or self.epochs < 1 or self.batch_size < 1:
             raise InputError("--lr must be > 0, --epochs and --batch-size >= 1")
-        if self.loss_units not in LOSS_UNITS:
-            raise InputError(f"unknown --loss-units {self.loss_units!r}; expected one of {', '.join(LOSS_UNITS)}")
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise InputError(f"unknown --lr-schedule {self.lr_schedule!r}; expected one of {', '.join(LR_SCHEDULES)}")
+        for name, kind in (("loss_units", LossUnits), ("lr_schedule", LrSchedule)):
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                flag, choices = name.replace("_", "-"), ", ".join(k.value for k in kind)
+                raise InputError(f"unknown --{flag} {getattr(self, name)!r}; expected {choices}") from None
         if self.warmup_steps < 0:
             raise InputError("--warmup-steps must be >= 0")
 
@@ -97,7 +140,7 @@ class ILConfig:
         """The weights per raw action unit: w_d / (half the range of dimension d) if normalised."""
         if self.loss_units == "raw":
             return tuple(self.loss_weights)
-        half = [(h - lo) / 2 for lo, h in zip(ACTION_LOW[self.dynamics], ACTION_HIGH[self.dynamics], strict=True)]
+        half = [(h - lo) / 2 for lo, h in zip(self.dynamics.action_low, self.dynamics.action_high, strict=True)]
         return tuple(w / r for w, r in zip(self.loss_weights, half, strict=True))
 
     def to_dict(self) -> dict:
@@ -212,10 +255,6 @@ def _best_ar(run: Path) -> float:
 
 
 def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: Path, device) -> dict:
-    from pipeline.evaluate import Setting, run_episodes, summarize
-    from pipeline.loader import ScenarioStore
-    from sim.shift import ShiftConfig
-
     reader = ScenarioStore(store)
     ids = reader.ids(cfg.val_split)
     ids = ids[: cfg.val_limit] if cfg.val_limit else ids
@@ -224,72 +263,47 @@ def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: P
     return {m: round(e.value, 4) for m, e in summarize(table).items()} | {"episodes": table.num_rows}
 
 
-def train_il(
-    cfg: ILConfig,
-    store: Path,
-    tokens_dir: Path,
-    out: Path,
-    resume: bool = False,
-    device: str = "cpu",
-    progress: Callable[[int, int, float], None] | None = None,
-    split: str = "train",
-    subset: Path | None = None,
-) -> dict:
+def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) -> dict:
     """Train; returns the final summary (also RUN/summary.json). Tokenises `split` (or the
-    subset) into tokens_dir first when it holds no shards yet."""
-    from pipeline.evaluate import store_hash
-    from pipeline.tokenise import load_shards, read_manifest, tokenise_store
-
-    dist = init_distributed(device)
+    subset) into the token directory first when it holds no shards yet."""
+    store, out, resume, subset = control.store, Path(control.out), control.resume, control.subset
+    tokenise_cfg = TokeniseConfig(store, control.split, cfg.dynamics, subset, control.tokens, ego_token=cfg.ego_token)
+    tokens_dir = tokenise_cfg.target
+    dist = init_distributed(control.device)
     if dist.main and not (Path(tokens_dir) / "manifest.json").is_file():
-        tokenise_store(store, split, cfg.dynamics, tokens_dir, subset, ego_token=cfg.ego_token)
+        tokenise(tokenise_cfg)
     dist.barrier()
     manifest = read_manifest(tokens_dir)
     if subset is not None and manifest.get("subset") != str(subset):
         raise InputError(f"{tokens_dir}: tokens were made for subset {manifest.get('subset')}, not {subset}")
     if manifest["dynamics"] != cfg.dynamics:
         raise InputError(f"{tokens_dir}: tokens carry {manifest['dynamics']} actions, the model is {cfg.dynamics}")
-    try:
-        layout = TokenLayout(**manifest["layout"])
-    except TypeError as exc:
-        raise InputError(f"{tokens_dir}: unknown token layout ({exc})") from None
-    if layout.version != LAYOUT_VERSION:
-        raise InputError(f"{tokens_dir}: token layout version {layout.version}, this ecd reads {LAYOUT_VERSION}")
+    layout = manifest["layout"]
     if layout.ego != cfg.ego_token:
         raise InputError(f"{tokens_dir}: tokens {'with' if layout.ego else 'without'} the ego token do not match --"
                          f"{'' if cfg.ego_token else 'no-'}ego-token")  # fmt: skip
     key = fingerprint({"config": cfg.to_dict(), "tokens": manifest["fingerprint"], "store": store_hash(store)})
-    out = Path(out)
     cfg_path = out / "config.json"
-    if cfg_path.is_file():
-        old = json.loads(cfg_path.read_text())
-        if not resume:
-            raise InputError(f"{out}: holds a training run; pass --resume to continue it or choose another --out")
-        if old.get("fingerprint") != key:
-            raise InputError(f"{out}: --resume with a different configuration or data (the run's config.json differs)")
-    elif resume:
-        raise InputError(f"{out}: nothing to resume (no config.json)")
-    elif out.exists() and any(out.iterdir()):
-        raise InputError(f"{out}: exists and is not an ecd training run; choose another --out")
+    claim_output_dir(out, "config.json", key, "a training run", resume=resume)
     dist.barrier()
 
     data = load_shards(tokens_dir)
     if data.tokens.shape[0] < dist.world:
         raise InputError(f"{tokens_dir}: {data.tokens.shape[0]} samples are too few for {dist.world} processes")
     torch.manual_seed(cfg.seed)
-    model = EasyChauffeur(cfg.preset, cfg.dynamics).to(dist.device)
+    model = EasyChauffeur(cfg.preset, cfg.dynamics, cfg.dropout).to(dist.device)
     for head in (model.policy_head, model.value_head):  # PPO heads: not trained by IL
         head.requires_grad_(False)
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
-    epoch0, step, samples = 0, 0, 0
+    epoch0, step0_in_epoch, step, samples = 0, 0, 0, 0
     if resume:
-        from model.checkpoint import load_model
-
         loaded, _, _ = load_model(out / "checkpoint")
         model.load_state_dict(loaded.state_dict())
         trainer = load_trainer(out / "checkpoint")
         opt.load_state_dict(trainer["optimizer"])
         epoch0, step, samples = int(trainer["epoch"]), int(trainer["step"]), int(trainer["samples"])
+        step0_in_epoch = int(trainer.get("epoch_step", 0))
+        _set_rng_states(trainer.get("rng"), dist.device)
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
         if not resume:
@@ -308,13 +322,16 @@ def train_il(
     start = time.perf_counter()
     stopped = False
     done_epochs = epoch0
+    steps_this_run = 0
     for epoch in range(epoch0, cfg.epochs):
         g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
         perm = torch.randperm(m, generator=g)[: per_rank * dist.world]
         mine = perm[dist.rank :: dist.world]
         model.train()
         rows = []
-        for k in range(steps_per_epoch):
+        first = step0_in_epoch if epoch == epoch0 else 0
+        k = first
+        for k in range(first, steps_per_epoch):
             idx = mine[k * cfg.batch_size : (k + 1) * cfg.batch_size]
             values, mask = compact(data.tokens[idx], data.mask[idx], layout)
             pred = net(values.to(dist.device), mask.to(dist.device))
@@ -330,23 +347,34 @@ def train_il(
             loss_value = float(loss.detach())  # one device sync per step
             rows.append({"epoch": epoch, "step": step, "samples": samples, "lr": lr, "loss": loss_value,
                          **{f"l1_{i}": float(v) for i, v in enumerate(per_dim)}})  # fmt: skip
+            steps_this_run += 1
             if progress and dist.main:
-                progress(epoch * steps_per_epoch + k + 1, total_steps, loss_value)
-            if cfg.max_minutes is not None:
-                over = torch.tensor([float((time.perf_counter() - start) / 60 >= cfg.max_minutes)])
+                progress(f"train il-{cfg.dynamics} ({cfg.preset}) loss {loss_value:.4f}", step, total_steps)
+            if control.stop_after_steps is not None and steps_this_run >= control.stop_after_steps:
+                stopped = k + 1 < steps_per_epoch or epoch + 1 < cfg.epochs
+                if stopped:
+                    break
+            if control.max_minutes is not None:
+                over = torch.tensor([float((time.perf_counter() - start) / 60 >= control.max_minutes)])
                 if dist.world > 1:  # every rank stops at the same step
                     torch.distributed.all_reduce(over, op=torch.distributed.ReduceOp.MAX)
                 if over.item() > 0:
                     stopped = True
                     break
-        done_epochs = epoch + 1
+        epoch_done = not stopped or k + 1 == steps_per_epoch
+        done_epochs = epoch + 1 if epoch_done else epoch
         if dist.main:
             _append_csv(out / "losses.csv", rows)
             val = None
-            if cfg.val_every and (done_epochs % cfg.val_every == 0 or done_epochs == cfg.epochs or stopped):
+            every = max(cfg.val_every, 1)
+            due = bool(cfg.val_every) and epoch_done and (done_epochs % every == 0 or done_epochs == cfg.epochs)
+            if due or (cfg.val_every and stopped):
+                rng = _rng_states(dist.device)  # validation draws nothing, but keep training's streams exact
                 val = _validate(model, layout, cfg, store, dist.device)
+                _set_rng_states(rng, dist.device)
                 _append_csv(out / "validation.csv", [{"epoch": epoch, "step": step, "samples": samples, **val}])
-            trainer = {"optimizer": opt.state_dict(), "epoch": done_epochs, "step": step, "samples": samples}
+            trainer = {"optimizer": opt.state_dict(), "epoch": done_epochs, "epoch_step": 0 if epoch_done else k + 1,
+                       "step": step, "samples": samples, "rng": _rng_states(dist.device)}  # fmt: skip
             info = {"policy": "il", "epoch": done_epochs, "step": step, "samples": samples, "run": str(out),
                     "fingerprint": key}  # fmt: skip
             save_checkpoint(out / "checkpoint", model, layout, info, trainer)
@@ -370,3 +398,26 @@ def train_il(
         write_json_atomic(out / "summary.json", summary)
     dist.barrier()
     return summary
+
+
+def _rng_states(device: torch.device) -> dict:
+    """The global torch RNG states (dropout draws from them) as tensors (weights_only-loadable)."""
+    states = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        states["cuda"] = torch.cuda.get_rng_state(device)
+    return states
+
+
+def _set_rng_states(states: dict | None, device: torch.device) -> None:
+    if not states:
+        return
+    torch.set_rng_state(states["cpu"])
+    if device.type == "cuda" and "cuda" in states:
+        torch.cuda.set_rng_state(states["cuda"], device)
+
+
+def report(out: Path, summary: dict) -> str:
+    val = summary.get("validation")
+    tail = (f"; validation AR {float(val['AR']):.1f} %, OR {float(val['OR']):.1f} %, CR {float(val['CR']):.1f} %"
+            if val else "")  # fmt: skip
+    return f"{out}: {summary['steps']} steps, {summary['samples']} samples in {summary['seconds']:.0f} s{tail}"

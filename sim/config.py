@@ -3,14 +3,28 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 
-from pipeline.errors import InputError
+from sim.dynamics import Dynamics
 from sim.edges import DEFAULT_CACHE_SIZE
+from sim.errors import UserError
 from sim.idm import IdmParams
+from sim.scenario import CURRENT_STEP, LAST_STEP
 from sim.shift import ShiftConfig
 
-DYNAMICS = ("bicycle", "delta")
-AGENTS = ("log", "reactive")
+
+class Agents(StrEnum):
+    """What drives the non-SDC objects."""
+
+    LOG = "log"  # replay of the log
+    REACTIVE = "reactive"  # IDM route following (sim/idm.py)
+
+    @classmethod
+    def parse(cls, name: str | Agents) -> Agents:
+        try:
+            return cls(name)
+        except ValueError:
+            raise UserError(f"unknown agents {name!r}; expected log or reactive") from None
 
 
 @dataclass(frozen=True)
@@ -31,13 +45,13 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    dynamics: str = "bicycle"  # SDC action space: "bicycle" (a, κ) or "delta" (Δx, Δy, Δyaw)
-    agents: str = "log"  # non-SDC objects: "log" replay or "reactive" IDM route following
+    dynamics: Dynamics = Dynamics.BICYCLE  # SDC action space: bicycle (a, κ) or delta (Δx, Δy, Δyaw)
+    agents: Agents = Agents.LOG  # non-SDC objects: log replay or reactive IDM route following
     idm: IdmParams = field(default_factory=IdmParams)
     shift: ShiftConfig = field(default_factory=ShiftConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
-    first_step: int = 10  # t of the first controlled step (log copied for 0..first_step)
-    last_step: int = 90  # episodes end at t = last_step at the latest
+    first_step: int = CURRENT_STEP  # t of the first controlled step (log copied for 0..first_step)
+    last_step: int = LAST_STEP  # episodes end at t = last_step at the latest
     arrival_progress: float = 0.9  # arrival: PR > this with no collision and no offroad so far
     end_on_arrival: bool = True  # evaluation: an episode ends at arrival (SPEC)
     end_on_collision: bool = False  # PPO may prefer to end episodes at the first collision
@@ -45,18 +59,16 @@ class SimConfig:
     edge_cache_size: int = DEFAULT_CACHE_SIZE  # road-edge points kept per scenario (sim/edges.py)
 
     def __post_init__(self) -> None:
-        if self.dynamics not in DYNAMICS:
-            raise InputError(f"unknown dynamics {self.dynamics!r}; expected one of {', '.join(DYNAMICS)}")
-        if self.agents not in AGENTS:
-            raise InputError(f"unknown agents {self.agents!r}; expected one of {', '.join(AGENTS)}")
+        object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
+        object.__setattr__(self, "agents", Agents.parse(self.agents))
         if not 0 <= self.first_step < self.last_step:
-            raise InputError(f"need 0 <= first_step < last_step, got {self.first_step}, {self.last_step}")
+            raise UserError(f"need 0 <= first_step < last_step, got {self.first_step}, {self.last_step}")
         if self.idm.lookahead <= 1.0:
-            raise InputError(f"IDM look-ahead must exceed 1 m, got {self.idm.lookahead}")
+            raise UserError(f"IDM look-ahead must exceed 1 m, got {self.idm.lookahead}")
 
     @property
     def action_dim(self) -> int:
-        return 2 if self.dynamics == "bicycle" else 3
+        return self.dynamics.action_dim
 
     def to_dict(self) -> dict:
         return asdict(self)

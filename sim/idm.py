@@ -27,9 +27,9 @@ from dataclasses import dataclass
 
 import torch
 
-from sim.dynamics import DT, wrap_angle
+from sim.dynamics import wrap_angle
 from sim.overlap import box_corners, boxes_overlap
-from sim.scenario import _TensorTree
+from sim.scenario import DT, _TensorTree
 
 MIN_GAP = 0.1  # m, keeps (s*/gap)² finite
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from sim.dynamics import DT, KinematicState, bicycle_inverse, wrap_angle
+from sim.dynamics import KinematicState, bicycle_inverse, wrap_angle
+from sim.scenario import DT
 
 MAX_FEASIBLE_ACCEL = 10.4  # m/s²
 MAX_FEASIBLE_CURVATURE = 0.3  # 1/m

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import torch
 
+from sim.scenario import ROAD_EDGE_TYPES
+
 Z_WEIGHT = 2.0  # dz counts double in the nearest-point distance (ecd reading of "z weight 2")
 
 
@@ -65,7 +67,7 @@ def offroad(corners: torch.Tensor, corner_z: torch.Tensor, edge_xyz, edge_dir, e
 def road_edge_mask(rg_type: torch.Tensor, rg_id: torch.Tensor, rg_valid: torch.Tensor):
     """(edge_valid, prev_same) (B, R) for a roadgraph: points of types 15/16, and whether the
     previous point is a valid road-edge point of the same polyline."""
-    edge = rg_valid & ((rg_type == 15) | (rg_type == 16))
+    edge = rg_valid & torch.isin(rg_type, rg_type.new_tensor(ROAD_EDGE_TYPES))
     prev_same = torch.zeros_like(edge)
     prev_same[:, 1:] = edge[:, 1:] & edge[:, :-1] & (rg_id[:, 1:] == rg_id[:, :-1])
     return edge, prev_same

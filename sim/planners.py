@@ -2,12 +2,15 @@
 
 A planner sees the simulator (scenario tensors, configuration) and the current state of a batch
 and returns one action per scenario, (B, d) on the state's device, in its own action space
-(`dynamics`: "bicycle" (a, κ) or "delta" (Δx, Δy, Δyaw)); the simulator must be built with the
-same dynamics. Learned planners (model/) implement the same two members and tokenise the state.
+(`dynamics`, a `Dynamics`: bicycle (a, κ) or delta (Δx, Δy, Δyaw)); the simulator must be built
+with the same dynamics. Learned planners (model/planner.py) implement the same members and
+tokenise the state. `sim.rollout.rollout` drives any of them.
 
 - `expert`: inverse dynamics from the simulated SDC state at t to the log at t + 1 (SPEC); with
   delta dynamics it reproduces the log exactly.
-- `constant-velocity`: bicycle action (0, 0) at every step.
+- `constant-velocity`: bicycle action (0, 0) at every step; under delta dynamics the same motion
+  (the displacement v·dt of the velocity vector in the SDC's frame, no turn), so both dynamics
+  move the SDC to the same positions.
 - `idm`: the IDM law (SPEC §2) applied to the SDC along its logged route: the SDC's arc length on
   the route (tracked by the simulator) advances by (v + v_new)/2·dt, and the action is the inverse
   dynamics from the current state to the route pose there (heading from the log). Leads are
@@ -22,44 +25,48 @@ from typing import Protocol
 
 import torch
 
-from pipeline.errors import InputError
-from sim.dynamics import KinematicState, bicycle_inverse, delta_inverse
+from sim.dynamics import Dynamics, KinematicState, bicycle_inverse, delta_inverse
 from sim.env import SimState, Simulator
+from sim.errors import UserError
 from sim.idm import IdmParams, build_paths, find_leads, idm_step, path_pose
+from sim.scenario import DT
 
 REFERENCE_PLANNERS = ("expert", "constant-velocity", "idm")
-DEFAULT_DYNAMICS = {"expert": "delta", "constant-velocity": "bicycle", "idm": "bicycle"}
+DEFAULT_DYNAMICS = {"expert": Dynamics.DELTA, "constant-velocity": Dynamics.BICYCLE, "idm": Dynamics.BICYCLE}
 
 
 class Planner(Protocol):
     name: str
-    dynamics: str
+    dynamics: Dynamics
 
     def act(self, sim: Simulator, state: SimState) -> torch.Tensor:  # (B, d)
         ...
 
 
 class ExpertPlanner:
-    def __init__(self, dynamics: str = "delta") -> None:
-        self.name, self.dynamics = "expert", dynamics
+    def __init__(self, dynamics: Dynamics | str = Dynamics.DELTA) -> None:
+        self.name, self.dynamics = "expert", Dynamics.parse(dynamics)
 
     def act(self, sim: Simulator, state: SimState) -> torch.Tensor:
         return sim.expert_action(state)
 
 
 class ConstantVelocityPlanner:
-    def __init__(self, dynamics: str = "bicycle") -> None:
-        if dynamics != "bicycle":
-            raise InputError("constant-velocity is a bicycle planner (action (0, 0)); use --dynamics bicycle")
-        self.name, self.dynamics = "constant-velocity", dynamics
+    def __init__(self, dynamics: Dynamics | str = Dynamics.BICYCLE) -> None:
+        self.name, self.dynamics = "constant-velocity", Dynamics.parse(dynamics)
 
     def act(self, sim: Simulator, state: SimState) -> torch.Tensor:
-        return torch.zeros(sim.batch, 2, dtype=state.yaw.dtype, device=state.yaw.device)
+        if self.dynamics is Dynamics.BICYCLE:
+            return torch.zeros(sim.batch, 2, dtype=state.yaw.dtype, device=state.yaw.device)
+        cur = sim.sdc_state(state)  # delta: the velocity's displacement in the SDC frame
+        dx, dy = cur.vx * DT, cur.vy * DT
+        c, s = torch.cos(cur.yaw), torch.sin(cur.yaw)
+        return torch.stack([c * dx + s * dy, -s * dx + c * dy, torch.zeros_like(dx)], dim=-1)
 
 
 class IdmPlanner:
-    def __init__(self, dynamics: str = "bicycle", params: IdmParams | None = None) -> None:
-        self.name, self.dynamics = "idm", dynamics
+    def __init__(self, dynamics: Dynamics | str = Dynamics.BICYCLE, params: IdmParams | None = None) -> None:
+        self.name, self.dynamics = "idm", Dynamics.parse(dynamics)
         self.params = params or IdmParams()
         self._paths: dict[int, object] = {}
 
@@ -88,18 +95,16 @@ class IdmPlanner:
         x, y, yaw, v_new = xy[:, 0, 0], xy[:, 0, 1], yaw[:, 0], v_new[:, 0]
         target = KinematicState(x, y, yaw, v_new * torch.cos(yaw), v_new * torch.sin(yaw))
         ok = torch.ones_like(state.done)
-        if self.dynamics == "bicycle":
+        if self.dynamics is Dynamics.BICYCLE:
             return bicycle_inverse(cur, target, ok, ok)
         return delta_inverse(cur, target, ok, ok)
 
 
-def make_planner(name: str, dynamics: str | None = None) -> Planner:
+def make_planner(name: str, dynamics: Dynamics | str | None = None) -> Planner:
     """A reference planner by name; dynamics defaults to the planner's own (expert: delta)."""
     if name not in REFERENCE_PLANNERS:
-        raise InputError(f"unknown planner {name!r}; expected one of {', '.join(REFERENCE_PLANNERS)} (or a checkpoint)")
-    dyn = dynamics or DEFAULT_DYNAMICS[name]
-    if dyn not in ("bicycle", "delta"):
-        raise InputError(f"unknown dynamics {dyn!r}; expected bicycle or delta")
+        raise UserError(f"unknown planner {name!r}; expected one of {', '.join(REFERENCE_PLANNERS)} (or a checkpoint)")
+    dyn = Dynamics.parse(dynamics) if dynamics else DEFAULT_DYNAMICS[name]
     if name == "expert":
         return ExpertPlanner(dyn)
     if name == "constant-velocity":

@@ -1,20 +1,26 @@
 """Closed-loop rollouts and episode aggregation (AR, OR, CR, PR).
 
-A policy is any callable (simulator, state) -> action (B, action_dim). `rollout` steps until every
-scenario of the batch has ended (one host sync per step for that check) and stacks the per-step
-outputs; with record=True it also keeps every object's pose per step (for rendering only).
+`rollout` drives any planner (sim/planners.py, model/planner.py: `act(sim, state)` -> action
+(B, action_dim)) until every scenario of the batch has ended (one host sync per step for that
+check) and stacks the per-step outputs; with record=True it also keeps every object's pose per
+step (for rendering only). `EPISODE_METRICS` is the one definition of AR/OR/CR/PR: which episode
+flag each rate counts; `rates` and the evaluator's intervals both read it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from sim.env import SimState, Simulator, StepOutput
 
-Policy = Callable[[Simulator, SimState], torch.Tensor]
+if TYPE_CHECKING:
+    from sim.planners import Planner
+
+# metric -> the per-episode flag (or value) whose mean over episodes it is, in percent
+EPISODE_METRICS = {"AR": "arrived", "OR": "offroad", "CR": "collision", "PR": "progress"}
 
 
 @dataclass(frozen=True)
@@ -34,16 +40,9 @@ class Rollout:
     trace: Trace | None
 
 
-def expert_policy(sim: Simulator, state: SimState) -> torch.Tensor:
-    return sim.expert_action(state)
-
-
-def constant_velocity_policy(sim: Simulator, state: SimState) -> torch.Tensor:
-    """Bicycle action (0, 0): keep speed and curvature-free heading (SPEC reference planner)."""
-    return torch.zeros(sim.batch, sim.config.action_dim, dtype=state.yaw.dtype, device=state.yaw.device)
-
-
-def rollout(sim: Simulator, policy: Policy, state: SimState | None = None, record: bool = False) -> Rollout:
+def rollout(sim: Simulator, planner: Planner, state: SimState | None = None, record: bool = False) -> Rollout:
+    if planner.dynamics != sim.config.dynamics:
+        raise ValueError(f"planner {planner.name} acts with {planner.dynamics}, the simulator {sim.config.dynamics}")
     state = sim.reset() if state is None else state
     horizon = sim.config.last_step - sim.config.first_step
     outputs: list[StepOutput] = []
@@ -51,7 +50,7 @@ def rollout(sim: Simulator, policy: Policy, state: SimState | None = None, recor
     for _ in range(horizon):
         if bool(state.done.all()):
             break
-        state, out = sim.step(state, policy(sim, state))
+        state, out = sim.step(state, planner.act(sim, state))
         outputs.append(out)
         if record:
             poses.append((state.xyz, state.yaw, state.valid, state.t))
@@ -86,13 +85,5 @@ def episode_flags(state: SimState) -> dict[str, torch.Tensor]:
 def rates(flags: dict[str, torch.Tensor]) -> dict[str, float]:
     """AR, OR, CR, PR in percent over the episodes given."""
     n = flags["arrived"].numel()
-    if n == 0:
-        return {"AR": float("nan"), "OR": float("nan"), "CR": float("nan"), "PR": float("nan"), "episodes": 0}
-    pct = lambda v: 100.0 * float(v.to(torch.float64).mean())  # noqa: E731
-    return {
-        "AR": pct(flags["arrived"]),
-        "OR": pct(flags["offroad"]),
-        "CR": pct(flags["collision"]),
-        "PR": pct(flags["progress"]),
-        "episodes": n,
-    }
+    pct = lambda v: 100.0 * float(v.to(torch.float64).mean()) if n else float("nan")  # noqa: E731
+    return {m: pct(flags[flag]) for m, flag in EPISODE_METRICS.items()} | {"episodes": n}

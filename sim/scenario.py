@@ -8,8 +8,56 @@ boolean mask; padded entries hold zeros. Units: metres, seconds, radians, m/s.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
+from enum import IntEnum
 
 import torch
+
+# The WOMD step layout, declared once: 91 steps at 10 Hz, t = 10 is the current step, and closed-loop
+# episodes control t = 11..90.
+NUM_PAST = 10  # steps before the current one
+NUM_FUTURE = 80  # steps after it
+NUM_STEPS = NUM_PAST + 1 + NUM_FUTURE  # 91
+CURRENT_STEP = NUM_PAST  # index of the current step in the 91-step arrays
+LAST_STEP = NUM_STEPS - 1  # 90
+DT = 0.1  # s between steps
+
+
+class ObjectType(IntEnum):
+    """WOMD `state/type`; empty slots hold -1 in the records (and UNSET after loading)."""
+
+    UNSET = 0
+    VEHICLE = 1
+    PEDESTRIAN = 2
+    CYCLIST = 3
+    OTHER = 4
+
+
+class RoadType(IntEnum):
+    """WOMD `roadgraph_samples/type` (SPEC §1)."""
+
+    LANE_UNDEFINED = 0
+    LANE_FREEWAY = 1
+    LANE_SURFACE_STREET = 2
+    LANE_BIKE = 3
+    BROKEN_SINGLE_WHITE = 6
+    SOLID_SINGLE_WHITE = 7
+    SOLID_DOUBLE_WHITE = 8
+    BROKEN_SINGLE_YELLOW = 9
+    BROKEN_DOUBLE_YELLOW = 10
+    SOLID_SINGLE_YELLOW = 11
+    SOLID_DOUBLE_YELLOW = 12
+    PASSING_DOUBLE_YELLOW = 13
+    ROAD_EDGE_UNKNOWN = 14
+    ROAD_EDGE_BOUNDARY = 15
+    ROAD_EDGE_MEDIAN = 16
+    STOP_SIGN = 17
+    CROSSWALK = 18
+    SPEED_BUMP = 19
+
+
+LANE_TYPES = (RoadType.LANE_FREEWAY, RoadType.LANE_SURFACE_STREET, RoadType.LANE_BIKE)
+# Only boundary and median edges count for offroad (Waymax); "unknown" edges (14) do not.
+ROAD_EDGE_TYPES = (RoadType.ROAD_EDGE_BOUNDARY, RoadType.ROAD_EDGE_MEDIAN)
 
 
 class _TensorTree:

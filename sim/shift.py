@@ -18,13 +18,30 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 import torch
 
-from pipeline.errors import InputError
+from sim.errors import UserError
 
-SHIFT_MODES = ("none", "axis", "yaw", "both")
+
+class ShiftMode(StrEnum):
+    """Which parts of the SDC's initial pose are perturbed."""
+
+    NONE = "none"
+    AXIS = "axis"  # x and y
+    YAW = "yaw"
+    BOTH = "both"
+
+    @classmethod
+    def parse(cls, name: str | ShiftMode) -> ShiftMode:
+        try:
+            return cls(name)
+        except ValueError:
+            raise UserError(f"unknown shift {name!r}; expected one of {', '.join(m.value for m in cls)}") from None
+
+
 MAX_SENSIBLE_XY = 20.0  # m: beyond this a "shift" is a different scenario
 MAX_SENSIBLE_YAW = math.pi / 2  # rad
 
@@ -33,7 +50,7 @@ MAX_SENSIBLE_YAW = math.pi / 2  # rad
 class ShiftConfig:
     """One Ego-Shifting setting. max_yaw is in radians (the CLI takes degrees)."""
 
-    mode: str = "none"
+    mode: ShiftMode = ShiftMode.NONE
     max_xy: float = 0.0  # m
     max_yaw: float = 0.0  # rad
     seed: int = 0
@@ -41,14 +58,13 @@ class ShiftConfig:
     max_retries: int = 10
 
     def __post_init__(self) -> None:
-        if self.mode not in SHIFT_MODES:
-            raise InputError(f"unknown shift {self.mode!r}; expected one of {', '.join(SHIFT_MODES)}")
+        object.__setattr__(self, "mode", ShiftMode.parse(self.mode))
         if not 0.0 <= self.max_xy <= MAX_SENSIBLE_XY:
-            raise InputError(f"shift max xy {self.max_xy} m is outside [0, {MAX_SENSIBLE_XY:g}] m")
+            raise UserError(f"shift max xy {self.max_xy} m is outside [0, {MAX_SENSIBLE_XY:g}] m")
         if not 0.0 <= self.max_yaw <= MAX_SENSIBLE_YAW:
-            raise InputError(f"shift max yaw {math.degrees(self.max_yaw):g} deg is outside [0, 90] deg")
+            raise UserError(f"shift max yaw {math.degrees(self.max_yaw):g} deg is outside [0, 90] deg")
         if self.max_retries < 1 or self.sigma_fraction <= 0:
-            raise InputError("shift max_retries must be >= 1 and sigma_fraction > 0")
+            raise UserError("shift max_retries must be >= 1 and sigma_fraction > 0")
 
     @property
     def active(self) -> bool:

@@ -5,8 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from pipeline.procedural import write_scenarios
+from procedural import write_scenarios
 
 REPO = Path(__file__).resolve().parents[1]
 WOMD_SAMPLE = REPO.parent / "shared" / "data" / "womd" / "motion_data_one_example.tfrecord"

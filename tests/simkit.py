@@ -82,3 +82,13 @@ def make_scenario(
         rect=torch.zeros(1, 1, 5), index=torch.zeros(1, 1, dtype=torch.long), valid=torch.zeros(1, 1, dtype=torch.bool)
     )
     return Scenario((scenario_id,), log, objects, roadgraph, lights, empty, empty)
+
+
+class FixedActionPlanner:
+    """A planner (sim/planners.py interface) that takes the same action at every step."""
+
+    def __init__(self, action: tuple[float, ...], dynamics: str = "bicycle", name: str = "fixed") -> None:
+        self.action, self.dynamics, self.name = action, dynamics, name
+
+    def act(self, sim, state):
+        return torch.tensor([self.action], dtype=state.yaw.dtype, device=state.yaw.device).expand(sim.batch, -1)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.tfrecord import iter_records
-from pipeline.womd import decode_scenario
+from pipeline.womd.features import decode_scenario
+from pipeline.womd.tfrecord import iter_records
 from sim.dynamics import (
     DT,
     KinematicState,

@@ -8,7 +8,7 @@ import torch
 from shapely.geometry import Polygon
 from test_offroad import _edge_points
 
-from pipeline.loader import ScenarioStore
+from pipeline.store.loader import ScenarioStore
 from sim.edges import RoadEdges, build_cache, cached_signed_distance, exhaustive_signed_distance
 from sim.offroad import road_edge_mask, signed_distance
 

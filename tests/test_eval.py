@@ -14,8 +14,8 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.loader import ScenarioStore
-from pipeline.stats import mean_interval, paired_difference, wilson
+from pipeline.store.loader import ScenarioStore
+from pipeline.util.stats import mean_interval, paired_difference, wilson
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import find_leads
@@ -67,7 +67,7 @@ def test_eval_outputs_and_summary_match_the_episodes(synth_store, tmp_path):
     # The episode flags are the simulator's, scenario by scenario.
     store = ScenarioStore(synth_store)
     sc = store.load("train", store.ids("train"))
-    final = rollout(Simulator(sc, SimConfig(dynamics="bicycle")), make_planner("constant-velocity").act).final
+    final = rollout(Simulator(sc, SimConfig(dynamics="bicycle")), make_planner("constant-velocity")).final
     cv = episodes.filter(pl.col("planner") == "constant-velocity")
     order = {sid: i for i, sid in enumerate(sc.scenario_id)}
     cv = cv.sort(pl.col("scenario_id").replace_strict(order))
@@ -145,10 +145,12 @@ def test_render_episodes_of_a_run(synth_store, tmp_path):
     _eval(synth_store, out, "--split", "train", "--planner", "constant-velocity")
     failed = pl.read_parquet(out / "episodes.parquet")
     n_failed = int((failed["collision"] | failed["offroad"]).sum())
-    res = runner.invoke(app, ["render", "--run", str(out), "--failed", "--out", str(tmp_path / "r"), "--format", "png"])
+    res = runner.invoke(
+        app, ["render", "episodes", str(out), "--failed", "--out", str(tmp_path / "r"), "--format", "png"]
+    )
     assert res.exit_code == 0, res.output
     assert len(list((tmp_path / "r").glob("*.png"))) == n_failed > 0
-    res = runner.invoke(app, ["render", "--run", str(tmp_path), "--out", str(tmp_path / "r")])
+    res = runner.invoke(app, ["render", "episodes", str(tmp_path), "--out", str(tmp_path / "r")])
     assert res.exit_code == 2 and "not an ecd eval output" in res.output
 
 
@@ -157,11 +159,11 @@ def test_render_episodes_of_a_run(synth_store, tmp_path):
     [
         (["--split", "test"], "no split 'test'"),
         (["--planner", "oracle"], "unknown planner"),
-        (["--planner", "constant-velocity", "--dynamics", "delta"], "bicycle planner"),
-        (["--shift", "sideways"], "unknown shift"),
+        (["--shift", "sideways"], "Invalid value for '--shift'"),
         (["--shift", "axis", "--max-xy", "50"], "outside"),
         (["--shift", "yaw", "--max-yaw", "120"], "outside"),
-        (["--agents", "polite"], "unknown agents"),
+        (["--agents", "polite"], "Invalid value for '--agents'"),
+        (["--dynamics", "waypoints"], "Invalid value for '--dynamics'"),
         (["--sweep", "--sweep-xy", "1,x"], "--sweep-xy"),
         (["--sweep", "--sweep-yaw", "0,200"], "outside"),
     ],

@@ -8,8 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.example_proto import ExampleDecodeError, decode_example, decode_varints, encode_example, encode_varints
-from pipeline.tfrecord import iter_records
+from pipeline.womd.example_proto import (
+    ExampleDecodeError,
+    decode_example,
+    decode_varints,
+    encode_example,
+    encode_varints,
+)
+from pipeline.womd.tfrecord import iter_records
 
 MASK64 = (1 << 64) - 1
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1

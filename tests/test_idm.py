@@ -11,7 +11,8 @@ from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import IdmParams, build_paths, find_leads, idm_acceleration, path_pose
 from sim.overlap import box_corners, boxes_overlap
-from sim.rollout import constant_velocity_policy, rollout
+from sim.planners import ConstantVelocityPlanner, ExpertPlanner
+from sim.rollout import rollout
 
 
 def _reactive(sc, lookahead=10.0):
@@ -27,7 +28,7 @@ def test_free_road_acceleration_follows_the_idm_law():
     assert sim.idm_mask[0].tolist() == [False, True]
     v = 10.0
     for _ in range(20):
-        state, _ = sim.step(state, constant_velocity_policy(sim, state))
+        state, _ = sim.step(state, ConstantVelocityPlanner().act(sim, state))
         v = v + 2.0 * (1 - (v / 30.0) ** 4) * 0.1  # a·(1 − (v/v0)^4), dt = 0.1
         assert float(state.idm_v[0, 1]) == pytest.approx(v, rel=1e-5)
         assert float(torch.linalg.vector_norm(state.vel[0, 1])) == pytest.approx(v, rel=1e-5)
@@ -54,7 +55,7 @@ def test_following_a_slower_or_stopped_lead_never_collides(lead_speed, lookahead
     sc = make_scenario([lead, follower], [(4.5, 2.0), (4.5, 2.0)], sdc=0)
     cfg = SimConfig(dynamics="delta", agents="reactive", idm=IdmParams(lookahead=lookahead), end_on_arrival=False)
     sim = Simulator(sc, cfg)
-    r = rollout(sim, lambda s, st: s.expert_action(st), record=True)
+    r = rollout(sim, ExpertPlanner(sim.config.dynamics), record=True)
     tr = r.trace
     boxes = box_corners(
         tr.xyz[0, :, :, 0],
@@ -83,7 +84,7 @@ def test_objects_overlapping_at_t0_stay_on_log_replay():
     assert sim.idm_mask[0].tolist() == [False, False, False, True]
     state = sim.reset()
     for _ in range(10):
-        state, _ = sim.step(state, constant_velocity_policy(sim, state))
+        state, _ = sim.step(state, ConstantVelocityPlanner().act(sim, state))
     t = int(state.t[0])
     assert torch.equal(state.xyz[0, 1:3], sim.scenario.log.xyz[0, 1:3, t])
 

@@ -8,14 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procedural import make_scenario, write_scenarios
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.example_proto import encode_example
-from pipeline.loader import ScenarioStore
-from pipeline.procedural import make_scenario, write_scenarios
-from pipeline.tfrecord import TFRecordWriter
-from pipeline.womd import scenario_to_features
+from pipeline.store.loader import ScenarioStore
+from pipeline.womd.example_proto import encode_example
+from pipeline.womd.features import scenario_to_features
+from pipeline.womd.tfrecord import TFRecordWriter
 
 runner = CliRunner()
 HEADER = 12  # uint64 length + uint32 crc
@@ -192,7 +192,7 @@ def test_skip_bad_writes_rejects_report(tmp_path, store):
 def test_unknown_options_and_values(tmp_path, store):
     good = write_scenarios(tmp_path / "g.tfrecord", 1, seed=1, prefix="g")
     for args, needle in (
-        (["ingest", str(good), "--out", str(store), "--compression", "lz77"], "unknown compression 'lz77'"),
+        (["ingest", str(good), "--out", str(store), "--compression", "lz77"], "Invalid value for '--compression'"),
         (["ingest", str(good), "--out", str(store), "--split", "dev"], "unknown split 'dev'"),
         (["ingest", str(tmp_path / "nope.tfrecord"), "--out", str(store)], "no such file or directory"),
         (["inspect", str(tmp_path / "nostore")], "not a scenario store"),

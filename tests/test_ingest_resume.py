@@ -10,10 +10,10 @@ import time
 from pathlib import Path
 
 import pytest
+from procedural import write_scenarios
 
-from pipeline.ingest import IngestConfig, run
-from pipeline.loader import ScenarioStore
-from pipeline.procedural import write_scenarios
+from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.loader import ScenarioStore
 
 RECORDS, PER_SHARD = 150, 3
 

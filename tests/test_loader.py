@@ -7,13 +7,14 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from procedural import make_scenario
 
-from pipeline.ingest import IngestConfig, run
-from pipeline.loader import ScenarioStore
-from pipeline.procedural import make_scenario
-from pipeline.segments import SegmentConfig, road_edge_segments, route_segments
-from pipeline.tfrecord import TFRecordWriter
-from pipeline.womd import CURRENT_STEP, WomdScenario, encode_scenario
+from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.loader import ScenarioStore
+from pipeline.store.segments import SegmentConfig, road_edge_segments, route_segments
+from pipeline.womd.features import CURRENT_STEP, WomdScenario, encode_scenario
+from pipeline.womd.tfrecord import TFRecordWriter
+from sim.errors import UserError
 
 
 def _shrink(s: WomdScenario, objects: int, points: int) -> WomdScenario:
@@ -104,12 +105,11 @@ def test_batches_cover_the_split_once_in_order_and_shuffled(mixed):
 
 
 def test_unknown_ids_and_splits_are_user_errors(mixed):
-    from pipeline.errors import InputError
 
     store, _ = mixed
-    with pytest.raises(InputError, match="has no scenario 'zzz'"):
+    with pytest.raises(UserError, match="has no scenario 'zzz'"):
         store.load("train", ["zzz"])
-    with pytest.raises(InputError, match="no split 'val'"):
+    with pytest.raises(UserError, match="no split 'val'"):
         store.ids("val")
 
 
@@ -127,13 +127,11 @@ def test_a_store_with_another_schema_is_refused(mixed, tmp_path):
     import json
     import shutil
 
-    from pipeline.errors import InputError
-
     store, _ = mixed
     copy = tmp_path / "old"
     shutil.copytree(store.root, copy)
     manifest = json.loads((copy / "manifest.json").read_text())
     manifest["schema"]["traj_x"] = "list<element: float>"  # as written by an earlier layout
     (copy / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(InputError, match="column 'traj_x'"):
+    with pytest.raises(UserError, match="column 'traj_x'"):
         ScenarioStore(copy)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.tfrecord import iter_records
-from pipeline.womd import CURRENT_STEP, decode_scenario
+from pipeline.womd.features import CURRENT_STEP, decode_scenario
+from pipeline.womd.tfrecord import iter_records
 from sim.progress import SEARCH_AHEAD, SEARCH_BEHIND, build_route, progress_ratio, project
 
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from shapely.geometry import LineString
 
-from pipeline.rdp import point_segment_distance, rdp_keep, rdp_reference
-from pipeline.segments import polyline_segments, run_starts
+from pipeline.store.rdp import point_segment_distance, rdp_keep, rdp_reference
+from pipeline.store.segments import polyline_segments, run_starts
 
 
 def _random_polyline(rng: np.random.Generator, n: int, kind: str) -> np.ndarray:

@@ -14,14 +14,13 @@ import torch
 from matplotlib.collections import LineCollection, PathCollection, PolyCollection
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
+from procedural import make_scenario, write_scenarios
 from shapely import affinity
 from shapely.geometry import Polygon, box
 
-from pipeline.errors import InputError
-from pipeline.ingest import IngestConfig, run
-from pipeline.loader import ScenarioStore
-from pipeline.procedural import make_scenario, write_scenarios
-from pipeline.render import (
+from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.loader import ScenarioStore
+from pipeline.viz.render import (
     OBJECT_STYLE,
     ROADGRAPH_STYLE,
     SDC_COLOR,
@@ -35,8 +34,9 @@ from pipeline.render import (
     render_store,
     roadgraph_polylines,
 )
-from pipeline.tfrecord import TFRecordWriter
-from pipeline.womd import encode_scenario
+from pipeline.womd.features import encode_scenario
+from pipeline.womd.tfrecord import TFRecordWriter
+from sim.errors import UserError
 
 WOMD_RENDER = "/tmp/ecd_render_womd.png"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -112,19 +112,19 @@ def test_render_store_filters(store, tmp_path):
 def test_render_store_errors(store, tmp_path):
     ids = ScenarioStore(store).ids("train")
     out = tmp_path / "out"
-    with pytest.raises(InputError, match="no scenario 'nope'"):
+    with pytest.raises(UserError, match="no scenario 'nope'"):
         render_store(store, "train", out, ids=[ids[0], "nope"])
-    with pytest.raises(InputError, match="no split 'val'"):
+    with pytest.raises(UserError, match="no split 'val'"):
         render_store(store, "val", out)
-    with pytest.raises(InputError, match="not a scenario store"):
+    with pytest.raises(UserError, match="not a scenario store"):
         render_store(tmp_path / "missing", "train", out)
-    with pytest.raises(InputError, match="regular expression"):
+    with pytest.raises(UserError, match="regular expression"):
         render_store(store, "train", out, match="(")
-    with pytest.raises(InputError, match="limit"):
+    with pytest.raises(UserError, match="limit"):
         render_store(store, "train", out, limit=-1)
-    with pytest.raises(InputError, match="t=91"):
+    with pytest.raises(UserError, match="t=91"):
         render_store(store, "train", out, t=91)
-    with pytest.raises(InputError, match="view"):
+    with pytest.raises(UserError, match="view"):
         render_store(store, "train", out, view=0.0)
     assert not out.exists() or not any(out.iterdir())  # nothing written before the error
 
@@ -271,7 +271,7 @@ def test_window(batch):
     assert x1 - x0 < np.ptp(pts, axis=0).max() + 20  # fitted, not a fixed huge window
     assert ax.get_title().startswith("family A")
 
-    with pytest.raises(InputError, match="t=91"):
+    with pytest.raises(UserError, match="t=91"):
         draw_scenario(_axes(), batch, b, 91)
     with pytest.raises(IndexError):
         draw_scenario(_axes(), batch, 3)
@@ -329,7 +329,7 @@ def test_grid_png(batch, tmp_path):
     h, w = img.shape[:2]
     assert w > 1.5 * h  # 3 columns, 2 rows (plus the legend)
     assert len(_distinct_colours(img)) >= 12
-    with pytest.raises(InputError, match="no panels"):
+    with pytest.raises(UserError, match="no panels"):
         render_grid_png([], tmp_path / "empty.png")
 
 

@@ -6,15 +6,17 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from simkit import FixedActionPlanner
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.errors import InputError
-from pipeline.loader import ScenarioStore
-from pipeline.render_rollout import render_rollout, simulated_scenario
+from pipeline.store.loader import ScenarioStore
+from pipeline.viz.rollout_frames import render_rollout, simulated_scenario
 from sim.config import SimConfig
 from sim.env import Simulator
-from sim.rollout import constant_velocity_policy, rollout
+from sim.errors import UserError
+from sim.planners import ConstantVelocityPlanner
+from sim.rollout import rollout
 
 runner = CliRunner()
 
@@ -23,7 +25,7 @@ runner = CliRunner()
 def cv_rollout(synth_store):
     store = ScenarioStore(synth_store)
     sc = store.load("train", store.ids("train")[:2])
-    return sc, rollout(Simulator(sc, SimConfig()), constant_velocity_policy, record=True)
+    return sc, rollout(Simulator(sc, SimConfig()), ConstantVelocityPlanner(), record=True)
 
 
 def test_simulated_scenario_holds_the_simulated_poses(cv_rollout):
@@ -45,7 +47,7 @@ def test_gif_and_png_outputs(cv_rollout, tmp_path):
     png = render_rollout(sc, r, 0, tmp_path / "a.png", title="cv", dpi=40)
     img = np.asarray(Image.open(png))
     assert img.shape[0] < img.shape[1] * 1.2 and img.std() > 10  # a 2 x 2 grid with content
-    with pytest.raises(InputError, match=r"\.gif or \.png"):
+    with pytest.raises(UserError, match=r"\.gif or \.png"):
         render_rollout(sc, r, 0, tmp_path / "a.mp4", title="cv")
     assert not (tmp_path / "a.mp4").exists()
 
@@ -53,7 +55,7 @@ def test_gif_and_png_outputs(cv_rollout, tmp_path):
 def test_flagged_steps_outline_the_sdc_in_violet(synth_store, tmp_path):
     store = ScenarioStore(synth_store)
     sc = store.load("train", store.ids("train"))
-    r = rollout(Simulator(sc, SimConfig()), lambda s, st: torch.tensor([[1.0, 0.08]]).expand(s.batch, 2), record=True)
+    r = rollout(Simulator(sc, SimConfig()), FixedActionPlanner((1.0, 0.08)), record=True)
     b = int(r.steps["offroad"].any(1).nonzero()[0])
     path = render_rollout(sc, r, b, tmp_path / "f.png", title="turning", dpi=50)
     img = np.asarray(Image.open(path).convert("RGB")).astype(int)
@@ -70,9 +72,8 @@ def test_rollout_command(synth_store, tmp_path):
     assert out.is_file() and "collision=" in res.output
     for args, msg in (
         (["--planner", "magic"], "unknown planner"),
-        (["--dynamics", "tank"], "unknown dynamics"),
-        (["--agents", "ghosts"], "unknown agents"),
-        (["--planner", "constant-velocity", "--dynamics", "delta"], "bicycle planner"),
+        (["--dynamics", "tank"], "Invalid value for '--dynamics'"),
+        (["--agents", "ghosts"], "Invalid value for '--agents'"),
         (["--planner", str(tmp_path)], "not a checkpoint"),
     ):
         res = runner.invoke(app, ["rollout", str(synth_store), "--out", str(tmp_path / "x.gif"), *args])

@@ -10,10 +10,10 @@ import shapely
 import torch
 from simkit import constant_speed_track, edge_line, make_scenario
 
-from pipeline.errors import InputError
-from pipeline.loader import ScenarioStore
+from pipeline.store.loader import ScenarioStore
 from sim.config import SimConfig
 from sim.env import NO_STEP, Simulator
+from sim.errors import UserError
 from sim.offroad import offroad, road_edge_mask
 from sim.overlap import box_corners
 from sim.shift import ShiftConfig, candidate_shifts, scenario_keys, standard_normals
@@ -50,7 +50,7 @@ def test_modes_and_bounds(mode):
 
 def test_bad_settings_are_one_line_errors():
     for kw in ({"mode": "sideways"}, {"mode": "axis", "max_xy": 50.0}, {"mode": "yaw", "max_yaw": 3.0}):
-        with pytest.raises(InputError):
+        with pytest.raises(UserError):
             ShiftConfig(**kw)
 
 

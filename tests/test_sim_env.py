@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 import shapely
 import torch
-from simkit import constant_speed_track, edge_line, make_scenario
+from simkit import FixedActionPlanner, constant_speed_track, edge_line, make_scenario
 
-from pipeline.loader import ScenarioStore
+from pipeline.store.loader import ScenarioStore
 from sim.config import RewardConfig, SimConfig
 from sim.env import NO_STEP, Simulator
 from sim.offroad import offroad as exhaustive_offroad
 from sim.offroad import road_edge_mask
 from sim.overlap import box_corners
-from sim.rollout import constant_velocity_policy, episode_flags, expert_policy, rates, rollout
+from sim.planners import ConstantVelocityPlanner, ExpertPlanner
+from sim.rollout import episode_flags, rates, rollout
 
 
 def _load(store, split):
@@ -71,7 +72,7 @@ def test_expert_on_synthetic_logs_has_no_offroad_or_collision(synth_store):
     for split in ("train", "val"):
         sc = _load(synth_store, split)
         for dynamics in ("delta", "bicycle"):
-            r = rollout(Simulator(sc, SimConfig(dynamics=dynamics)), expert_policy)
+            r = rollout(Simulator(sc, SimConfig(dynamics=dynamics)), ExpertPlanner(dynamics))
             flags = episode_flags(r.final)
             assert not r.steps["overlap"].any() and not r.steps["offroad"].any(), (split, dynamics)
             assert rates(flags)["AR"] == 100.0
@@ -83,7 +84,7 @@ def test_expert_on_the_real_sample(womd):
     """Per-step SDC overlap/offroad of the expert on real WOMD (printed with -s; values asserted)."""
     report = {}
     for dynamics in ("delta", "bicycle"):
-        r = rollout(Simulator(womd, SimConfig(dynamics=dynamics, end_on_arrival=False)), expert_policy)
+        r = rollout(Simulator(womd, SimConfig(dynamics=dynamics, end_on_arrival=False)), ExpertPlanner(dynamics))
         st = r.steps
         report[dynamics] = {
             "overlap_steps": int(st["overlap"].sum()),
@@ -103,10 +104,10 @@ def test_batched_rollout_equals_one_scenario_at_a_time(synth_store):
     batch = store.load("train", ids)
     for agents in ("log", "reactive"):
         cfg = SimConfig(agents=agents)
-        together = episode_flags(rollout(Simulator(batch, cfg), constant_velocity_policy).final)
+        together = episode_flags(rollout(Simulator(batch, cfg), ConstantVelocityPlanner()).final)
         assert len(set(together["steps"].tolist())) > 1  # episodes end at different steps
         for i, sid in enumerate(ids):
-            alone = episode_flags(rollout(Simulator(store.load("train", [sid]), cfg), constant_velocity_policy).final)
+            alone = episode_flags(rollout(Simulator(store.load("train", [sid]), cfg), ConstantVelocityPlanner()).final)
             for name, value in alone.items():
                 assert torch.allclose(value[0].double(), together[name][i].double(), atol=1e-4), (agents, sid, name)
 
@@ -133,12 +134,10 @@ def test_finished_scenarios_stay_frozen_and_reset_mask(synth):
     assert torch.equal(again.t[1:], state.t[1:]) and again.done[1:].all()
 
 
-def _turning(sim, state):
-    """A bicycle policy that accelerates and turns left: goes offroad and into others."""
-    return torch.tensor([[1.0, 0.08]]).expand(sim.batch, 2)
+_TURNING = FixedActionPlanner((1.0, 0.08), name="turning")  # accelerates and turns left: offroad, into others
 
 
-@pytest.mark.parametrize("policy", [constant_velocity_policy, _turning])
+@pytest.mark.parametrize("policy", [ConstantVelocityPlanner(), _TURNING])
 def test_step_metrics_match_shapely_and_exhaustive_offroad(synth_store, policy):
     sc = _load(synth_store, "train")
     sim = Simulator(sc, SimConfig(end_on_arrival=False))
@@ -165,7 +164,7 @@ def test_step_metrics_match_shapely_and_exhaustive_offroad(synth_store, policy):
         )
         assert torch.equal(r.steps["offroad"][:, k], want[:, 0])
         n_off += int(want.sum())
-    assert n_off > 0 if policy is _turning else True
+    assert n_off > 0 if policy is _TURNING else True
     assert n_overlap + n_off > 0
 
 
@@ -189,7 +188,7 @@ def test_reward_terms():
     assert float(out.reward[0]) == pytest.approx(1 - 0.6 / 5, abs=1e-5)
     blocker = constant_speed_track(15.0, 0.0, 0.0, 0.0)  # parked ahead: collision from t = 11 on
     sim = Simulator(_lane_scenario(10.0, blocker), SimConfig(end_on_arrival=False))
-    r = rollout(sim, constant_velocity_policy)
+    r = rollout(sim, ConstantVelocityPlanner())
     hit = r.steps["overlap"][0]
     k = int(hit.nonzero()[0])
     assert float(r.steps["reward"][0, k]) == pytest.approx(1.0 - 1.0, abs=1e-5)
@@ -203,7 +202,7 @@ def test_infeasible_jump_and_arrival_step():
     assert out.infeasible[0]
     _, out = sim.step(state, torch.tensor([[1.0, 0.0, 0.0]]))
     assert not out.infeasible[0]
-    r = rollout(sim, expert_policy)
+    r = rollout(sim, ExpertPlanner(sim.config.dynamics))
     # Route: 10 m/s from t = 10 to 90 (80 m); PR > 0.9 first when more than 72 m are done, or
     # within 3 m of the end: arrival at t = 10 + 73 = 83 (73 m done, 7 m left).
     assert int(r.final.arrival_step[0]) == 83 and int(r.final.t[0]) == 83 and r.final.done[0]
@@ -220,7 +219,7 @@ def test_progress_is_zero_at_start_and_one_at_the_end_on_the_real_sample(womd):
     sim = Simulator(womd, SimConfig(dynamics="delta", end_on_arrival=False))
     state = sim.reset()
     assert float(state.progress[0]) == 0.0
-    r = rollout(sim, expert_policy, state=state)
+    r = rollout(sim, ExpertPlanner(sim.config.dynamics), state=state)
     pr = r.steps["progress"][0]
     assert float(pr[-1]) == 1.0 and bool((pr[1:] >= pr[:-1] - 1e-6).all())
     assert np.isclose(rates(episode_flags(r.final))["PR"], 100.0)
@@ -254,7 +253,7 @@ def test_fit_objects_keeps_the_sdc_and_its_nearest_objects(synth):
     # Cutting only empty slots changes no episode.
     keep = int(synth.log.valid.any(2).sum(1).max())
     same = [
-        episode_flags(rollout(Simulator(x), constant_velocity_policy).final) for x in (synth, fit_objects(synth, keep))
+        episode_flags(rollout(Simulator(x), ConstantVelocityPlanner()).final) for x in (synth, fit_objects(synth, keep))
     ]
     for name in ("collision", "offroad", "progress", "steps"):
         assert torch.allclose(same[0][name].double(), same[1][name].double(), atol=1e-5), name
@@ -273,3 +272,23 @@ def test_synthetic_roadgraphs_have_no_near_duplicate_points(synth_store):
         last[:, :-1] = ~same
         norm = torch.linalg.vector_norm(rg.dir[..., :2], dim=-1)
         assert torch.allclose(norm[rg.valid & ~last], torch.ones(()), atol=1e-4)
+
+
+def test_constant_velocity_under_delta_keeps_the_velocity_vector(synth_store):
+    """Delta constant velocity: xy(t) = xy(10) + (t − 10)·v(10)·dt, heading fixed; its first step
+    lands where the bicycle's (0, 0) lands (both add v·dt to the position)."""
+    sc = _load(synth_store, "val")
+    runs = {}
+    for dyn in ("bicycle", "delta"):
+        sim = Simulator(sc, SimConfig(dynamics=dyn, end_on_arrival=False))
+        runs[dyn] = (sim, rollout(sim, ConstantVelocityPlanner(dyn), record=True))
+    sim, r = runs["delta"]
+    s0 = sim.reset()
+    xy0, v0, yaw0 = s0.xyz[sim.bidx, sim.sdc, :2], s0.vel[sim.bidx, sim.sdc], s0.yaw[sim.bidx, sim.sdc]
+    for k in (1, 5, 40):
+        want = xy0 + k * 0.1 * v0
+        assert torch.allclose(r.trace.xyz[sim.bidx, sim.sdc, k, :2], want, atol=2e-3), k
+        assert torch.allclose(r.trace.yaw[sim.bidx, sim.sdc, k], yaw0, atol=1e-5)
+    bsim, br = runs["bicycle"]
+    first = br.trace.xyz[bsim.bidx, bsim.sdc, 1, :2]
+    assert torch.allclose(first, r.trace.xyz[sim.bidx, sim.sdc, 1, :2], atol=1e-4)

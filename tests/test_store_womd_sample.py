@@ -6,13 +6,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.blob import decode_blob
-from pipeline.example_proto import decode_example
-from pipeline.ingest import IngestConfig, run
-from pipeline.loader import ScenarioStore
-from pipeline.store_schema import BLOB_DTYPES
-from pipeline.tfrecord import iter_records
-from pipeline.womd import PERIODS, TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS
+from pipeline.store.blob import decode_blob
+from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.loader import ScenarioStore
+from pipeline.store.schema import BLOB_DTYPES
+from pipeline.womd.example_proto import decode_example
+from pipeline.womd.features import PERIODS, TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS
+from pipeline.womd.tfrecord import iter_records
 
 
 @pytest.fixture(scope="module")

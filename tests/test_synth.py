@@ -14,14 +14,18 @@ from synthkit import small_synth_config as _small_cfg
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.loader import ScenarioStore
-from pipeline.synth.networks import FAMILIES, build_demand, build_network, sumo_binary
+from pipeline.store.loader import ScenarioStore
+from pipeline.synth.demand import build_demand
+from pipeline.synth.networks import FAMILIES, build_network
 from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
 from pipeline.synth.run import network_seed, synth
 from pipeline.synth.scenarios import WindowConfig, _gate, box_corners, boxes_overlap, cut_scenarios
+from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, TrafficLog, simulate, sumo_to_womd_pose
-from pipeline.tfrecord import iter_records
-from pipeline.womd import CURRENT_STEP, decode_scenario
+from pipeline.util.errors import InputError
+from pipeline.womd.features import CURRENT_STEP, decode_scenario
+from pipeline.womd.tfrecord import iter_records
+from sim.errors import UserError
 
 runner = CliRunner()
 # Small but complete: one scenario per run, every family in train (fixtures in conftest.py).
@@ -202,11 +206,9 @@ def test_bad_options_are_one_line_errors(tmp_path):
 
 
 def test_missing_sumo_is_a_clear_error(monkeypatch, tmp_path):
-    import pipeline.synth.networks as networks
-
     def gone(name: str) -> str:
-        raise networks.InputError(f"SUMO binary {name!r} not found: install eclipse-sumo")
+        raise InputError(f"SUMO binary {name!r} not found: install eclipse-sumo")
 
     monkeypatch.setattr("pipeline.synth.run.sumo_binary", gone)
-    with pytest.raises(networks.InputError, match="not found"):
+    with pytest.raises(UserError, match="not found"):
         synth(replace(_small_cfg(tmp_path / "x")))

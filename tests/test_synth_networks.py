@@ -1,4 +1,5 @@
-"""SUMO network families and demand (pipeline.synth.networks): structure, determinism, simulation."""
+"""SUMO network families, demand and tool plumbing (pipeline.synth.networks, .demand, .sumo): structure,
+determinism, simulation."""
 
 from __future__ import annotations
 
@@ -14,9 +15,11 @@ import numpy as np
 import pytest
 import sumolib
 
-from pipeline.errors import InputError
-from pipeline.synth import networks
-from pipeline.synth.networks import FAMILIES, Demand, Network, build_demand, build_network, sumo_binary, sumo_home
+from pipeline.synth import networks, sumo
+from pipeline.synth.demand import Demand, build_demand
+from pipeline.synth.networks import FAMILIES, Network, build_network
+from pipeline.synth.sumo import sumo_binary, sumo_home
+from sim.errors import UserError
 
 SEED = 3
 DURATION_S = 120.0
@@ -59,12 +62,12 @@ def test_sumo_tools_are_found():
     assert (sumo_home() / "tools" / "randomTrips.py").is_file()
     for name in ("sumo", "netgenerate", "netconvert"):
         assert Path(sumo_binary(name)).is_file()
-    with pytest.raises(InputError, match="no_such_tool"):
+    with pytest.raises(UserError, match="no_such_tool"):
         sumo_binary("no_such_tool")
 
 
 def test_unknown_family_is_an_input_error(tmp_path):
-    with pytest.raises(InputError) as err:
+    with pytest.raises(UserError) as err:
         build_network("motorway", 1, tmp_path)
     msg = str(err.value)
     assert "'motorway'" in msg and all(f in msg for f in FAMILIES) and "\n" not in msg
@@ -72,8 +75,8 @@ def test_unknown_family_is_an_input_error(tmp_path):
 
 
 def test_failing_tool_names_itself_and_its_stderr(tmp_path):
-    with pytest.raises(InputError) as err:
-        networks._run_tool(
+    with pytest.raises(UserError) as err:
+        sumo.run_tool(
             "netconvert", [sumo_binary("netconvert"), "--node-files", str(tmp_path / "missing.nod.xml")], tmp_path
         )
     msg = str(err.value)
@@ -82,8 +85,8 @@ def test_failing_tool_names_itself_and_its_stderr(tmp_path):
 
 def test_failing_random_trips_names_itself(tmp_path):
     tool = str(sumo_home() / "tools" / "randomTrips.py")
-    with pytest.raises(InputError) as err:
-        networks._run_parallel(
+    with pytest.raises(UserError) as err:
+        sumo.run_parallel(
             [("randomTrips.py (car)", [sys.executable, tool, "-n", str(tmp_path / "missing.net.xml")])], tmp_path
         )
     msg = str(err.value)
@@ -94,7 +97,7 @@ def test_demand_on_a_broken_network_is_an_input_error(tmp_path):
     bad = tmp_path / "bad.net.xml"
     bad.write_text("<net><edge id='x'")
     net = Network("grid", 1, bad, {}, True, False)
-    with pytest.raises(InputError, match="cannot read SUMO network"):
+    with pytest.raises(UserError, match="cannot read SUMO network"):
         build_demand(net, 1, 60.0, tmp_path / "work")
     assert not (tmp_path / "work").exists() or list((tmp_path / "work").iterdir()) == []
 
@@ -105,13 +108,13 @@ def test_failed_build_leaves_no_files(tmp_path, monkeypatch):
         return {}, ["--edge-files", str(tmp / "bad.edg.xml")]
 
     monkeypatch.setitem(networks._BUILDERS, "rural", broken)
-    with pytest.raises(InputError, match="netconvert failed"):
+    with pytest.raises(UserError, match="netconvert failed"):
         build_network("rural", 1, tmp_path / "work")
     assert list((tmp_path / "work").iterdir()) == []  # no .net.xml, no scratch folder
 
 
 def test_demand_rejects_a_nonpositive_duration(built, tmp_path):
-    with pytest.raises(InputError, match="duration"):
+    with pytest.raises(UserError, match="duration"):
         build_demand(built["tjunction"][0], 1, 0.0, tmp_path)
 
 

@@ -20,7 +20,6 @@ import shapely
 import sumolib
 from shapely.geometry import LineString, MultiLineString, Point, Polygon
 
-from pipeline.errors import InputError
 from pipeline.synth.roadgraph import (
     SignalLane,
     SynthRoadgraph,
@@ -28,6 +27,7 @@ from pipeline.synth.roadgraph import (
     signal_lanes,
     womd_signal_state,
 )
+from sim.errors import UserError
 
 BIN = Path(sys.executable).parent
 SPACING = 0.5
@@ -562,9 +562,9 @@ def test_speed(nets):
 
 
 def test_missing_or_broken_network(tmp_path):
-    with pytest.raises(InputError, match="not found"):
+    with pytest.raises(UserError, match="not found"):
         build_roadgraph(tmp_path / "nope.net.xml", highway=False)
     bad = tmp_path / "bad.net.xml"
     bad.write_text("<net><edge id=")
-    with pytest.raises(InputError, match="cannot read"):
+    with pytest.raises(UserError, match="cannot read"):
         signal_lanes(bad)

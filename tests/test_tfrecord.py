@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError, RecordLocation
-from pipeline.tfrecord import (
+from pipeline.util.errors import InputError, RecordLocation
+from pipeline.womd.tfrecord import (
     Compression,
     RecordSpan,
     TFRecordWriter,
@@ -27,6 +27,7 @@ from pipeline.tfrecord import (
     read_span,
     scan_records,
 )
+from sim.errors import UserError
 
 MASK32 = 0xFFFFFFFF
 
@@ -251,7 +252,7 @@ def test_iter_records_errors(tmp_path, kind, gz):
     path = _store(tmp_path, _corrupt(kind), gz)
     assert detect_compression(path) is (Compression.GZIP if gz else Compression.NONE)
     got = []
-    with pytest.raises(InputError) as ei:
+    with pytest.raises(UserError) as ei:
         for span, data in iter_records(path):
             got.append((span, data))
     assert got == [(RecordSpan(0, 0, 10), BAD_RECORDS[0])]
@@ -276,7 +277,7 @@ def test_scan_records_skips_data_crc_and_read_span_checks_it(tmp_path, gz):
     assert spans == [RecordSpan(0, 0, 10), RecordSpan(1, 26, 20), RecordSpan(2, 62, 30)]
     with open_records(path) as f:
         assert read_span(f, str(path), spans[0]) == BAD_RECORDS[0]
-        with pytest.raises(InputError) as ei:
+        with pytest.raises(UserError) as ei:
             read_span(f, str(path), spans[1])
         _assert_located(ei.value, path, 1, SECOND, "CRC mismatch in record data")
         assert read_span(f, str(path), spans[2]) == BAD_RECORDS[2]
@@ -288,11 +289,11 @@ def test_read_span_detects_file_changed_since_scan(tmp_path):
     assert err is None
     # Shorter file: the last span no longer fits.
     path.write_bytes(path.read_bytes()[:-1])
-    with open_records(path) as f, pytest.raises(InputError) as ei:
+    with open_records(path) as f, pytest.raises(UserError) as ei:
         read_span(f, str(path), spans[2])
     _assert_located(ei.value, path, 2, 62, "truncated file")
     # A span whose length disagrees with the header.
-    with open_records(path) as f, pytest.raises(InputError) as ei:
+    with open_records(path) as f, pytest.raises(UserError) as ei:
         read_span(f, str(path), RecordSpan(1, 26, 19))
     _assert_located(ei.value, path, 1, 26, "CRC mismatch in record length")
 
@@ -304,7 +305,7 @@ def test_broken_gzip_stream_is_an_input_error(tmp_path):
     path = tmp_path / "cut.tfrecord.gz"
     path.write_bytes(good[: len(good) // 2])
     got = []
-    with pytest.raises(InputError) as ei:
+    with pytest.raises(UserError) as ei:
         for _, data in iter_records(path):
             got.append(data)
     assert str(path) in str(ei.value)
@@ -320,10 +321,10 @@ def test_broken_gzip_stream_is_an_input_error(tmp_path):
 def test_detect_zstd(tmp_path):
     path = tmp_path / "z.tfrecord"
     path.write_bytes(b"\x28\xb5\x2f\xfd" + b"\x00" * 40)
-    with pytest.raises(InputError, match="zstd") as ei:
+    with pytest.raises(UserError, match="zstd") as ei:
         detect_compression(path)
     assert str(path) in str(ei.value)
-    with pytest.raises(InputError, match="zstd"):
+    with pytest.raises(UserError, match="zstd"):
         list(iter_records(path))
 
 
@@ -332,7 +333,7 @@ def test_detect_random_bytes(tmp_path):
     assert not raw.startswith(b"\x1f\x8b")
     path = tmp_path / "junk.tfrecord"
     path.write_bytes(raw)
-    with pytest.raises(InputError, match="unknown compression") as ei:
+    with pytest.raises(UserError, match="unknown compression") as ei:
         detect_compression(path)
     assert str(path) in str(ei.value)
 
@@ -392,7 +393,7 @@ def test_expand_shard_at_spec(tmp_path):
 def test_expand_incomplete_shard_at_spec(tmp_path):
     _touch(tmp_path / "train.tfrecord-00000-of-00003")
     _touch(tmp_path / "train.tfrecord-00002-of-00003")
-    with pytest.raises(InputError, match="1 of 3 shards missing") as ei:
+    with pytest.raises(UserError, match="1 of 3 shards missing") as ei:
         expand_sources([str(tmp_path / "train.tfrecord@3")])
     assert "train.tfrecord-00001-of-00003" in str(ei.value)
 
@@ -400,7 +401,7 @@ def test_expand_incomplete_shard_at_spec(tmp_path):
 def test_expand_incomplete_sharded_set_by_glob(tmp_path):
     _touch(tmp_path / "s-00000-of-00003")
     _touch(tmp_path / "s-00002-of-00003")
-    with pytest.raises(InputError, match=r"incomplete sharded set .* missing index 1 "):
+    with pytest.raises(UserError, match=r"incomplete sharded set .* missing index 1 "):
         expand_sources([str(tmp_path / "s-*")])
     # A subset that does not claim completeness (no last index) is allowed.
     (tmp_path / "s-00002-of-00003").unlink()
@@ -410,11 +411,11 @@ def test_expand_incomplete_sharded_set_by_glob(tmp_path):
 
 def test_expand_missing_sources(tmp_path):
     missing = tmp_path / "nope.tfrecord"
-    with pytest.raises(InputError, match="no such file or directory") as ei:
+    with pytest.raises(UserError, match="no such file or directory") as ei:
         expand_sources([str(missing)])
     assert str(missing) in str(ei.value)
-    with pytest.raises(InputError, match="matches no TFRecord file"):
+    with pytest.raises(UserError, match="matches no TFRecord file"):
         expand_sources([str(tmp_path / "*.tfrecord")])
     (tmp_path / "empty_dir").mkdir()
-    with pytest.raises(InputError, match="matches no TFRecord file"):
+    with pytest.raises(UserError, match="matches no TFRecord file"):
         expand_sources([str(tmp_path / "empty_dir")])

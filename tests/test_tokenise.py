@@ -9,8 +9,8 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from model.tokens import TokenLayout, observe
-from pipeline.loader import ScenarioStore
+from model.tokens import observe
+from pipeline.store.loader import ScenarioStore
 from pipeline.tokenise import load_shards
 from sim.config import SimConfig
 from sim.env import Simulator
@@ -19,7 +19,7 @@ from sim.expert import log_actions
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module", params=["bicycle", "waypoints"])
+@pytest.fixture(scope="module", params=["bicycle", "delta"])
 def shards(request, synth_store, tmp_path_factory):
     out = tmp_path_factory.mktemp("tok") / request.param
     res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--split", "train", "--dynamics", request.param,
@@ -31,7 +31,7 @@ def shards(request, synth_store, tmp_path_factory):
 def test_offline_shards_equal_online_observations(synth_store, shards):
     dynamics, out = shards
     data = load_shards(out)
-    layout = TokenLayout(**data.manifest["layout"])
+    layout = data.manifest["layout"]
     assert layout.ego and data.tokens.shape[1:] == (layout.num_tokens, 7)  # ego token for both by default
     store = ScenarioStore(synth_store)
     ids = store.ids("train")
@@ -55,17 +55,17 @@ def test_offline_shards_equal_online_observations(synth_store, shards):
 def test_waypoint_tokens_without_the_ego_token(synth_store, shards, tmp_path):
     """--no-ego-token gives the SPEC's waypoint layout: the same tokens less the ego slot."""
     dynamics, out = shards
-    if dynamics != "waypoints":
-        pytest.skip("the ego token is optional for waypoints only")
+    if dynamics != "delta":
+        pytest.skip("the ego token is optional for delta only")
     sid = ScenarioStore(synth_store).ids("train")[0]
     subset = tmp_path / "one.json"
     subset.write_text(json.dumps({"ids": [sid]}))
     bare = tmp_path / "bare"
-    res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--dynamics", "waypoints", "--subset",
+    res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--dynamics", "delta", "--subset",
                               str(subset), "--no-ego-token", "--out", str(bare)])  # fmt: skip
     assert res.exit_code == 0, res.output
     without, with_ego = load_shards(bare), load_shards(out)
-    layout = TokenLayout(**without.manifest["layout"])
+    layout = without.manifest["layout"]
     assert not layout.ego and without.tokens.shape[1:] == (layout.num_tokens, 7) == (188, 7)
     rows = [i for i, s in enumerate(with_ego.scenario_id) if s == sid]
     assert torch.equal(without.tokens, with_ego.tokens[rows, 1:]) and torch.equal(without.mask, with_ego.mask[rows, 1:])
@@ -110,7 +110,7 @@ def test_subset_and_bad_input(synth_store, tmp_path):
     for args, msg in (
         (["--subset", str(subset)], "no-such-scenario"),
         (["--subset", str(tmp_path / "missing.json")], "not found"),
-        (["--dynamics", "rocket"], "unknown dynamics"),
+        (["--dynamics", "rocket"], "Invalid value for '--dynamics'"),
         (["--split", "test"], "no split"),
     ):
         res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--out", str(tmp_path / "x"), *args])

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model.tokens import TOKEN_TYPES, TokenLayout, observe, tokenise
-from pipeline.loader import ScenarioStore
+from pipeline.store.loader import ScenarioStore
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.scenario import RectSegments

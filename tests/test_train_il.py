@@ -13,12 +13,13 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from model.checkpoint import LearnedPlanner, load_model, save_checkpoint
+from model.checkpoint import load_model, save_checkpoint
 from model.network import EasyChauffeur, compact
+from model.planner import LearnedPlanner
 from model.tokens import TokenLayout
-from pipeline.errors import InputError
 from pipeline.tokenise import load_shards
 from pipeline.train_il import ILConfig, lr_at, weighted_l1
+from sim.errors import UserError
 
 runner = CliRunner()
 TINY = ["--preset", "tiny", "--batch-size", "64", "--lr", "1e-3", "--device", "cpu", "--val-limit", "2"]
@@ -38,7 +39,7 @@ def tokens(synth_store, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def waypoint_tokens(synth_store, tmp_path_factory):
-    return _tokens(synth_store, tmp_path_factory, "waypoints")
+    return _tokens(synth_store, tmp_path_factory, "delta")
 
 
 def test_weighted_l1_by_hand():
@@ -52,10 +53,10 @@ def test_weighted_l1_by_hand():
 def test_loss_weights_in_normalized_and_raw_units():
     # normalised actions: error / half range; bicycle ranges a in [-6, 6], kappa in [-0.3, 0.3]
     assert ILConfig(dynamics="bicycle").raw_loss_weights == pytest.approx((1 / 6, 5 / 0.3))
-    assert ILConfig(dynamics="waypoints").raw_loss_weights == pytest.approx((1 / 6, 50 / 6, 50 / math.pi))
+    assert ILConfig(dynamics="delta").raw_loss_weights == pytest.approx((1 / 6, 50 / 6, 50 / math.pi))
     assert ILConfig(dynamics="bicycle", loss_units="raw").raw_loss_weights == (1.0, 5.0)
     assert ILConfig(dynamics="bicycle", weights=(2.0, 3.0), loss_units="raw").raw_loss_weights == (2.0, 3.0)
-    with pytest.raises(InputError, match="loss-units"):
+    with pytest.raises(UserError, match="loss-units"):
         ILConfig(loss_units="percent")
 
 
@@ -67,13 +68,13 @@ def test_learning_rate_schedules_by_hand():
     assert [lr_at(cos, s, 5) for s in (0, 2, 4)] == pytest.approx([1e-3, 0.5e-3, 0.0])
     warm = ILConfig(lr=1e-3, warmup_steps=4)
     assert [lr_at(warm, s, 10) for s in range(5)] == pytest.approx([0.25e-3, 0.5e-3, 0.75e-3, 1e-3, 1e-3])
-    with pytest.raises(InputError, match="lr-schedule"):
+    with pytest.raises(UserError, match="lr-schedule"):
         ILConfig(lr_schedule="step")
 
 
 def test_compaction_does_not_change_the_output(tokens):
     data = load_shards(tokens)
-    layout = TokenLayout(**data.manifest["layout"])
+    layout = data.manifest["layout"]
     model = EasyChauffeur("tiny", "bicycle").eval()
     v, m = data.tokens[:64], data.mask[:64]
     cv, cm = compact(v, m, layout)
@@ -83,7 +84,7 @@ def test_compaction_does_not_change_the_output(tokens):
 
 
 def test_checkpoint_round_trip_and_corruption(tmp_path):
-    model = EasyChauffeur("tiny", "waypoints").eval()
+    model = EasyChauffeur("tiny", "delta").eval()
     layout = TokenLayout.for_dynamics("delta")
     path = save_checkpoint(tmp_path / "ckpt", model, layout, {"policy": "il"})
     loaded, lay, cfg = load_model(path)
@@ -93,20 +94,20 @@ def test_checkpoint_round_trip_and_corruption(tmp_path):
     m = torch.rand(3, layout.num_tokens) > 0.3
     with torch.no_grad():
         assert torch.equal(model(x, m), loaded(x, m))
-    with pytest.raises(InputError, match="leave --dynamics out"):
+    with pytest.raises(UserError, match="leave --dynamics out"):
         LearnedPlanner.load(path, "bicycle")
     (path / "model.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(InputError, match="corrupt or incompatible"):
+    with pytest.raises(UserError, match="corrupt or incompatible"):
         load_model(path)
     (path / "config.json").write_text("{")
-    with pytest.raises(InputError, match="corrupt checkpoint config"):
+    with pytest.raises(UserError, match="corrupt checkpoint config"):
         load_model(path)
 
 
 def test_training_learns_and_writes_a_run(synth_store, waypoint_tokens, tmp_path):
     run = tmp_path / "run"
     res = runner.invoke(app, ["train", "--store", str(synth_store), "--tokens", str(waypoint_tokens), "--out", str(run),
-                              "--dynamics", "waypoints", "--epochs", "12", *TINY, "--val-every", "6"])  # fmt: skip
+                              "--dynamics", "delta", "--epochs", "12", *TINY, "--val-every", "6"])  # fmt: skip
     assert res.exit_code == 0, res.output
     for name in (
         "config.json",
@@ -130,40 +131,66 @@ def test_training_learns_and_writes_a_run(synth_store, waypoint_tokens, tmp_path
     res = runner.invoke(app, ["eval", "--store", str(synth_store), "--split", "val", "--planner", ckpt,
                               "--out", str(tmp_path / "ev"), "--device", "cpu"])  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert "| il-waypoints:run | delta |" in res.output, res.output
+    assert "| il-delta:run | delta |" in res.output, res.output
 
 
-def test_resume_continues_and_refuses_changes(synth_store, tokens, tmp_path):
-    run = tmp_path / "run"
-    base = ["train", "--store", str(synth_store), "--tokens", str(tokens), "--out", str(run), *TINY, "--val-every", "0"]
-    assert runner.invoke(app, [*base, "--epochs", "1"]).exit_code == 0
-    res = runner.invoke(app, [*base, "--epochs", "1"])
-    assert res.exit_code == 2 and "--resume" in res.output
-    res = runner.invoke(app, [*base, "--epochs", "1", "--resume", "--lr", "0.1"])
-    assert res.exit_code == 2 and "different configuration" in res.output
-    # Resuming the same configuration after it finished continues nothing; a new epoch count is a
-    # different configuration, so resume is for interrupted runs: emulate one by rewinding.
-    trainer = torch.load(run / "checkpoint" / "trainer.pt", weights_only=True)
-    assert trainer["epoch"] == 1 and trainer["step"] == 7
-    res = runner.invoke(app, [*base, "--epochs", "1", "--resume"])
+def _weights(path):
+    model, _, _ = load_model(path)
+    return model.state_dict()
+
+
+def test_interrupted_and_resumed_run_equals_an_uninterrupted_one(synth_store, tokens, tmp_path):
+    # Dropout on (0.1), validation between epochs: the resumed run must continue every RNG stream.
+    base = ["train", "--store", str(synth_store), "--tokens", str(tokens), *TINY, "--epochs", "2", "--dropout", "0.1"]
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    assert runner.invoke(app, [*base, "--out", str(whole)]).exit_code == 0
+    res = runner.invoke(app, [*base, "--out", str(parts), "--stop-after-steps", "7"])  # 7 steps = epoch 1 of 2
     assert res.exit_code == 0, res.output
-    assert json.loads((run / "summary.json").read_text())["steps"] == 7  # already done: nothing more
+    trainer = torch.load(parts / "checkpoint" / "trainer.pt", weights_only=True)
+    assert trainer["epoch"] == 1 and trainer["step"] == 7
+    assert any(not torch.equal(a, b) for a, b in zip(_weights(parts / "checkpoint").values(),
+                                                     _weights(whole / "checkpoint").values(), strict=True))  # fmt: skip
+    res = runner.invoke(app, [*base, "--out", str(parts)])
+    assert res.exit_code == 2 and "--resume" in res.output
+    res = runner.invoke(app, [*base, "--out", str(parts), "--resume", "--lr", "0.1"])
+    assert res.exit_code == 2 and "different arguments" in res.output
+    res = runner.invoke(app, [*base, "--out", str(parts), "--resume"])
+    assert res.exit_code == 0, res.output
+    a, b = _weights(whole / "checkpoint"), _weights(parts / "checkpoint")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((parts / "summary.json").read_text())["steps"] == 14
+
+
+def test_a_run_stopped_mid_epoch_resumes_at_its_step(synth_store, tokens, tmp_path):
+    base = ["train", "--store", str(synth_store), "--tokens", str(tokens), *TINY, "--epochs", "1", "--dropout", "0.1",
+            "--val-every", "0"]  # fmt: skip
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    assert runner.invoke(app, [*base, "--out", str(whole)]).exit_code == 0
+    assert runner.invoke(app, [*base, "--out", str(parts), "--stop-after-steps", "3"]).exit_code == 0
+    trainer = torch.load(parts / "checkpoint" / "trainer.pt", weights_only=True)
+    assert (trainer["epoch"], trainer["epoch_step"], trainer["step"]) == (0, 3, 3)
+    assert runner.invoke(app, [*base, "--out", str(parts), "--resume"]).exit_code == 0
+    a, b = _weights(whole / "checkpoint"), _weights(parts / "checkpoint")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert len((parts / "losses.csv").read_text().splitlines()) == 1 + 7
 
 
 def test_bad_input(synth_store, tokens, tmp_path):
     for args, msg in (
-        (["--dynamics", "waypoints", "--tokens", str(tokens)], "carry bicycle actions"),
-        (["--no-ego-token"], "waypoints only"),
-        (["--policy", "ppo"], "unknown policy"),
+        (["--dynamics", "delta", "--tokens", str(tokens)], "carry bicycle actions"),
+        (["--no-ego-token"], "delta only"),
+        (["--policy", "ppo"], "Invalid value"),
+        (["--dynamics", "waypoints"], "Invalid value"),
         (["--preset", "huge"], "unknown preset"),
         (["--weights", "1,2,3"], "needs 2 numbers"),
         (["--tokens", str(tmp_path / "none"), "--subset", str(tmp_path / "missing.json")], "not found"),
     ):
         res = runner.invoke(app, ["train", "--store", str(synth_store), "--out", str(tmp_path / "r"), *TINY, *args])
         assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, (args, res.output)
-    assert ILConfig().loss_weights == (1.0, 5.0) and ILConfig(dynamics="waypoints").loss_weights == (1.0, 50.0, 50.0)
+    assert ILConfig().loss_weights == (1.0, 5.0) and ILConfig(dynamics="delta").loss_weights == (1.0, 50.0, 50.0)
 
 
+@pytest.mark.slow
 def test_two_gloo_processes_end_with_identical_weights(synth_store, tokens, tmp_path):
     run = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -177,6 +204,8 @@ def test_two_gloo_processes_end_with_identical_weights(synth_store, tokens, tmp_
     # Training happened: 400 samples, 2 ranks x 64 per step -> 4 steps per epoch.
     summary = json.loads((run / "summary.json").read_text())
     assert summary["steps"] == 8 and summary["samples"] == 8 * 128 - 2 * (4 * 128 - 400)
-    init = EasyChauffeur("tiny", "bicycle")
-    trained, _, _ = load_model(run / "checkpoint")
-    assert not torch.equal(init.encoder.query, trained.encoder.query)
+    torch.manual_seed(0)  # the run's own initialisation (seed 0), so only training can tell them apart
+    init = EasyChauffeur("tiny", "bicycle").state_dict()
+    trained = _weights(run / "checkpoint")
+    assert not torch.equal(init["encoder.query"], trained["encoder.query"])
+    assert torch.equal(init["value_head.0.weight"], trained["value_head.0.weight"])  # frozen PPO head: same init

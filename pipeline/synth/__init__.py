@@ -1,7 +1,9 @@
 """`ecd synth`: realistic synthetic WOMD scenarios from SUMO traffic (the embedded default data).
 
 Pipeline, one module per job:
-    networks.py   family generators (netgenerate/netconvert) and demand (randomTrips) -> SUMO files
+    sumo.py       SUMO installation and tool running (deterministic headers, scratch folders)
+    networks.py   the five family generators (netgenerate/netconvert), one params dataclass each
+    demand.py     vehicle types and trip files for a network (randomTrips) -> SUMO files
     roadgraph.py  SUMO network -> WOMD roadgraph polylines (lanes, lines, edges, crosswalks, stop
                   signs), the drivable-area polygon, and traffic-signal lanes with stop points
     traffic.py    run SUMO (libsumo, 0.1 s steps) and record every vehicle and person per step,

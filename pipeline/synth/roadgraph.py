@@ -48,20 +48,8 @@ import sumolib
 from shapely.geometry import LineString, MultiLineString, MultiPolygon, Point, Polygon
 from shapely.geometry.polygon import orient
 
-from pipeline.errors import InputError, RecordLocation
-
-# WOMD roadgraph types (SPEC §1).
-TYPE_FREEWAY = 1
-TYPE_SURFACE_STREET = 2
-TYPE_BIKE_LANE = 3
-TYPE_BROKEN_SINGLE_WHITE = 6
-TYPE_SOLID_SINGLE_WHITE = 7
-TYPE_BROKEN_SINGLE_YELLOW = 9
-TYPE_SOLID_DOUBLE_YELLOW = 12
-TYPE_ROAD_EDGE_BOUNDARY = 15
-TYPE_ROAD_EDGE_MEDIAN = 16
-TYPE_STOP_SIGN = 17
-TYPE_CROSSWALK = 18
+from pipeline.util.errors import InputError, RecordLocation
+from sim.scenario import RoadType
 
 # SUMO vehicle classes that make a lane a motor-vehicle lane (anything a car-like object drives on).
 MOTOR_CLASSES = frozenset(
@@ -359,7 +347,10 @@ def build_roadgraph(net_path: Path, *, highway: bool, spacing: float = 0.5) -> S
     internal = [e for e in edges if e.getFunction() == "internal"]
     crossings = [e for e in edges if e.getFunction() == "crossing"]
     walkingareas = [e for e in edges if e.getFunction() == "walkingarea"]
-    lane_type = {"motor": TYPE_FREEWAY if highway else TYPE_SURFACE_STREET, "bike": TYPE_BIKE_LANE}
+    lane_type = {
+        "motor": RoadType.LANE_FREEWAY if highway else RoadType.LANE_SURFACE_STREET,
+        "bike": RoadType.LANE_BIKE,
+    }
 
     out = _Polylines(spacing)
     vehicle_lanes = []  # lanes of normal edges, then of internal edges
@@ -383,10 +374,10 @@ def build_roadgraph(net_path: Path, *, highway: bool, spacing: float = 0.5) -> S
             if area is None:
                 continue
             ring = orient(area, sign=1.0).exterior
-            out.add(np.asarray(ring.coords), TYPE_CROSSWALK)
+            out.add(np.asarray(ring.coords), RoadType.CROSSWALK)
 
     for lane in _stop_sign_lanes(net):
-        out.add(_shape(lane)[-1:], TYPE_STOP_SIGN, resample=False)
+        out.add(_shape(lane)[-1:], RoadType.STOP_SIGN, resample=False)
 
     xyz, dirs, types, ids = out.arrays()
     return SynthRoadgraph(xyz=xyz, dir=dirs, type=types, id=ids, drivable=drivable)
@@ -403,7 +394,7 @@ def _add_lane_lines(out: _Polylines, normal_edges: list) -> None:
             pts = _shape(right)
             if len(pts) < 2:
                 continue
-            line_type = TYPE_BROKEN_SINGLE_WHITE if kinds[0] == kinds[1] else TYPE_SOLID_SINGLE_WHITE
+            line_type = RoadType.BROKEN_SINGLE_WHITE if kinds[0] == kinds[1] else RoadType.SOLID_SINGLE_WHITE
             out.add(_offset(pts, right.getWidth() / 2.0), line_type)
 
 
@@ -434,7 +425,7 @@ def _add_centre_lines(out: _Polylines, normal_edges: list, highway: bool) -> Non
             continue
         speed = max(lane.getSpeed() for lane in (*edge.getLanes(), *other.getLanes()))
         rural = not highway and speed >= RURAL_SPEED
-        out.add(line, TYPE_BROKEN_SINGLE_YELLOW if rural else TYPE_SOLID_DOUBLE_YELLOW)
+        out.add(line, RoadType.BROKEN_SINGLE_YELLOW if rural else RoadType.SOLID_DOUBLE_YELLOW)
 
 
 def _drivable_area(net, vehicle_lanes: list, normal_edges: list, walkingareas: list) -> Polygon | MultiPolygon:
@@ -589,7 +580,7 @@ def _classify_boundary(ring_pts: np.ndarray, drivable, heading: _LaneHeadings) -
     probe = ring_pts[:, None, :] + steps[None, :, None] * outward[:, None, :]
     inside = shapely.contains_xy(drivable, probe[..., 0].ravel(), probe[..., 1].ravel()).reshape(n, len(steps))
     hit = inside.any(axis=1)
-    types = np.full(n, TYPE_ROAD_EDGE_BOUNDARY, dtype=np.int64)
+    types = np.full(n, RoadType.ROAD_EDGE_BOUNDARY, dtype=np.int64)
     if not hit.any():
         return types
     rows = np.flatnonzero(hit)
@@ -597,7 +588,7 @@ def _classify_boundary(ring_pts: np.ndarray, drivable, heading: _LaneHeadings) -
     far = ring_pts[rows] + (steps[first] + 0.3)[:, None] * outward[rows]
     near = ring_pts[rows] - 0.3 * outward[rows]
     dot = np.einsum("ij,ij->i", heading.at(near), heading.at(far))
-    types[rows[dot < MEDIAN_HEADING_DOT]] = TYPE_ROAD_EDGE_MEDIAN
+    types[rows[dot < MEDIAN_HEADING_DOT]] = RoadType.ROAD_EDGE_MEDIAN
     return types
 
 

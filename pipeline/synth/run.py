@@ -20,15 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.atomic import atomic_path, write_json_atomic
-from pipeline.errors import InputError
-from pipeline.provenance import code_version, fingerprint
-from pipeline.synth.networks import FAMILIES, build_demand, build_network, sumo_binary
+from pipeline.synth.demand import build_demand
+from pipeline.synth.networks import FAMILIES, build_network
 from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
 from pipeline.synth.scenarios import MANOEUVRES, WindowConfig, cut_scenarios
+from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, simulate
-from pipeline.tfrecord import TFRecordWriter
-from pipeline.womd import encode_scenario
+from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.errors import InputError
+from pipeline.util.provenance import code_version, fingerprint
+from pipeline.womd.features import encode_scenario
+from pipeline.womd.tfrecord import TFRecordWriter
 
 SPLIT_CODES = {"train": 0, "val": 1}
 SUMMARY = "summary.json"

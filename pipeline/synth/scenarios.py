@@ -16,10 +16,18 @@ import shapely
 import torch
 
 from pipeline.synth.roadgraph import SynthRoadgraph
-from pipeline.synth.traffic import TYPE_CYCLIST, TYPE_PEDESTRIAN, TYPE_VEHICLE, TrafficLog
-from pipeline.womd import CURRENT_STEP, NUM_STEPS, TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario
+from pipeline.synth.traffic import TrafficLog
+from pipeline.womd.features import (
+    CURRENT_STEP,
+    NUM_STEPS,
+    TL_FLOAT_FIELDS,
+    TL_INT_FIELDS,
+    TRACK_FLOAT_FIELDS,
+    WomdScenario,
+)
 from sim.overlap import box_corners as sim_box_corners
 from sim.overlap import boxes_overlap as sim_boxes_overlap
+from sim.scenario import LANE_TYPES, ObjectType
 
 MANOEUVRES = ("stationary", "left_turn", "right_turn", "lane_change", "stop", "slow", "straight")
 _STEP_MICROS = 100_000
@@ -190,7 +198,7 @@ def _interesting(log: TrafficLog, members: np.ndarray, sdc_slot: int, steps: np.
     d = np.where(valid, d, np.inf)
     d[:, sdc_slot] = np.inf
     full = valid.all(axis=0) & (log.speed[steps][:, members].max(axis=0) > 1.0)
-    full &= np.isin(log.womd_type[members], (TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST))
+    full &= np.isin(log.womd_type[members], (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST))
     now = d[CURRENT_STEP]
     for slot in np.flatnonzero(full)[np.argsort(now[full], kind="stable")][:7]:
         ttp[slot] = 1
@@ -212,7 +220,7 @@ def _lights(log: TrafficLog, rg: SynthRoadgraph, steps: np.ndarray, centre: np.n
     stops = np.stack([s.stop_point for s in log.signal_lanes]).astype(np.float64)  # (L, 3)
     dist = np.hypot(stops[:, 0] - centre[0], stops[:, 1] - centre[1])
     chosen = [i for i in np.argsort(dist, kind="stable") if dist[i] <= radius][:slots]
-    lane_pts = np.isin(rg.type, (1, 2, 3))
+    lane_pts = np.isin(rg.type, LANE_TYPES)
     for slot, i in enumerate(chosen):
         tl["state"][:, slot] = log.signals[steps, i]
         tl["valid"][:, slot] = 1

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import InputError
 from pipeline.synth.roadgraph import SignalLane, womd_signal_state
+from pipeline.util.errors import InputError
+from sim.scenario import ObjectType
 
 # WOMD object types (SPEC §1).
-TYPE_VEHICLE, TYPE_PEDESTRIAN, TYPE_CYCLIST = 1, 2, 3
 _HEIGHT = {"passenger": 1.5, "truck": 3.4, "bus": 3.1, "bicycle": 1.7, "pedestrian": 1.75}  # m
 
 
@@ -208,7 +208,10 @@ def _assemble(rows, steps, ids, vclass, dims, lane_index, signals, signal_lanes,
         valid[s, o] = True
         lane[s, o] = r[:, 6].astype(np.int32)
     womd_type = np.array(
-        [TYPE_PEDESTRIAN if c == "pedestrian" else TYPE_CYCLIST if c == "bicycle" else TYPE_VEHICLE for c in vclass],
+        [
+            ObjectType.PEDESTRIAN if c == "pedestrian" else ObjectType.CYCLIST if c == "bicycle" else ObjectType.VEHICLE
+            for c in vclass
+        ],
         dtype=np.int64,
     )
     lane_ids = [name for name, _ in sorted(lane_index.items(), key=lambda kv: kv[1])]

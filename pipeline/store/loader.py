@@ -6,6 +6,7 @@ padded arrays with one vectorised scatter per column, no Python loop over scenar
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 from collections import OrderedDict, deque
@@ -20,10 +21,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 
-from pipeline.blob import decode_blob_column
-from pipeline.errors import InputError
-from pipeline.ingest import read_manifest
-from pipeline.store_schema import BLOB_DTYPES, SCHEMA
+from pipeline.store.blob import decode_blob_column
+from pipeline.store.ingest import read_manifest
+from pipeline.store.schema import BLOB_DTYPES, SCHEMA
+from pipeline.util.errors import InputError
 from sim.dynamics import wrap_angle
 from sim.scenario import ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
 
@@ -282,3 +283,11 @@ class ScenarioStore:
                     yield pending.popleft().result().to(device)
             while pending:
                 yield pending.popleft().result().to(device)
+
+
+def store_hash(store: Path) -> str:
+    """sha256 of the store's manifest: what every derived output records as its input."""
+    path = Path(store) / "manifest.json"
+    if not path.is_file():
+        raise InputError(f"{store}: not a scenario store (no manifest.json); run `ecd ingest` first")
+    return hashlib.sha256(path.read_bytes()).hexdigest()

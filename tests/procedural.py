@@ -13,8 +13,15 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.tfrecord import Compression, TFRecordWriter
-from pipeline.womd import NUM_STEPS, TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario, encode_scenario
+from pipeline.womd.features import (
+    NUM_STEPS,
+    TL_FLOAT_FIELDS,
+    TL_INT_FIELDS,
+    TRACK_FLOAT_FIELDS,
+    WomdScenario,
+    encode_scenario,
+)
+from pipeline.womd.tfrecord import Compression, TFRecordWriter
 
 DT = 0.1  # s
 LANE_WIDTH = 3.6  # m

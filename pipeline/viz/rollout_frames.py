@@ -1,7 +1,7 @@
 """Rendered closed-loop rollouts: an animated GIF or a PNG strip of simulated steps.
 
 The simulated poses of a `sim.rollout.Trace` replace the logged ones from the first controlled
-step on, so the scenario renderer (pipeline/render.py) draws the simulated world: roadgraph by
+step on, so the scenario renderer (pipeline/viz/render.py) draws the simulated world: roadgraph by
 type, every object's box, trails. On top: the SDC's *logged* path (grey dashes, the route), the
 SDC box outlined in red at steps flagged overlap or offroad, and a line of metric flags.
 GIFs are written with Pillow (already installed with matplotlib), frames in memory, atomically.
@@ -19,9 +19,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from PIL import Image
 
-from pipeline.atomic import atomic_path
-from pipeline.errors import InputError
-from pipeline.render import SDC_PATH_LABEL, _draw, _sorted
+from pipeline.util.atomic import atomic_path
+from pipeline.util.errors import InputError
+from pipeline.viz.render import SDC_PATH_LABEL, _draw, _sorted
 from sim.overlap import box_corners
 from sim.rollout import Rollout
 from sim.scenario import Scenario
@@ -144,76 +144,3 @@ def render_rollout(
             grid = np.concatenate([np.concatenate(frames[:2], axis=1), np.concatenate(frames[2:], axis=1)], axis=0)
             Image.fromarray(grid).save(tmp, format="PNG", optimize=True)
     return out
-
-
-def render_episodes(
-    run_dir: Path, out_dir: Path, ids: list[str] | None, failed: bool, limit: int | None, fmt: str, device: str = "cpu"
-) -> list[Path]:
-    """Re-simulate chosen episodes of an `ecd eval` output directory and render each (deterministic:
-    the same planner, dynamics, agents and shift give the same episode)."""
-    import json
-    import math
-
-    import pyarrow.parquet as pq
-
-    from pipeline.evaluate import make_setting, resolve_planner
-    from pipeline.loader import ScenarioStore
-    from pipeline.render import png_name
-    from sim.config import SimConfig
-    from sim.env import Simulator
-    from sim.rollout import rollout as run_rollout
-    from sim.shift import ShiftConfig
-
-    run_dir = Path(run_dir)
-    cfg_path, ep_path = run_dir / "config.json", run_dir / "episodes.parquet"
-    if not cfg_path.is_file() or not ep_path.is_file():
-        raise InputError(f"{run_dir}: not an ecd eval output directory (needs config.json and episodes.parquet)")
-    if fmt not in ("gif", "png"):
-        raise InputError(f"unknown format {fmt!r}; expected gif or png")
-    config = json.loads(cfg_path.read_text())
-    rows = pq.read_table(ep_path).to_pylist()
-    if ids:
-        known = {r["scenario_id"] for r in rows}
-        missing = [i for i in ids if i not in known]
-        if missing:
-            raise InputError(f"{run_dir}: no episode of scenario {missing[0]!r}")
-        rows = [r for r in rows if r["scenario_id"] in ids]
-    if failed:
-        rows = [r for r in rows if r["collision"] or r["offroad"]]
-    rows = rows[:limit] if limit is not None else rows
-    reader = ScenarioStore(config["store"])
-    extra = {
-        (s["agents"], s["mode"], s["max_xy"], round(s["max_yaw_deg"], 6), s["seed"]): s for s in config["settings"]
-    }
-    paths: list[Path] = []
-    groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["planner"], r["dynamics"], r["agents"], r["setting"]), []).append(r)
-    out_dir = Path(out_dir)
-    for (planner_name, dynamics, agents, _), members in groups.items():
-        first = members[0]
-        setting = make_setting(agents, first["shift_mode"], first["max_xy"], first["max_yaw_deg"], first["seed"])
-        key = (
-            agents,
-            setting.shift.mode,
-            setting.shift.max_xy,
-            round(math.degrees(setting.shift.max_yaw), 6),
-            first["seed"],
-        )
-        if key in extra:  # the run's own sigma and retries
-            s = extra[key]
-            setting = type(setting)(agents, ShiftConfig(
-                mode=setting.shift.mode, max_xy=setting.shift.max_xy, max_yaw=setting.shift.max_yaw, seed=first["seed"],
-                sigma_fraction=s["sigma_fraction"], max_retries=s["max_retries"],
-            ))  # fmt: skip
-        planner = resolve_planner(first.get("planner_spec", planner_name), dynamics)
-        sc = reader.load(config["split"], [m["scenario_id"] for m in members], device=device)
-        sim = Simulator(sc, SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift))
-        result = run_rollout(sim, planner.act, record=True)
-        for b, m in enumerate(members):
-            if bool(result.final.collision[b]) != m["collision"] or bool(result.final.offroad[b]) != m["offroad"]:
-                raise RuntimeError(f"re-simulating {m['scenario_id']} does not reproduce the run's episode")
-            name = f"{png_name(m['scenario_id'])}__{planner_name}-{dynamics}__{m['setting']}.{fmt}"
-            title = f"{m['scenario_id']}  {planner_name} ({dynamics}), {setting.label}"
-            paths.append(render_rollout(sc, result, b, out_dir / name, title=title))
-    return paths

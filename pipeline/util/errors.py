@@ -1,12 +1,14 @@
-"""User-facing input errors: one line that names the file, the record and the field.
+"""Input errors of the pipeline: one line that names the file, the record and the field.
 
-Every problem with a user's data or options is raised as an `InputError`; the CLI prints
-`error: <message>` and exits with code 2 without a traceback. Anything else is a bug.
+`InputError` is the pipeline's `sim.errors.UserError`: the CLI prints `error: <message>` and
+exits with code 2 without a traceback. Anything else is a bug.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from sim.errors import UserError
 
 
 @dataclass(frozen=True)
@@ -26,7 +28,7 @@ class RecordLocation:
         return ": ".join(parts[:1]) + ("" if len(parts) == 1 else ": " + ", ".join(parts[1:]))
 
 
-class InputError(Exception):
+class InputError(UserError):
     """Bad user input (data file, option, store). The message is a single line."""
 
     def __init__(

@@ -15,7 +15,7 @@ import resource
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -40,11 +40,12 @@ def _peak_mb(device: str) -> float:
 
 
 def run_case(case: Case) -> dict:
-    from pipeline.loader import ScenarioStore
+    from pipeline.store.loader import ScenarioStore
     from sim.batching import fit_objects, tile
     from sim.config import SimConfig
     from sim.env import Simulator
-    from sim.rollout import expert_policy, rollout
+    from sim.planners import ExpertPlanner
+    from sim.rollout import rollout
 
     store = ScenarioStore(case.store)
     base = store.load(case.split, store.ids(case.split))
@@ -65,7 +66,7 @@ def run_case(case: Case) -> dict:
     for _ in range(case.repeats):
         sync()
         t0 = time.perf_counter()
-        r = rollout(sim, expert_policy)
+        r = rollout(sim, ExpertPlanner(sim.config.dynamics))
         sync()
         best = min(best, time.perf_counter() - t0)
     steps = int(r.steps["active"].sum())
@@ -84,7 +85,7 @@ def run_case(case: Case) -> dict:
 
 def _in_subprocess(case: Case) -> dict:
     code = (
-        "import json, sys; from sim.bench import Case, run_case; "
+        "import json, sys; from pipeline.bench.sim import Case, run_case; "
         "print(json.dumps(run_case(Case(**json.loads(sys.argv[1])))))"
     )
     out = subprocess.run([sys.executable, "-c", code, json.dumps(asdict(case))], capture_output=True, text=True)
@@ -124,3 +125,20 @@ def run_bench(
     lines.append("")
     lines.append(f"mean roadgraph points per scenario: {rows[0]['mean_roadgraph_points']:,.0f}")
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class BenchSimConfig:
+    store: Path
+    split: str = "train"  # its scenarios are tiled to each batch size
+    batches: tuple[int, ...] = (16, 64, 256, 1024)
+    agents: tuple[str, ...] = ("log", "reactive")
+    slots: tuple[int, ...] = (128,)  # object slots (padded or fitted)
+    edge_caches: tuple[int, ...] = field(default=(512,))  # road-edge cache points per scenario
+    device: str = "cpu"
+
+
+def run(cfg: BenchSimConfig) -> str:
+    """The benchmark's Markdown table."""
+    return run_bench(cfg.store, cfg.split, list(cfg.batches), list(cfg.agents), list(cfg.slots),
+                     list(cfg.edge_caches), cfg.device)  # fmt: skip

@@ -7,16 +7,18 @@ import os
 import platform
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from pipeline.errors import InputError
-from pipeline.ingest import IngestConfig, run
-from pipeline.loader import ScenarioStore
-from pipeline.tfrecord import TFRecordWriter, iter_records
-from pipeline.womd import WomdScenario, decode_scenario, encode_scenario, fallback_scenario_id
+from pipeline.store.ingest import IngestConfig
+from pipeline.store.ingest import run as ingest_split
+from pipeline.store.loader import ScenarioStore
+from pipeline.util.errors import InputError
+from pipeline.womd.features import WomdScenario, decode_scenario, encode_scenario, fallback_scenario_id
+from pipeline.womd.tfrecord import TFRecordWriter, iter_records
 
 
 def moved(s: WomdScenario, theta: float, dx: float, dy: float) -> WomdScenario:
@@ -83,7 +85,7 @@ def run_bench(source: Path, records: int, worker_counts: list[int], batch: int, 
             store = Path(tmp) / f"store-w{workers}"
             cfg = IngestConfig(sources=(str(tfrecord),), out=store, records_per_shard=16)
             t0 = time.perf_counter()
-            result = run(cfg, workers=workers)
+            result = ingest_split(cfg, workers=workers)
             dt = time.perf_counter() - t0
             rate = result.num_scenarios / dt
             lines.append(
@@ -109,3 +111,20 @@ def run_bench(source: Path, records: int, worker_counts: list[int], batch: int, 
                 f"{rate:.1f} | {rate / 2:.1f} | |"
             )
     return "\n".join(lines)
+
+
+DEFAULT_SOURCE = Path("../shared/data/womd/motion_data_one_example.tfrecord")
+
+
+@dataclass(frozen=True)
+class BenchIngestConfig:
+    source: Path = DEFAULT_SOURCE  # a one-record WOMD TFRecord to replicate
+    records: int = 200
+    workers: tuple[int, ...] = (1, 2)  # worker counts to time
+    batch: int = 32  # loader batch size
+    device: str = "cpu"  # loader target device
+
+
+def run(cfg: BenchIngestConfig) -> str:
+    """The benchmark's Markdown table."""
+    return run_bench(cfg.source, cfg.records, list(cfg.workers), cfg.batch, cfg.device)

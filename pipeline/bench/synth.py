@@ -6,16 +6,19 @@ import os
 import platform
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.synth.networks import FAMILIES, build_demand, build_network, sumo_binary
+from pipeline.synth.demand import build_demand
+from pipeline.synth.networks import FAMILIES, build_network
 from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
 from pipeline.synth.run import SynthConfig, duration_s, network_seed, synth
 from pipeline.synth.scenarios import cut_scenarios
+from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, simulate
-from pipeline.womd import encode_scenario
+from pipeline.womd.features import encode_scenario
 
 STAGES = ("network", "demand", "roadgraph", "simulation", "cut + gate", "encode")
 
@@ -65,3 +68,14 @@ def run_bench(scenarios: int, worker_counts: list[int]) -> str:
             times, made, objects = stage_times(family, network_seed(0, "train", 0), cfg, Path(tmp) / family)
             lines.append(f"| {family} | " + " | ".join(f"{t:.2f} s" for t in times) + f" | {made} | {objects} |")
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class BenchSynthConfig:
+    scenarios: int = 64  # training scenarios per timed run (val: a quarter)
+    workers: tuple[int, ...] = (1, 2)  # worker counts to time
+
+
+def run(cfg: BenchSynthConfig) -> str:
+    """The benchmark's Markdown table."""
+    return run_bench(cfg.scenarios, list(cfg.workers))

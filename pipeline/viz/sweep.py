@@ -8,7 +8,7 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from pipeline.atomic import atomic_path
+from pipeline.util.atomic import atomic_path
 
 METRICS = ("AR", "OR", "CR", "PR")
 TITLES = {"AR": "arrival rate", "OR": "offroad rate", "CR": "collision rate", "PR": "progress"}

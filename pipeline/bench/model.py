@@ -13,12 +13,20 @@ from __future__ import annotations
 import platform
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
+from pipeline.store.loader import ScenarioStore
+from pipeline.tokenise import TokeniseConfig, load_shards
+from pipeline.tokenise import run as tokenise
+from sim.batching import tile
+from sim.config import SimConfig
+from sim.dynamics import Dynamics
+from sim.env import Simulator
 
 
 def _best(fn, repeats: int) -> float:
@@ -31,18 +39,12 @@ def _best(fn, repeats: int) -> float:
 
 
 def run_bench(store: Path, split: str, batch: int, presets: list[str], train_batches: list[int], device: str) -> str:
-    from pipeline.loader import ScenarioStore
-    from pipeline.tokenise import load_shards, tokenise_store
-    from sim.batching import tile
-    from sim.config import SimConfig
-    from sim.env import Simulator
-
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
     reader = ScenarioStore(store)
     sc = tile(reader.load(split, reader.ids(split)), batch).to(device)
-    sim = Simulator(sc, SimConfig(dynamics="delta"))
+    sim = Simulator(sc, SimConfig(dynamics=Dynamics.DELTA))
     state = sim.reset()
-    layout = TokenLayout.for_dynamics("bicycle")
+    layout = TokenLayout.for_dynamics(Dynamics.BICYCLE)
     observe(sim, state, layout)
 
     def online():
@@ -60,14 +62,14 @@ def run_bench(store: Path, split: str, batch: int, presets: list[str], train_bat
     ]
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        man = tokenise_store(store, split, "bicycle", Path(tmp) / "tok", device=device)
+        man = tokenise(TokeniseConfig(store, split, Dynamics.BICYCLE, out=Path(tmp) / "tok", device=device))
         t_offline = time.perf_counter() - t0
         rate = man["total_rows"] / t_offline
         lines.append(f"| tokenise offline (ecd tokenise) | 32 scenarios | {rate:,.0f} | scenario-steps |")
         data = load_shards(Path(tmp) / "tok")
     for preset in presets:
         torch.manual_seed(0)
-        model = EasyChauffeur(preset, "bicycle").to(device)
+        model = EasyChauffeur(preset, Dynamics.BICYCLE).to(device)
         opt = torch.optim.Adam(model.parameters(), lr=1e-4)
         for bs in train_batches:
             idx = torch.randint(0, data.tokens.shape[0], (bs,))
@@ -98,3 +100,26 @@ def run_bench(store: Path, split: str, batch: int, presets: list[str], train_bat
             )
             lines.append(f"| inference {preset} | {bs} | {bs / t_inf:,.0f} | samples |")
     return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class BenchModelConfig:
+    store: Path
+    split: str = "train"  # split to tokenise and train on
+    batch: int = 256  # scenarios for the online tokeniser
+    presets: tuple[str, ...] = ("tiny", "paper")
+    train_batches: tuple[int, ...] = (256, 1024)
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        from model.network import PRESETS
+        from pipeline.util.errors import InputError
+
+        bad = [p for p in self.presets if p not in PRESETS]
+        if bad or not self.presets:
+            raise InputError(f"--preset: unknown preset {bad[0] if bad else ''!r}; expected {', '.join(PRESETS)}")
+
+
+def run(cfg: BenchModelConfig) -> str:
+    """The benchmark's Markdown table."""
+    return run_bench(cfg.store, cfg.split, cfg.batch, list(cfg.presets), list(cfg.train_batches), cfg.device)

@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from pipeline.blob import blob_array
-from pipeline.segments import SegmentConfig, road_edge_segments, route_segments
-from pipeline.womd import (
+from pipeline.store.blob import blob_array
+from pipeline.store.segments import SegmentConfig, road_edge_segments, route_segments
+from pipeline.womd.features import (
     CURRENT_STEP,
     NUM_STEPS,
     PATH_FIELDS,
@@ -24,6 +24,7 @@ from pipeline.womd import (
     TRACK_FLOAT_FIELDS,
     WomdScenario,
 )
+from sim.scenario import ObjectType
 
 SCHEMA_VERSION = 1
 
@@ -119,7 +120,7 @@ def scenario_row(s: WomdScenario, source_file: str, source_record: int, cfg: Seg
         "num_traffic_lights": 0 if s.tl is None else int(s.tl["state"].shape[1]),
         "sdc_index": sdc,
         "num_valid_current": int(valid_now.sum()),
-        "num_vehicles": int((types_now == 1).sum()),
+        "num_vehicles": int((types_now == ObjectType.VEHICLE).sum()),
         "num_pedestrians": int((types_now == 2).sum()),
         "num_cyclists": int((types_now == 3).sum()),
         "sdc_speed_current": float(

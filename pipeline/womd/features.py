@@ -11,14 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import InputError
-from pipeline.example_proto import ExampleDecodeError, Feature, decode_example, encode_example
+from pipeline.util.errors import InputError
+from pipeline.womd.example_proto import ExampleDecodeError, Feature, decode_example, encode_example
+from sim.scenario import CURRENT_STEP, NUM_FUTURE, NUM_PAST, NUM_STEPS, ROAD_EDGE_TYPES  # noqa: F401 (re-exported)
 
-NUM_PAST = 10  # steps before the current one (10 Hz)
 NUM_CURRENT = 1
-NUM_FUTURE = 80
-NUM_STEPS = NUM_PAST + NUM_CURRENT + NUM_FUTURE  # 91
-CURRENT_STEP = NUM_PAST  # index of the current step in the 91-step arrays
 PERIODS = {"past": NUM_PAST, "current": NUM_CURRENT, "future": NUM_FUTURE}
 
 # Per-object, per-step float32 track fields, in the store's column order.
@@ -29,8 +26,6 @@ ROADGRAPH_VEC_FIELDS = ("xyz", "dir")  # float32 [R, 3]
 TL_INT_FIELDS = ("state", "valid", "id")  # int64 [T, L]
 TL_FLOAT_FIELDS = ("x", "y", "z")  # float32 [T, L]
 PATH_FIELDS = {"xyz": "float", "valid": "int64", "id": "int64", "arc_length": "float", "on_route": "int64"}
-
-ROAD_EDGE_TYPES = (15, 16)  # boundary, median: the only road edges that count for offroad
 
 
 @dataclass

@@ -8,12 +8,13 @@ import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
-from pipeline.blob import decode_blob_column
-from pipeline.errors import InputError
-from pipeline.ingest import read_manifest
-from pipeline.loader import padded_list
+from pipeline.store.blob import decode_blob_column
+from pipeline.store.ingest import read_manifest
+from pipeline.store.loader import padded_list
+from pipeline.util.errors import InputError
+from sim.scenario import ObjectType
 
-_TYPE_NAMES = {1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
+_TYPE_NAMES = {t.value: t.name.lower() for t in ObjectType if t is not ObjectType.UNSET}
 
 
 def _mib(n: int) -> str:

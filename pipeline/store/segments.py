@@ -14,8 +14,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from pipeline.rdp import rdp_keep
-from pipeline.womd import CURRENT_STEP, ROAD_EDGE_TYPES, WomdScenario
+from pipeline.store.rdp import rdp_keep
+from pipeline.womd.features import CURRENT_STEP, ROAD_EDGE_TYPES, WomdScenario
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,50 @@
+"""A trained network as a planner (the planner interface of sim/planners.py).
+
+`LearnedPlanner.load(CKPT)` rebuilds the network from a checkpoint directory; `act` tokenises the
+simulator state (model/tokens.py) and runs the IL head, in the checkpoint's dynamics.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from model.checkpoint import load_model
+from model.network import EasyChauffeur, compact
+from model.tokens import TokenLayout, observe
+from sim.dynamics import Dynamics
+from sim.env import SimState, Simulator
+from sim.errors import UserError
+
+
+class LearnedPlanner:
+    """Tokenise the state, run the IL head (deterministic)."""
+
+    def __init__(self, model: EasyChauffeur, layout: TokenLayout, name: str) -> None:
+        self.model, self.layout, self.name = model, layout, name
+        self.dynamics: Dynamics = model.dynamics
+
+    @classmethod
+    def load(cls, path: Path, dynamics: Dynamics | str | None = None, device: str | torch.device = "cpu"):
+        model, layout, config = load_model(Path(path), device)
+        path = Path(path)
+        run = path.parent.name if path.name == "checkpoint" else path.name  # RUN/checkpoint -> RUN
+        planner = cls(model, layout, f"{config.get('policy', 'il')}-{model.dynamics}:{run}")
+        if dynamics is not None and Dynamics.parse(dynamics) is not planner.dynamics:
+            raise UserError(f"{path}: checkpoint acts with {planner.dynamics} dynamics, not {dynamics}; "
+                            "leave --dynamics out")  # fmt: skip
+        return planner
+
+    @torch.no_grad()
+    def act(self, sim: Simulator, state: SimState) -> torch.Tensor:  # (B, d)
+        device = state.yaw.device
+        if next(self.model.parameters()).device != device:
+            self.model.to(device)
+        was_training = self.model.training
+        self.model.eval()
+        tok = observe(sim, state, self.layout)
+        values, mask = compact(tok.values, tok.mask, self.layout)
+        action = self.model(values, mask).to(state.yaw.dtype)
+        self.model.train(was_training)
+        return action

@@ -1,0 +1,55 @@
+"""`ecd rollout`: simulate one scenario in closed loop with a planner and render it (GIF or PNG)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from pipeline.evaluate import resolve_planner
+from pipeline.store.loader import ScenarioStore
+from pipeline.viz.rollout_frames import render_rollout
+from sim.config import Agents, SimConfig
+from sim.dynamics import Dynamics
+from sim.env import Simulator
+from sim.rollout import Rollout, episode_flags, rollout
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    store: Path
+    out: Path  # .gif (animation) or .png (4 frames, 2 x 2)
+    split: str = "val"
+    scenario: str | None = None  # default: the split's first
+    planner: str = "expert"  # a reference planner or a checkpoint directory
+    dynamics: Dynamics | None = None  # default: the planner's own
+    agents: Agents = Agents.LOG
+    view: float = 45.0  # half-width of the window around the SDC [m]
+    every: int = 2  # GIF: draw every n-th step
+    dpi: int = 80
+    device: str = "cpu"
+
+
+def run(cfg: RolloutConfig) -> tuple[Path, dict]:
+    """Returns the picture's path and the episode's flags."""
+    planner = resolve_planner(cfg.planner, cfg.dynamics)
+    reader = ScenarioStore(cfg.store)
+    sid = cfg.scenario or reader.ids(cfg.split)[0]
+    sc = reader.load(cfg.split, [sid], device=cfg.device)
+    result = rollout(Simulator(sc, SimConfig(dynamics=planner.dynamics, agents=cfg.agents)), planner, record=True)
+    flags = {k: v[0].item() for k, v in episode_flags(result.final).items()}
+    title = f"{sid}  {planner.name} ({planner.dynamics}, {cfg.agents} agents)"
+    path = render_rollout(sc.to("cpu"), _on_cpu(result), 0, cfg.out, title=title, every=cfg.every, view=cfg.view,
+                          dpi=cfg.dpi)  # fmt: skip
+    return path, flags
+
+
+def report(path: Path, flags: dict) -> str:
+    summary = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in flags.items())
+    return f"wrote {path}: {summary}"
+
+
+def _on_cpu(result: Rollout) -> Rollout:
+    trace = result.trace
+    moved = {k: getattr(trace, k).cpu() for k in ("xyz", "yaw", "valid", "t")}
+    return replace(result, final=result.final.to("cpu"), steps={k: v.cpu() for k, v in result.steps.items()},
+                   trace=replace(trace, **moved))  # fmt: skip

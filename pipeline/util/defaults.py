@@ -1,0 +1,10 @@
+"""Where the embedded default data and store live, and how big the default data is."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+DEFAULT_DATA = Path("data/default")  # `ecd synth` output used when `ecd ingest` gets no source
+DEFAULT_STORE = Path("data/store")
+DEFAULT_COUNTS = {"train": 160, "val": 80}  # scenarios per split: one network run per family fills a split
+DEFAULT_SEED = 0

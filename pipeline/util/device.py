@@ -1,0 +1,28 @@
+"""`--device auto|cpu|cuda`, one rule for every stage."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from pipeline.util.errors import InputError
+
+
+class Device(StrEnum):
+    AUTO = "auto"
+    CPU = "cpu"
+    CUDA = "cuda"
+
+
+def resolve_device(name: Device | str) -> str:
+    """auto -> cuda when available, else cpu; an unknown name or missing CUDA is a user error."""
+    import torch
+
+    try:
+        device = Device(name)
+    except ValueError:
+        raise InputError(f"unknown device {name!r}; expected auto, cpu or cuda") from None
+    if device is Device.AUTO:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device is Device.CUDA and not torch.cuda.is_available():
+        raise InputError("--device cuda requested but CUDA is not available")
+    return device.value
