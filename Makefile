@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test lint bench clean
+.PHONY: setup run test test-fast lint bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,8 +22,13 @@ run: $(STAMP)
 	$(BIN)/ecd inspect data/store
 	$(BIN)/ecd eval --store data/store --split val --planner expert,constant-velocity,idm --agents reactive --out runs/reference
 
+# The whole suite (what CI runs); the 15 slowest tests are listed at the end.
 test: $(STAMP)
-	$(BIN)/pytest -m "not slow" -q
+	$(BIN)/pytest -q --durations=15
+
+# The quick tier while iterating (~30 s): no SUMO, no subprocesses, no multi-process training.
+test-fast: $(STAMP)
+	$(BIN)/pytest -q -m "not slow" --durations=15
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -11,6 +11,16 @@ REPO = Path(__file__).resolve().parents[1]
 WOMD_SAMPLE = REPO.parent / "shared" / "data" / "womd" / "motion_data_one_example.tfrecord"
 
 
+# Tests that need SUMO (the synthetic data sets) are slow by rule: `make test-fast` leaves them out.
+SUMO_FIXTURES = {"synth_dir", "synth_store", "default_store", "nets"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SUMO_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def womd_sample() -> Path:
     if not WOMD_SAMPLE.is_file():
@@ -22,6 +32,20 @@ def womd_sample() -> Path:
 def procedural_file(tmp_path_factory) -> Path:
     """Twelve procedural scenarios in one uncompressed TFRecord."""
     return write_scenarios(tmp_path_factory.mktemp("proc") / "proc.tfrecord", 12, seed=7, prefix="proc")
+
+
+@pytest.fixture(scope="session")
+def procedural_store(tmp_path_factory) -> Path:
+    """A store of procedural scenarios (no SUMO): 12 train (the procedural_file's) and 6 val."""
+    from pipeline.store.ingest import IngestConfig, run
+
+    root = tmp_path_factory.mktemp("pstore")
+    train = write_scenarios(root / "train.tfrecord", 12, seed=7, prefix="proc")
+    val = write_scenarios(root / "val.tfrecord", 6, seed=8, prefix="pval")
+    store = root / "store"
+    for split, path in (("train", train), ("val", val)):
+        run(IngestConfig(sources=(str(path),), out=store, split=split))
+    return store
 
 
 @pytest.fixture(scope="session")

@@ -6,7 +6,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -46,27 +45,45 @@ def _cmd(big_file: Path, out: Path) -> list[str]:
             "--records-per-shard", str(PER_SHARD)]  # fmt: skip
 
 
+# The same ingest in a process that SIGKILLs itself half-way through writing its (KILL_AT + 1)-th
+# shard: a real kill at a known point (no race with a fast machine finishing first), leaving a
+# half-written temporary file behind.
+KILL_AT = 3
+_KILLING = """
+import os, signal, sys
+import pipeline.store.ingest as ingest
+done = [0]
+real = ingest.pq.write_table
+def write_table(table, where, **kw):
+    if done[0] == {k}:
+        with open(where, "wb") as f:
+            f.write(b"PAR1 half a shard")
+        os.kill(os.getpid(), signal.SIGKILL)
+    real(table, where, **kw)
+    done[0] += 1
+ingest.pq.write_table = write_table
+from cli import app
+sys.argv = ["ecd", *sys.argv[1:]]
+app()
+"""
+
+
+@pytest.mark.slow
 def test_killed_ingest_resumes_to_the_same_store(big_file, reference, tmp_path):
     out = tmp_path / "store"
-    proc = subprocess.Popen(_cmd(big_file, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    args = _cmd(big_file, out)[3:]  # after `python -m cli`
+    proc = subprocess.run([sys.executable, "-c", _KILLING.format(k=KILL_AT), *args], capture_output=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
     shard_dir = out / "scenarios" / "split=train"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if shard_dir.is_dir() and len(list(shard_dir.glob("part-*.parquet"))) >= 3:
-            break
-        time.sleep(0.005)
-    assert proc.poll() is None, "ingest finished before it could be killed; make the input larger"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    done_at_kill = len(list(shard_dir.glob("part-*.parquet")))
-    assert 3 <= done_at_kill < RECORDS // PER_SHARD
+    assert len(list(shard_dir.glob("part-*.parquet"))) == KILL_AT
     assert not (out / "manifest.json").exists()
+    assert [p for p in shard_dir.iterdir() if ".tmp-" in p.name]  # the half-written shard
     with pytest.raises(Exception, match="no manifest"):
         ScenarioStore(out)  # a half-made store is never read
 
     res = subprocess.run(_cmd(big_file, out), capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
-    assert f"({done_at_kill} already done)" in res.stdout
+    assert f"({KILL_AT} already done)" in res.stdout
     assert _shards(out) == _shards(reference)  # byte-identical shards
     assert (
         _manifest_without_code(out)["splits"]["train"]["shards"]

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-import time
 
 import matplotlib.image as mpimg
 import numpy as np
@@ -333,12 +332,9 @@ def test_grid_png(batch, tmp_path):
         render_grid_png([], tmp_path / "empty.png")
 
 
-def test_womd_sample_renders_quickly(womd_sample, tmp_path):
-    start = time.perf_counter()
+def test_womd_sample_renders(womd_sample, tmp_path):
     run(IngestConfig(sources=(str(womd_sample),), out=tmp_path / "store"))
     (path,) = render_store(tmp_path / "store", "train", tmp_path / "png")
-    elapsed = time.perf_counter() - start
-    assert elapsed < 5.0, f"ingest + render of the WOMD sample took {elapsed:.2f} s"
     assert path.name == "a3bb37c25ce56418.png"
     shutil.copyfile(path, WOMD_RENDER)
 

@@ -27,6 +27,8 @@ from pipeline.womd.features import CURRENT_STEP, decode_scenario
 from pipeline.womd.tfrecord import iter_records
 from sim.errors import UserError
 
+pytestmark = pytest.mark.slow  # SUMO runs
+
 runner = CliRunner()
 # Small but complete: one scenario per run, every family in train (fixtures in conftest.py).
 SMALL = ["--train", "5", "--val", "2", "--seed", "3"]

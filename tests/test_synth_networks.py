@@ -21,6 +21,8 @@ from pipeline.synth.networks import FAMILIES, Network, build_network
 from pipeline.synth.sumo import sumo_binary, sumo_home
 from sim.errors import UserError
 
+pytestmark = pytest.mark.slow  # SUMO runs
+
 SEED = 3
 DURATION_S = 120.0
 

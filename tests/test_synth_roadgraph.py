@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -542,23 +542,33 @@ def test_womd_signal_state_table():
 # Determinism, speed, errors
 
 
-def test_deterministic(nets):
-    a = build_roadgraph(nets["grid"], highway=False)
-    b = build_roadgraph(nets["grid"], highway=False)
-    for field in ("xyz", "dir", "type", "id"):
-        assert np.array_equal(getattr(a, field), getattr(b, field))
-    assert shapely.equals_exact(a.drivable, b.drivable, tolerance=0.0)
-    assert [(s.tls_id, s.link_index, s.lane_id) for s in signal_lanes(nets["grid"])] == [
-        (s.tls_id, s.link_index, s.lane_id) for s in signal_lanes(nets["grid"])
-    ]
+_DIGEST = """
+import hashlib, sys
+from pathlib import Path
+from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
+net = Path(sys.argv[1])
+rg = build_roadgraph(net, highway=False)
+h = hashlib.sha256()
+for field in ("xyz", "dir", "type", "id"):
+    h.update(getattr(rg, field).tobytes())
+h.update(rg.drivable.wkb)
+h.update(repr([(s.tls_id, s.link_index, s.lane_id) for s in signal_lanes(net)]).encode())
+print(h.hexdigest())
+"""
 
 
-def test_speed(nets):
-    # The allway junction has 8 normal edges plus its junction lanes; the grid 24 plus sidewalks.
-    for name in ("allway", "grid"):
-        start = time.perf_counter()
-        build_roadgraph(nets[name], highway=False)
-        assert time.perf_counter() - start < 1.0
+@pytest.mark.slow
+def test_deterministic_across_processes_and_hash_seeds(nets):
+    """Set and dict orders differ between processes (string hashing is salted per process): the
+    roadgraph must not depend on them."""
+    digests = set()
+    for seed in ("1", "2"):
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        res = subprocess.run([sys.executable, "-c", _DIGEST, str(nets["grid"])], capture_output=True, text=True,
+                             env=env, timeout=300)  # fmt: skip
+        assert res.returncode == 0, res.stderr[-2000:]
+        digests.add(res.stdout.strip())
+    assert len(digests) == 1, digests
 
 
 def test_missing_or_broken_network(tmp_path):

@@ -89,9 +89,10 @@ def test_checkpoint_round_trip_and_corruption(tmp_path):
     path = save_checkpoint(tmp_path / "ckpt", model, layout, {"policy": "il"})
     loaded, lay, cfg = load_model(path)
     assert lay == layout and cfg["dynamics"] == "delta"
-    x = torch.randn(3, layout.num_tokens, 7)
-    x[..., 0] = torch.randint(0, 3, (3, layout.num_tokens)).float()
-    m = torch.rand(3, layout.num_tokens) > 0.3
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(3, layout.num_tokens, 7, generator=g)
+    x[..., 0] = torch.randint(0, 3, (3, layout.num_tokens), generator=g).float()
+    m = torch.rand(3, layout.num_tokens, generator=g) > 0.3
     with torch.no_grad():
         assert torch.equal(model(x, m), loaded(x, m))
     with pytest.raises(UserError, match="leave --dynamics out"):

@@ -1,0 +1,103 @@
+"""Every stage end to end on the procedural store (no SUMO): the fast tier's check of the CLI shell,
+the stage configs and the one-line errors. The synthetic-data versions of these tests are slow."""
+
+from __future__ import annotations
+
+import json
+
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cli import app
+from model.checkpoint import load_model
+from model.network import EasyChauffeur
+
+runner = CliRunner()
+
+
+def _ok(args):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    return res
+
+
+def test_eval_reference_planners_and_resume(procedural_store, tmp_path):
+    out = tmp_path / "ev"
+    base = ["eval", "--store", str(procedural_store), "--planner", "expert,idm", "--device", "cpu", "--out", str(out)]
+    _ok(base)
+    episodes = pq.read_table(out / "episodes.parquet").to_pylist()
+    expert = [e for e in episodes if e["planner"] == "expert"]
+    assert len(expert) == 6 and all(e["arrived"] and not e["collision"] and not e["offroad"] for e in expert)
+    rows = json.loads((out / "summary.json").read_text())["runs"]
+    assert rows[0]["AR"] == 100.0 and rows[0]["dynamics"] == "delta" and rows[1]["dynamics"] == "bicycle"
+    before = (out / "runs").stat().st_mtime_ns, sorted(p.name for p in (out / "runs").iterdir())
+    _ok(base)  # same arguments: resumes, nothing re-run
+    assert sorted(p.name for p in (out / "runs").iterdir()) == before[1]
+    res = runner.invoke(app, [*base[:-2], "--agents", "reactive", "--out", str(out)])
+    assert res.exit_code == 2 and "different arguments" in res.output
+
+
+def test_constant_velocity_runs_under_both_dynamics(procedural_store, tmp_path):
+    for dyn in ("bicycle", "delta"):
+        _ok(["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--dynamics", dyn,
+             "--device", "cpu", "--out", str(tmp_path / dyn)])  # fmt: skip
+    a, b = (pq.read_table(tmp_path / d / "episodes.parquet") for d in ("bicycle", "delta"))
+    assert a.column("scenario_id").to_pylist() == b.column("scenario_id").to_pylist()
+
+
+def test_sample_tokenise_train_and_evaluate_the_checkpoint(procedural_store, tmp_path):
+    subset = tmp_path / "subset.json"
+    _ok(["sample", "--store", str(procedural_store), "--k", "4", "--seed", "1", "--out", str(subset)])
+    run = tmp_path / "run"
+    args = ["train", "--store", str(procedural_store), "--subset", str(subset), "--dynamics", "delta", "--out",
+            str(run), "--preset", "tiny", "--epochs", "2", "--batch-size", "64", "--val-limit", "2",
+            "--device", "cpu"]  # fmt: skip
+    res = _ok(args)
+    assert "validation AR" in res.output
+    model, _, config = load_model(run / "checkpoint")
+    assert config["dynamics"] == "delta" and model.dynamics == "delta" and config["epoch"] == 2
+    tokens = json.loads((run / "config.json").read_text())["token_manifest"]
+    assert tokens["scenarios"] == 4 and tokens["subset"] == str(subset)
+    res = _ok(["eval", "--store", str(procedural_store), "--planner", str(run / "checkpoint"), "--device", "cpu",
+               "--out", str(tmp_path / "ev")])  # fmt: skip
+    assert "| il-delta:run | delta |" in res.output
+    torch.manual_seed(0)  # the run's initialisation: training moved the encoder, not the frozen PPO heads
+    init = EasyChauffeur("tiny", "delta").state_dict()
+    trained = model.state_dict()
+    assert not torch.equal(init["encoder.query"], trained["encoder.query"])
+    assert torch.equal(init["policy_head.0.weight"], trained["policy_head.0.weight"])
+
+
+def test_rollout_and_render_modes(procedural_store, tmp_path):
+    res = _ok(["rollout", str(procedural_store), "--planner", "idm", "--out", str(tmp_path / "r.png"), "--dpi", "30"])
+    assert (tmp_path / "r.png").is_file() and "arrived=" in res.output
+    _ok(["render", "scenes", str(procedural_store), "--limit", "2", "--out", str(tmp_path / "scenes")])
+    assert len(list((tmp_path / "scenes").glob("*.png"))) == 2
+    _ok(["render", "grid", str(procedural_store), "--group", r"^(p)val", "--out", str(tmp_path / "grid.png")])
+    assert (tmp_path / "grid.png").is_file()
+    ev = tmp_path / "ev"
+    _ok(["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--limit", "2", "--device", "cpu",
+         "--out", str(ev)])  # fmt: skip
+    _ok(["render", "episodes", str(ev), "--format", "png", "--out", str(tmp_path / "eps")])
+    assert len(list((tmp_path / "eps").glob("*.png"))) == 2
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["bench", "ingest", "--workers", "1,x"], "--workers: expected comma-separated positive integers"),
+        (["bench", "sim", "--agents", "log,ghosts"], "--agents: unknown value 'ghosts'"),
+        (["eval", "--dynamics", "waypoints"], "Invalid value for '--dynamics'"),
+        (["train", "--policy", "ppo"], "Invalid value for '--policy'"),
+        (["eval", "--device", "tpu"], "Invalid value for '--device'"),
+        (["eval", "--sweep", "--sweep-xy", "1,-2"], "--sweep-xy"),
+        (["render", "scenes", "--no-such-flag"], "No such option"),
+    ],
+)
+def test_bad_options_are_one_line_with_exit_2(args, needle):
+    res = runner.invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert needle in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert "Traceback" not in res.output
