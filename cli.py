@@ -174,7 +174,7 @@ def inspect(store: StoreArg = DEFAULT_STORE) -> None:
 def _render(mode: Mode, source: Path, out: Path, **options) -> None:
     from pipeline import render as stage
 
-    device = resolve_device(options.pop("device", Device.CPU))
+    device = resolve_device(options.pop("device", Device.AUTO))
     paths = stage.run(stage.RenderConfig(mode, source, out, device=device, **options))
     typer.echo(f"wrote {paths[0]}" if mode is Mode.GRID else f"wrote {len(paths)} files to {out}")
 
@@ -221,7 +221,7 @@ def render_episodes(
     failed: Annotated[bool, typer.Option(help="Only episodes with a collision or offroad.")] = False,
     limit: LimitOpt = None,
     format: Annotated[Format, typer.Option(help="gif (animation) or png (4 frames, 2 x 2).")] = Format.GIF,
-    device: DeviceOpt = Device.CPU,
+    device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Re-simulate episodes of an eval run and animate them (deterministic, checked against the run)."""
     _render(Mode.EPISODES, run, out, ids=_ids(ids), failed=failed, limit=limit, format=format, device=device)
@@ -285,7 +285,7 @@ def tokenise(
     out: Annotated[Path | None, typer.Option(help="Output (default STORE/tokens/SPLIT-DYNAMICS).")] = None,
     chunk: Annotated[int, typer.Option(min=1, help="Scenarios per shard.")] = 32,
     ego_token: Annotated[bool, typer.Option(help="delta: include the ego token (docs/model.md).")] = True,
-    device: DeviceOpt = Device.CPU,
+    device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Replay logs and write tokenised Parquet shards (tokens, mask, expert action per scenario-step)."""
     from pipeline import tokenise as stage
@@ -372,7 +372,7 @@ def rollout(
     view: Annotated[float, typer.Option(min=1.0, help="Half-width of the window around the SDC [m].")] = 45.0,
     every: Annotated[int, typer.Option(min=1, help="GIF: draw every n-th step.")] = 2,
     dpi: Annotated[int, typer.Option(min=20, help="Resolution (7.2 x 5.4 inch frames).")] = 80,
-    device: DeviceOpt = Device.CPU,
+    device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Simulate one scenario in closed loop and render it (boxes, road edges, metric flags)."""
     from pipeline import rollout as stage
@@ -391,7 +391,7 @@ def bench_ingest(
     records: Annotated[int, typer.Option(min=1, help="Records in the replicated input.")] = 200,
     workers: Annotated[str, typer.Option(help="Comma-separated worker counts to time.")] = "1,2",
     batch: Annotated[int, typer.Option(min=1, help="Loader batch size.")] = 32,
-    device: DeviceOpt = Device.CPU,
+    device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Time ingest (scenarios/s per core) and the loader (scenarios/s) on a replicated real record."""
     from pipeline.bench import ingest as stage
@@ -421,17 +421,15 @@ def bench_sim(
     agents: Annotated[str, typer.Option(help="Comma-separated agent settings: log, reactive.")] = "log,reactive",
     slots: Annotated[str, typer.Option(help="Comma-separated object-slot counts (padded).")] = "128",
     edge_cache: Annotated[str, typer.Option(help="Comma-separated road-edge cache sizes.")] = "512",
-    device: DeviceOpt = Device.CPU,
+    device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Simulator throughput (scenario-steps/s, object-steps/s) and peak memory per configuration."""
     from pipeline.bench import sim as stage
-    from pipeline.ingest import ensure_store
 
     cfg = stage.BenchSimConfig(store, split, tuple(int_list(batch, "--batch")),
                                tuple(choice_list(agents, "--agents", [a.value for a in Agents])),
                                tuple(int_list(slots, "--slots")), tuple(int_list(edge_cache, "--edge-cache")),
                                resolve_device(device))  # fmt: skip
-    ensure_store(store)
     typer.echo(stage.run(cfg))
 
 
@@ -443,15 +441,13 @@ def bench_model(
     batch: Annotated[int, typer.Option(min=1, help="Scenarios for the online tokeniser.")] = 256,
     preset: Annotated[str, typer.Option(help="Comma-separated model presets.")] = "tiny,paper",
     train_batch: Annotated[str, typer.Option(help="Comma-separated training batch sizes.")] = "256,1024",
-    device: DeviceOpt = Device.CPU,
+    device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Tokeniser (online, offline) and IL training throughput."""
     from pipeline.bench import model as stage
-    from pipeline.ingest import ensure_store
 
     cfg = stage.BenchModelConfig(store, split, batch, tuple(split_list(preset)),
                                  tuple(int_list(train_batch, "--train-batch")), resolve_device(device))  # fmt: skip
-    ensure_store(store)
     typer.echo(stage.run(cfg))
 
 

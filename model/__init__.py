@@ -1,0 +1,3 @@
+"""The EasyChauffeur planner: rectangle tokens, network, checkpoints, a checkpoint as a planner.
+
+Imports only sim/."""

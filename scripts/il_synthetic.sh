@@ -31,22 +31,22 @@ refs)  # reference planners
   done ;;
 il)  # both action spaces, the default loss (the paper's weights on normalised actions), 10 epochs (~16 CPU min each)
   il il-bicycle bicycle 10 1
-  il il-waypoints waypoints 10 1 ;;
+  il il-waypoints delta 10 1 ;;  # delta: the paper's waypoint action space
 ablation)  # the paper's weights on raw actions
   il il-bicycle-raw bicycle 10 1 --loss-units raw
-  il il-waypoints-raw waypoints 10 1 --loss-units raw ;;
+  il il-waypoints-raw delta 10 1 --loss-units raw ;;
 fractions)  # AR against the fraction of training data (waypoints; 320,000-384,000 samples each)
   for spec in "160 25" "400 10" "800 5" "1600 3"; do
     set -- $spec
     $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json
-    train frac-$1 waypoints $2 0 --subset $R/subset-$1.json
+    train frac-$1 delta $2 0 --subset $R/subset-$1.json
     $ECD eval --store $S --split val --planner $R/frac-$1/checkpoint --agents log --out $R/eval-frac-$1 --device cpu
   done ;;
 fractions-long)  # the same subsets at the main runs' 10,000 optimiser steps (1,600: il-waypoints itself)
   for k in ${FRACTIONS_LONG:-160 400 800}; do  # epochs = 10 x 1600 / K
     set -- $k $((16000 / k))
     [ -f $R/subset-$1.json ] || $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json  # as in fractions
-    train frac-long-$1 waypoints $2 0 --subset $R/subset-$1.json
+    train frac-long-$1 delta $2 0 --subset $R/subset-$1.json
     $ECD eval --store $S --split val --planner $R/frac-long-$1/checkpoint --agents log --out $R/eval-frac-long-$1 --device cpu
   done ;;
 shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents

@@ -1,0 +1,1 @@
+"""The batched closed-loop simulator (docs/sim.md). The bottom layer: imports nothing of ecd above it."""

@@ -13,17 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.womd.features import (
-    NUM_STEPS,
-    TL_FLOAT_FIELDS,
-    TL_INT_FIELDS,
-    TRACK_FLOAT_FIELDS,
-    WomdScenario,
-    encode_scenario,
-)
+from pipeline.womd.features import TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario, encode_scenario
 from pipeline.womd.tfrecord import Compression, TFRecordWriter
+from sim.scenario import DT, NUM_STEPS
 
-DT = 0.1  # s
 LANE_WIDTH = 3.6  # m
 POINT_SPACING = 0.5  # m between roadgraph samples
 ROAD_LENGTH = 300.0  # m of centre line

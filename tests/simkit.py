@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from sim.scenario import ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
+from sim.scenario import NUM_STEPS, ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
 
-T = 91
+T = NUM_STEPS
 
 
 def constant_speed_track(x0: float, y0: float, yaw: float, speed: float, steps: int = T) -> np.ndarray:

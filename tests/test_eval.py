@@ -1,4 +1,4 @@
-"""`ecd eval`, `ecd report`, `ecd render --run`: outputs, statistics, pairing, resume, bad input."""
+"""`ecd eval`, `ecd report`, `ecd render episodes`: outputs, statistics, pairing, resume, bad input."""
 
 from __future__ import annotations
 

@@ -12,9 +12,10 @@ from procedural import make_scenario
 from pipeline.store.ingest import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 from pipeline.store.segments import SegmentConfig, road_edge_segments, route_segments
-from pipeline.womd.features import CURRENT_STEP, WomdScenario, encode_scenario
+from pipeline.womd.features import WomdScenario, encode_scenario
 from pipeline.womd.tfrecord import TFRecordWriter
 from sim.errors import UserError
+from sim.scenario import CURRENT_STEP
 
 
 def _shrink(s: WomdScenario, objects: int, points: int) -> WomdScenario:

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.womd.features import CURRENT_STEP, decode_scenario
+from pipeline.womd.features import decode_scenario
 from pipeline.womd.tfrecord import iter_records
 from sim.progress import SEARCH_AHEAD, SEARCH_BEHIND, build_route, progress_ratio, project
+from sim.scenario import CURRENT_STEP
 
 
 def _replay(xy: torch.Tensor, valid: torch.Tensor):

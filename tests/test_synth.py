@@ -23,9 +23,10 @@ from pipeline.synth.scenarios import WindowConfig, _gate, box_corners, boxes_ove
 from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, TrafficLog, simulate, sumo_to_womd_pose
 from pipeline.util.errors import InputError
-from pipeline.womd.features import CURRENT_STEP, decode_scenario
+from pipeline.womd.features import decode_scenario
 from pipeline.womd.tfrecord import iter_records
 from sim.errors import UserError
+from sim.scenario import CURRENT_STEP
 
 pytestmark = pytest.mark.slow  # SUMO runs
 

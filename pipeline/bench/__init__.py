@@ -1,0 +1,1 @@
+"""`ecd bench ingest|synth|sim|model`: throughput benchmarks (results in docs/benchmarks.md)."""

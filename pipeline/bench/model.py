@@ -20,6 +20,7 @@ import torch
 
 from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
+from pipeline.ingest import ensure_store
 from pipeline.store.loader import ScenarioStore
 from pipeline.tokenise import TokeniseConfig, load_shards
 from pipeline.tokenise import run as tokenise
@@ -121,5 +122,6 @@ class BenchModelConfig:
 
 
 def run(cfg: BenchModelConfig) -> str:
-    """The benchmark's Markdown table."""
+    """The benchmark's Markdown table (the default store is ingested from the embedded data first)."""
+    ensure_store(cfg.store)
     return run_bench(cfg.store, cfg.split, cfg.batch, list(cfg.presets), list(cfg.train_batches), cfg.device)

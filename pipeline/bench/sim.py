@@ -20,6 +20,8 @@ from pathlib import Path
 
 import torch
 
+from pipeline.ingest import ensure_store
+
 
 @dataclass(frozen=True)
 class Case:
@@ -139,6 +141,7 @@ class BenchSimConfig:
 
 
 def run(cfg: BenchSimConfig) -> str:
-    """The benchmark's Markdown table."""
+    """The benchmark's Markdown table (the default store is ingested from the embedded data first)."""
+    ensure_store(cfg.store)
     return run_bench(cfg.store, cfg.split, list(cfg.batches), list(cfg.agents), list(cfg.slots),
                      list(cfg.edge_caches), cfg.device)  # fmt: skip

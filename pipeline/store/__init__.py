@@ -1,0 +1,1 @@
+"""The Parquet scenario store: schema, blobs, RDP segments, the ingest worker, loader, info."""

@@ -15,16 +15,8 @@ import pyarrow as pa
 
 from pipeline.store.blob import blob_array
 from pipeline.store.segments import SegmentConfig, road_edge_segments, route_segments
-from pipeline.womd.features import (
-    CURRENT_STEP,
-    NUM_STEPS,
-    PATH_FIELDS,
-    TL_FLOAT_FIELDS,
-    TL_INT_FIELDS,
-    TRACK_FLOAT_FIELDS,
-    WomdScenario,
-)
-from sim.scenario import ObjectType
+from pipeline.womd.features import PATH_FIELDS, TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario
+from sim.scenario import CURRENT_STEP, NUM_STEPS, ObjectType
 
 SCHEMA_VERSION = 1
 

@@ -15,7 +15,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from pipeline.store.rdp import rdp_keep
-from pipeline.womd.features import CURRENT_STEP, ROAD_EDGE_TYPES, WomdScenario
+from pipeline.womd.features import WomdScenario
+from sim.scenario import CURRENT_STEP, ROAD_EDGE_TYPES
 
 
 @dataclass(frozen=True)

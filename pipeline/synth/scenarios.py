@@ -17,17 +17,10 @@ import torch
 
 from pipeline.synth.roadgraph import SynthRoadgraph
 from pipeline.synth.traffic import TrafficLog
-from pipeline.womd.features import (
-    CURRENT_STEP,
-    NUM_STEPS,
-    TL_FLOAT_FIELDS,
-    TL_INT_FIELDS,
-    TRACK_FLOAT_FIELDS,
-    WomdScenario,
-)
+from pipeline.womd.features import TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario
 from sim.overlap import box_corners as sim_box_corners
 from sim.overlap import boxes_overlap as sim_boxes_overlap
-from sim.scenario import LANE_TYPES, ObjectType
+from sim.scenario import CURRENT_STEP, LANE_TYPES, NUM_STEPS, ObjectType
 
 MANOEUVRES = ("stationary", "left_turn", "right_turn", "lane_change", "stop", "slow", "straight")
 _STEP_MICROS = 100_000

@@ -25,7 +25,7 @@ import numpy as np
 
 from pipeline.synth.roadgraph import SignalLane, womd_signal_state
 from pipeline.util.errors import InputError
-from sim.scenario import ObjectType
+from sim.scenario import DT, ObjectType
 
 # WOMD object types (SPEC §1).
 _HEIGHT = {"passenger": 1.5, "truck": 3.4, "bus": 3.1, "bicycle": 1.7, "pedestrian": 1.75}  # m
@@ -36,7 +36,7 @@ class SimulationConfig:
     """How SUMO runs. Times in seconds."""
 
     duration_s: float = 180.0  # simulated time recorded from t = 0
-    step_length_s: float = 0.1  # WOMD's 10 Hz
+    step_length_s: float = DT  # WOMD's 10 Hz
     lane_change_duration_s: float = 3.0  # continuous lane changes (no sideways jumps)
     seed: int = 0  # SUMO's --seed
 

@@ -1,0 +1,1 @@
+"""Pictures: scenarios, rollout frames and animations, the Ego-Shifting sweep figure."""

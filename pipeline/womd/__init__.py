@@ -1,0 +1,1 @@
+"""The WOMD wire formats: TFRecord framing, the tf.Example codec, the feature schema (SPEC §1)."""

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.util.errors import InputError
 from pipeline.womd.example_proto import ExampleDecodeError, Feature, decode_example, encode_example
-from sim.scenario import CURRENT_STEP, NUM_FUTURE, NUM_PAST, NUM_STEPS, ROAD_EDGE_TYPES  # noqa: F401 (re-exported)
+from sim.scenario import CURRENT_STEP, NUM_FUTURE, NUM_PAST
 
 NUM_CURRENT = 1
 PERIODS = {"past": NUM_PAST, "current": NUM_CURRENT, "future": NUM_FUTURE}
