@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.evaluate import resolve_planner
@@ -11,7 +11,7 @@ from pipeline.viz.rollout_frames import render_rollout
 from sim.config import Agents, SimConfig
 from sim.dynamics import Dynamics
 from sim.env import Simulator
-from sim.rollout import Rollout, episode_flags, rollout
+from sim.rollout import episode_flags, rollout
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ def run(cfg: RolloutConfig) -> tuple[Path, dict]:
     result = rollout(Simulator(sc, SimConfig(dynamics=planner.dynamics, agents=cfg.agents)), planner, record=True)
     flags = {k: v[0].item() for k, v in episode_flags(result.final).items()}
     title = f"{sid}  {planner.name} ({planner.dynamics}, {cfg.agents} agents)"
-    path = render_rollout(sc.to("cpu"), _on_cpu(result), 0, cfg.out, title=title, every=cfg.every, view=cfg.view,
+    path = render_rollout(sc, result, 0, cfg.out, title=title, every=cfg.every, view=cfg.view,
                           dpi=cfg.dpi)  # fmt: skip
     return path, flags
 
@@ -46,10 +46,3 @@ def run(cfg: RolloutConfig) -> tuple[Path, dict]:
 def report(path: Path, flags: dict) -> str:
     summary = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in flags.items())
     return f"wrote {path}: {summary}"
-
-
-def _on_cpu(result: Rollout) -> Rollout:
-    trace = result.trace
-    moved = {k: getattr(trace, k).cpu() for k in ("xyz", "yaw", "valid", "t")}
-    return replace(result, final=result.final.to("cpu"), steps={k: v.cpu() for k, v in result.steps.items()},
-                   trace=replace(trace, **moved))  # fmt: skip

@@ -126,6 +126,7 @@ def render_rollout(
     out = Path(out)
     if out.suffix.lower() not in (".gif", ".png"):
         raise InputError(f"{out}: rollout output must end in .gif or .png")
+    sc, rollout = sc.to("cpu"), _on_cpu(rollout)  # drawing happens on the host
     sim_sc = simulated_scenario(sc, rollout, b)
     last = int(rollout.final.steps[b])  # recorded states 0..last belong to the episode
     if out.suffix.lower() == ".gif":
@@ -144,3 +145,11 @@ def render_rollout(
             grid = np.concatenate([np.concatenate(frames[:2], axis=1), np.concatenate(frames[2:], axis=1)], axis=0)
             Image.fromarray(grid).save(tmp, format="PNG", optimize=True)
     return out
+
+
+def _on_cpu(result: Rollout) -> Rollout:
+    """The rollout's tensors on the CPU (no copy where they are there already)."""
+    trace = result.trace
+    moved = {k: getattr(trace, k).cpu() for k in ("xyz", "yaw", "valid", "t")}
+    return replace(result, final=result.final.to("cpu"), steps={k: v.cpu() for k, v in result.steps.items()},
+                   trace=replace(trace, **moved))  # fmt: skip
