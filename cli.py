@@ -27,6 +27,7 @@ from pipeline.womd.tfrecord import Compression
 from sim.config import Agents
 from sim.dynamics import Dynamics
 from sim.errors import UserError
+from sim.idm import IdmMode
 from sim.shift import ShiftMode
 
 
@@ -59,6 +60,7 @@ StoreOpt = Annotated[Path, typer.Option(help="Scenario store.")]
 StoreArg = Annotated[Path, typer.Argument(help="Store directory.")]
 SplitOpt = Annotated[str, typer.Option(help="Split: train, val or test.")]
 AgentsOpt = Annotated[Agents, typer.Option(help="Other objects: log (replay) or reactive (IDM).")]
+IdmOpt = Annotated[IdmMode, typer.Option(help="Reactive agents: Waymax's IDM conventions or ecd's (docs/sim.md).")]
 ModelDynamicsOpt = Annotated[Dynamics, typer.Option(help="Action space: bicycle or delta (the paper's waypoints).")]
 SubsetOpt = Annotated[Path | None, typer.Option(help="Subset manifest (JSON with 'ids', or one id per line).")]
 IdsOpt = Annotated[str | None, typer.Option(help="Comma-separated scenario ids.")]
@@ -237,6 +239,7 @@ def eval_command(
     ),
     dynamics: Annotated[Dynamics | None, typer.Option(help="SDC dynamics (default: each planner's own).")] = None,
     agents: AgentsOpt = Agents.LOG,
+    idm: IdmOpt = IdmMode.WAYMAX,
     shift: Annotated[ShiftMode, typer.Option(help="Ego-Shifting mode.")] = ShiftMode.NONE,
     max_xy: Annotated[float, typer.Option(help="Largest xy shift [m] (default: the paper's LIGHT).")] = 1.0,
     max_yaw: Annotated[float, typer.Option(help="Largest yaw shift [deg] (default: LIGHT).")] = 4.0,
@@ -255,7 +258,7 @@ def eval_command(
     cfg = stage.EvalConfig(
         store, out, split, tuple(split_list(planner)), dynamics, agents, shift, max_xy, max_yaw, seed, sweep,
         tuple(float_list(sweep_xy, "--sweep-xy")), tuple(float_list(sweep_yaw, "--sweep-yaw")), limit, batch,
-        resolve_device(device),
+        resolve_device(device), idm,
     )  # fmt: skip
     with _Bars() as bars:
         rows = stage.run(cfg, bars)
@@ -322,6 +325,7 @@ def train(
     val_split: Annotated[str, typer.Option(help="Validation split.")] = "val",
     val_limit: Annotated[int | None, typer.Option(min=1, help="Validate on the first N scenarios only.")] = None,
     val_agents: AgentsOpt = Agents.LOG,
+    val_idm: IdmOpt = IdmMode.WAYMAX,
     max_minutes: Annotated[float | None, typer.Option(help="Stop (and save) after this many minutes.")] = None,
     stop_after_steps: Annotated[int | None, typer.Option(min=1, help="Stop (and save) after N steps.")] = None,
     dropout: Annotated[float | None, typer.Option(help="Override the preset's dropout.")] = None,
@@ -334,7 +338,7 @@ def train(
 
     cfg = stage.ILConfig(dynamics, preset, lr, lr_schedule, warmup_steps, epochs, batch_size,
                          tuple(float_list(weights, "--weights")) if weights else (), loss_units, seed, val_every,
-                         val_split, val_limit, val_agents, ego_token, dropout)  # fmt: skip
+                         val_split, val_limit, val_agents, val_idm, ego_token, dropout)  # fmt: skip
     control = stage.RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
                                stop_after_steps)  # fmt: skip
     with _Bars() as bars:
@@ -368,6 +372,7 @@ def rollout(
     planner: Annotated[str, typer.Option(help="expert, constant-velocity, idm or a checkpoint.")] = "expert",
     dynamics: Annotated[Dynamics | None, typer.Option(help="SDC dynamics (default: the planner's own).")] = None,
     agents: AgentsOpt = Agents.LOG,
+    idm: IdmOpt = IdmMode.WAYMAX,
     out: Annotated[Path, typer.Option(help=".gif (animation) or .png (4 frames).")] = Path("renders/rollout.gif"),
     view: Annotated[float, typer.Option(min=1.0, help="Half-width of the window around the SDC [m].")] = 45.0,
     every: Annotated[int, typer.Option(min=1, help="GIF: draw every n-th step.")] = 2,
@@ -377,7 +382,7 @@ def rollout(
     """Simulate one scenario in closed loop and render it (boxes, road edges, metric flags)."""
     from pipeline import rollout as stage
 
-    cfg = stage.RolloutConfig(store, out, split, scenario, planner, dynamics, agents, view, every, dpi,
+    cfg = stage.RolloutConfig(store, out, split, scenario, planner, dynamics, agents, idm, view, every, dpi,
                               resolve_device(device))  # fmt: skip
     typer.echo(stage.report(*stage.run(cfg)))
 
@@ -421,6 +426,7 @@ def bench_sim(
     agents: Annotated[str, typer.Option(help="Comma-separated agent settings: log, reactive.")] = "log,reactive",
     slots: Annotated[str, typer.Option(help="Comma-separated object-slot counts (padded).")] = "128",
     edge_cache: Annotated[str, typer.Option(help="Comma-separated road-edge cache sizes.")] = "512",
+    idm: IdmOpt = IdmMode.WAYMAX,
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Simulator throughput (scenario-steps/s, object-steps/s) and peak memory per configuration."""
@@ -429,7 +435,7 @@ def bench_sim(
     cfg = stage.BenchSimConfig(store, split, tuple(int_list(batch, "--batch")),
                                tuple(choice_list(agents, "--agents", [a.value for a in Agents])),
                                tuple(int_list(slots, "--slots")), tuple(int_list(edge_cache, "--edge-cache")),
-                               resolve_device(device))  # fmt: skip
+                               resolve_device(device), idm)  # fmt: skip
     typer.echo(stage.run(cfg))
 
 

@@ -22,7 +22,7 @@ import math
 import re
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +43,7 @@ from pipeline.viz.sweep import plot_sweep
 from sim.config import Agents, SimConfig
 from sim.dynamics import Dynamics
 from sim.env import Simulator
+from sim.idm import IdmMode, IdmParams
 from sim.planners import REFERENCE_PLANNERS, Planner, make_planner
 from sim.rollout import EPISODE_METRICS, episode_flags, rollout
 from sim.shift import ShiftConfig, ShiftMode
@@ -130,10 +131,11 @@ def run_episodes(
     device: str,
     progress: Callable[[int], None] | None = None,
     planner_spec: str | None = None,
+    idm: IdmParams | None = None,
 ) -> pa.Table:
     """Roll out every scenario of `ids` once; one row per episode. planner_spec: how the planner
     was named (a reference name or a checkpoint path), kept so episodes can be re-simulated."""
-    cfg = SimConfig(dynamics=planner.dynamics, agents=setting.agents, shift=setting.shift)
+    cfg = SimConfig(dynamics=planner.dynamics, agents=setting.agents, shift=setting.shift, idm=idm or IdmParams())
     cols: dict[str, list] = {}
     for batch in reader.batches(split, batch_size, device=device, ids=ids):
         sim = Simulator(batch, cfg)
@@ -196,6 +198,7 @@ class EvalPlan:
     limit: int | None
     batch: int
     sweep: bool
+    idm: IdmParams = field(default_factory=IdmParams)  # reactive agents' conventions
 
     def to_dict(self) -> dict:
         return {
@@ -207,7 +210,7 @@ class EvalPlan:
                  "sigma_fraction": s.shift.sigma_fraction, "max_retries": s.shift.max_retries}
                 for s in self.settings
             ],
-            "limit": self.limit, "sweep": self.sweep,
+            "limit": self.limit, "sweep": self.sweep, "idm": asdict(self.idm),
         }  # fmt: skip
 
 
@@ -231,6 +234,7 @@ class EvalConfig:
     limit: int | None = None  # only the split's first N scenarios
     batch: int = 64  # scenarios simulated together (does not change results)
     device: str = "cpu"
+    idm: IdmMode = IdmMode.WAYMAX  # reactive agents: Waymax's IDM conventions or ecd's (sim/idm.py)
 
     def plan(self) -> EvalPlan:
         if not self.planners:
@@ -247,7 +251,8 @@ class EvalConfig:
             settings = tuple(sweep_settings(self.agents, self.sweep_xy, self.sweep_yaw, self.seed))
         else:
             settings = (make_setting(self.agents, self.shift, self.max_xy, self.max_yaw_deg, self.seed),)
-        return EvalPlan(self.store, self.split, tuple(specs), settings, self.limit, self.batch, self.sweep)
+        idm = IdmMode(self.idm).params()
+        return EvalPlan(self.store, self.split, tuple(specs), settings, self.limit, self.batch, self.sweep, idm)
 
 
 def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
@@ -302,7 +307,9 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
                     progress(_label, _counter[0], len(ids))
 
             start = time.perf_counter()
-            table = run_episodes(reader, plan.split, ids, planner, setting, plan.batch, device, tick, spec.name)
+            table = run_episodes(
+                reader, plan.split, ids, planner, setting, plan.batch, device, tick, spec.name, plan.idm
+            )
             seconds = time.perf_counter() - start
             run_dir.mkdir(parents=True, exist_ok=True)
             with atomic_path(run_dir / "episodes.parquet") as tmp:

@@ -25,6 +25,7 @@ from pipeline.viz.render import png_name, render_grid_png, render_store
 from pipeline.viz.rollout_frames import render_rollout
 from sim.config import SimConfig
 from sim.env import Simulator
+from sim.idm import IdmParams, legacy_params
 from sim.rollout import rollout
 from sim.scenario import CURRENT_STEP
 from sim.shift import ShiftConfig
@@ -118,6 +119,7 @@ def render_episodes(
         rows = [r for r in rows if r["collision"] or r["offroad"]]
     rows = rows[:limit] if limit is not None else rows
     reader = ScenarioStore(config["store"])
+    idm = IdmParams(**config["idm"]) if "idm" in config else legacy_params()  # older runs: ecd's old IDM
     extra = {
         (s["agents"], s["mode"], s["max_xy"], round(s["max_yaw_deg"], 6), s["seed"]): s for s in config["settings"]
     }
@@ -144,7 +146,7 @@ def render_episodes(
             ))  # fmt: skip
         planner = resolve_planner(first.get("planner_spec", planner_name), dynamics)
         sc = reader.load(config["split"], [m["scenario_id"] for m in members], device=device)
-        sim = Simulator(sc, SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift))
+        sim = Simulator(sc, SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift, idm=idm))
         result = rollout(sim, planner, record=True)
         for b, m in enumerate(members):
             if bool(result.final.collision[b]) != m["collision"] or bool(result.final.offroad[b]) != m["offroad"]:

@@ -11,6 +11,7 @@ from pipeline.viz.rollout_frames import render_rollout
 from sim.config import Agents, SimConfig
 from sim.dynamics import Dynamics
 from sim.env import Simulator
+from sim.idm import IdmMode
 from sim.rollout import episode_flags, rollout
 
 
@@ -23,6 +24,7 @@ class RolloutConfig:
     planner: str = "expert"  # a reference planner or a checkpoint directory
     dynamics: Dynamics | None = None  # default: the planner's own
     agents: Agents = Agents.LOG
+    idm: IdmMode = IdmMode.WAYMAX  # reactive agents' conventions
     view: float = 45.0  # half-width of the window around the SDC [m]
     every: int = 2  # GIF: draw every n-th step
     dpi: int = 80
@@ -35,7 +37,8 @@ def run(cfg: RolloutConfig) -> tuple[Path, dict]:
     reader = ScenarioStore(cfg.store)
     sid = cfg.scenario or reader.ids(cfg.split)[0]
     sc = reader.load(cfg.split, [sid], device=cfg.device)
-    result = rollout(Simulator(sc, SimConfig(dynamics=planner.dynamics, agents=cfg.agents)), planner, record=True)
+    sim_cfg = SimConfig(dynamics=planner.dynamics, agents=cfg.agents, idm=IdmMode(cfg.idm).params())
+    result = rollout(Simulator(sc, sim_cfg), planner, record=True)
     flags = {k: v[0].item() for k, v in episode_flags(result.final).items()}
     title = f"{sid}  {planner.name} ({planner.dynamics}, {cfg.agents} agents)"
     path = render_rollout(sc, result, 0, cfg.out, title=title, every=cfg.every, view=cfg.view,

@@ -56,6 +56,7 @@ from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from sim.config import Agents
 from sim.dynamics import Dynamics
+from sim.idm import IdmMode
 from sim.shift import ShiftConfig
 
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
@@ -107,6 +108,7 @@ class ILConfig:
     val_split: str = "val"
     val_limit: int | None = None
     val_agents: Agents = Agents.LOG
+    val_idm: IdmMode = IdmMode.WAYMAX  # reactive validation agents' conventions
     ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
     dropout: float | None = None  # override the preset's dropout (None: the preset's)
     extra: dict = field(default_factory=dict)
@@ -259,7 +261,10 @@ def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: P
     ids = reader.ids(cfg.val_split)
     ids = ids[: cfg.val_limit] if cfg.val_limit else ids
     planner = LearnedPlanner(model, layout, "il")
-    table = run_episodes(reader, cfg.val_split, ids, planner, Setting(cfg.val_agents, ShiftConfig()), 64, str(device))
+    setting = Setting(cfg.val_agents, ShiftConfig())
+    table = run_episodes(
+        reader, cfg.val_split, ids, planner, setting, 64, str(device), idm=IdmMode(cfg.val_idm).params()
+    )
     return {m: round(e.value, 4) for m, e in summarize(table).items()} | {"episodes": table.num_rows}
 
 

@@ -23,12 +23,25 @@ import torch
 from sim.config import SimConfig
 from sim.dynamics import KinematicState, bicycle_forward, bicycle_inverse, delta_forward, delta_inverse
 from sim.edges import EdgeCache, RoadEdges, build_cache, cached_signed_distance
-from sim.idm import build_paths, find_leads, idm_step, path_pose
+from sim.idm import (
+    GapModel,
+    LeadSpeed,
+    PathEnd,
+    PathFollowing,
+    build_paths,
+    control_set,
+    find_leads,
+    find_leads_boxes,
+    idm_acceleration,
+    idm_step,
+    path_pose,
+    tangent_follow,
+)  # fmt: skip
 from sim.metrics import kinematic_infeasibility, log_divergence, wrong_way
 from sim.offroad import Z_WEIGHT
-from sim.overlap import box_corners, boxes_overlap, overlapping_objects
+from sim.overlap import box_corners, boxes_overlap
 from sim.progress import build_route, progress_ratio, project
-from sim.scenario import Scenario, _TensorTree
+from sim.scenario import DT, Scenario, _TensorTree
 from sim.shift import apply_shift, candidate_shifts
 
 NO_STEP = -1  # "never" in step-index fields
@@ -118,14 +131,14 @@ class Simulator:
         self.sdc_speed = log.speed[self.bidx, self.sdc]
         self.route = build_route(self.sdc_xy, self.sdc_valid)
         self.road_edges = RoadEdges.from_roadgraph(scenario.roadgraph)
-        # IDM: non-SDC objects valid at the first step that overlap nobody at t = 0.
+        # IDM: which objects it drives (sim/idm.py `control_set`).
         t0 = cfg.first_step
         if cfg.agents == "reactive":
             self.paths = build_paths(log.xyz[..., :2], log.yaw, log.valid)
-            at_zero = overlapping_objects(
-                log.xyz[:, :, 0, :2], log.yaw[:, :, 0], self.length, self.width, log.valid[:, :, 0]
-            )
-            self.idm_mask = log.valid[:, :, t0] & ~self.sdc_onehot & ~at_zero
+            self.idm_mask = control_set(
+                log.xyz[:, :, 0, :2], log.yaw[:, :, 0], self.length, self.width, log.valid[:, :, 0],
+                log.valid[:, :, t0], self.sdc_onehot, cfg.idm.control_set,
+            )  # fmt: skip
         else:
             self.paths = None
             self.idm_mask = torch.zeros(b, a, dtype=torch.bool, device=device)
@@ -247,7 +260,7 @@ class Simulator:
         t_next = torch.clamp(state.t + 1, max=cfg.last_step)
         xyz, yaw, vel, valid = self._log_at(t_next)  # log replay for everyone first
         if self.paths is not None:
-            xyz, yaw, vel, valid, idm_s, idm_v = self._idm(state, xyz, yaw, vel, valid)
+            xyz, yaw, vel, valid, idm_s, idm_v = self._idm(state, xyz, yaw, vel, valid, t_next)
         else:
             idm_s, idm_v = state.idm_s, state.idm_v
         # The SDC follows the action; it stays valid and keeps its z.
@@ -306,21 +319,48 @@ class Simulator:
         )  # fmt: skip
         return new, out
 
-    def _idm(self, state: SimState, xyz, yaw, vel, valid):
-        """IDM objects follow their paths; the others keep the logged values given."""
+    def _idm(self, state: SimState, xyz, yaw, vel, valid, t_next):
+        """IDM objects valid now follow their paths (and stay valid); the others keep the logged
+        values given, so an IDM object that appears in the log later is injected from it."""
         p = self.config.idm
-        follower = self.idm_mask & state.valid
-        has, gap, v_lead = find_leads(
-            state.xyz[..., :2], state.yaw, state.vel, self.length, self.width, state.valid, follower, p.lookahead
-        )
-        s_new, v_new = idm_step(state.idm_s, state.idm_v, self.paths, has, gap, v_lead, p)
-        pxy, pyaw = path_pose(self.paths, s_new)
-        ctrl = self.idm_mask
+        ctrl = self.idm_mask & state.valid  # (B, A) driven this step
+        cur_xy = state.xyz[..., :2]
+        if p.gap_model is GapModel.BOXES:
+            has, gap, v_lead, lead = find_leads_boxes(cur_xy, state.yaw, state.vel, self.length, self.width,
+                                                      state.valid, ctrl, p.lookahead)  # fmt: skip
+            if p.lead_speed is LeadSpeed.PROJECTED:
+                lv = torch.gather(state.vel, 1, lead.clamp(min=0)[..., None].expand(-1, -1, 2))
+                v_lead = torch.where(has, (lv * torch.stack([torch.cos(state.yaw), torch.sin(state.yaw)], -1)).sum(-1),
+                                     v_lead)  # fmt: skip
+        else:
+            has, gap, v_lead = find_leads(cur_xy, state.yaw, state.vel, self.length, self.width, state.valid, ctrl,
+                                          p.lookahead, scalar_speed=p.lead_speed is LeadSpeed.SCALAR)  # fmt: skip
+        log = self.scenario.log
+        if p.path_following is PathFollowing.TANGENT:
+            v = torch.linalg.vector_norm(state.vel, dim=-1)
+            v_idm = torch.clamp(v + idm_acceleration(v, v_lead, gap, has, p) * DT, min=0.0)
+            bi, ai = torch.nonzero(ctrl, as_tuple=True)  # (N,) the controlled objects only
+            nxy, nyaw, nvel = tangent_follow(cur_xy[bi, ai], state.yaw[bi, ai], state.vel[bi, ai], v_idm[bi, ai],
+                                             log.xyz[bi, ai, :, :2], log.yaw[bi, ai], log.valid[bi, ai])  # fmt: skip
+            pxy, pyaw, pvel = cur_xy.clone(), state.yaw.clone(), state.vel.clone()
+            pxy[bi, ai], pyaw[bi, ai], pvel[bi, ai] = nxy, nyaw, nvel
+            s_new, v_new, stays = state.idm_s, torch.linalg.vector_norm(pvel, dim=-1), ctrl
+        else:
+            s_new, v_new = idm_step(state.idm_s, state.idm_v, self.paths, has, gap, v_lead, p)
+            pxy, pyaw = path_pose(self.paths, s_new)
+            pvel = v_new[..., None] * torch.stack([torch.cos(pyaw), torch.sin(pyaw)], -1)
+            stays = ctrl & ~((s_new > self.paths.length) & (p.path_end is PathEnd.LEAVE))
         xyz = torch.where(ctrl[..., None], torch.cat([pxy, state.xyz[..., 2:]], -1), xyz)
         yaw = torch.where(ctrl, pyaw, yaw)
-        vel = torch.where(ctrl[..., None], v_new[..., None] * torch.stack([torch.cos(pyaw), torch.sin(pyaw)], -1), vel)
-        valid = torch.where(ctrl, state.valid, valid)
-        return xyz, yaw, vel, valid, torch.where(ctrl, s_new, state.idm_s), torch.where(ctrl, v_new, state.idm_v)
+        vel = torch.where(ctrl[..., None], pvel, vel)
+        valid = torch.where(ctrl, stays, valid)
+        # Injected (IDM objects invalid now, valid in the log next): their path state starts from the log.
+        injected = self.idm_mask & ~state.valid & valid
+        s_log = self.paths.time_arc[self.bidx, :, t_next]
+        v_log = torch.linalg.vector_norm(log.vel[self.bidx, :, t_next], dim=-1)
+        idm_s = torch.where(ctrl, s_new, torch.where(injected, s_log, state.idm_s))
+        idm_v = torch.where(ctrl, v_new, torch.where(injected, v_log, state.idm_v))
+        return xyz, yaw, vel, valid, idm_s, idm_v
 
     def _reward(self, speed, t, log_ok, offroad, overlap, wrong) -> torch.Tensor:
         r = self.config.reward

@@ -1,11 +1,30 @@
 """IDM route-following agents (SPEC §2, reactive setting), batched over scenarios and objects.
 
-Each controlled object moves along its own logged path (its valid logged xy over t = 0..90 as a
-polyline), keeping an arc-length coordinate s and a speed v:
+Two sets of conventions share the IDM law; every convention is a field of `IdmParams`, and
+`IdmParams.waymax()` (the default) / `IdmParams.ecd()` select them as a whole:
+
+- control_set, who IDM drives. waymax: non-SDC objects with no overlap at log t = 0 in a test
+  *without* a validity mask (invalid boxes sit at (−1, −1) and overlap each other, so objects
+  invalid at t = 0 stay on the log); valid: non-SDC objects valid at the first step with no
+  overlap among valid objects at t = 0.
+- gap_model. boxes (waymax): 11 follower-sized boxes at 0..10 m ahead, gap = k m of the first box
+  that overlaps another valid object (k = 0: 0.1 m); bumper (ecd): one look-ahead box over
+  1..10 m, gap from the front bumper to the lead's nearest extent.
+- lead_speed. scalar (waymax): the lead's speed; projected (ecd): its velocity along the
+  follower's heading.
+- path_following. tangent (waymax): move (v + v')/2·dt along the own yaw, project onto the
+  tangent at the nearest logged point and take its yaw, the speed held at the log's last point or
+  more than 5 m off it; arc (ecd): arc length along the logged path, the pose interpolated.
+- path_end, past the log's last point. waymax: continue along the last yaw. ecd: leave (the
+  default: the object drops out, as in the log), brake (at ≤ b to a stop), continue, or stop
+  (0 m/s at once: ecd before issue 11, a phantom obstacle).
+
+The ecd reading, in detail: each controlled object moves along its own logged path (its valid
+logged xy over t = 0..90 as a polyline), keeping an arc-length coordinate s and a speed v:
     s* = s0 + max(0, v·T + v·(v − v_lead) / (2·√(a·b)))      (s* = 0 without a lead)
     acc = a·(1 − (v/v0)^δ − (s*/gap)²),  v_new = max(0, v + acc·dt),  s_new = s + (v + v_new)/2·dt
 Position is interpolated on the path at s_new, heading from the log (the logged yaw of the path
-points, interpolated). At the path's end the object stops (v = 0) and stays valid.
+points, interpolated). What happens at the path's end is `path_end`.
 
 Leads (ecd's concrete reading of "a look-ahead box placed 1..L m ahead"): the union of boxes of
 the follower's size centred 1..L m straight ahead, i.e. one box of the follower's width spanning
@@ -23,20 +42,51 @@ valid objects, for one cheap distance pass.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from enum import StrEnum
 
 import torch
 
 from sim.dynamics import wrap_angle
-from sim.overlap import box_corners, boxes_overlap
+from sim.overlap import box_corners, boxes_overlap, overlapping_objects
 from sim.scenario import DT, _TensorTree
 
 MIN_GAP = 0.1  # m, keeps (s*/gap)² finite
+OFF_LOG_HOLD = 5.0  # m: waymax path following keeps the velocity this far off the log
+END_OF_LOG = 0.05  # m: ... and within this distance of the log's last point
+
+
+class ControlSet(StrEnum):
+    WAYMAX = "waymax"
+    VALID = "valid"
+
+
+class GapModel(StrEnum):
+    BOXES = "boxes"
+    BUMPER = "bumper"
+
+
+class LeadSpeed(StrEnum):
+    SCALAR = "scalar"
+    PROJECTED = "projected"
+
+
+class PathFollowing(StrEnum):
+    TANGENT = "tangent"
+    ARC = "arc"
+
+
+class PathEnd(StrEnum):
+    CONTINUE = "continue"
+    LEAVE = "leave"
+    BRAKE = "brake"
+    STOP = "stop"
 
 
 @dataclass(frozen=True)
 class IdmParams:
-    """SPEC §2 defaults; lookahead is Waymax's 10 m (known to miss stopped leads)."""
+    """SPEC §2 law and defaults; lookahead is Waymax's 10 m (known to miss stopped leads).
+    The conventions default to Waymax's (module docstring)."""
 
     min_spacing: float = 2.0  # s0 [m]
     time_headway: float = 2.0  # T [s]
@@ -45,6 +95,62 @@ class IdmParams:
     exponent: float = 4.0  # δ
     desired_speed: float = 30.0  # v0 [m/s]
     lookahead: float = 10.0  # L [m]
+    control_set: ControlSet = ControlSet.WAYMAX
+    gap_model: GapModel = GapModel.BOXES
+    lead_speed: LeadSpeed = LeadSpeed.SCALAR
+    path_following: PathFollowing = PathFollowing.TANGENT
+    path_end: PathEnd = PathEnd.CONTINUE
+
+    def __post_init__(self) -> None:
+        for name, kind in (("control_set", ControlSet), ("gap_model", GapModel), ("lead_speed", LeadSpeed),
+                           ("path_following", PathFollowing), ("path_end", PathEnd)):  # fmt: skip
+            object.__setattr__(self, name, kind(getattr(self, name)))
+        if self.path_following is PathFollowing.TANGENT and self.path_end is not PathEnd.CONTINUE:
+            raise ValueError("tangent path following continues past the log (path_end=continue)")
+
+    @classmethod
+    def waymax(cls, **kw) -> IdmParams:
+        return cls(**kw)
+
+    @classmethod
+    def ecd(cls, **kw) -> IdmParams:
+        base = cls(control_set=ControlSet.VALID, gap_model=GapModel.BUMPER, lead_speed=LeadSpeed.PROJECTED,
+                   path_following=PathFollowing.ARC, path_end=PathEnd.LEAVE)  # fmt: skip
+        return replace(base, **kw)
+
+
+class IdmMode(StrEnum):
+    """The two convention sets by name (`--idm`)."""
+
+    WAYMAX = "waymax"  # Waymax's IDMRoutePolicy, step for step (the default)
+    ECD = "ecd"  # ecd's own reading, without Waymax's artefacts
+
+    def params(self) -> IdmParams:
+        return IdmParams.waymax() if self is IdmMode.WAYMAX else IdmParams.ecd()
+
+
+def legacy_params() -> IdmParams:
+    """The IDM of ecd before issue 11 (for evaluation outputs that do not record theirs)."""
+    return IdmParams.ecd(path_end=PathEnd.STOP)
+
+
+def control_set(log_xy0, log_yaw0, length, width, valid0, valid_first, sdc_onehot, mode: ControlSet):
+    """(B, A) bool: the objects IDM drives. log_* (B, A, ...) at t = 0; valid_first: at the first step.
+
+    waymax: no overlap at t = 0 in a test over every slot with no validity mask, the invalid ones
+    at Waymax's fill box (centre (−1, −1), 1 m x 1 m, yaw −1): two or more invalid slots overlap
+    each other, so objects invalid at t = 0 stay on the log. valid: valid at the first step and
+    no overlap with another valid object at t = 0.
+    """
+    if mode is ControlSet.WAYMAX:
+        fill = torch.full_like(log_yaw0, -1.0)
+        xy = torch.where(valid0[..., None], log_xy0, fill[..., None].expand_as(log_xy0))
+        yaw = torch.where(valid0, log_yaw0, fill)
+        ln, wd = torch.where(valid0, length, -fill), torch.where(valid0, width, -fill)
+        at_zero = overlapping_objects(xy, yaw, ln, wd, torch.ones_like(valid0))
+        return ~sdc_onehot & ~at_zero
+    at_zero = overlapping_objects(log_xy0, log_yaw0, length, width, valid0)
+    return valid_first & ~sdc_onehot & ~at_zero
 
 
 def idm_acceleration(v: torch.Tensor, v_lead: torch.Tensor, gap: torch.Tensor, has_lead: torch.Tensor, p: IdmParams):
@@ -91,8 +197,10 @@ def build_paths(xy: torch.Tensor, yaw: torch.Tensor, valid: torch.Tensor) -> Pat
 
 
 def path_pose(paths: Paths, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(xy (B, A, 2), yaw (B, A)) at arc length s (B, A), clamped to the path."""
+    """(xy (B, A, 2), yaw (B, A)) at arc length s (B, A); beyond the path's end the pose continues
+    straight along the last logged yaw."""
     p = paths.arc.shape[-1]
+    beyond = (s - paths.length).clamp(min=0.0)
     s = torch.minimum(s.clamp(min=0.0), paths.length)
     hi = torch.searchsorted(paths.arc.contiguous(), s[..., None].contiguous(), right=True)[..., 0]
     hi = torch.minimum(hi, (paths.count - 1).clamp(min=0)).clamp(min=1 if p > 1 else 0)
@@ -103,7 +211,8 @@ def path_pose(paths: Paths, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     g2 = lambda i: torch.gather(paths.xy, 2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
     xy = g2(lo) + u[..., None] * (g2(hi) - g2(lo))
     y0, y1 = torch.gather(paths.yaw, 2, lo[..., None])[..., 0], torch.gather(paths.yaw, 2, hi[..., None])[..., 0]
-    return xy, wrap_angle(y0 + u * wrap_angle(y1 - y0))
+    yaw = wrap_angle(y0 + u * wrap_angle(y1 - y0))
+    return xy + beyond[..., None] * torch.stack([torch.cos(yaw), torch.sin(yaw)], -1), yaw
 
 
 def find_leads(
@@ -116,8 +225,10 @@ def find_leads(
     follower: torch.Tensor,
     lookahead: float,
     exhaustive: bool = False,
+    scalar_speed: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(has_lead, gap [m], v_lead [m/s]), each (B, A), for the objects marked `follower` (B, A).
+    """(has_lead, gap [m], v_lead [m/s]), each (B, A), for the objects marked `follower` (B, A);
+    v_lead along the follower's heading, or the lead's scalar speed with scalar_speed=True.
 
     xy (B, A, 2), yaw, length, width (B, A), vel (B, A, 2), valid (B, A) at the current step.
     Valid objects are first compacted to the front of the slot axis and the slots beyond the
@@ -125,13 +236,15 @@ def find_leads(
     filtered by bounding circles. exhaustive=True skips both (the reference for tests).
     """
     if exhaustive:
-        return _find_leads(xy, yaw, vel, length, width, valid, follower, lookahead, exhaustive=True)
+        return _find_leads(xy, yaw, vel, length, width, valid, follower, lookahead, True, scalar_speed)
     b, a = valid.shape
     keep = max(int(valid.sum(1).max()) if b else 0, 1)
     order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :keep]  # (B, K) valid first
     g = lambda t: torch.gather(t, 1, order)  # noqa: E731
     g2 = lambda t: torch.gather(t, 1, order[..., None].expand(-1, -1, 2))  # noqa: E731
-    has, gap, v_lead = _find_leads(g2(xy), g(yaw), g2(vel), g(length), g(width), g(valid), g(follower), lookahead)
+    has, gap, v_lead = _find_leads(
+        g2(xy), g(yaw), g2(vel), g(length), g(width), g(valid), g(follower), lookahead, False, scalar_speed
+    )
     out = [has.new_zeros((b, a)), gap.new_zeros((b, a)), v_lead.new_zeros((b, a))]
     return tuple(o.scatter(1, order, v) for o, v in zip(out, (has, gap, v_lead), strict=True))  # type: ignore[return-value]
 
@@ -146,6 +259,7 @@ def _find_leads(
     follower: torch.Tensor,
     lookahead: float,
     exhaustive: bool = False,
+    scalar_speed: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """find_leads on the given slots; exhaustive=True runs the overlap test on every pair."""
     b, a = valid.shape
@@ -171,7 +285,7 @@ def _find_leads(
     dpsi = yaw[bi, li] - yaw[bi, fi]
     extent = 0.5 * (torch.cos(dpsi).abs() * length[bi, li] + torch.sin(dpsi).abs() * width[bi, li])
     gap = (along - 0.5 * length[bi, fi] - extent).clamp(min=MIN_GAP)
-    v_lead = vel[bi, li, 0] * c + vel[bi, li, 1] * s
+    v_lead = torch.linalg.vector_norm(vel[bi, li], dim=-1) if scalar_speed else vel[bi, li, 0] * c + vel[bi, li, 1] * s
     flat = bi * a + fi
     best_gap = torch.full((b * a,), float("inf"), dtype=xy.dtype, device=xy.device)
     best_gap = best_gap.scatter_reduce(0, flat, gap, reduce="amin")
@@ -186,9 +300,144 @@ def _find_leads(
 def idm_step(
     s: torch.Tensor, v: torch.Tensor, paths: Paths, has_lead, gap, v_lead, p: IdmParams, dt: float = DT
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(s_new, v_new) (B, A) after one step along the paths."""
+    """(s_new, v_new) (B, A) after one step along the paths (arc path following).
+
+    Past the path's end (`p.path_end`): stop = 0 m/s at the end at once (ecd before issue 11);
+    brake = keep going along the last yaw while slowing at b (or faster by IDM) to a stop;
+    continue and leave = keep going at the IDM speed (leave: the simulator then drops the object).
+    """
     acc = idm_acceleration(v, v_lead, gap, has_lead, p)
     v_new = torch.clamp(v + acc * dt, min=0.0)
-    s_new = torch.minimum(s + 0.5 * (v + v_new) * dt, paths.length)
-    v_new = torch.where(s_new >= paths.length, torch.zeros_like(v_new), v_new)
-    return s_new, v_new
+    if p.path_end is PathEnd.STOP:
+        s_new = torch.minimum(s + 0.5 * (v + v_new) * dt, paths.length)
+        return s_new, torch.where(s_new >= paths.length, torch.zeros_like(v_new), v_new)
+    if p.path_end is PathEnd.BRAKE:
+        braking = torch.clamp(v - p.comfort_decel * dt, min=0.0)
+        v_new = torch.where(s >= paths.length, torch.minimum(v_new, braking), v_new)
+    return s + 0.5 * (v + v_new) * dt, v_new
+
+
+def find_leads_boxes(
+    xy: torch.Tensor,
+    yaw: torch.Tensor,
+    vel: torch.Tensor,
+    length: torch.Tensor,
+    width: torch.Tensor,
+    valid: torch.Tensor,
+    follower: torch.Tensor,
+    lookahead: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Waymax's lead search (`_find_leads_boxes`), on the valid objects compacted to the front of
+    the slot axis (padding never leads or follows); the lead slot is mapped back."""
+    b, a = valid.shape
+    keep = max(int(valid.sum(1).max()) if b else 0, 1)
+    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :keep]  # (B, K) valid first
+    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
+    g2 = lambda t: torch.gather(t, 1, order[..., None].expand(-1, -1, 2))  # noqa: E731
+    has, gap, v_lead, lead = _find_leads_boxes(
+        g2(xy), g(yaw), g2(vel), g(length), g(width), g(valid), g(follower), lookahead
+    )
+    lead = torch.where(has, torch.gather(order, 1, lead.clamp(min=0)), lead)  # compact -> original slot
+    out = [has.new_zeros((b, a)), gap.new_zeros((b, a)), v_lead.new_zeros((b, a)), lead.new_full((b, a), -1)]
+    return tuple(o.scatter(1, order, v) for o, v in zip(out, (has, gap, v_lead, lead), strict=True))  # type: ignore[return-value]
+
+
+def _find_leads_boxes(
+    xy: torch.Tensor,
+    yaw: torch.Tensor,
+    vel: torch.Tensor,
+    length: torch.Tensor,
+    width: torch.Tensor,
+    valid: torch.Tensor,
+    follower: torch.Tensor,
+    lookahead: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Waymax's lead search: (has_lead, gap [m], v_lead [m/s], lead slot), each (B, A).
+
+    Boxes of the follower's size at k = 0, 1, ..., L m ahead along its yaw; the first k whose box
+    overlaps another valid object gives gap = k (0.1 m for k = 0); v_lead is that object's scalar
+    speed (the slowest among several hit by that box). Candidate pairs pass a bounding
+    circle test first (necessary for any of the boxes to overlap).
+    """
+    b, a = valid.shape
+    points = math.floor(lookahead) + 1
+    cos, sin = torch.cos(yaw), torch.sin(yaw)
+    radius = 0.5 * torch.hypot(length, width)
+    d = torch.linalg.vector_norm(xy[:, :, None] - xy[:, None, :], dim=-1)
+    pair = follower[:, :, None] & valid[:, None, :] & ~torch.eye(a, dtype=torch.bool, device=xy.device)[None]
+    pair &= d <= lookahead + radius[:, :, None] + radius[:, None, :]
+    bi, fi, li = torch.nonzero(pair, as_tuple=True)
+    k = torch.arange(points, dtype=xy.dtype, device=xy.device)  # (K,)
+    cx = xy[bi, fi, 0][:, None] + k * cos[bi, fi][:, None]  # (P, K) box centres
+    cy = xy[bi, fi, 1][:, None] + k * sin[bi, fi][:, None]
+    # Bounding circles per box (necessary for overlap); the separating-axis test runs on the rest.
+    near = (
+        torch.hypot(cx - xy[bi, li, 0][:, None], cy - xy[bi, li, 1][:, None])
+        <= (radius[bi, fi] + radius[bi, li])[:, None]
+    )
+    pi, ki = torch.nonzero(near, as_tuple=True)
+    f = lambda t: t[bi[pi], fi[pi]]  # noqa: E731
+    look = box_corners(cx[pi, ki], cy[pi, ki], f(yaw), f(length), f(width))  # (Q, 4, 2)
+    j = li[pi]
+    other = box_corners(xy[bi[pi], j, 0], xy[bi[pi], j, 1], yaw[bi[pi], j], length[bi[pi], j], width[bi[pi], j])
+    hit = torch.zeros_like(near)
+    hit[pi, ki] = boxes_overlap(look, other)  # (P, K)
+    first = torch.where(hit.any(1), torch.argmax(hit.to(torch.int8), dim=1), torch.full_like(li, points))
+    flat = bi * a + fi
+    nearest = torch.full((b * a,), points, dtype=torch.long, device=xy.device)
+    nearest = nearest.scatter_reduce(0, flat, first, reduce="amin")  # first overlapping box per follower
+    at_first = (first == nearest[flat]) & (first < points)
+    speed = torch.linalg.vector_norm(vel, dim=-1)
+    # Several objects hit by the first box: the slowest is the lead; ties go to the lowest slot.
+    key = speed[bi, li] * (a + 1) + li.to(speed.dtype)  # exact for the float32 speeds and slot counts used
+    best = torch.full((b * a,), float("inf"), dtype=speed.dtype, device=xy.device)
+    best = best.scatter_reduce(0, flat[at_first], key[at_first], reduce="amin")
+    pick = torch.full((b * a,), -1, dtype=torch.long, device=xy.device)
+    won = at_first & (key == best[flat])
+    pick = pick.scatter_reduce(0, flat[won], li[won], reduce="amin", include_self=False).view(b, a)
+    nearest = nearest.view(b, a)
+    has = nearest < points
+    gap_k = nearest.to(xy.dtype)
+    gap = torch.where(has, torch.where(gap_k == 0, torch.full_like(gap_k, MIN_GAP), gap_k), torch.zeros_like(gap_k))
+    lead = torch.where(has, pick, torch.full_like(pick, -1))
+    v_lead = torch.where(has, torch.gather(speed, 1, lead.clamp(min=0)), torch.zeros_like(gap))
+    return has, gap, v_lead, lead
+
+
+def tangent_follow(
+    xy: torch.Tensor,
+    yaw: torch.Tensor,
+    vel: torch.Tensor,
+    v_idm: torch.Tensor,
+    log_xy: torch.Tensor,
+    log_yaw: torch.Tensor,
+    log_valid: torch.Tensor,
+    dt: float = DT,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Waymax's path following: (xy', yaw', vel') for objects at xy (..., 2), yaw (...), velocity
+    vel (..., 2) whose IDM speed is v_idm (...); log_* (..., T, ...) their logged trajectories
+    (any leading shape: the simulator passes the controlled objects only, (N,)).
+
+    The object moves (v + v_idm)/2·dt along its current yaw, is projected onto the line through the
+    logged point nearest to where it got to, in that point's logged yaw direction, and takes that
+    yaw. Its new velocity is v_idm along its *previous* yaw, except where that nearest point is
+    within 5 cm of the last logged point or more than 5 m away: there the velocity is kept (so a
+    parked car, whose every logged point is its last, creeps by v_idm·dt/2 a step and no more).
+    """
+    far = torch.finfo(xy.dtype).max
+    heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)  # (..., 2)
+    v = torch.linalg.vector_norm(vel, dim=-1)
+    moved = xy + (0.5 * (v + v_idm) * dt)[..., None] * heading
+    dist = torch.linalg.vector_norm(log_xy - moved[..., None, :], dim=-1)  # (..., T)
+    dist = torch.where(log_valid, dist, torch.full_like(dist, far))
+    d_near, i_near = dist.min(dim=-1)
+    steps = log_valid.shape[-1]
+    last = steps - 1 - torch.argmax(log_valid.flip(-1).to(torch.int8), dim=-1)  # (...) last valid step
+    pick = lambda i: torch.gather(log_xy, -2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
+    q, q_last = pick(i_near), pick(last)
+    psi = torch.gather(log_yaw, -1, i_near[..., None])[..., 0]
+    hold = (torch.linalg.vector_norm(q_last - q, dim=-1) < END_OF_LOG) | (d_near > OFF_LOG_HOLD)
+    tangent = torch.stack([torch.cos(psi), torch.sin(psi)], -1)
+    xy_new = q + ((moved - q) * tangent).sum(-1, keepdim=True) * tangent
+    vel_new = torch.where(hold[..., None], vel, v_idm[..., None] * heading)
+    return xy_new, psi, vel_new

@@ -101,3 +101,21 @@ def test_bad_options_are_one_line_with_exit_2(args, needle):
     assert res.exit_code == 2, res.output
     assert needle in res.stderr and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert "Traceback" not in res.output
+
+
+def test_reactive_evaluations_record_their_idm_conventions(procedural_store, tmp_path):
+    base = ["eval", "--store", str(procedural_store), "--planner", "idm", "--agents", "reactive", "--limit", "2",
+            "--device", "cpu"]  # fmt: skip
+    following = {}
+    for mode in ("waymax", "ecd"):
+        _ok([*base, "--idm", mode, "--out", str(tmp_path / mode)])
+        idm = json.loads((tmp_path / mode / "config.json").read_text())["idm"]
+        following[mode] = (idm["control_set"], idm["gap_model"], idm["path_following"], idm["path_end"])
+    assert following == {
+        "waymax": ("waymax", "boxes", "tangent", "continue"),
+        "ecd": ("valid", "bumper", "arc", "leave"),
+    }
+    res = runner.invoke(
+        app, [*base, "--idm", "ecd", "--out", str(tmp_path / "waymax")]
+    )  # other conventions, same folder
+    assert res.exit_code == 2 and "different arguments" in res.output

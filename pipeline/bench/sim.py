@@ -33,6 +33,7 @@ class Case:
     edge_cache: int
     device: str
     repeats: int = 2
+    idm: str = "waymax"  # reactive agents' conventions (sim/idm.py IdmMode)
 
 
 def _peak_mb(device: str) -> float:
@@ -53,7 +54,10 @@ def run_case(case: Case) -> dict:
     base = store.load(case.split, store.ids(case.split))
     base_rss = _peak_mb("cpu")
     sc = fit_objects(tile(base, case.batch), case.slots).to(case.device)
-    cfg = SimConfig(agents=case.agents, end_on_arrival=False, edge_cache_size=case.edge_cache)
+    from sim.idm import IdmMode
+
+    cfg = SimConfig(agents=case.agents, idm=IdmMode(case.idm).params(), end_on_arrival=False,
+                    edge_cache_size=case.edge_cache)  # fmt: skip
     sync = torch.cuda.synchronize if case.device == "cuda" else (lambda: None)
     if case.device == "cuda":
         torch.cuda.reset_peak_memory_stats()
@@ -104,13 +108,14 @@ def run_bench(
     slots: list[int],
     edge_caches: list[int],
     device: str,
+    idm: str = "waymax",
 ) -> str:
     rows = []
     for a in agents:
         for s in slots:
             for k in edge_caches:
                 for b in batches:
-                    rows.append(_in_subprocess(Case(str(store), split, b, a, s, k, device)))
+                    rows.append(_in_subprocess(Case(str(store), split, b, a, s, k, device, idm=idm)))
     cpu = platform.processor() or platform.machine()
     lines = [
         f"ecd bench sim: {store} split={split}, device={device} ({cpu}, {rows[0]['threads']} torch threads)",
@@ -119,9 +124,11 @@ def run_bench(
         "| agents | slots | edge cache | B | scenario-steps/s | object-steps/s | ms/step | setup s | peak MB |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    label = lambda agents: f"{agents} ({idm} IDM)" if agents == "reactive" else agents  # noqa: E731
     for r in rows:
         lines.append(
-            f"| {r['agents']} | {r['slots']} | {r['edge_cache']} | {r['batch']} | {r['scenario_steps_per_s']:,.0f} | "
+            f"| {label(r['agents'])} | {r['slots']} | {r['edge_cache']} | {r['batch']} | "
+            f"{r['scenario_steps_per_s']:,.0f} | "
             f"{r['object_steps_per_s']:,.0f} | {r['step_ms']:.1f} | {r['setup_s']:.2f} | {r['peak_mb']:,.0f} |"
         )
     lines.append("")
@@ -138,10 +145,11 @@ class BenchSimConfig:
     slots: tuple[int, ...] = (128,)  # object slots (padded or fitted)
     edge_caches: tuple[int, ...] = field(default=(512,))  # road-edge cache points per scenario
     device: str = "cpu"
+    idm: str = "waymax"  # reactive agents' conventions
 
 
 def run(cfg: BenchSimConfig) -> str:
     """The benchmark's Markdown table (the default store is ingested from the embedded data first)."""
     ensure_store(cfg.store)
     return run_bench(cfg.store, cfg.split, list(cfg.batches), list(cfg.agents), list(cfg.slots),
-                     list(cfg.edge_caches), cfg.device)  # fmt: skip
+                     list(cfg.edge_caches), cfg.device, str(cfg.idm))  # fmt: skip
