@@ -36,6 +36,9 @@ def save_checkpoint(path: Path, model: EasyChauffeur, layout: TokenLayout, info:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it 0700; a checkpoint is an ordinary folder
     try:
         config = {
             "format": FORMAT, "version": VERSION, "preset": model.preset, "dropout": model.dropout,

@@ -157,8 +157,9 @@ def run(cfg: TokeniseConfig, progress: Progress | None = None) -> dict:
     layout = TokenLayout.for_dynamics(dynamics, ego_token=cfg.ego_token)
     chunks = [ids[i : i + cfg.chunk] for i in range(0, len(ids), cfg.chunk)]
     plan = {
-        "format": FORMAT, "store": str(store), "split": split, "store_manifest_sha256": store_hash(store),
-        "subset": str(subset) if subset else None, "dynamics": str(dynamics),
+        "format": FORMAT, "store": str(Path(store).resolve()), "split": split,
+        "store_manifest_sha256": store_hash(store), "subset": str(Path(subset).resolve()) if subset else None,
+        "dynamics": str(dynamics),
         "action_names": list(dynamics.action_names),
         "layout": layout.to_dict(), "chunks": chunks,
     }  # fmt: skip

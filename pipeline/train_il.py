@@ -279,7 +279,7 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
         tokenise(tokenise_cfg)
     dist.barrier()
     manifest = read_manifest(tokens_dir)
-    if subset is not None and manifest.get("subset") != str(subset):
+    if subset is not None and manifest.get("subset") != str(Path(subset).resolve()):
         raise InputError(f"{tokens_dir}: tokens were made for subset {manifest.get('subset')}, not {subset}")
     if manifest["dynamics"] != cfg.dynamics:
         raise InputError(f"{tokens_dir}: tokens carry {manifest['dynamics']} actions, the model is {cfg.dynamics}")
@@ -309,6 +309,9 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
         epoch0, step, samples = int(trainer["epoch"]), int(trainer["step"]), int(trainer["samples"])
         step0_in_epoch = int(trainer.get("epoch_step", 0))
         _set_rng_states(trainer.get("rng"), dist.device)
+        if dist.main:  # rows written after that checkpoint (a kill during validation) are done again
+            for name in ("losses.csv", "validation.csv"):
+                _truncate_csv(out / name, step)
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
         if not resume:
@@ -403,6 +406,20 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
         write_json_atomic(out / "summary.json", summary)
     dist.barrier()
     return summary
+
+
+def _truncate_csv(path: Path, last_step: int) -> None:
+    """Keep the rows of steps <= last_step (atomically)."""
+    if not path.is_file():
+        return
+    rows = list(csv.DictReader(path.open()))
+    keep = [r for r in rows if int(r["step"]) <= last_step]
+    if len(keep) == len(rows):
+        return
+    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(keep)
 
 
 def _rng_states(device: torch.device) -> dict:

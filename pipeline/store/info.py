@@ -6,12 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
-import pyarrow.parquet as pq
 
 from pipeline.store.blob import decode_blob_column
-from pipeline.store.ingest import read_manifest
-from pipeline.store.loader import padded_list
-from pipeline.util.errors import InputError
+from pipeline.store.loader import padded_list, read_shard, read_store_manifest
 from sim.scenario import ObjectType
 
 _TYPE_NAMES = {t.value: t.name.lower() for t in ObjectType if t is not ObjectType.UNSET}
@@ -23,9 +20,7 @@ def _mib(n: int) -> str:
 
 def describe(store: Path) -> str:
     """A human-readable multi-line summary of the store."""
-    manifest = read_manifest(store)
-    if manifest is None:
-        raise InputError(f"{store}: not a scenario store (no manifest.json; was ingest interrupted?)")
+    manifest = read_store_manifest(store)
     lines = [f"store {store}  (format {manifest.get('format')}, schema v{manifest.get('schema_version')})"]
     for split, entry in sorted(manifest["splits"].items()):
         files = [str(store / s["path"]) for s in entry["shards"]]
@@ -44,6 +39,8 @@ def describe(store: Path) -> str:
         ]
         if not files:
             continue
+        for path in files:  # every listed shard must be there and readable before polars scans them
+            read_shard(Path(path), split, ["scenario_id"])
         frame = pl.scan_parquet(files).select(
             "num_valid_current", "num_vehicles", "num_pedestrians", "num_cyclists", "num_roadgraph_points",
             "sdc_speed_current", "sdc_route_length",
@@ -59,7 +56,7 @@ def describe(store: Path) -> str:
             )
         totals = {name: 0 for name in _TYPE_NAMES.values()}
         for path in files:
-            t = pq.read_table(path, columns=["object_type", "traj_valid", "num_steps"])
+            t = read_shard(path, split, ["object_type", "traj_valid", "num_steps"])
             types, _ = padded_list(t.column("object_type"), fill=-1)  # (n, A)
             n, a = types.shape
             steps = int(t.column("num_steps")[0].as_py()) if n else 0

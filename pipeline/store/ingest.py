@@ -16,6 +16,8 @@ Multi-machine ingest is a job array: job i of n takes the input files with index
 from __future__ import annotations
 
 import json
+import shutil
+import sys
 from collections.abc import Callable
 from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -149,15 +151,21 @@ def _check_or_write_plan(cfg: IngestConfig, plan: dict) -> None:
             )
     path = _state_dir(cfg.out, cfg.split) / f"{_job_name(cfg.shard_index, cfg.num_shards)}.plan.json"
     if path.is_file():
-        old = json.loads(path.read_text())
-        if old != plan:
-            diff = next((k for k in ("all_inputs", "inputs", "config") if old.get(k) != plan.get(k)), "config")
-            raise InputError(
-                f"{cfg.out}: an unfinished ingest of split '{cfg.split}' used different {diff}; "
-                "re-run it with the same sources and options, or use a new --out (nothing was changed)"
-            )
-    else:
-        write_json_atomic(path, plan)
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            old = None
+        if old == plan:
+            return  # resume
+        # An unfinished ingest of this split with other inputs or options (e.g. it failed on a bad
+        # record and is re-run with --skip-bad or a fixed file): start this split over. Finished
+        # splits are in the manifest and never touched.
+        diff = next((k for k in ("all_inputs", "inputs", "config") if (old or {}).get(k) != plan.get(k)), "plan")
+        print(f"{cfg.out}: an unfinished ingest of split '{cfg.split}' used different {diff}: starting the split over",
+              file=sys.stderr)  # fmt: skip
+        shutil.rmtree(_state_dir(cfg.out, cfg.split), ignore_errors=True)
+        shutil.rmtree(split_dir(cfg.out, cfg.split), ignore_errors=True)
+    write_json_atomic(path, plan)
 
 
 def _scan(job: tuple[int, str, Compression]) -> tuple[int, list[RecordSpan], InputError | None]:
@@ -249,7 +257,17 @@ def _shard_record(path: Path) -> dict:
 def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None] | None = None) -> IngestResult:
     """Ingest this job's share of cfg.sources. `progress(done_records, total_records)` is optional."""
     cfg.validate()
+    if cfg.out.exists() and not cfg.out.is_dir():
+        raise InputError(f"{cfg.out}: --out names a file, not a store directory (nothing was changed)")
     files = expand_sources(list(cfg.sources))
+    for path in files:  # before anything is written: an empty or unreadable input changes nothing
+        try:
+            with open(path, "rb") as f:
+                empty = not f.read(1)
+        except OSError as exc:
+            raise InputError(f"{path}: cannot read the input file ({exc.strerror}); nothing was changed") from None
+        if empty:
+            raise InputError(f"{path}: empty file, no records (a split of 0 scenarios is refused; nothing was changed)")
     plan = _plan(cfg, files)
     _check_or_write_plan(cfg, plan)
     out_dir = split_dir(cfg.out, cfg.split)

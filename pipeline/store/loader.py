@@ -23,7 +23,7 @@ import torch
 
 from pipeline.store.blob import decode_blob_column
 from pipeline.store.ingest import read_manifest
-from pipeline.store.schema import BLOB_DTYPES, SCHEMA
+from pipeline.store.schema import BLOB_DTYPES, SCHEMA, SCHEMA_VERSION
 from pipeline.util.errors import InputError
 from sim.dynamics import wrap_angle
 from sim.scenario import ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
@@ -169,14 +169,51 @@ class _RowRef:
     row: int
 
 
+STORE_FORMAT = "ecd-scenario-store"
+_SPLIT_KEYS = ("shards", "num_scenarios", "num_bytes", "input_bytes", "num_rejected", "inputs", "num_jobs", "config")
+
+
+def read_store_manifest(root: Path) -> dict:
+    """The store's manifest, checked: format, schema version, and the fields every reader uses."""
+    root = Path(root)
+    manifest = read_manifest(root)
+    if manifest is None:
+        raise InputError(f"{root}: not a scenario store (no manifest.json; was ingest interrupted?)")
+    where = root / "manifest.json"
+    if not isinstance(manifest, dict) or manifest.get("format") != STORE_FORMAT:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise InputError(f"{where}: not an ecd scenario store manifest (format {found!r})")
+    if manifest.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(f"{where}: store schema version {manifest.get('schema_version')!r}, this ecd reads "
+                         f"version {SCHEMA_VERSION}; re-ingest the data with this version")  # fmt: skip
+    splits = manifest.get("splits")
+    if not isinstance(splits, dict):
+        raise InputError(f"{where}: field 'splits' missing or not an object")
+    for name, entry in splits.items():
+        missing = [k for k in _SPLIT_KEYS if not isinstance(entry, dict) or k not in entry]
+        if missing:
+            raise InputError(f"{where}: split '{name}': field {missing[0]!r} missing")
+    return manifest
+
+
+def read_shard(path: Path, split: str, columns: Sequence[str]) -> pa.Table:
+    """One store shard's columns; a missing, truncated or foreign file is a one-line error."""
+    try:
+        return pq.read_table(path, columns=list(columns))
+    except (OSError, pa.ArrowException) as exc:
+        reason = "missing" if not Path(path).exists() else f"unreadable: {str(exc).splitlines()[0]}"
+        raise InputError(
+            f"{path}: split '{split}': store shard {reason}; the store is damaged: ingest the split again into "
+            f"a new store (`ecd ingest SOURCES --out NEW_STORE --split {split}`)"
+        ) from None
+
+
 class ScenarioStore:
     """Read access to a store written by `ecd ingest` (only shards listed in its manifest)."""
 
     def __init__(self, root: str | Path, cache_shards: int = 4) -> None:
         self.root = Path(root)
-        manifest = read_manifest(self.root)
-        if manifest is None:
-            raise InputError(f"{self.root}: not a scenario store (no manifest.json; was ingest interrupted?)")
+        manifest = read_store_manifest(self.root)
         expected = {f.name: str(f.type) for f in SCHEMA}
         stored = manifest.get("schema", {})
         if stored != expected:
@@ -202,7 +239,7 @@ class ScenarioStore:
             shards = [self.root / s["path"] for s in self.manifest["splits"][split]["shards"]]
             index: dict[str, _RowRef] = {}
             for i, path in enumerate(shards):
-                ids = pq.read_table(path, columns=["scenario_id"]).column(0).to_pylist()
+                ids = read_shard(path, split, ["scenario_id"]).column(0).to_pylist()
                 index.update({sid: _RowRef(i, r) for r, sid in enumerate(ids)})
             self._index[split] = (shards, index)
         return self._index[split]
@@ -211,12 +248,12 @@ class ScenarioStore:
         """Scenario ids of a split in store order."""
         return list(self._split(split)[1])
 
-    def _shard_table(self, path: Path) -> pa.Table:
+    def _shard_table(self, path: Path, split: str) -> pa.Table:
         with self._lock:
             if path in self._cache:
                 self._cache.move_to_end(path)
                 return self._cache[path]
-        table = pq.read_table(path, columns=list(LOAD_COLUMNS))  # outside the lock: reads overlap
+        table = read_shard(path, split, LOAD_COLUMNS)  # outside the lock: reads overlap
         with self._lock:
             self._cache[path] = table
             if len(self._cache) > self._cache_shards:
@@ -236,13 +273,13 @@ class ScenarioStore:
         parts, order = [], []
         for shard, positions in by_shard.items():
             rows = np.array([refs[p].row for p in positions], dtype=np.int64)
-            table = self._shard_table(shards[shard])
+            table = self._shard_table(shards[shard], split)
             if (np.diff(rows) == 1).all():  # a run of consecutive rows (store order): zero-copy slice
                 parts.append(table.slice(int(rows[0]), len(rows)))
             else:
                 parts.append(table.take(pa.array(rows)))
             order.extend(positions)
-        table = pa.concat_tables(parts) if parts else self._shard_table(shards[0]).slice(0, 0)
+        table = pa.concat_tables(parts) if parts else self._shard_table(shards[0], split).slice(0, 0)
         if order != sorted(order):
             table = table.take(pa.array(np.argsort(order), type=pa.int64()))
         return table

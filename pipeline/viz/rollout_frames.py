@@ -111,11 +111,7 @@ def _strip_frames(rollout: Rollout, b: int, last: int) -> list[int]:
         frames = [0, max(1, k - 10), k, last]
         if len(set(frames)) == 4:
             return frames
-    return (
-        sorted({0, last // 3, (2 * last) // 3, last} | set(range(4)))[:4]
-        if last < 3
-        else [0, last // 3, (2 * last) // 3, last]
-    )
+    return [0, last // 3, (2 * last) // 3, last]  # repeats for episodes shorter than 3 steps
 
 
 def render_rollout(

@@ -146,6 +146,8 @@ def parse_features(features: dict[str, Feature], fallback_id: str) -> WomdScenar
         _get(features, "roadgraph_samples/valid", "int64", num_points, f"{num_points} points"),
         "roadgraph_samples/valid",
     )
+    if not rg_valid.any():
+        raise InputError("no valid roadgraph point (offroad could never be flagged)", feature="roadgraph_samples/valid")
     rg_vec = {}
     for name in ROADGRAPH_VEC_FIELDS:
         key = f"roadgraph_samples/{name}"
