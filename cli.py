@@ -166,11 +166,17 @@ def ingest(
 
 @app.command()
 @user_errors
-def inspect(store: StoreArg = DEFAULT_STORE) -> None:
+def inspect(
+    store: StoreArg = DEFAULT_STORE,
+    per_scenario: Annotated[
+        bool, typer.Option(help="One line per scenario instead (SDC, objects, roadgraph).")
+    ] = False,
+    split: Annotated[str | None, typer.Option(help="With --per-scenario: only this split.")] = None,
+) -> None:
     """Print counts, sizes, agent/type statistics and the manifest summary of a store."""
     from pipeline import inspect as stage
 
-    typer.echo(stage.run(stage.InspectConfig(store)))
+    typer.echo(stage.run(stage.InspectConfig(store, per_scenario, split)))
 
 
 def _render(mode: Mode, source: Path, out: Path, **options) -> None:

@@ -167,3 +167,23 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def test_inspect_counts_valid_roadgraph_points_and_takes_true_medians(store):
+    import polars as pl
+
+    res = runner.invoke(app, ["inspect", str(store)])
+    assert res.exit_code == 0, res.output
+    frame = pl.read_parquet(str(store / "scenarios" / "split=val" / "*.parquet"))
+    speeds = frame["sdc_speed_current"].to_numpy()
+    line = next(x for x in res.output.splitlines() if x.strip().startswith("sdc_speed_current"))
+    median = float(line.split()[3])  # columns: mean, min, median, max
+    assert median == pytest.approx(float(np.median(speeds)), abs=0.006)  # 6 scenarios: the mean of the middle two
+    valid = [int(np.frombuffer(b, np.bool_).sum()) for b in frame["rg_valid"].to_list()]
+    line = next(x for x in res.output.splitlines() if x.strip().startswith("roadgraph_points_valid"))
+    assert float(line.split()[1]) == pytest.approx(np.mean(valid), abs=0.006)
+    res = runner.invoke(app, ["inspect", str(store), "--per-scenario", "--split", "val"])
+    assert res.exit_code == 0, res.output
+    rows = [x for x in res.output.splitlines() if x.startswith("| v")]
+    assert len(rows) == 6 and rows[0].split("|")[2].strip() == str(frame["sdc_index"][0])
+    _fails(["inspect", str(store), "--per-scenario", "--split", "test"], "no split 'test'")

@@ -9,6 +9,7 @@ import polars as pl
 
 from pipeline.store.blob import decode_blob_column
 from pipeline.store.loader import padded_list, read_shard, read_store_manifest
+from pipeline.util.errors import InputError
 from sim.scenario import ObjectType
 
 _TYPE_NAMES = {t.value: t.name.lower() for t in ObjectType if t is not ObjectType.UNSET}
@@ -16,6 +17,37 @@ _TYPE_NAMES = {t.value: t.name.lower() for t in ObjectType if t is not ObjectTyp
 
 def _mib(n: int) -> str:
     return f"{n / 2**20:.2f} MiB"
+
+
+def _roadgraph_counts(path: Path, split: str) -> tuple[list[str], list[int], np.ndarray, np.ndarray]:
+    """Per scenario of one shard: ids, SDC slots, valid points (n,), valid points by type (n, 20)."""
+    t = read_shard(path, split, ["scenario_id", "sdc_index", "num_roadgraph_points", "rg_type", "rg_valid"])
+    width = int(max(t.column("num_roadgraph_points").to_pylist(), default=0))
+    types, _ = decode_blob_column(t.column("rg_type"), np.int64, width, -1)
+    valid, _ = decode_blob_column(t.column("rg_valid"), np.bool_, width, False)
+    by_type = np.stack([((types == k) & valid).sum(1) for k in range(20)], axis=1) if width else np.zeros((0, 20))
+    return t.column("scenario_id").to_pylist(), t.column("sdc_index").to_pylist(), valid.sum(1), by_type
+
+
+def describe_scenarios(store: Path, split: str | None = None) -> str:
+    """One line per scenario: id, SDC slot, valid objects at t = 10, valid roadgraph points by type."""
+    manifest = read_store_manifest(store)
+    lines = []
+    for name, entry in sorted(manifest["splits"].items()):
+        if split is not None and name != split:
+            continue
+        lines += [f"split={name}", "| scenario | SDC slot | valid objects at t = 10 | roadgraph points (type: count) |",
+                  "|---|---|---|---|"]  # fmt: skip
+        for shard in entry["shards"]:
+            path = Path(store) / shard["path"]
+            ids, sdc, _, by_type = _roadgraph_counts(path, name)
+            now = read_shard(path, name, ["num_valid_current"]).column(0).to_pylist()
+            for i, sid in enumerate(ids):
+                types = ", ".join(f"{k}: {int(n)}" for k, n in enumerate(by_type[i]) if n)
+                lines.append(f"| {sid} | {sdc[i]} | {now[i]} | {types} |")
+    if split is not None and not lines:
+        raise InputError(f"{store}: no split {split!r} (the store has {', '.join(sorted(manifest['splits']))})")
+    return "\n".join(lines)
 
 
 def describe(store: Path) -> str:
@@ -42,18 +74,16 @@ def describe(store: Path) -> str:
         for path in files:  # every listed shard must be there and readable before polars scans them
             read_shard(Path(path), split, ["scenario_id"])
         frame = pl.scan_parquet(files).select(
-            "num_valid_current", "num_vehicles", "num_pedestrians", "num_cyclists", "num_roadgraph_points",
-            "sdc_speed_current", "sdc_route_length",
-            pl.col("route_seg_index").list.len().alias("route_segments"),
+            "num_valid_current", "num_vehicles", "num_pedestrians", "num_cyclists", "sdc_speed_current",
+            "sdc_route_length", pl.col("route_seg_index").list.len().alias("route_segments"),
             pl.col("edge_seg_index").list.len().alias("edge_segments"),
         ).collect()  # fmt: skip
-        stats = frame.describe(percentiles=(0.5,))
+        valid_points = np.concatenate([_roadgraph_counts(Path(f), split)[2] for f in files])
+        frame = frame.with_columns(pl.Series("roadgraph_points_valid", valid_points))
         lines.append("  per scenario (mean / min / median / max):")
         for col in frame.columns:
-            row = {r["statistic"]: r[col] for r in stats.select("statistic", col).to_dicts()}
-            lines.append(
-                f"    {col:<22} {row['mean']:>10.2f} {row['min']:>10.2f} {row['50%']:>10.2f} {row['max']:>10.2f}"
-            )
+            v = frame[col].cast(pl.Float64)
+            lines.append(f"    {col:<22} {v.mean():>10.2f} {v.min():>10.2f} {v.median():>10.2f} {v.max():>10.2f}")
         totals = {name: 0 for name in _TYPE_NAMES.values()}
         for path in files:
             t = read_shard(path, split, ["object_type", "traj_valid", "num_steps"])
