@@ -187,3 +187,68 @@ def test_inspect_counts_valid_roadgraph_points_and_takes_true_medians(store):
     rows = [x for x in res.output.splitlines() if x.startswith("| v")]
     assert len(rows) == 6 and rows[0].split("|")[2].strip() == str(frame["sdc_index"][0])
     _fails(["inspect", str(store), "--per-scenario", "--split", "test"], "no split 'test'")
+
+
+def _dying_unit(unit, cfg):
+    """process_unit for a worker that is killed (as by the OOM killer) on its third unit."""
+    import os
+    import signal
+
+    from pipeline.store import ingest
+
+    if unit.chunk == 2:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return ingest.process_unit(unit, cfg)
+
+
+@pytest.mark.slow
+def test_a_killed_worker_is_one_line_and_the_run_resumes(tmp_path, monkeypatch):
+    from pipeline.store import ingest
+
+    src = write_scenarios(tmp_path / "w.tfrecord", 12, seed=2, prefix="w")
+    out = tmp_path / "store"
+    monkeypatch.setattr(ingest, "process_unit", _dying_unit)
+    res = runner.invoke(app, ["ingest", str(src), "--out", str(out), "--workers", "2", "--records-per-shard", "2"])
+    assert res.exit_code == 2 and "worker process died" in res.stderr and "re-run the same command" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    monkeypatch.undo()
+    res = runner.invoke(app, ["ingest", str(src), "--out", str(out), "--workers", "2", "--records-per-shard", "2"])
+    assert res.exit_code == 0, res.output
+    assert len(ScenarioStore(out).ids("train")) == 12
+
+
+@pytest.mark.slow
+def test_killing_ingest_stops_its_workers(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    src = write_scenarios(tmp_path / "k.tfrecord", 150, seed=3, prefix="k")
+    cmd = [sys.executable, "-m", "cli", "ingest", str(src), "--out", str(tmp_path / "s"), "--workers", "2",
+           "--records-per-shard", "2"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: list[int] = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(children) < 2 and proc.poll() is None:
+        out = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout
+        children = [int(p) for p in out.split()]
+        time.sleep(0.05)
+    assert proc.poll() is None and children, "the workers did not start"
+    time.sleep(1.0)  # let them initialise
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 20
+    alive = children
+    while alive and time.monotonic() < deadline:
+        alive = [p for p in alive if os.path.exists(f"/proc/{p}") and "zombie" not in _state(p)]
+        time.sleep(0.1)
+    assert not alive, f"workers {alive} outlived their parent"
+
+
+def _state(pid: int) -> str:
+    try:
+        return open(f"/proc/{pid}/status").read().split("State:")[1].split("\n")[0].lower()
+    except (OSError, IndexError):
+        return "zombie"

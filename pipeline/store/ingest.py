@@ -16,10 +16,12 @@ Multi-machine ingest is a job array: job i of n takes the input files with index
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import sys
 from collections.abc import Callable
 from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -254,6 +256,19 @@ def _shard_record(path: Path) -> dict:
     }
 
 
+def _die_with_parent() -> None:
+    """Worker initialiser: on Linux, the kernel sends SIGTERM to a worker whose parent died (a killed
+    `ecd ingest` leaves no workers behind writing into the store)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+        if os.getppid() == 1:  # the parent died before the call
+            os._exit(1)
+
+
 def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None] | None = None) -> IngestResult:
     """Ingest this job's share of cfg.sources. `progress(done_records, total_records)` is optional."""
     cfg.validate()
@@ -276,7 +291,11 @@ def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None
     for file_index, _ in mine:
         remove_stale_temps(out_dir, prefix=f"part-{file_index:05d}-")
 
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) if workers > 1 else None
+    pool = (
+        ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_die_with_parent)
+        if workers > 1
+        else None
+    )
     try:
         scan_jobs = [(i, p, cfg.compression) for i, p in mine]
         scanned = list(pool.map(_scan, scan_jobs)) if pool else [_scan(j) for j in scan_jobs]
@@ -310,6 +329,11 @@ def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None
                 done += len(u.spans)
                 if progress:
                     progress(done, total)
+    except BrokenProcessPool:
+        raise InputError(
+            f"{cfg.out}: an ingest worker process died (killed, or out of memory?) while writing split "
+            f"'{cfg.split}'; the finished shards are kept: re-run the same command to resume"
+        ) from None
     finally:
         if pool:
             pool.shutdown(wait=True, cancel_futures=True)
