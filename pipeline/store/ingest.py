@@ -270,7 +270,30 @@ def _die_with_parent() -> None:
 
 
 def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None] | None = None) -> IngestResult:
-    """Ingest this job's share of cfg.sources. `progress(done_records, total_records)` is optional."""
+    """Ingest this job's share of cfg.sources. `progress(done_records, total_records)` is optional.
+
+    A run that fails before any shard of its split exists leaves nothing behind (its plan and
+    folders are removed; a store folder it created too); one that fails later keeps its finished
+    shards for the resume."""
+    store_existed = Path(cfg.out).exists()
+    try:
+        return _run(cfg, workers, progress)
+    except BaseException:
+        shards = split_dir(cfg.out, cfg.split)
+        in_manifest = cfg.split in ((read_manifest(cfg.out) or {}).get("splits", {}) if Path(cfg.out).is_dir() else {})
+        if not in_manifest and not (shards.is_dir() and any(shards.glob("part-*.parquet"))):
+            if not store_existed:
+                shutil.rmtree(cfg.out, ignore_errors=True)
+            elif Path(cfg.out).is_dir():  # only this job's plan; the others of a job array keep theirs
+                state = _state_dir(cfg.out, cfg.split)
+                (state / f"{_job_name(cfg.shard_index, cfg.num_shards)}.plan.json").unlink(missing_ok=True)
+                for folder in (state, shards, state.parent, shards.parent):
+                    if folder.is_dir() and not any(folder.iterdir()):
+                        folder.rmdir()
+        raise
+
+
+def _run(cfg: IngestConfig, workers: int, progress: Callable[[int, int], None] | None) -> IngestResult:
     cfg.validate()
     if cfg.out.exists() and not cfg.out.is_dir():
         raise InputError(f"{cfg.out}: --out names a file, not a store directory (nothing was changed)")
