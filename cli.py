@@ -16,19 +16,20 @@ import typer
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
-from pipeline.evaluate import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
-from pipeline.render import Format, Mode
-from pipeline.sample import Method
-from pipeline.train_il import LossUnits, LrSchedule, Policy
-from pipeline.util.defaults import DEFAULT_COUNTS, DEFAULT_DATA, DEFAULT_SEED, DEFAULT_STORE
+from pipeline.util.choices import Format, LossUnits, LrSchedule, Method, Mode, Policy
+from pipeline.util.defaults import (
+    DEFAULT_COUNTS,
+    DEFAULT_DATA,
+    DEFAULT_SEED,
+    DEFAULT_STORE,
+    DEFAULT_SWEEP_XY,
+    DEFAULT_SWEEP_YAW,
+)  # fmt: skip
 from pipeline.util.device import Device, resolve_device
 from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.womd.tfrecord import Compression
-from sim.config import Agents
-from sim.dynamics import Dynamics
+from sim.choices import Agents, Dynamics, IdmMode, ShiftMode
 from sim.errors import UserError
-from sim.idm import IdmMode
-from sim.shift import ShiftMode
 
 
 class OneLineErrors(TyperGroup):

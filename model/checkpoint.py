@@ -23,7 +23,7 @@ import torch
 
 from model.network import EasyChauffeur
 from model.tokens import LAYOUT_VERSION, TokenLayout
-from sim.dynamics import Dynamics
+from sim.choices import Dynamics
 from sim.errors import UserError
 
 FORMAT = "ecd-checkpoint"

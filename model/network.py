@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from model.tokens import TOKEN_TYPES, TokenLayout
-from sim.dynamics import Dynamics
+from sim.choices import Dynamics
 
 ATTRIBUTE_SCALE = (20.0, 20.0, 5.0, 10.0, math.pi, 10.0)  # x, y [m], w, h [m], yaw [rad], attr (index or m/s)
 # IL head output scale per action dimension (a parameterisation; bounds come from `Dynamics`).

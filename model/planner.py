@@ -13,7 +13,7 @@ import torch
 from model.checkpoint import load_model
 from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
-from sim.dynamics import Dynamics
+from sim.choices import Dynamics
 from sim.env import SimState, Simulator
 from sim.errors import UserError
 

@@ -34,24 +34,23 @@ from model.checkpoint import is_checkpoint
 from model.planner import LearnedPlanner
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.stats import Estimate, mean_interval, wilson
 from pipeline.viz.sweep import plot_sweep
-from sim.config import Agents, SimConfig
-from sim.dynamics import Dynamics
+from sim.choices import Agents, Dynamics, IdmMode, ShiftMode
+from sim.config import SimConfig
 from sim.env import Simulator
-from sim.idm import IdmMode, IdmParams
+from sim.idm import IdmParams
 from sim.planners import REFERENCE_PLANNERS, Planner, make_planner
 from sim.rollout import EPISODE_METRICS, episode_flags, rollout
-from sim.shift import ShiftConfig, ShiftMode
+from sim.shift import ShiftConfig
 
 METRICS = tuple(EPISODE_METRICS)  # AR, OR, CR, PR
 RATE_FLAGS = {m: f for m, f in EPISODE_METRICS.items() if m != "PR"}  # rates with Wilson intervals
-DEFAULT_SWEEP_XY = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0)  # m (paper)
-DEFAULT_SWEEP_YAW = (0.0, 4.0, 8.0, 15.0, 20.0)  # degrees (paper)
 
 
 @dataclass(frozen=True)

@@ -13,13 +13,13 @@ import json
 import math
 import re
 from dataclasses import dataclass
-from enum import StrEnum
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
 from pipeline.evaluate import Setting, make_setting, resolve_planner
 from pipeline.store.loader import ScenarioStore
+from pipeline.util.choices import Format, Mode
 from pipeline.util.errors import InputError
 from pipeline.viz.render import png_name, render_grid_png, render_store
 from pipeline.viz.rollout_frames import render_rollout
@@ -31,17 +31,6 @@ from sim.scenario import CURRENT_STEP
 from sim.shift import ShiftConfig
 
 DEFAULT_GROUP = r"^synth-[a-z]+-([a-z]+)-"  # synthetic ids: synth-<split>-<family>-...
-
-
-class Mode(StrEnum):
-    SCENES = "scenes"
-    GRID = "grid"
-    EPISODES = "episodes"
-
-
-class Format(StrEnum):
-    GIF = "gif"  # animation
-    PNG = "png"  # 4 frames, 2 x 2
 
 
 @dataclass(frozen=True)

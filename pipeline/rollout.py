@@ -8,10 +8,9 @@ from pathlib import Path
 from pipeline.evaluate import resolve_planner
 from pipeline.store.loader import ScenarioStore
 from pipeline.viz.rollout_frames import render_rollout
-from sim.config import Agents, SimConfig
-from sim.dynamics import Dynamics
+from sim.choices import Agents, Dynamics, IdmMode
+from sim.config import SimConfig
 from sim.env import Simulator
-from sim.idm import IdmMode
 from sim.rollout import episode_flags, rollout
 
 

@@ -9,18 +9,14 @@ is the next stage: SPEC §6.)
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.util.atomic import write_json_atomic
+from pipeline.util.choices import Method
 from pipeline.util.errors import InputError
-
-
-class Method(StrEnum):
-    RANDOM = "random"
 
 
 @dataclass(frozen=True)

@@ -35,8 +35,8 @@ from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress, report
 from pipeline.util.provenance import code_version, fingerprint
+from sim.choices import Dynamics
 from sim.config import SimConfig
-from sim.dynamics import Dynamics
 from sim.env import Simulator
 from sim.expert import log_actions
 

@@ -34,7 +34,6 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
-from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -50,30 +49,15 @@ from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.tokenise import TokeniseConfig, load_shards, read_manifest
 from pipeline.tokenise import run as tokenise
 from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.choices import LossUnits, LrSchedule
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
-from sim.config import Agents
-from sim.dynamics import Dynamics
-from sim.idm import IdmMode
+from sim.choices import Agents, Dynamics, IdmMode
 from sim.shift import ShiftConfig
 
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
-
-
-class Policy(StrEnum):
-    IL = "il"  # behaviour cloning (this module); PPO lands next
-
-
-class LossUnits(StrEnum):
-    NORMALIZED = "normalized"  # weights apply to actions / half their range (Waymax's normalize_actions)
-    RAW = "raw"
-
-
-class LrSchedule(StrEnum):
-    CONSTANT = "constant"  # the paper
-    COSINE = "cosine"  # to 0 over all epochs' steps
 
 
 @dataclass(frozen=True)

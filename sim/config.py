@@ -3,28 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from enum import StrEnum
 
-from sim.dynamics import Dynamics
+from sim.choices import Agents, Dynamics
 from sim.edges import DEFAULT_CACHE_SIZE
 from sim.errors import UserError
 from sim.idm import IdmParams
 from sim.scenario import CURRENT_STEP, LAST_STEP
 from sim.shift import ShiftConfig
-
-
-class Agents(StrEnum):
-    """What drives the non-SDC objects."""
-
-    LOG = "log"  # replay of the log
-    REACTIVE = "reactive"  # IDM route following (sim/idm.py)
-
-    @classmethod
-    def parse(cls, name: str | Agents) -> Agents:
-        try:
-            return cls(name)
-        except ValueError:
-            raise UserError(f"unknown agents {name!r}; expected log or reactive") from None
 
 
 @dataclass(frozen=True)

@@ -15,63 +15,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import StrEnum
 
 import torch
 
-from sim.errors import UserError
+from sim.choices import MAX_ACCEL, MAX_CURVATURE, MAX_DELTA_XY
 from sim.scenario import DT
 
-MAX_ACCEL = 6.0  # m/s², bicycle action bound
-MAX_CURVATURE = 0.3  # 1/m, bicycle action bound
-MAX_DELTA_XY = 6.0  # m per step, waypoint action bound
 SPEED_LIMIT = 0.6  # m/s: below it the heading comes from the box and the curvature is 0
-
-
-class Dynamics(StrEnum):
-    """The SDC's action space: one name everywhere (CLI, configs, checkpoints, token shards, docs).
-
-    `bicycle`: (a [m/s²], κ [1/m]); `delta`: (Δx [m], Δy [m], Δyaw [rad]) in the object's frame,
-    Waymax's DeltaLocal and the paper's "waypoint" action space.
-    """
-
-    BICYCLE = "bicycle"
-    DELTA = "delta"
-
-    @classmethod
-    def parse(cls, name: str | Dynamics) -> Dynamics:
-        try:
-            return cls(name)
-        except ValueError:
-            hint = " (the paper's waypoint action space is delta)" if name == "waypoints" else ""
-            raise UserError(f"unknown dynamics {name!r}; expected bicycle or delta{hint}") from None
-
-    @property
-    def action_names(self) -> tuple[str, ...]:
-        return ("accel", "curvature") if self is Dynamics.BICYCLE else ("dx", "dy", "dyaw")
-
-    @property
-    def action_dim(self) -> int:
-        return len(self.action_names)
-
-    @property
-    def action_high(self) -> tuple[float, ...]:
-        """Upper action bounds; the lower ones are their negatives (dynamics clip to them)."""
-        if self is Dynamics.BICYCLE:
-            return (MAX_ACCEL, MAX_CURVATURE)
-        return (MAX_DELTA_XY, MAX_DELTA_XY, math.pi)
-
-    @property
-    def action_low(self) -> tuple[float, ...]:
-        return tuple(-h for h in self.action_high)
-
-    def normalize(self, action: torch.Tensor) -> torch.Tensor:
-        """(..., d) actions -> [-1, 1] by the bounds (Waymax's normalize_actions)."""
-        return action / action.new_tensor(self.action_high)
-
-    def denormalize(self, unit: torch.Tensor) -> torch.Tensor:
-        """(..., d) values in [-1, 1] -> actions within the bounds."""
-        return unit * unit.new_tensor(self.action_high)
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:

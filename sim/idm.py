@@ -119,16 +119,6 @@ class IdmParams:
         return replace(base, **kw)
 
 
-class IdmMode(StrEnum):
-    """The two convention sets by name (`--idm`)."""
-
-    WAYMAX = "waymax"  # Waymax's IDMRoutePolicy, step for step (the default)
-    ECD = "ecd"  # ecd's own reading, without Waymax's artefacts
-
-    def params(self) -> IdmParams:
-        return IdmParams.waymax() if self is IdmMode.WAYMAX else IdmParams.ecd()
-
-
 def legacy_params() -> IdmParams:
     """The IDM of ecd before issue 11 (for evaluation outputs that do not record theirs)."""
     return IdmParams.ecd(path_end=PathEnd.STOP)

@@ -25,7 +25,8 @@ from typing import Protocol
 
 import torch
 
-from sim.dynamics import Dynamics, KinematicState, bicycle_inverse, delta_inverse
+from sim.choices import Dynamics
+from sim.dynamics import KinematicState, bicycle_inverse, delta_inverse
 from sim.env import SimState, Simulator
 from sim.errors import UserError
 from sim.idm import IdmParams, PathEnd, build_paths, find_leads, idm_step, path_pose

@@ -18,29 +18,12 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 import torch
 
+from sim.choices import ShiftMode
 from sim.errors import UserError
-
-
-class ShiftMode(StrEnum):
-    """Which parts of the SDC's initial pose are perturbed."""
-
-    NONE = "none"
-    AXIS = "axis"  # x and y
-    YAW = "yaw"
-    BOTH = "both"
-
-    @classmethod
-    def parse(cls, name: str | ShiftMode) -> ShiftMode:
-        try:
-            return cls(name)
-        except ValueError:
-            raise UserError(f"unknown shift {name!r}; expected one of {', '.join(m.value for m in cls)}") from None
-
 
 MAX_SENSIBLE_XY = 20.0  # m: beyond this a "shift" is a different scenario
 MAX_SENSIBLE_YAW = math.pi / 2  # rad

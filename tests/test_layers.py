@@ -113,7 +113,7 @@ def test_the_check_catches_each_kind_of_bad_edge(module, source, why):
 
 
 def test_the_check_allows_the_intended_edges():
-    assert not violations("from sim.dynamics import Dynamics\nfrom sim.errors import UserError", "cli")
+    assert not violations("from sim.choices import Dynamics\nfrom sim.errors import UserError", "cli")
     assert not violations("from pipeline.store.loader import ScenarioStore\nimport torch", "pipeline.evaluate")
     assert not violations("from pipeline.tokenise import TokeniseConfig", "pipeline.bench.model")
     assert not violations("from sim.scenario import Scenario", "model.tokens")

@@ -119,3 +119,15 @@ def test_reactive_evaluations_record_their_idm_conventions(procedural_store, tmp
         app, [*base, "--idm", "ecd", "--out", str(tmp_path / "waymax")]
     )  # other conventions, same folder
     assert res.exit_code == 2 and "different arguments" in res.output
+
+
+def test_an_interrupted_token_folder_resumes_by_any_path(procedural_store, tmp_path, monkeypatch):
+    out = tmp_path / "tok"
+    args = ["tokenise", "--split", "val", "--chunk", "2", "--device", "cpu", "--out", str(out)]
+    _ok([*args, "--store", str(procedural_store)])
+    whole = sorted(p.name for p in out.iterdir())
+    (out / "manifest.json").unlink()  # as if killed before the last shard and the manifest
+    (out / "part-00002.parquet").unlink()
+    monkeypatch.chdir(procedural_store.parent)  # the same store by a relative path
+    res = _ok([*args, "--store", procedural_store.name])
+    assert "6 scenarios" in res.output and sorted(p.name for p in out.iterdir()) == whole

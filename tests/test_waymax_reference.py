@@ -12,9 +12,10 @@ import torch
 
 from pipeline.store.ingest import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
+from sim.choices import IdmMode
 from sim.config import SimConfig
 from sim.env import Simulator
-from sim.idm import IdmMode, IdmParams, PathEnd
+from sim.idm import IdmParams, PathEnd
 from sim.overlap import box_corners, boxes_overlap
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
 from sim.rollout import rollout

@@ -25,8 +25,8 @@ from pipeline.store.loader import ScenarioStore
 from pipeline.tokenise import TokeniseConfig, load_shards
 from pipeline.tokenise import run as tokenise
 from sim.batching import tile
+from sim.choices import Dynamics
 from sim.config import SimConfig
-from sim.dynamics import Dynamics
 from sim.env import Simulator
 
 

@@ -54,7 +54,7 @@ def run_case(case: Case) -> dict:
     base = store.load(case.split, store.ids(case.split))
     base_rss = _peak_mb("cpu")
     sc = fit_objects(tile(base, case.batch), case.slots).to(case.device)
-    from sim.idm import IdmMode
+    from sim.choices import IdmMode
 
     cfg = SimConfig(agents=case.agents, idm=IdmMode(case.idm).params(), end_on_arrival=False,
                     edge_cache_size=case.edge_cache)  # fmt: skip

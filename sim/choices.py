@@ -1,0 +1,109 @@
+"""The simulator's named choices as enums, in a module without torch (the CLI builds its options
+from them, and `ecd --help` should not wait for torch).
+
+`Dynamics` carries each action space's dimension, names, bounds and normalisation; its methods
+take tensors but need no torch import.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import StrEnum
+from typing import TYPE_CHECKING
+
+from sim.errors import UserError
+
+if TYPE_CHECKING:
+    import torch
+
+MAX_ACCEL = 6.0  # m/s², bicycle action bound
+MAX_CURVATURE = 0.3  # 1/m, bicycle action bound
+MAX_DELTA_XY = 6.0  # m per step, waypoint action bound
+
+
+class Dynamics(StrEnum):
+    """The SDC's action space: one name everywhere (CLI, configs, checkpoints, token shards, docs).
+
+    `bicycle`: (a [m/s²], κ [1/m]); `delta`: (Δx [m], Δy [m], Δyaw [rad]) in the object's frame,
+    Waymax's DeltaLocal and the paper's "waypoint" action space.
+    """
+
+    BICYCLE = "bicycle"
+    DELTA = "delta"
+
+    @classmethod
+    def parse(cls, name: str | Dynamics) -> Dynamics:
+        try:
+            return cls(name)
+        except ValueError:
+            hint = " (the paper's waypoint action space is delta)" if name == "waypoints" else ""
+            raise UserError(f"unknown dynamics {name!r}; expected bicycle or delta{hint}") from None
+
+    @property
+    def action_names(self) -> tuple[str, ...]:
+        return ("accel", "curvature") if self is Dynamics.BICYCLE else ("dx", "dy", "dyaw")
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def action_high(self) -> tuple[float, ...]:
+        """Upper action bounds; the lower ones are their negatives (dynamics clip to them)."""
+        if self is Dynamics.BICYCLE:
+            return (MAX_ACCEL, MAX_CURVATURE)
+        return (MAX_DELTA_XY, MAX_DELTA_XY, math.pi)
+
+    @property
+    def action_low(self) -> tuple[float, ...]:
+        return tuple(-h for h in self.action_high)
+
+    def normalize(self, action: torch.Tensor) -> torch.Tensor:
+        """(..., d) actions -> [-1, 1] by the bounds (Waymax's normalize_actions)."""
+        return action / action.new_tensor(self.action_high)
+
+    def denormalize(self, unit: torch.Tensor) -> torch.Tensor:
+        """(..., d) values in [-1, 1] -> actions within the bounds."""
+        return unit * unit.new_tensor(self.action_high)
+
+
+class Agents(StrEnum):
+    """What drives the non-SDC objects."""
+
+    LOG = "log"  # replay of the log
+    REACTIVE = "reactive"  # IDM route following (sim/idm.py)
+
+    @classmethod
+    def parse(cls, name: str | Agents) -> Agents:
+        try:
+            return cls(name)
+        except ValueError:
+            raise UserError(f"unknown agents {name!r}; expected log or reactive") from None
+
+
+class ShiftMode(StrEnum):
+    """Which parts of the SDC's initial pose are perturbed."""
+
+    NONE = "none"
+    AXIS = "axis"  # x and y
+    YAW = "yaw"
+    BOTH = "both"
+
+    @classmethod
+    def parse(cls, name: str | ShiftMode) -> ShiftMode:
+        try:
+            return cls(name)
+        except ValueError:
+            raise UserError(f"unknown shift {name!r}; expected one of {', '.join(m.value for m in cls)}") from None
+
+
+class IdmMode(StrEnum):
+    """The two convention sets by name (`--idm`)."""
+
+    WAYMAX = "waymax"  # Waymax's IDMRoutePolicy, step for step (the default)
+    ECD = "ecd"  # ecd's own reading, without Waymax's artefacts
+
+    def params(self):  # -> sim.idm.IdmParams
+        from sim.idm import IdmParams  # torch-free here: the CLI imports these choices
+
+        return IdmParams.waymax() if self is IdmMode.WAYMAX else IdmParams.ecd()
