@@ -25,8 +25,8 @@ def run(cfg: SynthStageConfig, progress: Progress | None = None) -> str:
 
 
 def ensure_default_data(data_dir: Path, progress: Progress | None = None, workers: int = 2) -> list[tuple[str, Path]]:
-    """The embedded default TFRecords (made by `ecd synth` on first use), as (split, path) pairs.
-    Returns them with the synth summary table when they had to be made (else None)."""
+    """The embedded default TFRecords as (split, path) pairs; made by `ecd synth` on first use (or
+    when stale), printing its summary table."""
     cfg = SynthConfig(out=data_dir, train=DEFAULT_COUNTS["train"], val=DEFAULT_COUNTS["val"], seed=DEFAULT_SEED)
     if not synth_is_current(cfg):
         print(f"generating the embedded default data in {data_dir} (ecd synth, once)", flush=True)
