@@ -26,7 +26,7 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/pytest -q --durations=15
 
-# The quick tier while iterating (~30 s): no SUMO, no subprocesses, no multi-process training.
+# The quick tier while iterating (under a minute on 2 cores): no SUMO, no subprocesses, no worker processes.
 test-fast: $(STAMP)
 	$(BIN)/pytest -q -m "not slow" --durations=15
 

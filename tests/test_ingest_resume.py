@@ -92,6 +92,7 @@ def test_killed_ingest_resumes_to_the_same_store(big_file, reference, tmp_path):
     assert not [p for p in out.rglob("*") if ".tmp-" in p.name]
 
 
+@pytest.mark.slow  # worker processes
 def test_workers_do_not_change_the_store(big_file, reference, tmp_path):
     out = tmp_path / "store"
     run(IngestConfig(sources=(str(big_file),), out=out, records_per_shard=PER_SHARD), workers=2)
