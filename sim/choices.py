@@ -16,6 +16,17 @@ from sim.errors import UserError
 if TYPE_CHECKING:
     import torch
 
+
+def _parse(kind: type[StrEnum], name, what: str, hint: str = ""):
+    """kind(name), or the user error naming the choices ("a or b"; "one of a, b, c")."""
+    try:
+        return kind(name)
+    except ValueError:
+        values = [m.value for m in kind]
+        expected = " or ".join(values) if len(values) == 2 else "one of " + ", ".join(values)
+        raise UserError(f"unknown {what} {name!r}; expected {expected}{hint}") from None
+
+
 MAX_ACCEL = 6.0  # m/s², bicycle action bound
 MAX_CURVATURE = 0.3  # 1/m, bicycle action bound
 MAX_DELTA_XY = 6.0  # m per step, waypoint action bound
@@ -33,11 +44,8 @@ class Dynamics(StrEnum):
 
     @classmethod
     def parse(cls, name: str | Dynamics) -> Dynamics:
-        try:
-            return cls(name)
-        except ValueError:
-            hint = " (the paper's waypoint action space is delta)" if name == "waypoints" else ""
-            raise UserError(f"unknown dynamics {name!r}; expected bicycle or delta{hint}") from None
+        hint = " (the paper's waypoint action space is delta)" if name == "waypoints" else ""
+        return _parse(cls, name, "dynamics", hint)
 
     @property
     def action_names(self) -> tuple[str, ...]:
@@ -75,10 +83,7 @@ class Agents(StrEnum):
 
     @classmethod
     def parse(cls, name: str | Agents) -> Agents:
-        try:
-            return cls(name)
-        except ValueError:
-            raise UserError(f"unknown agents {name!r}; expected log or reactive") from None
+        return _parse(cls, name, "agents")
 
 
 class ShiftMode(StrEnum):
@@ -91,10 +96,7 @@ class ShiftMode(StrEnum):
 
     @classmethod
     def parse(cls, name: str | ShiftMode) -> ShiftMode:
-        try:
-            return cls(name)
-        except ValueError:
-            raise UserError(f"unknown shift {name!r}; expected one of {', '.join(m.value for m in cls)}") from None
+        return _parse(cls, name, "shift")
 
 
 class IdmMode(StrEnum):

@@ -34,6 +34,7 @@ from sim.idm import (
     find_leads_boxes,
     idm_acceleration,
     idm_step,
+    last_valid_step,
     path_pose,
     tangent_follow,
 )  # fmt: skip
@@ -135,6 +136,7 @@ class Simulator:
         t0 = cfg.first_step
         if cfg.agents == "reactive":
             self.paths = build_paths(log.xyz[..., :2], log.yaw, log.valid)
+            self.log_last = last_valid_step(log.valid)  # (B, A), for Waymax's path following
             self.idm_mask = control_set(
                 log.xyz[:, :, 0, :2], log.yaw[:, :, 0], self.length, self.width, log.valid[:, :, 0],
                 log.valid[:, :, t0], self.sdc_onehot, cfg.idm.control_set,
@@ -341,7 +343,8 @@ class Simulator:
             v_idm = torch.clamp(v + idm_acceleration(v, v_lead, gap, has, p) * DT, min=0.0)
             bi, ai = torch.nonzero(ctrl, as_tuple=True)  # (N,) the controlled objects only
             nxy, nyaw, nvel = tangent_follow(cur_xy[bi, ai], state.yaw[bi, ai], state.vel[bi, ai], v_idm[bi, ai],
-                                             log.xyz[bi, ai, :, :2], log.yaw[bi, ai], log.valid[bi, ai])  # fmt: skip
+                                             log.xyz[bi, ai, :, :2], log.yaw[bi, ai], log.valid[bi, ai],
+                                             self.log_last[bi, ai])  # fmt: skip
             pxy, pyaw, pvel = cur_xy.clone(), state.yaw.clone(), state.vel.clone()
             pxy[bi, ai], pyaw[bi, ai], pvel[bi, ai] = nxy, nyaw, nvel
             s_new, v_new, stays = state.idm_s, torch.linalg.vector_norm(pvel, dim=-1), ctrl

@@ -165,6 +165,12 @@ class Paths(_TensorTree):
     time_arc: torch.Tensor  # (B, A, T) arc length of each logged step (0 where invalid) [m]
 
 
+def last_valid_step(valid: torch.Tensor) -> torch.Tensor:
+    """(...) index of the last True along the last axis of valid (..., T) (0 where none)."""
+    steps = valid.shape[-1]
+    return torch.where(valid.any(-1), steps - 1 - torch.argmax(valid.flip(-1).to(torch.int8), dim=-1), 0)
+
+
 def build_paths(xy: torch.Tensor, yaw: torch.Tensor, valid: torch.Tensor) -> Paths:
     """Paths from logs xy (B, A, T, 2), yaw (B, A, T), valid (B, A, T)."""
     t = valid.shape[-1]
@@ -227,16 +233,28 @@ def find_leads(
     """
     if exhaustive:
         return _find_leads(xy, yaw, vel, length, width, valid, follower, lookahead, True, scalar_speed)
-    b, a = valid.shape
+    order, compact = _valid_first(valid, xy, yaw, vel, length, width, valid, follower)
+    found = _find_leads(*compact, lookahead, False, scalar_speed)
+    return _scatter_back(order, valid.shape[1], found, (0, 0, 0))  # type: ignore[return-value]
+
+
+def _valid_first(valid: torch.Tensor, *tensors: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """(order (B, K), the tensors (B, A[, 2]) gathered to their valid slots first): K is the largest
+    valid count of the batch, so padding slots drop out (they never lead or follow)."""
+    b = valid.shape[0]
     keep = max(int(valid.sum(1).max()) if b else 0, 1)
     order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :keep]  # (B, K) valid first
-    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
-    g2 = lambda t: torch.gather(t, 1, order[..., None].expand(-1, -1, 2))  # noqa: E731
-    has, gap, v_lead = _find_leads(
-        g2(xy), g(yaw), g2(vel), g(length), g(width), g(valid), g(follower), lookahead, False, scalar_speed
+    pick = lambda t: torch.gather(t, 1, order if t.dim() == 2 else order[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
+    return order, [pick(t) for t in tensors]
+
+
+def _scatter_back(order: torch.Tensor, slots: int, values: tuple, fills: tuple) -> tuple:
+    """Results on the compacted slots (B, K) back to (B, slots), `fills` elsewhere."""
+    b = order.shape[0]
+    return tuple(
+        torch.full((b, slots), f, dtype=v.dtype, device=v.device).scatter(1, order, v)
+        for v, f in zip(values, fills, strict=True)
     )
-    out = [has.new_zeros((b, a)), gap.new_zeros((b, a)), v_lead.new_zeros((b, a))]
-    return tuple(o.scatter(1, order, v) for o, v in zip(out, (has, gap, v_lead), strict=True))  # type: ignore[return-value]
 
 
 def _find_leads(
@@ -319,17 +337,10 @@ def find_leads_boxes(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Waymax's lead search (`_find_leads_boxes`), on the valid objects compacted to the front of
     the slot axis (padding never leads or follows); the lead slot is mapped back."""
-    b, a = valid.shape
-    keep = max(int(valid.sum(1).max()) if b else 0, 1)
-    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :keep]  # (B, K) valid first
-    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
-    g2 = lambda t: torch.gather(t, 1, order[..., None].expand(-1, -1, 2))  # noqa: E731
-    has, gap, v_lead, lead = _find_leads_boxes(
-        g2(xy), g(yaw), g2(vel), g(length), g(width), g(valid), g(follower), lookahead
-    )
+    order, compact = _valid_first(valid, xy, yaw, vel, length, width, valid, follower)
+    has, gap, v_lead, lead = _find_leads_boxes(*compact, lookahead)
     lead = torch.where(has, torch.gather(order, 1, lead.clamp(min=0)), lead)  # compact -> original slot
-    out = [has.new_zeros((b, a)), gap.new_zeros((b, a)), v_lead.new_zeros((b, a)), lead.new_full((b, a), -1)]
-    return tuple(o.scatter(1, order, v) for o, v in zip(out, (has, gap, v_lead, lead), strict=True))  # type: ignore[return-value]
+    return _scatter_back(order, valid.shape[1], (has, gap, v_lead, lead), (0, 0, 0, -1))  # type: ignore[return-value]
 
 
 def _find_leads_boxes(
@@ -402,11 +413,13 @@ def tangent_follow(
     log_xy: torch.Tensor,
     log_yaw: torch.Tensor,
     log_valid: torch.Tensor,
+    log_last: torch.Tensor,
     dt: float = DT,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Waymax's path following: (xy', yaw', vel') for objects at xy (..., 2), yaw (...), velocity
     vel (..., 2) whose IDM speed is v_idm (...); log_* (..., T, ...) their logged trajectories
-    (any leading shape: the simulator passes the controlled objects only, (N,)).
+    and log_last (...) the index of each one's last valid logged step (any leading shape: the
+    simulator passes the controlled objects only, (N,)).
 
     The object moves (v + v_idm)/2·dt along its current yaw, is projected onto the line through the
     logged point nearest to where it got to, in that point's logged yaw direction, and takes that
@@ -421,10 +434,8 @@ def tangent_follow(
     dist = torch.linalg.vector_norm(log_xy - moved[..., None, :], dim=-1)  # (..., T)
     dist = torch.where(log_valid, dist, torch.full_like(dist, far))
     d_near, i_near = dist.min(dim=-1)
-    steps = log_valid.shape[-1]
-    last = steps - 1 - torch.argmax(log_valid.flip(-1).to(torch.int8), dim=-1)  # (...) last valid step
     pick = lambda i: torch.gather(log_xy, -2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
-    q, q_last = pick(i_near), pick(last)
+    q, q_last = pick(i_near), pick(log_last)
     psi = torch.gather(log_yaw, -1, i_near[..., None])[..., 0]
     hold = (torch.linalg.vector_norm(q_last - q, dim=-1) < END_OF_LOG) | (d_near > OFF_LOG_HOLD)
     tangent = torch.stack([torch.cos(psi), torch.sin(psi)], -1)

@@ -29,7 +29,7 @@ from sim.choices import Dynamics
 from sim.dynamics import KinematicState, bicycle_inverse, delta_inverse
 from sim.env import SimState, Simulator
 from sim.errors import UserError
-from sim.idm import IdmParams, PathEnd, build_paths, find_leads, idm_step, path_pose
+from sim.idm import IdmParams, build_paths, find_leads, idm_step, legacy_params, path_pose
 from sim.scenario import DT
 
 REFERENCE_PLANNERS = ("expert", "constant-velocity", "idm")
@@ -69,7 +69,7 @@ class IdmPlanner:
     def __init__(self, dynamics: Dynamics | str = Dynamics.BICYCLE, params: IdmParams | None = None) -> None:
         self.name, self.dynamics = "idm", Dynamics.parse(dynamics)
         # ecd's conventions with the stop at the route's end this planner has always had
-        self.params = params or IdmParams.ecd(path_end=PathEnd.STOP)
+        self.params = params or legacy_params()
         self._paths: dict[int, object] = {}
 
     def _route(self, sim: Simulator):

@@ -71,14 +71,13 @@ def describe(store: Path) -> str:
         ]
         if not files:
             continue
-        for path in files:  # every listed shard must be there and readable before polars scans them
-            read_shard(Path(path), split, ["scenario_id"])
+        # Read through read_shard first: every listed shard must be there and readable before polars scans them.
+        valid_points = np.concatenate([_roadgraph_counts(Path(f), split)[2] for f in files])
         frame = pl.scan_parquet(files).select(
             "num_valid_current", "num_vehicles", "num_pedestrians", "num_cyclists", "sdc_speed_current",
             "sdc_route_length", pl.col("route_seg_index").list.len().alias("route_segments"),
             pl.col("edge_seg_index").list.len().alias("edge_segments"),
         ).collect()  # fmt: skip
-        valid_points = np.concatenate([_roadgraph_counts(Path(f), split)[2] for f in files])
         frame = frame.with_columns(pl.Series("roadgraph_points_valid", valid_points))
         lines.append("  per scenario (mean / min / median / max):")
         for col in frame.columns:
