@@ -173,11 +173,16 @@ def inspect(
         bool, typer.Option(help="One line per scenario instead (SDC, objects, roadgraph).")
     ] = False,
     split: Annotated[str | None, typer.Option(help="With --per-scenario: only this split.")] = None,
+    verify: Annotated[
+        bool, typer.Option(help="Also read every shard in full: page checksums, sizes and row counts.")
+    ] = False,
 ) -> None:
     """Print counts, sizes, agent/type statistics and the manifest summary of a store."""
     from pipeline import inspect as stage
 
-    typer.echo(stage.run(stage.InspectConfig(store, per_scenario, split)))
+    with _Bars() as bars:
+        text = stage.run(stage.InspectConfig(store, per_scenario, split, verify), bars)
+    typer.echo(text)
 
 
 def _render(mode: Mode, source: Path, out: Path, **options) -> None:

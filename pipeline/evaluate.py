@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -255,8 +256,18 @@ class EvalConfig:
 
 
 def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
-    """Evaluate into cfg.out (resuming finished runs); returns the summary rows."""
-    return evaluate(cfg.plan(), cfg.out, cfg.device, progress)
+    """Evaluate into cfg.out (resuming finished runs); returns the summary rows.
+
+    A run that fails (a damaged store shard, Ctrl-C) before any (planner, setting) finished leaves
+    no folder behind when it created cfg.out; later failures keep the finished runs for a resume."""
+    out = Path(cfg.out)
+    existed = out.exists()
+    try:
+        return evaluate(cfg.plan(), out, cfg.device, progress)
+    except BaseException:
+        if not existed and out.is_dir() and not any(out.glob("runs/*/summary.json")):
+            shutil.rmtree(out, ignore_errors=True)
+        raise
 
 
 def report(rows: list[dict], out: Path) -> str:

@@ -173,7 +173,7 @@ def run(cfg: TokeniseConfig, progress: Progress | None = None) -> dict:
         if not path.is_file():
             table = tokenise_chunk(reader, split, part_ids, dynamics, layout, cfg.device)
             with atomic_path(path) as tmp:
-                pq.write_table(table, tmp, compression="zstd")
+                pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
         rows.append(pq.read_metadata(path).num_rows)
         report(progress, f"tokenise {split} ({dynamics})", k + 1, len(chunks))
     manifest = {
@@ -208,7 +208,7 @@ def load_shards(path: Path, ids: set[str] | None = None) -> TokenShards:
     for name in manifest["shards"]:
         file = Path(path) / name
         try:
-            table = pq.read_table(file)
+            table = pq.read_table(file, page_checksum_verification=True)
         except Exception as exc:  # any Parquet failure: a bad (truncated, foreign) file
             raise InputError(f"{file}: unreadable token shard ({exc})") from None
         if ids is not None:

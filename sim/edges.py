@@ -9,9 +9,10 @@ Exactness certificate: every point outside the cache is at distance >= R from c,
 with nearest cached distance d, any outside point p has |q - p| >= R - |q - c| >= d whenever
 |q - c| + d <= R. Queries that satisfy it get exactly the exhaustive answer (ties aside); for the
 scenarios where some query does not, the cache is rebuilt around the new centre and the query is
-answered exhaustively. Distances use the offroad metric (dz weighted, sim/offroad.py), which is a
-norm, so the triangle inequality holds. The previous point of each cached point (for the sign
-rule) is cached with it.
+answered exhaustively. The certificate uses the metric that chooses the nearest point (dz
+weighted, sim/offroad.py), which is a norm, so the triangle inequality holds; the returned
+magnitude is the 2-D distance to that point, as in sim/offroad.py. The previous point's direction
+(for the sign rule) is cached with each point.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-from sim.offroad import Z_WEIGHT, _cross, road_edge_mask
+from sim.offroad import Z_WEIGHT, _signed_magnitude, road_edge_mask
 from sim.scenario import RoadGraph, _TensorTree
 
 DEFAULT_CACHE_SIZE = 512  # road-edge points per scenario (0.5 m spacing: ~100 m of edge around the SDC)
@@ -32,8 +33,7 @@ class RoadEdges(_TensorTree):
 
     xyz: torch.Tensor  # (B, E, 3) [m]
     dir: torch.Tensor  # (B, E, 3)
-    prev_xyz: torch.Tensor  # (B, E, 3): the previous point of the same polyline (or the point itself)
-    prev_dir: torch.Tensor  # (B, E, 3)
+    prev_dir: torch.Tensor  # (B, E, 3): direction at the previous point (of the same polyline where has_prev)
     has_prev: torch.Tensor  # (B, E) bool
     valid: torch.Tensor  # (B, E) bool
 
@@ -41,17 +41,16 @@ class RoadEdges(_TensorTree):
     def from_roadgraph(cls, rg: RoadGraph) -> RoadEdges:
         edge, prev_same = road_edge_mask(rg.type, rg.id, rg.valid)
         b = edge.shape[0]
-        prev_xyz = torch.cat([rg.xyz[:, :1], rg.xyz[:, :-1]], dim=1)
         prev_dir = torch.cat([rg.dir[:, :1], rg.dir[:, :-1]], dim=1)
         count = edge.sum(dim=1)
         width = max(int(count.max()) if b else 0, 1)
         order = torch.argsort((~edge).to(torch.int8), dim=1, stable=True)[:, :width]  # edge points first
         take3 = lambda t: torch.gather(t, 1, order[..., None].expand(-1, -1, 3))  # noqa: E731
         take = lambda t: torch.gather(t, 1, order)  # noqa: E731
-        return cls(take3(rg.xyz), take3(rg.dir), take3(prev_xyz), take3(prev_dir), take(prev_same), take(edge))
+        return cls(take3(rg.xyz), take3(rg.dir), take3(prev_dir), take(prev_same), take(edge))
 
     def select(self, rows: torch.Tensor) -> RoadEdges:
-        return RoadEdges(*(getattr(self, f)[rows] for f in ("xyz", "dir", "prev_xyz", "prev_dir", "has_prev", "valid")))
+        return RoadEdges(*(getattr(self, f)[rows] for f in ("xyz", "dir", "prev_dir", "has_prev", "valid")))
 
 
 @dataclass(frozen=True)
@@ -85,7 +84,6 @@ def build_cache(edges: RoadEdges, centre: torch.Tensor, size: int = DEFAULT_CACH
     pts = RoadEdges(
         take3(edges.xyz),
         take3(edges.dir),
-        take3(edges.prev_xyz),
         take3(edges.prev_dir),
         take(edges.has_prev),
         take(edges.valid) & torch.isfinite(near),
@@ -94,17 +92,14 @@ def build_cache(edges: RoadEdges, centre: torch.Tensor, size: int = DEFAULT_CACH
 
 
 def _signed_distance(query: torch.Tensor, pts: RoadEdges, z_weight: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(signed distance, unsigned distance) (B, Q) of query (B, Q, 3) to the points' road edge."""
+    """(signed 2-D distance, z-weighted distance) (B, Q) of query (B, Q, 3) to the points' road edge."""
     diff = _scaled(query[:, :, None, :] - pts.xyz[:, None, :, :], z_weight)  # (B, Q, K, 3)
     dist2 = (diff * diff).sum(-1).masked_fill(~pts.valid[:, None, :], float("inf"))
     best, idx = dist2.min(dim=-1)  # (B, Q)
     gather3 = lambda t: torch.gather(t, 1, idx[..., None].expand(-1, -1, 3))  # noqa: E731
-    cross = _cross(query - gather3(pts.xyz), gather3(pts.dir))
-    cross_prev = _cross(query - gather3(pts.prev_xyz), gather3(pts.prev_dir))
-    cross = torch.where(torch.gather(pts.has_prev, 1, idx) & (cross_prev < cross), cross_prev, cross)
-    dist = best.sqrt()
-    sign = torch.where(cross > 0, 1.0, -1.0).to(query.dtype)
-    return torch.where(torch.isinf(best), -dist, sign * dist), dist
+    has_prev = torch.gather(pts.has_prev, 1, idx)
+    signed = _signed_magnitude(query, gather3(pts.xyz), gather3(pts.dir), gather3(pts.prev_dir), has_prev, best)
+    return signed, best.sqrt()
 
 
 def exhaustive_signed_distance(query: torch.Tensor, edges: RoadEdges, z_weight: float = Z_WEIGHT) -> torch.Tensor:
@@ -140,7 +135,7 @@ def cached_signed_distance(
         RoadEdges(
             *(
                 getattr(cache.points, f).index_put((rows,), getattr(fresh.points, f))
-                for f in ("xyz", "dir", "prev_xyz", "prev_dir", "has_prev", "valid")
+                for f in ("xyz", "dir", "prev_dir", "has_prev", "valid")
             )
         ),
     )

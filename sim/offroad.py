@@ -1,11 +1,15 @@
 """Offroad: signed distance of box corners to the road edge (SPEC §2), batched torch.
 
 For each query point q (a box corner): the nearest valid road-edge point p_i (types 15/16),
-with distance measured as ‖(dx, dy, z_weight·dz)‖; the sign is that of the 2-D cross product
-cross(q − p_i, dir_i), or of cross(q − p_{i−1}, dir_{i−1}) when the previous point belongs to
-the same polyline and gives a smaller cross product (this covers polyline ends, whose dir is 0,
-and convex corners). Drivable area lies to the left of a road edge, so a positive signed
-distance is offroad. A box is offroad iff any corner's signed distance is > 0.
+"nearest" measured as ‖(dx, dy, z_weight·dz)‖ (so an overpass edge does not capture a point
+below it). The returned magnitude is the plain 2-D distance ‖q_xy − p_i,xy‖, as Waymax returns
+it (the z weight only chooses the point). The sign is that of the 2-D cross product
+cross(q − p_i, dir_i), or of cross(q − p_i, dir_{i−1}) when the previous point belongs to the
+same polyline and gives a smaller cross product (this covers polyline ends, whose dir is 0, and
+convex corners); a cross product of exactly 0 gives 0. Drivable area lies to the left of a road
+edge, so a positive signed distance is offroad. A box is offroad iff any corner's signed
+distance is > 0. These are Waymax's conventions, tested against its offroad flags on the shared
+WOMD sample (tests/test_waymax_reference.py).
 
 Fixture (SPEC): one edge point (0, 0, 0) with dir (0, 1, 0); a point at (3, 3) has signed
 distance +4.2426405, one at (−1.2, 0.2) −1.2165525.
@@ -45,14 +49,21 @@ def signed_distance(
     gather = lambda t: torch.gather(t, 1, idx[..., None].expand(-1, -1, t.shape[-1]))  # noqa: E731
     p, d = gather(edge_xyz), gather(edge_dir)  # (B, Q, 3)
     prev_idx = (idx - 1).clamp(min=0)
-    p_prev = torch.gather(edge_xyz, 1, prev_idx[..., None].expand(-1, -1, 3))
     d_prev = torch.gather(edge_dir, 1, prev_idx[..., None].expand(-1, -1, 3))
     has_prev = torch.gather(prev_same, 1, idx) & (idx > 0)
-    cross = _cross(query - p, d)
-    cross_prev = _cross(query - p_prev, d_prev)
+    return _signed_magnitude(query, p, d, d_prev, has_prev, best)
+
+
+def _signed_magnitude(query, p, d, d_prev, has_prev, best_scaled2) -> torch.Tensor:
+    """(B, Q) signed 2-D distance of query (B, Q, 3) to its nearest edge point p (B, Q, 3) with
+    direction d and previous direction d_prev (used where has_prev (B, Q)); -inf where the
+    z-weighted squared distance best_scaled2 is inf (no road-edge point)."""
+    to_query = query[..., :2] - p[..., :2]  # (B, Q, 2)
+    cross = _cross(to_query, d)
+    cross_prev = _cross(to_query, d_prev)
     cross = torch.where(has_prev & (cross_prev < cross), cross_prev, cross)
-    sign = torch.where(cross > 0, 1.0, -1.0).to(query.dtype)
-    return torch.where(torch.isinf(best), best.new_tensor(float("inf")).neg(), sign * best.sqrt())
+    magnitude = torch.linalg.vector_norm(to_query, dim=-1)
+    return torch.where(torch.isinf(best_scaled2), best_scaled2.new_tensor(float("-inf")), torch.sign(cross) * magnitude)
 
 
 def offroad(corners: torch.Tensor, corner_z: torch.Tensor, edge_xyz, edge_dir, edge_valid, prev_same) -> torch.Tensor:

@@ -1,14 +1,17 @@
 """Bad input built from the shared real WOMD record: every case is one `error:` line naming the file
 (and the record's feature where there is one), exit code 2, no traceback, and the existing store
-unchanged (issue 11, part 2)."""
+unchanged (issue 11, part 2). Damaged records, bad ingest options, and a store ingested from the
+real record whose shard or manifest is then broken, read by every stage that reads a store."""
 
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 from procedural import write_scenarios
 from typer.testing import CliRunner
@@ -174,3 +177,92 @@ def test_bad_options_are_one_line_and_change_nothing(record, store, tmp_path, ar
     assert res.exit_code == 2 and err.startswith("error: ") and len(err.splitlines()) == 1, (args, res.output)
     assert needle in err and "Traceback" not in res.output, err
     assert _tree(store) == before
+
+
+@pytest.fixture
+def womd_store(womd_sample, tmp_path) -> Path:
+    """A store of the real scenario alone (split val, one shard)."""
+    out = tmp_path / "womd_store"
+    res = runner.invoke(app, ["ingest", str(womd_sample), "--out", str(out), "--split", "val"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def _store_readers(store: Path, tmp_path: Path) -> list[list[str]]:
+    return [
+        ["inspect", str(store), "--verify"],
+        ["eval", "--store", str(store), "--split", "val", "--out", str(tmp_path / "ev"), "--device", "cpu"],
+        ["sample", "--store", str(store), "--split", "val", "--k", "1", "--out", str(tmp_path / "s.json")],
+    ]
+
+
+def _inside_column(shard: Path, name: str) -> int:
+    """A byte offset in the middle of column `name`'s pages (a column every reader needs)."""
+    group = pq.read_metadata(shard).row_group(0)
+    (col,) = (group.column(i) for i in range(group.num_columns) if group.column(i).path_in_schema == name)
+    return col.data_page_offset + col.total_compressed_size // 2
+
+
+def _damage_shard(store: Path, damage: str) -> Path:
+    (shard,) = sorted((store / "scenarios" / "split=val").glob("*.parquet"))
+    if damage == "truncated":
+        shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    elif damage in ("flipped data byte", "flipped footer length"):
+        data = bytearray(shard.read_bytes())
+        data[_inside_column(shard, "traj_x") if damage == "flipped data byte" else -6] ^= 0xFF  # page / footer size
+        shard.write_bytes(bytes(data))
+    elif damage == "missing":
+        shard.unlink()
+    else:
+        shard.write_bytes(np.random.default_rng(1).bytes(4096))
+    return shard
+
+
+def _edit_manifest(store: Path, edit: Callable[[dict], object]) -> None:
+    path = store / "manifest.json"
+    path.write_text(json.dumps(edit(json.loads(path.read_text()))))
+
+
+STORE_DAMAGE = {
+    "truncated shard": (lambda s: _damage_shard(s, "truncated"), "{shard}"),
+    "flipped data byte": (lambda s: _damage_shard(s, "flipped data byte"), "{shard}"),
+    "flipped footer length": (lambda s: _damage_shard(s, "flipped footer length"), "{shard}"),
+    "missing shard": (lambda s: _damage_shard(s, "missing"), "{shard}"),
+    "random shard bytes": (lambda s: _damage_shard(s, "random"), "{shard}"),
+    "empty manifest": (lambda s: _edit_manifest(s, lambda m: {}), "not an ecd scenario store manifest"),
+    "manifest a list": (lambda s: _edit_manifest(s, lambda m: [m]), "not an ecd scenario store manifest"),
+    "future schema": (lambda s: _edit_manifest(s, lambda m: {**m, "schema_version": 99}), "schema version 99"),
+    "foreign format": (lambda s: _edit_manifest(s, lambda m: {**m, "format": "other"}), "format 'other'"),
+    "split without count": (
+        lambda s: _edit_manifest(s, lambda m: {**m, "splits": {"val": {"shards": []}}}),
+        "field 'num_scenarios' missing",
+    ),
+    "manifest not JSON": (lambda s: (s / "manifest.json").write_text("{ not json") and None, "manifest.json"),
+}
+
+
+@pytest.mark.parametrize("case", list(STORE_DAMAGE))
+def test_a_broken_store_of_the_real_record_is_one_line_for_every_reader(womd_store, tmp_path, case):
+    damage, needle = STORE_DAMAGE[case]
+    shard = damage(womd_store)
+    needle = needle.format(shard=shard)
+    before = _tree(womd_store)
+    readers = _store_readers(womd_store, tmp_path)
+    if case == "flipped data byte":  # damage inside traj_x: only the readers of that column can see it
+        readers = [r for r in readers if r[0] != "sample"]  # (random sampling reads the scenario ids alone)
+    for args in readers:
+        res = runner.invoke(app, args)
+        err = res.stderr.strip()
+        assert res.exit_code == 2, (case, args[0], res.output)
+        assert err.startswith("error: ") and len(err.splitlines()) == 1 and "Traceback" not in res.output, err
+        assert needle in err, (case, args[0], err)
+        if shard is not None:
+            assert "split 'val'" in err and "ecd ingest" in err, err
+        assert _tree(womd_store) == before, (case, args[0])
+    assert not (tmp_path / "ev").exists() and not (tmp_path / "s.json").exists()
+
+
+def test_inspect_verify_passes_a_sound_store_and_reads_every_byte(womd_store):
+    res = runner.invoke(app, ["inspect", str(womd_store), "--verify"])
+    assert res.exit_code == 0, res.output
+    assert "verified 1 shards, 1 scenarios" in res.stdout

@@ -79,3 +79,19 @@ def test_no_road_edge_is_never_offroad():
     none = torch.zeros(1, 3, dtype=torch.bool)
     out = offroad(corners, torch.zeros(1, 1), torch.zeros(1, 3, 3), torch.zeros(1, 3, 3), none, none)
     assert not out.any()
+
+
+def test_magnitude_is_planar_and_z_only_chooses_the_point():
+    """Waymax's convention, hand-computed: the z-weighted distance (dz counted twice) picks the
+    nearest edge point; the returned magnitude is the 2-D distance to it; a zero cross product
+    (a point on the edge's line) gives 0."""
+    edge = torch.tensor([[[0.0, 0.0, 1.0], [2.5, 0.0, 2.0]]])  # A (1 m above the queries) and B (2 m)
+    direction = torch.tensor([[[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]]])
+    valid = torch.ones(1, 2, dtype=torch.bool)
+    prev = torch.zeros(1, 2, dtype=torch.bool)
+    q = torch.tensor([[[3.0, 0.0, 0.0], [0.0, 2.0, 1.0]]])
+    # q0: weighted² to A = 9 + 4 = 13, to B = 0.25 + 16 = 16.25 -> A (unweighted 3-D would pick B);
+    # magnitude ‖(3, 0)‖ = 3 (not √13), cross((3, 0), (0, 1)) = 3 > 0 -> +3.
+    # q1: nearest A, cross((0, 2), (0, 1)) = 0 -> 0.
+    sd = signed_distance(q, edge, direction, valid, prev)
+    assert sd[0].tolist() == pytest.approx([3.0, 0.0], abs=1e-6)

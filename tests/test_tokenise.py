@@ -115,6 +115,12 @@ def test_subset_and_bad_input(synth_store, tmp_path):
     ):
         res = runner.invoke(app, ["tokenise", "--store", str(synth_store), "--out", str(tmp_path / "x"), *args])
         assert res.exit_code == 2 and msg in res.output and "Traceback" not in res.output, res.output
-    (out / "part-00000.parquet").write_bytes(b"PAR1 truncated")
+    shard = out / "part-00000.parquet"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte in the tokens' pages: a checksum error, not other data
+    shard.write_bytes(bytes(data))
+    with pytest.raises(Exception, match="unreadable token shard"):
+        load_shards(out)
+    shard.write_bytes(b"PAR1 truncated")
     with pytest.raises(Exception, match="unreadable token shard"):
         load_shards(out)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -121,3 +122,36 @@ def test_modes_by_name():
     assert IdmMode("ecd").params().path_end is PathEnd.LEAVE
     with pytest.raises(ValueError):
         IdmParams(path_end="stop")  # tangent following always continues past the log
+
+
+def _numpy_signed_distance(q: np.ndarray, xyz: np.ndarray, d: np.ndarray, ids: np.ndarray) -> float:
+    """Waymax's signed distance for one point q (3,) against road-edge points (E, 3), written
+    out in NumPy: nearest by the z-weighted distance, 2-D magnitude, sign from the cross product
+    with the nearest point's or (same polyline, smaller) the previous point's direction."""
+    i = int(np.argmin((((xyz - q) * np.array([1.0, 1.0, 2.0])) ** 2).sum(-1)))
+    j = max(i - 1, 0)
+    v = q[:2] - xyz[i, :2]
+    cross = v[0] * d[i, 1] - v[1] * d[i, 0]
+    cross_prev = v[0] * d[j, 1] - v[1] * d[j, 0]
+    if ids[i] == ids[j] and cross_prev < cross:
+        cross = cross_prev
+    return float(np.sign(cross) * np.hypot(*v))
+
+
+def test_offroad_magnitude_on_the_real_roadgraph(scenario):
+    """The signed distance's magnitude (not only its sign) follows Waymax's formula on the real
+    scenario's road edges, for points around the SDC's logged path at heights off the map's."""
+    from sim.offroad import road_edge_mask, signed_distance
+
+    rg = scenario.roadgraph
+    edge, prev_same = road_edge_mask(rg.type, rg.id, rg.valid)
+    rng = np.random.default_rng(0)
+    sdc = int(scenario.objects.sdc_index[0])
+    path = scenario.log.xyz[0, sdc][scenario.log.valid[0, sdc]].double().numpy()  # (T, 3)
+    q = path[rng.integers(0, len(path), 300)] + rng.normal(0, [6.0, 6.0, 1.5], (300, 3))
+    got = signed_distance(torch.tensor(q)[None], rg.xyz.double(), rg.dir.double(), edge, prev_same)[0].numpy()
+    keep = edge[0].numpy()
+    xyz, d, ids = (t[0].double().numpy()[keep] for t in (rg.xyz, rg.dir, rg.id))
+    want = np.array([_numpy_signed_distance(p, xyz, d, ids) for p in q])
+    assert (want > 0).any() and (want < 0).any()
+    np.testing.assert_allclose(got, want, atol=1e-9)

@@ -6,10 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 
 from pipeline.store.blob import decode_blob_column
 from pipeline.store.loader import padded_list, read_shard, read_store_manifest
+from pipeline.store.schema import SCHEMA
 from pipeline.util.errors import InputError
+from pipeline.util.progress import Progress, report
 from sim.scenario import ObjectType
 
 _TYPE_NAMES = {t.value: t.name.lower() for t in ObjectType if t is not ObjectType.UNSET}
@@ -27,6 +30,27 @@ def _roadgraph_counts(path: Path, split: str) -> tuple[list[str], list[int], np.
     valid, _ = decode_blob_column(t.column("rg_valid"), np.bool_, width, False)
     by_type = np.stack([((types == k) & valid).sum(1) for k in range(20)], axis=1) if width else np.zeros((0, 20))
     return t.column("scenario_id").to_pylist(), t.column("sdc_index").to_pylist(), valid.sum(1), by_type
+
+
+def verify(store: Path, progress: Progress | None = None) -> str:
+    """Read every column of every listed shard, verifying its page checksums, and compare each
+    shard's size and row count with the manifest. One line of result; damage is an InputError."""
+    manifest = read_store_manifest(store)
+    shards = [(name, s) for name, entry in sorted(manifest["splits"].items()) for s in entry["shards"]]
+    rows = 0
+    for k, (split, shard) in enumerate(shards):
+        path = Path(store) / shard["path"]
+        table = read_shard(path, split, SCHEMA.names)
+        size = path.stat().st_size
+        if size != shard["bytes"] or table.num_rows != shard["rows"]:
+            raise InputError(
+                f"{path}: split '{split}': {size} bytes and {table.num_rows} rows, the manifest says {shard['bytes']} "
+                f"and {shard['rows']}; the store is damaged: ingest the split again into a new store "
+                f"(`ecd ingest SOURCES --out NEW_STORE --split {split}`)"
+            )
+        rows += table.num_rows
+        report(progress, "verify", k + 1, len(shards))
+    return f"verified {len(shards)} shards, {rows} scenarios: every page checksum, size and row count matches"
 
 
 def describe_scenarios(store: Path, split: str | None = None) -> str:
@@ -71,13 +95,14 @@ def describe(store: Path) -> str:
         ]
         if not files:
             continue
-        # Read through read_shard first: every listed shard must be there and readable before polars scans them.
+        # Every read goes through read_shard: a missing or damaged shard (page checksums) is one line.
         valid_points = np.concatenate([_roadgraph_counts(Path(f), split)[2] for f in files])
-        frame = pl.scan_parquet(files).select(
-            "num_valid_current", "num_vehicles", "num_pedestrians", "num_cyclists", "sdc_speed_current",
-            "sdc_route_length", pl.col("route_seg_index").list.len().alias("route_segments"),
+        columns = ["num_valid_current", "num_vehicles", "num_pedestrians", "num_cyclists", "sdc_speed_current",
+                   "sdc_route_length", "route_seg_index", "edge_seg_index"]  # fmt: skip
+        frame = pl.from_arrow(pa.concat_tables([read_shard(Path(f), split, columns) for f in files])).select(
+            *columns[:6], pl.col("route_seg_index").list.len().alias("route_segments"),
             pl.col("edge_seg_index").list.len().alias("edge_segments"),
-        ).collect()  # fmt: skip
+        )  # fmt: skip
         frame = frame.with_columns(pl.Series("roadgraph_points_valid", valid_points))
         lines.append("  per scenario (mean / min / median / max):")
         for col in frame.columns:

@@ -236,6 +236,7 @@ def process_unit(unit: Unit, cfg: IngestConfig) -> tuple[str, int, int]:
             compression_level=cfg.parquet_compression_level, use_dictionary=["scenario_id", "source_file"],
             write_statistics=["scenario_id", "num_objects", "num_valid_current"],
             use_byte_stream_split=[f.name for f in SCHEMA if _is_float_list(f)],
+            write_page_checksum=True,  # readers verify every page's CRC: a flipped byte is an error, not data
         )  # fmt: skip
     return unit.shard_name, len(rows), len(rejects)
 

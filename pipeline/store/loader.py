@@ -197,9 +197,10 @@ def read_store_manifest(root: Path) -> dict:
 
 
 def read_shard(path: Path, split: str, columns: Sequence[str]) -> pa.Table:
-    """One store shard's columns; a missing, truncated or foreign file is a one-line error."""
+    """One store shard's columns; a missing, truncated, foreign or damaged file (page checksums,
+    written by `ecd ingest`) is a one-line error."""
     try:
-        return pq.read_table(path, columns=list(columns))
+        return pq.read_table(path, columns=list(columns), page_checksum_verification=True)
     except (OSError, pa.ArrowException) as exc:
         reason = "missing" if not Path(path).exists() else f"unreadable: {str(exc).splitlines()[0]}"
         raise InputError(
