@@ -28,7 +28,7 @@ from pipeline.util.defaults import (
 from pipeline.util.device import Device, resolve_device
 from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.womd.tfrecord import Compression
-from sim.choices import Agents, Dynamics, IdmMode, ShiftMode
+from sim.choices import Agents, Dynamics, IdmMode, Protocol, ShiftMode
 from sim.errors import UserError
 
 
@@ -62,6 +62,9 @@ StoreArg = Annotated[Path, typer.Argument(help="Store directory.")]
 SplitOpt = Annotated[str, typer.Option(help="Split: train, val or test.")]
 AgentsOpt = Annotated[Agents, typer.Option(help="Other objects: log (replay) or reactive (IDM).")]
 IdmOpt = Annotated[IdmMode, typer.Option(help="Reactive agents: Waymax's IDM conventions or ecd's (docs/sim.md).")]
+ProtocolOpt = Annotated[
+    Protocol, typer.Option(help="full-episode (the published numbers) or end-at-arrival (docs/evaluation.md).")
+]
 ModelDynamicsOpt = Annotated[Dynamics, typer.Option(help="Action space: bicycle or delta (the paper's waypoints).")]
 SubsetOpt = Annotated[Path | None, typer.Option(help="Subset manifest (JSON with 'ids', or one id per line).")]
 IdsOpt = Annotated[str | None, typer.Option(help="Comma-separated scenario ids.")]
@@ -252,6 +255,7 @@ def eval_command(
     dynamics: Annotated[Dynamics | None, typer.Option(help="SDC dynamics (default: each planner's own).")] = None,
     agents: AgentsOpt = Agents.LOG,
     idm: IdmOpt = IdmMode.WAYMAX,
+    protocol: ProtocolOpt = Protocol.FULL_EPISODE,
     shift: Annotated[ShiftMode, typer.Option(help="Ego-Shifting mode.")] = ShiftMode.NONE,
     max_xy: Annotated[float, typer.Option(help="Largest xy shift [m] (default: the paper's LIGHT).")] = 1.0,
     max_yaw: Annotated[float, typer.Option(help="Largest yaw shift [deg] (default: LIGHT).")] = 4.0,
@@ -270,7 +274,7 @@ def eval_command(
     cfg = stage.EvalConfig(
         store, out, split, tuple(split_list(planner)), dynamics, agents, shift, max_xy, max_yaw, seed, sweep,
         tuple(float_list(sweep_xy, "--sweep-xy")), tuple(float_list(sweep_yaw, "--sweep-yaw")), limit, batch,
-        resolve_device(device), idm,
+        resolve_device(device), idm, protocol,
     )  # fmt: skip
     with _Bars() as bars:
         rows = stage.run(cfg, bars)
@@ -338,6 +342,7 @@ def train(
     val_limit: Annotated[int | None, typer.Option(min=1, help="Validate on the first N scenarios only.")] = None,
     val_agents: AgentsOpt = Agents.LOG,
     val_idm: IdmOpt = IdmMode.WAYMAX,
+    val_protocol: ProtocolOpt = Protocol.FULL_EPISODE,
     max_minutes: Annotated[float | None, typer.Option(help="Stop (and save) after this many minutes.")] = None,
     stop_after_steps: Annotated[int | None, typer.Option(min=1, help="Stop (and save) after N steps.")] = None,
     dropout: Annotated[float | None, typer.Option(help="Override the preset's dropout.")] = None,
@@ -350,7 +355,7 @@ def train(
 
     cfg = stage.ILConfig(dynamics, preset, lr, lr_schedule, warmup_steps, epochs, batch_size,
                          tuple(float_list(weights, "--weights")) if weights else (), loss_units, seed, val_every,
-                         val_split, val_limit, val_agents, val_idm, ego_token, dropout)  # fmt: skip
+                         val_split, val_limit, val_agents, val_idm, val_protocol, ego_token, dropout)  # fmt: skip
     control = stage.RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
                                stop_after_steps)  # fmt: skip
     with _Bars() as bars:
@@ -385,6 +390,7 @@ def rollout(
     dynamics: Annotated[Dynamics | None, typer.Option(help="SDC dynamics (default: the planner's own).")] = None,
     agents: AgentsOpt = Agents.LOG,
     idm: IdmOpt = IdmMode.WAYMAX,
+    protocol: ProtocolOpt = Protocol.FULL_EPISODE,
     out: Annotated[Path, typer.Option(help=".gif (animation) or .png (4 frames).")] = Path("renders/rollout.gif"),
     view: Annotated[float, typer.Option(min=1.0, help="Half-width of the window around the SDC [m].")] = 45.0,
     every: Annotated[int, typer.Option(min=1, help="GIF: draw every n-th step.")] = 2,
@@ -394,8 +400,8 @@ def rollout(
     """Simulate one scenario in closed loop and render it (boxes, road edges, metric flags)."""
     from pipeline import rollout as stage
 
-    cfg = stage.RolloutConfig(store, out, split, scenario, planner, dynamics, agents, idm, view, every, dpi,
-                              resolve_device(device))  # fmt: skip
+    cfg = stage.RolloutConfig(store, out, split, scenario, planner, dynamics, agents, idm, protocol, view, every,
+                              dpi, resolve_device(device))  # fmt: skip
     typer.echo(stage.report(*stage.run(cfg)))
 
 

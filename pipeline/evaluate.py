@@ -5,8 +5,12 @@ An evaluation is a set of *runs*, one per (planner, setting), where a setting is
 every chosen scenario in batches and yields one row per episode. Output directory:
 
     OUT/config.json          resolved configuration, store manifest hash, code version
-    OUT/episodes.parquet     every episode of every run (one row each)
-    OUT/summary.{md,csv,json} AR, OR, CR, PR [%] with 95 % confidence intervals, per run
+    OUT/episodes.parquet     every episode of every run (one row each, with its intention class)
+    OUT/summary.{md,csv,json} the protocol's metrics [%] with 95 % confidence intervals, per run
+                             (full-episode: AR[95:75], AR90, OR, CR, PR; end-at-arrival: AR, OR,
+                             CR, PR); summary.md and summary.json also per intention class of the
+                             SDC's logged path, with the mean over episodes and over classes
+    OUT/summary_intention.csv the per-intention table
     OUT/sweep.{png,svg}      with --sweep: each metric against shift magnitude, per planner
     OUT/runs/KEY/            one finished run: episodes.parquet + summary.json (written last)
 
@@ -40,18 +44,19 @@ from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
-from pipeline.util.stats import Estimate, mean_interval, wilson
+from pipeline.util.stats import Estimate, class_mean_interval, mean_interval, wilson
 from pipeline.viz.sweep import plot_sweep
-from sim.choices import Agents, Dynamics, IdmMode, ShiftMode
+from sim.choices import Agents, Dynamics, IdmMode, Protocol, ShiftMode
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import IdmParams
+from sim.intention import INTENTIONS, sdc_intention
 from sim.planners import REFERENCE_PLANNERS, Planner, make_planner
-from sim.rollout import EPISODE_METRICS, episode_flags, rollout
+from sim.protocol import Metric, metrics
+from sim.rollout import episode_flags, rollout
 from sim.shift import ShiftConfig
 
-METRICS = tuple(EPISODE_METRICS)  # AR, OR, CR, PR
-RATE_FLAGS = {m: f for m, f in EPISODE_METRICS.items() if m != "PR"}  # rates with Wilson intervals
+ALL_EPISODES, CLASS_MEAN = "all", "class mean"  # the two averages of the per-intention table
 
 
 @dataclass(frozen=True)
@@ -132,10 +137,15 @@ def run_episodes(
     progress: Callable[[int], None] | None = None,
     planner_spec: str | None = None,
     idm: IdmParams | None = None,
+    protocol: Protocol = Protocol.FULL_EPISODE,
 ) -> pa.Table:
     """Roll out every scenario of `ids` once; one row per episode. planner_spec: how the planner
     was named (a reference name or a checkpoint path), kept so episodes can be re-simulated."""
-    cfg = SimConfig(dynamics=planner.dynamics, agents=setting.agents, shift=setting.shift, idm=idm or IdmParams())
+    protocol = Protocol.parse(protocol)
+    cfg = SimConfig(
+        dynamics=planner.dynamics, agents=setting.agents, shift=setting.shift, idm=idm or IdmParams(),
+        end_on_arrival=protocol.end_on_arrival,
+    )  # fmt: skip
     cols: dict[str, list] = {}
     for batch in reader.batches(split, batch_size, device=device, ids=ids):
         sim = Simulator(batch, cfg)
@@ -144,6 +154,8 @@ def run_episodes(
         shift = result.final.shift.cpu().numpy()
         part = {
             "scenario_id": list(batch.scenario_id),
+            "protocol": [str(protocol)] * batch.batch_size,
+            "intention": [INTENTIONS[int(c)] for c in sdc_intention(batch).cpu()],
             "planner": [planner.name] * batch.batch_size,
             "planner_spec": [planner_spec or planner.name] * batch.batch_size,
             "dynamics": [str(planner.dynamics)] * batch.batch_size,
@@ -166,20 +178,51 @@ def run_episodes(
     return pa.table(cols)
 
 
-def summarize(episodes: pa.Table) -> dict[str, Estimate]:
-    """AR, OR, CR, PR in percent with 95 % intervals (Wilson for rates, normal for mean PR)."""
-    n = episodes.num_rows
-    out = {m: wilson(int(np.sum(episodes.column(f).to_numpy())), n).scaled(100) for m, f in RATE_FLAGS.items()}
-    out["PR"] = mean_interval(episodes.column(EPISODE_METRICS["PR"]).to_numpy()).scaled(100)
-    return {m: out[m] for m in METRICS}
+def table_protocol(episodes: pa.Table, where: object = "episodes") -> Protocol:
+    """The one protocol of an episodes table (tables written before protocols existed: end-at-arrival)."""
+    if "protocol" not in episodes.column_names:
+        return Protocol.END_AT_ARRIVAL
+    found = set(episodes.column("protocol").to_pylist())
+    if len(found) != 1:
+        raise InputError(f"{where}: episodes of several protocols ({', '.join(sorted(found))}) in one table")
+    return Protocol.parse(found.pop())
 
 
-def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate]) -> dict:
+def estimate(metric: Metric, values: np.ndarray) -> Estimate:
+    """A metric's value and 95 % interval in percent: Wilson for a rate, normal for a mean."""
+    v = np.asarray(values, dtype=np.float64)
+    if metric.kind == "rate":
+        return wilson(int(np.sum(v)), v.size).scaled(100)
+    return mean_interval(v).scaled(100)
+
+
+def summarize(episodes: pa.Table, protocol: Protocol | None = None) -> dict[str, Estimate]:
+    """The protocol's metrics in percent with 95 % intervals (sim/protocol.py)."""
+    protocol = table_protocol(episodes) if protocol is None else protocol
+    return {m.name: estimate(m, episodes.column(m.column).to_numpy()) for m in metrics(protocol)}
+
+
+def summarize_by_intention(episodes: pa.Table, protocol: Protocol) -> list[tuple[str, dict[str, Estimate]]]:
+    """(class, estimates) for all episodes, the mean over the classes present, then each class."""
+    classes = np.array(episodes.column("intention").to_pylist())
+    out = [(ALL_EPISODES, summarize(episodes, protocol))]
+    out.append((CLASS_MEAN, {
+        m.name: class_mean_interval(episodes.column(m.column).to_numpy(), classes).scaled(100)
+        for m in metrics(protocol)
+    }))  # fmt: skip
+    for label in INTENTIONS:
+        keep = classes == label
+        if keep.any():
+            out.append((label, summarize(episodes.filter(pa.array(keep)), protocol)))
+    return out
+
+
+def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate], protocol: Protocol) -> dict:
     s = setting.shift
     row = {
         "planner": planner.display, "dynamics": str(planner.dynamics), "agents": str(setting.agents),
         "shift": s.mode if s.active else "none", "max_xy": s.max_xy, "max_yaw_deg": round(math.degrees(s.max_yaw), 9),
-        "seed": s.seed, "episodes": est["AR"].n,
+        "seed": s.seed, "protocol": str(protocol), "episodes": next(iter(est.values())).n,
     }  # fmt: skip
     for m, e in est.items():
         row[m], row[f"{m}_low"], row[f"{m}_high"] = round(e.value, 4), round(e.low, 4), round(e.high, 4)
@@ -199,6 +242,7 @@ class EvalPlan:
     batch: int
     sweep: bool
     idm: IdmParams = field(default_factory=IdmParams)  # reactive agents' conventions
+    protocol: Protocol = Protocol.FULL_EPISODE
 
     def to_dict(self) -> dict:
         return {
@@ -210,7 +254,7 @@ class EvalPlan:
                  "sigma_fraction": s.shift.sigma_fraction, "max_retries": s.shift.max_retries}
                 for s in self.settings
             ],
-            "limit": self.limit, "sweep": self.sweep, "idm": asdict(self.idm),
+            "limit": self.limit, "sweep": self.sweep, "idm": asdict(self.idm), "protocol": str(self.protocol),
         }  # fmt: skip
 
 
@@ -235,6 +279,7 @@ class EvalConfig:
     batch: int = 64  # scenarios simulated together (does not change results)
     device: str = "cpu"
     idm: IdmMode = IdmMode.WAYMAX  # reactive agents: Waymax's IDM conventions or ecd's (sim/idm.py)
+    protocol: Protocol = Protocol.FULL_EPISODE  # full-episode (published numbers) or end-at-arrival (sim/protocol.py)
 
     def plan(self) -> EvalPlan:
         if not self.planners:
@@ -252,7 +297,9 @@ class EvalConfig:
         else:
             settings = (make_setting(self.agents, self.shift, self.max_xy, self.max_yaw_deg, self.seed),)
         idm = IdmMode(self.idm).params()
-        return EvalPlan(self.store, self.split, tuple(specs), settings, self.limit, self.batch, self.sweep, idm)
+        protocol = Protocol.parse(self.protocol)
+        return EvalPlan(self.store, self.split, tuple(specs), settings, self.limit, self.batch, self.sweep, idm,
+                        protocol)  # fmt: skip
 
 
 def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
@@ -274,8 +321,9 @@ def report(rows: list[dict], out: Path) -> str:
     timing = json.loads((Path(out) / "timing.json").read_text())
     rate = timing["episodes"] / timing["seconds"] if timing["seconds"] else float("nan")
     sweep = ", sweep.png/svg" if (Path(out) / "sweep.png").is_file() else ""
+    protocol = Protocol.parse(rows[0]["protocol"]) if rows else Protocol.FULL_EPISODE
     return (
-        markdown_table(rows)
+        markdown_table(rows, protocol)
         + f"{timing['episodes']} episodes simulated in {timing['seconds']:.1f} s ({rate:.1f} episodes/s)\n"
         + f"wrote {out}/episodes.parquet, summary.md/csv/json{sweep}"
     )
@@ -300,7 +348,7 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
         "fingerprint": key, **plan.to_dict(), "scenarios": len(ids), "store_manifest_sha256": manifest,
         "code_version": code_version(), "batch": plan.batch, "device": device,
     })  # fmt: skip
-    rows, tables, timings = [], [], []
+    rows, tables, timings, by_class = [], [], [], []
     runs = [(p, s) for p in plan.planners for s in plan.settings]
     for spec, setting in runs:
         run_dir = out / "runs" / f"{spec.slug}__{setting.slug}"
@@ -318,22 +366,24 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
 
             start = time.perf_counter()
             table = run_episodes(
-                reader, plan.split, ids, planner, setting, plan.batch, device, tick, spec.name, plan.idm
+                reader, plan.split, ids, planner, setting, plan.batch, device, tick, spec.name, plan.idm, plan.protocol
             )
             seconds = time.perf_counter() - start
             run_dir.mkdir(parents=True, exist_ok=True)
             with atomic_path(run_dir / "episodes.parquet") as tmp:
                 pq.write_table(table, tmp)
             timing = {"seconds": round(seconds, 3), "episodes_per_s": round(table.num_rows / seconds, 2)}
-            write_json_atomic(done, {**_summary_row(spec, setting, summarize(table)), **timing})  # last: marks it done
-        row = _summary_row(spec, setting, summarize(table))
+            row = _summary_row(spec, setting, summarize(table, plan.protocol), plan.protocol)
+            write_json_atomic(done, {**row, **timing})  # last: marks it done
+        row = _summary_row(spec, setting, summarize(table, plan.protocol), plan.protocol)
+        by_class.append((row, summarize_by_intention(table, plan.protocol)))
         timings.append(json.loads(done.read_text()).get("seconds", math.nan))
         rows.append(row)
         tables.append(table)
     all_episodes = pa.concat_tables(tables)
     with atomic_path(out / "episodes.parquet") as tmp:
         pq.write_table(all_episodes, tmp)
-    write_summaries(out, rows)
+    write_summaries(out, rows, plan.protocol, by_class)
     if plan.sweep:
         plot_sweep(rows, out / "sweep")
     write_json_atomic(out / "timing.json", {"runs": len(rows), "episodes": all_episodes.num_rows,
@@ -348,24 +398,68 @@ def _fmt(row: dict, m: str) -> str:
     return f"{row[m]:.2f} [{row[m + '_low']:.2f}, {row[m + '_high']:.2f}]"
 
 
-def markdown_table(rows: list[dict]) -> str:
+def _note(protocol: Protocol) -> str:
+    kinds = metrics(protocol)
+    rates = ", ".join(m.name for m in kinds if m.kind == "rate")
+    means = ", ".join(m.name for m in kinds if m.kind == "mean")
+    return (f"Protocol {protocol} (sim/protocol.py). 95 % confidence intervals in brackets: Wilson for {rates}; "
+            f"normal approximation for the means {means}.")  # fmt: skip
+
+
+def markdown_table(rows: list[dict], protocol: Protocol = Protocol.FULL_EPISODE) -> str:
+    names = [m.name for m in metrics(protocol)]
     head = ("planner", "dynamics", "agents", "shift", "max xy [m]", "max yaw [deg]", "episodes") + tuple(
-        f"{m} [%]" for m in METRICS
+        f"{m} [%]" for m in names
     )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append(
             f"| {r['planner']} | {r['dynamics']} | {r['agents']} | {r['shift']} | {r['max_xy']:g} | "
-            f"{r['max_yaw_deg']:g} | {r['episodes']} | " + " | ".join(_fmt(r, m) for m in METRICS) + " |"
+            f"{r['max_yaw_deg']:g} | {r['episodes']} | " + " | ".join(_fmt(r, m) for m in names) + " |"
         )
     lines.append("")
-    lines.append("95 % confidence intervals in brackets: Wilson for AR, OR, CR; normal approximation for mean PR.")
+    lines.append(_note(protocol))
     return "\n".join(lines) + "\n"
 
 
-def write_summaries(out: Path, rows: list[dict]) -> None:
-    write_json_atomic(out / "summary.json", {"runs": rows})
+def intention_rows(by_class: list[tuple[dict, list[tuple[str, dict[str, Estimate]]]]]) -> list[dict]:
+    """One row per (run, class): the run's identifying fields, the class and its estimates."""
+    out = []
+    for run, classes in by_class:
+        keys = {k: run[k] for k in ("planner", "dynamics", "agents", "shift", "max_xy", "max_yaw_deg", "seed")}
+        for label, est in classes:
+            row = {**keys, "intention": label, "episodes": next(iter(est.values())).n}
+            for m, e in est.items():
+                row[m], row[f"{m}_low"], row[f"{m}_high"] = round(e.value, 4), round(e.low, 4), round(e.high, 4)
+            out.append(row)
+    return out
+
+
+def intention_table(rows: list[dict], protocol: Protocol) -> str:
+    names = [m.name for m in metrics(protocol)]
+    head = ("planner", "dynamics", "agents", "shift", "intention", "episodes") + tuple(f"{m} [%]" for m in names)
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["planner"], r["dynamics"], r["agents"], r["shift"], r["intention"], str(r["episodes"])]
+        lines.append("| " + " | ".join(cells + [_fmt(r, m) for m in names]) + " |")
+    lines.append("")
+    lines.append(
+        f"By the intention class of the SDC's logged path (sim/intention.py): `{ALL_EPISODES}` is the mean over "
+        f"episodes, `{CLASS_MEAN}` the mean over the classes present (the published 'average over classes')."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def write_summaries(out: Path, rows: list[dict], protocol: Protocol = Protocol.FULL_EPISODE, by_class=()) -> None:
+    irows = intention_rows(list(by_class))
+    write_json_atomic(out / "summary.json", {"protocol": str(protocol), "runs": rows, "by_intention": irows})
+    text = markdown_table(rows, protocol)
+    if irows:
+        text += "\n" + intention_table(irows, protocol)
     with atomic_path(out / "summary.md") as tmp:
-        tmp.write_text(markdown_table(rows))
+        tmp.write_text(text)
     with atomic_path(out / "summary.csv") as tmp:
         pacsv.write_csv(pa.Table.from_pylist(rows), tmp)
+    if irows:
+        with atomic_path(out / "summary_intention.csv") as tmp:
+            pacsv.write_csv(pa.Table.from_pylist(irows), tmp)

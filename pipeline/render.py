@@ -23,6 +23,7 @@ from pipeline.util.choices import Format, Mode
 from pipeline.util.errors import InputError
 from pipeline.viz.render import png_name, render_grid_png, render_store
 from pipeline.viz.rollout_frames import render_rollout
+from sim.choices import Protocol
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import IdmParams, legacy_params
@@ -109,6 +110,7 @@ def render_episodes(
     rows = rows[:limit] if limit is not None else rows
     reader = ScenarioStore(config["store"])
     idm = IdmParams(**config["idm"]) if "idm" in config else legacy_params()  # older runs: ecd's old IDM
+    protocol = Protocol.parse(config.get("protocol", Protocol.END_AT_ARRIVAL))  # older runs ended at arrival
     extra = {
         (s["agents"], s["mode"], s["max_xy"], round(s["max_yaw_deg"], 6), s["seed"]): s for s in config["settings"]
     }
@@ -135,7 +137,9 @@ def render_episodes(
             ))  # fmt: skip
         planner = resolve_planner(first.get("planner_spec", planner_name), dynamics)
         sc = reader.load(config["split"], [m["scenario_id"] for m in members], device=device)
-        sim = Simulator(sc, SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift, idm=idm))
+        sim_cfg = SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift, idm=idm,
+                            end_on_arrival=protocol.end_on_arrival)  # fmt: skip
+        sim = Simulator(sc, sim_cfg)
         result = rollout(sim, planner, record=True)
         for b, m in enumerate(members):
             if bool(result.final.collision[b]) != m["collision"] or bool(result.final.offroad[b]) != m["offroad"]:

@@ -6,7 +6,9 @@ output directories. Within each setting (agents + shift), the baseline row (the 
 and the same applied shift (checked: shifts are a function of scenario, seed and setting only, so
 a mismatch means the runs are not comparable and is reported as an error). Differences are
 means of per-episode differences with 95 % intervals (pipeline/util/stats.py); "n.s." marks those
-whose interval contains 0.
+whose interval contains 0. All runs must share one evaluation protocol (sim/protocol.py): the
+metrics, and what an episode is, differ between them; tables written before protocols existed
+are end-at-arrival.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from pipeline.evaluate import METRICS, summarize
+from pipeline.evaluate import summarize, table_protocol
 from pipeline.util.atomic import atomic_path
 from pipeline.util.errors import InputError
 from pipeline.util.stats import paired_difference
-from sim.rollout import EPISODE_METRICS
+from sim.choices import Protocol
+from sim.protocol import metrics
 
 
 @dataclass
@@ -37,6 +40,7 @@ class Group:
     max_xy: float
     max_yaw_deg: float
     episodes: pa.Table
+    protocol: Protocol
 
     @property
     def name(self) -> str:
@@ -54,7 +58,13 @@ def load_groups(run_dirs: list[Path]) -> list[Group]:
         except Exception as exc:
             raise InputError(f"{path}: unreadable episodes table ({exc})") from None
         keys = ("planner", "dynamics", "agents", "setting")
-        need = (*keys, "scenario_id", *EPISODE_METRICS.values())
+        protocol = table_protocol(table, path)
+        if groups and protocol is not groups[0].protocol:
+            raise InputError(
+                f"{d}: evaluated with protocol {protocol}, {groups[0].source} with {groups[0].protocol}; runs of "
+                "different protocols cannot be compared (re-evaluate one with `ecd eval --protocol ...`)"
+            )
+        need = (*keys, "scenario_id", *(m.column for m in metrics(protocol)))
         missing = [k for k in need if k not in table.column_names]
         if missing:
             raise InputError(f"{path}: missing column {missing[0]!r}")
@@ -65,7 +75,9 @@ def load_groups(run_dirs: list[Path]) -> list[Group]:
                 mask &= table.column(k).to_numpy(zero_copy_only=False) == v
             part = table.filter(pa.array(mask))
             first = part.slice(0, 1).to_pylist()[0]
-            groups.append(Group(str(d), *combo, first["shift_mode"], first["max_xy"], first["max_yaw_deg"], part))
+            groups.append(
+                Group(str(d), *combo, first["shift_mode"], first["max_xy"], first["max_yaw_deg"], part, protocol)
+            )
     if not groups:
         raise InputError("no episodes in the given run directories")
     return groups
@@ -75,8 +87,9 @@ def _paired(base: Group, other: Group) -> dict[str, object]:
     a = {sid: i for i, sid in enumerate(base.episodes.column("scenario_id").to_pylist())}
     b_ids = other.episodes.column("scenario_id").to_pylist()
     pairs = [(a[sid], j) for j, sid in enumerate(b_ids) if sid in a]
+    kinds = metrics(base.protocol)
     if not pairs:
-        return {m: None for m in METRICS} | {"paired": 0}
+        return {m.name: None for m in kinds} | {"paired": 0}
     ia, ib = (np.array(x) for x in zip(*pairs, strict=True))
     for col in ("shift_dx", "shift_dy", "shift_dyaw"):
         if col in base.episodes.column_names and col in other.episodes.column_names:
@@ -88,11 +101,10 @@ def _paired(base: Group, other: Group) -> dict[str, object]:
                     "their episodes cannot be paired"
                 )
     out: dict[str, object] = {"paired": len(pairs)}
-    for m in METRICS:
-        col = EPISODE_METRICS[m]
-        va = base.episodes.column(col).to_numpy().astype(np.float64)[ia] * 100
-        vb = other.episodes.column(col).to_numpy().astype(np.float64)[ib] * 100
-        out[m] = paired_difference(vb, va)
+    for m in kinds:
+        va = base.episodes.column(m.column).to_numpy().astype(np.float64)[ia] * 100
+        vb = other.episodes.column(m.column).to_numpy().astype(np.float64)[ib] * 100
+        out[m.name] = paired_difference(vb, va)
     return out
 
 
@@ -111,17 +123,17 @@ def compare(groups: list[Group], baseline: str | None = None) -> list[dict]:
         else:
             base = members[0]
         for g in members:
-            est = summarize(g.episodes)
+            est = summarize(g.episodes, g.protocol)
             row = {
                 "planner": g.planner, "dynamics": g.dynamics, "agents": g.agents, "shift": g.shift,
                 "max_xy": g.max_xy, "max_yaw_deg": g.max_yaw_deg, "episodes": g.episodes.num_rows,
-                "baseline": base.name,
+                "baseline": base.name, "protocol": str(g.protocol),
             }  # fmt: skip
             for m, e in est.items():
                 row[m], row[f"{m}_low"], row[f"{m}_high"] = e.value, e.low, e.high
             diffs = None if g is base else _paired(base, g)
             row["paired"] = None if diffs is None else diffs["paired"]
-            for m in METRICS:
+            for m in est:
                 d = None if diffs is None else diffs[m]
                 row[f"d{m}"] = None if d is None else d.diff
                 row[f"d{m}_low"] = None if d is None else d.low
@@ -139,18 +151,21 @@ def _diff(row: dict, m: str) -> str:
 
 
 def markdown(rows: list[dict]) -> str:
+    protocol = Protocol.parse(rows[0]["protocol"])
+    names = [m.name for m in metrics(protocol)]
     head = ["planner", "dynamics", "agents", "shift", "xy [m]", "yaw [deg]", "episodes"]
-    head += [f"{m} [%]" for m in METRICS] + [f"Δ{m} vs baseline" for m in METRICS]
+    head += [f"{m} [%]" for m in names] + [f"Δ{m} vs baseline" for m in names]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        est = [f"{r[m]:.2f} [{r[m + '_low']:.2f}, {r[m + '_high']:.2f}]" for m in METRICS]
+        est = [f"{r[m]:.2f} [{r[m + '_low']:.2f}, {r[m + '_high']:.2f}]" for m in names]
         base = r["planner"] + "-" + r["dynamics"] == r["baseline"]
-        diffs = ["baseline"] * len(METRICS) if base else [_diff(r, m) for m in METRICS]
+        diffs = ["baseline"] * len(names) if base else [_diff(r, m) for m in names]
         cells = [r["planner"], r["dynamics"], r["agents"], r["shift"], f"{r['max_xy']:g}", f"{r['max_yaw_deg']:g}"]
         lines.append("| " + " | ".join([*cells, str(r["episodes"]), *est, *diffs]) + " |")
     lines += [
         "",
-        "Estimates in percent with 95 % intervals (Wilson for AR/OR/CR, normal for mean PR). Δ: paired "
+        f"Protocol {protocol}. Estimates in percent with 95 % intervals (Wilson for rates, normal for means). "
+        "Δ: paired "
         "difference to the setting's baseline over the same scenarios and shifts (percentage points, "
         "95 % interval); n.s. = not significant (interval contains 0).",
     ]

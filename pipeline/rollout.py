@@ -8,7 +8,7 @@ from pathlib import Path
 from pipeline.evaluate import resolve_planner
 from pipeline.store.loader import ScenarioStore
 from pipeline.viz.rollout_frames import render_rollout
-from sim.choices import Agents, Dynamics, IdmMode
+from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.rollout import episode_flags, rollout
@@ -24,6 +24,7 @@ class RolloutConfig:
     dynamics: Dynamics | None = None  # default: the planner's own
     agents: Agents = Agents.LOG
     idm: IdmMode = IdmMode.WAYMAX  # reactive agents' conventions
+    protocol: Protocol = Protocol.FULL_EPISODE  # full-episode: all 80 steps; end-at-arrival: stop at arrival
     view: float = 45.0  # half-width of the window around the SDC [m]
     every: int = 2  # GIF: draw every n-th step
     dpi: int = 80
@@ -36,7 +37,8 @@ def run(cfg: RolloutConfig) -> tuple[Path, dict]:
     reader = ScenarioStore(cfg.store)
     sid = cfg.scenario or reader.ids(cfg.split)[0]
     sc = reader.load(cfg.split, [sid], device=cfg.device)
-    sim_cfg = SimConfig(dynamics=planner.dynamics, agents=cfg.agents, idm=IdmMode(cfg.idm).params())
+    sim_cfg = SimConfig(dynamics=planner.dynamics, agents=cfg.agents, idm=IdmMode(cfg.idm).params(),
+                        end_on_arrival=Protocol.parse(cfg.protocol).end_on_arrival)  # fmt: skip
     result = rollout(Simulator(sc, sim_cfg), planner, record=True)
     flags = {k: v[0].item() for k, v in episode_flags(result.final).items()}
     title = f"{sid}  {planner.name} ({planner.dynamics}, {cfg.agents} agents)"

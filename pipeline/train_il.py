@@ -54,7 +54,8 @@ from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
-from sim.choices import Agents, Dynamics, IdmMode
+from sim.choices import Agents, Dynamics, IdmMode, Protocol
+from sim.protocol import primary
 from sim.shift import ShiftConfig
 
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
@@ -93,6 +94,7 @@ class ILConfig:
     val_limit: int | None = None
     val_agents: Agents = Agents.LOG
     val_idm: IdmMode = IdmMode.WAYMAX  # reactive validation agents' conventions
+    val_protocol: Protocol = Protocol.FULL_EPISODE  # validation metrics (sim/protocol.py); RUN/best maximises its AR
     ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
     dropout: float | None = None  # override the preset's dropout (None: the preset's)
     extra: dict = field(default_factory=dict)
@@ -100,6 +102,7 @@ class ILConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
         object.__setattr__(self, "val_agents", Agents.parse(self.val_agents))
+        object.__setattr__(self, "val_protocol", Protocol.parse(self.val_protocol))
         if self.dynamics is Dynamics.BICYCLE and not self.ego_token:
             raise InputError("--no-ego-token is for delta only (the bicycle model always has the ego token)")
         if self.preset not in PRESETS:
@@ -224,7 +227,8 @@ def _plot(run: Path) -> None:
     a.grid(alpha=0.3)
     if val:
         x = [int(r["samples"]) for r in val]
-        for m, c in (("AR", "#2ca02c"), ("OR", "#d62728"), ("CR", "#9467bd")):
+        arrival = "AR[95:75]" if "AR[95:75]" in val[0] else "AR"  # full-episode or end-at-arrival validation
+        for m, c in ((arrival, "#2ca02c"), ("OR", "#d62728"), ("CR", "#9467bd")):
             b.plot(x, [float(r[m]) for r in val], marker="o", ms=3, color=c, label=m)
         b.legend(fontsize=8)
     b.set_xlabel("training samples")
@@ -234,10 +238,10 @@ def _plot(run: Path) -> None:
         fig.savefig(tmp, format="png", dpi=110)
 
 
-def _best_ar(run: Path) -> float:
-    """Validation AR of RUN/best (-1 if none yet)."""
+def _best_ar(run: Path, metric: str) -> float:
+    """Validation `metric` (the protocol's AR) of RUN/best (-1 if none yet)."""
     path = run / "best" / "config.json"
-    return float(json.loads(path.read_text())["validation"]["AR"]) if path.is_file() else -1.0
+    return float(json.loads(path.read_text())["validation"][metric]) if path.is_file() else -1.0
 
 
 def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: Path, device) -> dict:
@@ -247,9 +251,10 @@ def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: P
     planner = LearnedPlanner(model, layout, "il")
     setting = Setting(cfg.val_agents, ShiftConfig())
     table = run_episodes(
-        reader, cfg.val_split, ids, planner, setting, 64, str(device), idm=IdmMode(cfg.val_idm).params()
-    )
-    return {m: round(e.value, 4) for m, e in summarize(table).items()} | {"episodes": table.num_rows}
+        reader, cfg.val_split, ids, planner, setting, 64, str(device), idm=IdmMode(cfg.val_idm).params(),
+        protocol=cfg.val_protocol,
+    )  # fmt: skip
+    return {m: round(e.value, 4) for m, e in summarize(table, cfg.val_protocol).items()} | {"episodes": table.num_rows}
 
 
 def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) -> dict:
@@ -370,7 +375,8 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
             info = {"policy": "il", "epoch": done_epochs, "step": step, "samples": samples, "run": str(out),
                     "fingerprint": key}  # fmt: skip
             save_checkpoint(out / "checkpoint", model, layout, info, trainer)
-            if val is not None and val["AR"] > _best_ar(out):  # the best validation AR so far
+            best = primary(cfg.val_protocol).name
+            if val is not None and val[best] > _best_ar(out, best):  # the best validation AR so far
                 save_checkpoint(out / "best", model, layout, {**info, "validation": val})
             _plot(out)
         dist.barrier()
@@ -424,6 +430,7 @@ def _set_rng_states(states: dict | None, device: torch.device) -> None:
 
 def report(out: Path, summary: dict) -> str:
     val = summary.get("validation")
-    tail = (f"; validation AR {float(val['AR']):.1f} %, OR {float(val['OR']):.1f} %, CR {float(val['CR']):.1f} %"
-            if val else "")  # fmt: skip
+    arrival = next((k for k in ("AR[95:75]", "AR") if val and k in val), "AR")
+    tail = (f"; validation {arrival} {float(val[arrival]):.1f} %, OR {float(val['OR']):.1f} %, "
+            f"CR {float(val['CR']):.1f} %" if val else "")  # fmt: skip
     return f"{out}: {summary['steps']} steps, {summary['samples']} samples in {summary['seconds']:.0f} s{tail}"

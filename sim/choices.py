@@ -109,3 +109,25 @@ class IdmMode(StrEnum):
         from sim.idm import IdmParams  # torch-free here: the CLI imports these choices
 
         return IdmParams.waymax() if self is IdmMode.WAYMAX else IdmParams.ecd()
+
+
+class Protocol(StrEnum):
+    """How episodes are run and scored (`--protocol`; sim/protocol.py defines the metrics).
+
+    `full-episode` (the default) reproduces the published numbers: every episode runs all 80 steps,
+    progress is measured on the nearest logged point, AR@τ needs progress > τ at some step and no
+    offroad or overlap in the whole episode, and AR[95:75] averages τ = 0.75..0.95.
+    `end-at-arrival` is the paper's text: an episode ends at arrival (route progress > 0.9 with no
+    collision or offroad so far), so what happens after arrival is not counted.
+    """
+
+    FULL_EPISODE = "full-episode"
+    END_AT_ARRIVAL = "end-at-arrival"
+
+    @classmethod
+    def parse(cls, name: str | Protocol) -> Protocol:
+        return _parse(cls, name, "protocol")
+
+    @property
+    def end_on_arrival(self) -> bool:
+        return self is Protocol.END_AT_ARRIVAL

@@ -41,7 +41,7 @@ from sim.idm import (
 from sim.metrics import kinematic_infeasibility, log_divergence, wrong_way
 from sim.offroad import Z_WEIGHT
 from sim.overlap import box_corners, boxes_overlap
-from sim.progress import build_route, progress_ratio, project
+from sim.progress import build_route, log_progress, progress_ratio, project
 from sim.scenario import DT, Scenario, _TensorTree
 from sim.shift import apply_shift, candidate_shifts
 
@@ -61,7 +61,9 @@ class SimState(_TensorTree):
     idm_v: torch.Tensor  # (B, A) IDM speed [m/s]
     route_s: torch.Tensor  # (B,) SDC's arc length on its route [m]
     route_s0: torch.Tensor  # (B,) the same at the first step [m]
-    progress: torch.Tensor  # (B,) progress ratio in [0, 1]
+    progress: torch.Tensor  # (B,) progress ratio in [0, 1] on the route (end-at-arrival protocol)
+    log_progress: torch.Tensor  # (B,) full-episode protocol progress in [0, 1] (sim/progress.py)
+    log_progress_max: torch.Tensor  # (B,) its maximum over the steps taken (0 before the first)
     done: torch.Tensor  # (B,) bool, the episode has ended
     arrived: torch.Tensor  # (B,) bool
     offroad: torch.Tensor  # (B,) bool, offroad at some step so far
@@ -91,6 +93,7 @@ class StepOutput(_TensorTree):
     wrong_way: torch.Tensor  # bool
     log_divergence: torch.Tensor  # m
     progress: torch.Tensor
+    log_progress: torch.Tensor
     reward: torch.Tensor
     done: torch.Tensor  # bool: the episode is over after this step
     ended: torch.Tensor  # bool: it ended at this step
@@ -219,6 +222,7 @@ class Simulator:
             t=t, xyz=xyz, yaw=yaw, vel=vel, valid=valid, idm_s=idm_s, idm_v=idm_v,
             route_s=route_s, route_s0=route_s,
             progress=progress_ratio(self.route, torch.stack([x, y], -1), route_s, route_s),
+            log_progress=log_progress(self.route, torch.stack([x, y], -1)), log_progress_max=zero,
             done=false, arrived=false, offroad=false, collision=false, wrong_way=false, infeasible=false,
             arrival_step=never, first_offroad=never, first_collision=never,
             steps=torch.zeros_like(t), log_div_sum=zero, reward_sum=zero, shift=shift, shift_draw=draw, edges=edges,
@@ -289,6 +293,7 @@ class Simulator:
         wrong = wrong_way(sdc_xy, nxt.yaw, self.sdc_xy, self.sdc_yaw, self.sdc_valid)
         route_s = project(self.route, sdc_xy, state.route_s)
         progress = progress_ratio(self.route, sdc_xy, route_s, state.route_s0)
+        log_prog = log_progress(self.route, sdc_xy)
         reward = self._reward(nxt.speed, t_next, log_ok, offroad, overlap, wrong)
 
         collision_any = state.collision | overlap
@@ -304,7 +309,8 @@ class Simulator:
         first = lambda prev, now: torch.where((prev == NO_STEP) & now, t_next, prev)  # noqa: E731
         new = SimState(
             t=t_next, xyz=xyz, yaw=yaw, vel=vel, valid=valid, idm_s=idm_s, idm_v=idm_v,
-            route_s=route_s, route_s0=state.route_s0, progress=progress, done=done, arrived=arrived,
+            route_s=route_s, route_s0=state.route_s0, progress=progress, log_progress=log_prog,
+            log_progress_max=torch.maximum(state.log_progress_max, log_prog), done=done, arrived=arrived,
             offroad=offroad_any, collision=collision_any, wrong_way=state.wrong_way | wrong,
             infeasible=state.infeasible | infeasible,
             arrival_step=first(state.arrival_step, arrived), first_offroad=first(state.first_offroad, offroad),
@@ -316,7 +322,8 @@ class Simulator:
         gate = lambda v: torch.where(active, v, torch.zeros_like(v))  # noqa: E731
         out = StepOutput(
             active=active, t=t_next, overlap=gate(overlap), offroad=gate(offroad), infeasible=gate(infeasible),
-            wrong_way=gate(wrong), log_divergence=gate(divergence), progress=new.progress, reward=gate(reward),
+            wrong_way=gate(wrong), log_divergence=gate(divergence), progress=new.progress,
+            log_progress=new.log_progress, reward=gate(reward),
             done=new.done, ended=active & done,
         )  # fmt: skip
         return new, out

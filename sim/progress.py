@@ -6,6 +6,15 @@ whose arc range lies within [s_prev − behind, s_prev + ahead] of the previous 
 that routes that loop or cross themselves never make progress jump. Progress ratio:
     PR = clip((s − s0) / (s_end − s0), 0, 1), and PR = 1 within `done_radius` (3 m) of the route
     end or when the route is shorter than 0.5 m.
+This is the progress of the end-at-arrival protocol (the paper's text).
+
+`log_progress` is the progress of the full-episode protocol (the published numbers, computed as
+the EasyChauffeur authors' evaluation code does): with L the arc length of the whole valid logged
+trajectory and d_rem the logged arc length remaining after the valid logged point nearest to the
+SDC (nearest over all of them, no search window),
+    progress = (L − d_rem) / L, and 1 when L <= 3 m or d_rem <= 3 m.
+It starts above 0 (the log's first second lies behind the SDC at t = 10) and can jump where a
+route loops back near itself.
 """
 
 from __future__ import annotations
@@ -18,6 +27,7 @@ DONE_RADIUS = 3.0  # m: within this distance of the route end, progress is compl
 MIN_ROUTE_LENGTH = 0.5  # m: shorter routes count as complete
 SEARCH_BEHIND = 5.0  # m of arc searched behind the previous projection
 SEARCH_AHEAD = 30.0  # m of arc searched ahead (> 6 m/step at 60 m/s, with margin)
+LOG_PROGRESS_DONE = 3.0  # m: full-episode protocol, progress 1 when L or d_rem is at most this
 
 
 @dataclass(frozen=True)
@@ -31,6 +41,8 @@ class Route:
     time_arc: torch.Tensor  # (B, T) arc length of the logged point at each step (0 where invalid)
     length: torch.Tensor  # (B,) total route length [m]
     end: torch.Tensor  # (B, 2) last valid point [m]
+    point_arc: torch.Tensor  # (B, P) arc length at each point [m]
+    point_valid: torch.Tensor  # (B, P) bool: point k is a valid logged point
 
 
 def build_route(xy: torch.Tensor, valid: torch.Tensor) -> Route:
@@ -48,7 +60,8 @@ def build_route(xy: torch.Tensor, valid: torch.Tensor) -> Route:
     time_arc = torch.where(valid, torch.gather(cum, 1, rank.clamp(min=0)), torch.zeros_like(xy[..., 0]))
     last = (count - 1).clamp(min=0)
     end = torch.gather(points, 1, last[:, None, None].expand(b, 1, 2))[:, 0]
-    return Route(points, seg_valid, cum[:, :-1], seg, time_arc, cum[:, -1], end)
+    point_valid = torch.arange(t, device=xy.device)[None, :] < count[:, None]
+    return Route(points, seg_valid, cum[:, :-1], seg, time_arc, cum[:, -1], end, cum, point_valid)
 
 
 def project(route: Route, q: torch.Tensor, s_prev: torch.Tensor) -> torch.Tensor:
@@ -74,3 +87,13 @@ def progress_ratio(route: Route, q: torch.Tensor, s: torch.Tensor, s0: torch.Ten
     near_end = torch.linalg.vector_norm(q - route.end, dim=-1) <= DONE_RADIUS
     short = route.length < MIN_ROUTE_LENGTH
     return torch.where(near_end | short, torch.ones_like(pr), pr)
+
+
+def log_progress(route: Route, q: torch.Tensor) -> torch.Tensor:
+    """Full-episode protocol progress (B,) in [0, 1] of the SDC at q (B, 2) (module docstring)."""
+    dist = torch.linalg.vector_norm(route.points - q[:, None, :], dim=-1)  # (B, P)
+    nearest = dist.masked_fill(~route.point_valid, float("inf")).argmin(dim=1, keepdim=True)
+    remaining = route.length - torch.gather(route.point_arc, 1, nearest)[:, 0]  # d_rem (B,)
+    ratio = (route.length - remaining) / route.length.clamp(min=1e-9)
+    done = (route.length <= LOG_PROGRESS_DONE) | (remaining <= LOG_PROGRESS_DONE)
+    return torch.where(done, torch.ones_like(ratio), ratio)

@@ -3,8 +3,9 @@
 `rollout` drives any planner (sim/planners.py, model/planner.py: `act(sim, state)` -> action
 (B, action_dim)) until every scenario of the batch has ended (one host sync per step for that
 check) and stacks the per-step outputs; with record=True it also keeps every object's pose per
-step (for rendering only). `EPISODE_METRICS` is the one definition of AR/OR/CR/PR: which episode
-flag each rate counts; `rates` and the evaluator's intervals both read it.
+step (for rendering only). `episode_flags` gives every per-episode column either protocol needs;
+sim/protocol.py says which columns each protocol's metrics average (`rates` and the evaluator's
+intervals both read it).
 """
 
 from __future__ import annotations
@@ -14,13 +15,12 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from sim.choices import Protocol
 from sim.env import SimState, Simulator, StepOutput
+from sim.protocol import ARRIVAL_THRESHOLDS, metrics, threshold_column
 
 if TYPE_CHECKING:
     from sim.planners import Planner
-
-# metric -> the per-episode flag (or value) whose mean over episodes it is, in percent
-EPISODE_METRICS = {"AR": "arrived", "OR": "offroad", "CR": "collision", "PR": "progress"}
 
 
 @dataclass(frozen=True)
@@ -64,13 +64,19 @@ def rollout(sim: Simulator, planner: Planner, state: SimState | None = None, rec
 
 
 def episode_flags(state: SimState) -> dict[str, torch.Tensor]:
-    """Per-episode results (B,) from a final state."""
+    """Per-episode results (B,) from a final state: the columns of both protocols (sim/protocol.py)."""
     steps = state.steps.clamp(min=1)
+    clean = ~state.offroad & ~state.collision
+    reached = {threshold_column(tau): (state.log_progress_max > tau) & clean for tau in ARRIVAL_THRESHOLDS}
     return {
         "arrived": state.arrived,
         "offroad": state.offroad,
         "collision": state.collision,
         "progress": state.progress,
+        **reached,
+        "ar_mean": torch.stack(list(reached.values())).to(state.progress.dtype).mean(0),
+        "log_progress": state.log_progress,
+        "log_progress_max": state.log_progress_max,
         "wrong_way": state.wrong_way,
         "infeasible": state.infeasible,
         "arrival_step": state.arrival_step,
@@ -82,8 +88,8 @@ def episode_flags(state: SimState) -> dict[str, torch.Tensor]:
     }
 
 
-def rates(flags: dict[str, torch.Tensor]) -> dict[str, float]:
-    """AR, OR, CR, PR in percent over the episodes given."""
+def rates(flags: dict[str, torch.Tensor], protocol: Protocol | str = Protocol.FULL_EPISODE) -> dict[str, float]:
+    """The protocol's metrics (AR[95:75], AR90, OR, CR, PR or AR, OR, CR, PR) in percent."""
     n = flags["arrived"].numel()
     pct = lambda v: 100.0 * float(v.to(torch.float64).mean()) if n else float("nan")  # noqa: E731
-    return {m: pct(flags[flag]) for m, flag in EPISODE_METRICS.items()} | {"episodes": n}
+    return {m.name: pct(flags[m.column]) for m in metrics(protocol)} | {"episodes": n}

@@ -57,17 +57,21 @@ def test_eval_outputs_and_summary_match_the_episodes(synth_store, tmp_path):
     episodes = pl.read_parquet(out / "episodes.parquet")
     assert episodes.height == 15 and set(episodes["planner"]) == {"expert", "constant-velocity", "idm"}
     rows = json.loads((out / "summary.json").read_text())["runs"]
+    thresholds = ["ar75", "ar80", "ar85", "ar90", "ar95"]
     for row in rows:
         ep = episodes.filter(pl.col("planner") == row["planner"])
-        assert row["AR"] == pytest.approx(100 * ep["arrived"].cast(float).mean(), abs=1e-3)
+        mean_ar = np.mean([ep[c].cast(float).mean() for c in thresholds])  # the mean of the five rates
+        assert row["AR[95:75]"] == pytest.approx(100 * mean_ar, abs=1e-3)
+        assert row["AR90"] == pytest.approx(100 * ep["ar90"].cast(float).mean(), abs=1e-3)
         assert row["CR"] == pytest.approx(100 * ep["collision"].cast(float).mean(), abs=1e-3)
-        assert row["PR"] == pytest.approx(100 * ep["progress"].mean(), abs=1e-3)
+        assert row["PR"] == pytest.approx(100 * ep["log_progress"].mean(), abs=1e-3)
     expert = next(r for r in rows if r["planner"] == "expert")
-    assert expert["AR"] == 100 and expert["OR"] == 0 and expert["CR"] == 0
-    # The episode flags are the simulator's, scenario by scenario.
+    assert expert["AR[95:75]"] == 100 and expert["OR"] == 0 and expert["CR"] == 0 and expert["PR"] == 100
+    # The episode flags are the simulator's, scenario by scenario (full-length episodes).
     store = ScenarioStore(synth_store)
     sc = store.load("train", store.ids("train"))
-    final = rollout(Simulator(sc, SimConfig(dynamics="bicycle")), make_planner("constant-velocity")).final
+    sim_cfg = SimConfig(dynamics="bicycle", end_on_arrival=False)
+    final = rollout(Simulator(sc, sim_cfg), make_planner("constant-velocity")).final
     cv = episodes.filter(pl.col("planner") == "constant-velocity")
     order = {sid: i for i, sid in enumerate(sc.scenario_id)}
     cv = cv.sort(pl.col("scenario_id").replace_strict(order))
@@ -125,9 +129,9 @@ def test_report_pairs_runs(synth_store, tmp_path):
     assert res.exit_code == 0, res.output
     ea = pl.read_parquet(a / "episodes.parquet").sort("scenario_id")
     eb = pl.read_parquet(b / "episodes.parquet").sort("scenario_id")
-    want = 100 * (eb["arrived"].cast(float) - ea["arrived"].cast(float)).mean()
+    want = 100 * (eb["ar_mean"] - ea["ar_mean"]).mean()  # ΔAR[95:75]: the mean per-episode difference
     cv_row = next(line for line in res.output.splitlines() if line.startswith("| constant-velocity"))
-    assert f"{want:+.2f}" in cv_row.split("|")[12]
+    assert f"{want:+.2f}" in cv_row.split("|")[13]
     assert (tmp_path / "rep.md").is_file() and (tmp_path / "rep.csv").is_file()
     # Runs whose shifts differ cannot be paired.
     c = tmp_path / "c"

@@ -30,13 +30,29 @@ def test_eval_reference_planners_and_resume(procedural_store, tmp_path):
     episodes = pq.read_table(out / "episodes.parquet").to_pylist()
     expert = [e for e in episodes if e["planner"] == "expert"]
     assert len(expert) == 6 and all(e["arrived"] and not e["collision"] and not e["offroad"] for e in expert)
-    rows = json.loads((out / "summary.json").read_text())["runs"]
-    assert rows[0]["AR"] == 100.0 and rows[0]["dynamics"] == "delta" and rows[1]["dynamics"] == "bicycle"
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["runs"]
+    assert summary["protocol"] == "full-episode" and rows[0]["protocol"] == "full-episode"
+    assert rows[0]["AR[95:75]"] == 100.0 and rows[0]["PR"] == 100.0 and rows[0]["AR90"] == 100.0
+    assert rows[0]["dynamics"] == "delta" and rows[1]["dynamics"] == "bicycle"
+    assert all(e["steps"] == 80 and e["intention"] and e["protocol"] == "full-episode" for e in episodes)
+    by_class = [r for r in summary["by_intention"] if r["planner"] == "expert"]
+    assert [r["intention"] for r in by_class[:2]] == ["all", "class mean"]
+    assert sum(r["episodes"] for r in by_class[2:]) == 6
+    assert "| intention |" in (out / "summary.md").read_text() and (out / "summary_intention.csv").is_file()
     before = (out / "runs").stat().st_mtime_ns, sorted(p.name for p in (out / "runs").iterdir())
     _ok(base)  # same arguments: resumes, nothing re-run
     assert sorted(p.name for p in (out / "runs").iterdir()) == before[1]
     res = runner.invoke(app, [*base[:-2], "--agents", "reactive", "--out", str(out)])
     assert res.exit_code == 2 and "different arguments" in res.output
+    old = tmp_path / "old"
+    _ok([*base[:-2], "--protocol", "end-at-arrival", "--out", str(old)])
+    old_rows = json.loads((old / "summary.json").read_text())["runs"]
+    assert old_rows[0]["AR"] == 100.0 and "AR[95:75]" not in old_rows[0]
+    assert all(e["steps"] < 80 for e in pq.read_table(old / "episodes.parquet").to_pylist() if e["planner"] == "expert")
+    res = runner.invoke(app, ["report", str(out), str(old)])
+    assert res.exit_code == 2 and "different protocols" in res.stderr, res.output
+    _ok(["report", str(out)])
 
 
 def test_constant_velocity_runs_under_both_dynamics(procedural_store, tmp_path):

@@ -26,6 +26,7 @@ from pipeline.util.errors import InputError
 from pipeline.womd.features import decode_scenario
 from pipeline.womd.tfrecord import iter_records
 from sim.errors import UserError
+from sim.intention import INTENTIONS, sdc_intention
 from sim.scenario import CURRENT_STEP
 
 pytestmark = pytest.mark.slow  # SUMO runs
@@ -43,6 +44,10 @@ def test_every_family_ingests_with_the_womd_schema(synth_dir, synth_store):
     assert len(ids) == 5 and {i.split("-")[2] for i in ids} == set(FAMILIES)
     batch = store.load("train", ids)
     assert batch.log.xyz.shape[1:] == (128, 91, 3)
+    # Each label's intention class is the evaluator's, computed from the ingested log.
+    labels = {lab["scenario_id"]: lab["intention"] for lab in summary["splits"]["train"]["scenarios_list"]}
+    assert [labels[i] for i in batch.scenario_id] == [INTENTIONS[int(c)] for c in sdc_intention(batch)]
+    assert sum(summary["splits"]["train"]["intentions"].values()) == 5
     # The SDC is valid at every step, is a vehicle, and is not in slot 0.
     b = np.arange(batch.batch_size)
     sdc = batch.objects.sdc_index.numpy()

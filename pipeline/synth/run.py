@@ -31,6 +31,7 @@ from pipeline.util.errors import InputError
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.womd.features import encode_scenario
 from pipeline.womd.tfrecord import TFRecordWriter
+from sim.intention import INTENTIONS
 
 SPLIT_CODES = {"train": 0, "val": 1}
 SUMMARY = "summary.json"
@@ -251,6 +252,7 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
             "runs": len(outs),
             "per_family": dict(sorted(Counter(lab["family"] for lab in labels).items())),
             "manoeuvres": {m: sum(lab["manoeuvre"] == m for lab in labels) for m in MANOEUVRES},
+            "intentions": {c: sum(lab["intention"] == c for lab in labels) for c in INTENTIONS},
             "dropped_overlap": sum(o.dropped_overlap for o in outs),
             "dropped_offroad": sum(o.dropped_offroad for o in outs),
             "drop_rate": dropped / max(dropped + len(labels), 1),
@@ -268,8 +270,10 @@ def summary_table(summary: dict) -> str:
     for split, s in summary["splits"].items():
         fam = ", ".join(f"{k} {v}" for k, v in s["per_family"].items())
         man = ", ".join(f"{k} {v}" for k, v in s["manoeuvres"].items() if v)
+        intent = ", ".join(f"{k} {v}" for k, v in s.get("intentions", {}).items() if v)
         lines.append(
             f"{split}: {s['scenarios']} scenarios from {s['runs']} networks ({fam}); dropped {s['dropped_overlap']} "
             f"overlap + {s['dropped_offroad']} offroad (drop rate {100 * s['drop_rate']:.1f} %); manoeuvres: {man}"
+            + (f"; intention classes: {intent}" if intent else "")
         )
     return "\n".join(lines)

@@ -18,6 +18,7 @@ import torch
 from pipeline.synth.roadgraph import SynthRoadgraph
 from pipeline.synth.traffic import TrafficLog
 from pipeline.womd.features import TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario
+from sim.intention import INTENTIONS, classify
 from sim.overlap import box_corners as sim_box_corners
 from sim.overlap import boxes_overlap as sim_boxes_overlap
 from sim.scenario import CURRENT_STEP, LANE_TYPES, NUM_STEPS, ObjectType
@@ -91,6 +92,14 @@ def manoeuvre(speed: np.ndarray, yaw: np.ndarray, lanes: list[str]) -> str:
     if v.mean() < 3.0:
         return "slow"
     return "straight"
+
+
+def sdc_path_intention(log: TrafficLog, steps: np.ndarray, sdc: int) -> str:
+    """The evaluation's intention class (sim/intention.py) of the SDC's path over the window."""
+    xy = np.stack([log.x[steps, sdc], log.y[steps, sdc]], -1).astype(np.float64)[None]
+    yaw = log.yaw[steps, sdc].astype(np.float64)[None]
+    code = classify(torch.from_numpy(xy), torch.from_numpy(yaw), torch.from_numpy(log.valid[steps, sdc][None]))
+    return INTENTIONS[int(code[0])]
 
 
 # --------------------------------------------------------------------------- cutting
@@ -265,6 +274,7 @@ def cut_scenarios(
             result.labels.append({
                 "scenario_id": scenario_id, "family": family, "split": split, "run": run, "window": w,
                 "manoeuvre": manoeuvre(log.speed[steps, sdc], log.yaw[steps, sdc], lanes),
+                "intention": sdc_path_intention(log, steps, sdc),
                 "num_objects": int(others.size + 1),
                 "sdc_speed_current": float(log.speed[steps[CURRENT_STEP], sdc]),
             })  # fmt: skip

@@ -3,6 +3,9 @@
 - A rate (AR, OR, CR: share of episodes with a flag): Wilson score interval, which stays inside
   [0, 1] and behaves at 0 % and 100 % (where the normal approximation gives a zero-width interval).
 - A mean (PR: mean final progress): mean ± z·s/√n (normal approximation), clipped to [0, 1].
+- A mean over classes (the published "average over classes": the plain mean of the per-class
+  means of the classes present): its standard error is √(Σ_k s_k²/n_k) / K over the K classes
+  (independent groups), interval ± z·SE, clipped to [0, 1].
 - A paired difference of two planners on the same episodes (same scenarios, same shifts): mean of
   the per-episode differences ± z·s_d/√n; "significant" when the interval excludes 0. For binary
   flags this is the normal approximation of McNemar's test; with no discordant pair the
@@ -48,6 +51,23 @@ def mean_interval(values: np.ndarray, z: float = Z95, lo: float = 0.0, hi: float
     m = float(v.mean())
     half = z * float(v.std(ddof=1)) / math.sqrt(n) if n > 1 else 0.0
     return Estimate(m, max(lo, m - half), min(hi, m + half), n)
+
+
+def class_mean_interval(values: np.ndarray, classes: np.ndarray, z: float = Z95) -> Estimate:
+    """Mean of the per-class means over the classes present in `classes` (one label per value)."""
+    v = np.asarray(values, dtype=np.float64)
+    c = np.asarray(classes)
+    present = list(dict.fromkeys(c.tolist()))
+    if not present:
+        return Estimate(math.nan, math.nan, math.nan, 0)
+    means, variances = [], []
+    for k in present:
+        g = v[c == k]
+        means.append(float(g.mean()))
+        variances.append(float(g.var(ddof=1)) / g.size if g.size > 1 else 0.0)
+    m = float(np.mean(means))
+    half = z * math.sqrt(sum(variances)) / len(present)
+    return Estimate(m, max(0.0, m - half), min(1.0, m + half), int(v.size))
 
 
 @dataclass(frozen=True)

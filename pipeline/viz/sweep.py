@@ -9,9 +9,16 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from pipeline.util.atomic import atomic_path
+from sim.protocol import metrics
 
-METRICS = ("AR", "OR", "CR", "PR")
-TITLES = {"AR": "arrival rate", "OR": "offroad rate", "CR": "collision rate", "PR": "progress"}
+TITLES = {"AR": "arrival rate", "AR[95:75]": "arrival rate (mean of AR@0.75..0.95)", "OR": "offroad rate",
+          "CR": "collision rate", "PR": "progress"}  # fmt: skip
+
+
+def _panels(rows: list[dict]) -> list[str]:
+    """The protocol's metrics but AR90 (the AR[95:75] panel covers it)."""
+    protocol = rows[0].get("protocol", "end-at-arrival") if rows else "full-episode"
+    return [m.name for m in metrics(protocol) if m.name != "AR90"]
 
 
 def _series(rows: list[dict], planner: tuple[str, str], agents: str, axis: str):
@@ -35,10 +42,11 @@ def plot_sweep(rows: list[dict], stem: Path) -> list[Path]:
     panels = [(a, axis) for a in agent_sets for axis in ("xy", "yaw")]
     fig = Figure(figsize=(13, 2.9 * len(panels)), constrained_layout=True)
     FigureCanvasAgg(fig)
-    axes = fig.subplots(len(panels), len(METRICS), squeeze=False)
+    names = _panels(rows)
+    axes = fig.subplots(len(panels), len(names), squeeze=False)
     colours = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf"]
     for i, (agents, axis) in enumerate(panels):
-        for j, m in enumerate(METRICS):
+        for j, m in enumerate(names):
             ax = axes[i][j]
             for k, planner in enumerate(planners):
                 pts = _series(rows, planner, agents, axis)

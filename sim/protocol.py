@@ -1,0 +1,61 @@
+"""Evaluation protocols: which episode columns each reported metric averages (SPEC §2, issue 16).
+
+Two protocols (`sim.choices.Protocol`):
+
+- `full-episode` (the default; the published numbers): episodes run all 80 steps (t = 11..90).
+  Per episode, AR@τ = (full-episode progress > τ at some step) and no offroad and no overlap in the
+  whole episode, for τ in ARRIVAL_THRESHOLDS; AR[95:75] is the mean of the five AR@τ (per episode a
+  value in {0, 0.2, ..., 1}, so its mean over episodes is the mean of the five rates); AR90 is
+  AR@0.9; OR / CR: offroad / overlap at any step; PR: the full-episode progress at the last step
+  (sim/progress.py `log_progress`).
+- `end-at-arrival` (the paper's text): an episode ends at arrival (route progress > 0.9 with no
+  collision or offroad so far); AR is that flag, OR / CR count the steps before the end, PR is
+  the route progress at the end.
+
+Each metric is a "rate" (the mean of a 0/1 column: Wilson interval) or a "mean" (normal interval).
+The first metric of a protocol is the one model selection maximises (IL/PPO RUN/best).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from sim.choices import Protocol
+
+ARRIVAL_THRESHOLDS = (0.75, 0.80, 0.85, 0.90, 0.95)
+
+
+def threshold_column(tau: float) -> str:
+    """Episode column of AR@τ: ar75, ar80, ..., ar95."""
+    return f"ar{round(tau * 100):d}"
+
+
+@dataclass(frozen=True)
+class Metric:
+    name: str  # as tables show it
+    column: str  # the per-episode column it averages
+    kind: str  # "rate" (0/1 column) or "mean"
+
+
+_OR = Metric("OR", "offroad", "rate")
+_CR = Metric("CR", "collision", "rate")
+_METRICS = {
+    Protocol.FULL_EPISODE: (
+        Metric("AR[95:75]", "ar_mean", "mean"),
+        Metric("AR90", threshold_column(0.90), "rate"),
+        _OR,
+        _CR,
+        Metric("PR", "log_progress", "mean"),
+    ),
+    Protocol.END_AT_ARRIVAL: (Metric("AR", "arrived", "rate"), _OR, _CR, Metric("PR", "progress", "mean")),
+}
+
+
+def metrics(protocol: Protocol | str) -> tuple[Metric, ...]:
+    """The reported metrics of a protocol, in the paper's column order (AR first, PR last)."""
+    return _METRICS[Protocol.parse(protocol)]
+
+
+def primary(protocol: Protocol | str) -> Metric:
+    """The metric model selection maximises: AR[95:75] or AR."""
+    return metrics(protocol)[0]
