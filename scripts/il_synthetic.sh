@@ -2,6 +2,8 @@
 # The IL experiments of docs/results.md on the synthetic benchmark (data/bench-store: 1,600 train,
 # 200 val scenarios from `ecd synth --out data/bench --train 1600 --val 200 --seed 1`), CPU only.
 # Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [ablation] [fractions] [fractions-long] [shift]
+# Every evaluation is written twice: OUT under the full-episode protocol (the default, the published
+# numbers' protocol) and OUT-arrival under end-at-arrival (the paper's text), docs/evaluation.md.
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/bench-store
@@ -16,18 +18,24 @@ train() {  # train OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
   [ -f $R/$out/summary.json ] || $ECD train --policy il --dynamics $d --store $S --preset tiny --batch-size 128 \
       --lr 5e-4 --lr-schedule cosine --epochs $epochs --val-every $val --out $R/$out --device cpu "$@"
 }
+# one evaluation under both protocols
+ev() {  # ev OUT [eval options...]
+  local out=$1; shift
+  $ECD eval --store $S --split val --device cpu "$@" --out $R/$out
+  $ECD eval --store $S --split val --device cpu "$@" --protocol end-at-arrival --out $R/$out-arrival
+}
 # a run with the issue's 20-minute cap and its evaluation in both agent settings
 il() {  # il OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
   local out=$1
   train "$@" --max-minutes 20
   for a in log reactive; do
-    $ECD eval --store $S --split val --planner $R/$out/checkpoint --agents $a --out $R/eval-$out-$a --device cpu
+    ev eval-$out-$a --planner $R/$out/checkpoint --agents $a
   done
 }
 for step in $STEPS; do case $step in
 refs)  # reference planners
   for a in log reactive; do
-    $ECD eval --store $S --split val --planner expert,constant-velocity,idm --agents $a --out $R/ref-$a --device cpu
+    ev ref-$a --planner expert,constant-velocity,idm --agents $a
   done ;;
 il)  # both action spaces, the default loss (the paper's weights on normalised actions), 10 epochs (~16 CPU min each)
   il il-bicycle bicycle 10 1
@@ -40,20 +48,20 @@ fractions)  # AR against the fraction of training data (waypoints; 320,000-384,0
     set -- $spec
     $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json
     train frac-$1 delta $2 0 --subset $R/subset-$1.json
-    $ECD eval --store $S --split val --planner $R/frac-$1/checkpoint --agents log --out $R/eval-frac-$1 --device cpu
+    ev eval-frac-$1 --planner $R/frac-$1/checkpoint --agents log
   done ;;
 fractions-long)  # the same subsets at the main runs' 10,000 optimiser steps (1,600: il-waypoints itself)
   for k in ${FRACTIONS_LONG:-160 400 800}; do  # epochs = 10 x 1600 / K
     set -- $k $((16000 / k))
     [ -f $R/subset-$1.json ] || $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json  # as in fractions
     train frac-long-$1 delta $2 0 --subset $R/subset-$1.json
-    $ECD eval --store $S --split val --planner $R/frac-long-$1/checkpoint --agents log --out $R/eval-frac-long-$1 --device cpu
+    ev eval-frac-long-$1 --planner $R/frac-long-$1/checkpoint --agents log
   done ;;
 shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents
   for m in "light 1 4" "heavy 5 20"; do
     set -- $m
-    $ECD eval --store $S --split val --planner expert,constant-velocity,idm,$R/il-bicycle/checkpoint,$R/il-waypoints/checkpoint \
-        --agents reactive --shift both --max-xy $2 --max-yaw $3 --out $R/shift-$1 --device cpu
+    ev shift-$1 --planner expert,constant-velocity,idm,$R/il-bicycle/checkpoint,$R/il-waypoints/checkpoint \
+        --agents reactive --shift both --max-xy $2 --max-yaw $3
   done ;;
 *) echo "unknown step $step" >&2; exit 2 ;;
 esac; done

@@ -5,7 +5,9 @@
 Two series of scripts/il_synthetic.sh, each at equal optimiser steps across fractions:
 RUNS/eval-frac-K (2,500-3,000 steps) and RUNS/eval-frac-long-K (10,000 steps; the full data set's
 point is the main run, RUNS/eval-il-waypoints-log). K = scenarios in the subset, x = K / TOTAL;
-shaded: 95 % intervals. Prints the points as a markdown table.
+shaded: 95 % intervals. Prints the points as a markdown table. The runs' protocol decides the
+metrics (full-episode: AR[95:75], AR90, OR, CR, PR; end-at-arrival runs, RUNS/...-arrival: AR, OR,
+CR, PR); pass `arrival` as a fourth argument to plot those.
 """
 
 from __future__ import annotations
@@ -17,25 +19,30 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from sim.protocol import metrics
+
 
 def _summary(run: Path) -> dict:
     return json.loads((run / "summary.json").read_text())["runs"][0]
 
 
-def _series(runs: Path, prefix: str, total: int, full: Path | None) -> list[tuple[int, dict]]:
-    # RUNS/PREFIX-K with K all digits ("eval-frac-*" also matches "eval-frac-long-K")
-    suffix = {d: d.name[len(prefix) + 1 :] for d in runs.glob(f"{prefix}-*")}
+def _series(runs: Path, prefix: str, total: int, full: Path | None, tail: str) -> list[tuple[int, dict]]:
+    # RUNS/PREFIX-K[TAIL] with K all digits ("eval-frac-*" also matches "eval-frac-long-K")
+    suffix = {d: d.name[len(prefix) + 1 : len(d.name) - len(tail)] for d in runs.glob(f"{prefix}-*{tail}")}
     points = {int(k): _summary(d) for d, k in suffix.items() if k.isdigit()}
     if full is not None and full.is_dir() and total not in points:
         points[total] = _summary(full)
     return sorted(points.items())
 
 
-def main(runs: Path, total: int, out: Path) -> None:
+def main(runs: Path, total: int, out: Path, tail: str = "") -> None:
     series = {
-        "2,500-3,000 optimiser steps": _series(runs, "eval-frac", total, None),
-        "10,000 optimiser steps": _series(runs, "eval-frac-long", total, runs / "eval-il-waypoints-log"),
+        "2,500-3,000 optimiser steps": _series(runs, "eval-frac", total, None, tail),
+        "10,000 optimiser steps": _series(runs, "eval-frac-long", total, runs / f"eval-il-waypoints-log{tail}", tail),
     }
+    first = next(r for points in series.values() for _, r in points)
+    names = [m.name for m in metrics(first.get("protocol", "end-at-arrival"))]
+    arrival = names[0]
     fig = Figure(figsize=(10, 3.6), constrained_layout=True)
     FigureCanvasAgg(fig)
     axes = fig.subplots(1, 2)
@@ -43,12 +50,12 @@ def main(runs: Path, total: int, out: Path) -> None:
         if not points:
             continue
         x = [100 * k / total for k, _ in points]
-        for ax, m, c in ((axes[0], "AR", "#2ca02c"), (axes[1], "OR", "#d62728")):
+        for ax, m, c in ((axes[0], arrival, "#2ca02c"), (axes[1], "OR", "#d62728")):
             ax.plot(x, [r[m] for _, r in points], style, marker="o", color=c, label=label)
             lo, hi = [r[f"{m}_low"] for _, r in points], [r[f"{m}_high"] for _, r in points]
             ax.fill_between(x, lo, hi, color=c, alpha=0.12)
     ticks = sorted({k for points in series.values() for k, _ in points})
-    for ax, m in zip(axes, ("AR", "OR"), strict=True):
+    for ax, m in zip(axes, (arrival, "OR"), strict=True):
         ax.set_xscale("log")
         ax.set_xticks([100 * k / total for k in ticks], [f"{100 * k / total:g} %" for k in ticks])
         ax.minorticks_off()
@@ -59,13 +66,13 @@ def main(runs: Path, total: int, out: Path) -> None:
     fig.suptitle("IL-waypoints (tiny) against training data", fontsize=10)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    print("| budget | scenarios | fraction | AR [%] | OR [%] | CR [%] | PR [%] |")
-    print("|---|---|---|---|---|---|---|")
+    print("| budget | scenarios | fraction | " + " | ".join(f"{m} [%]" for m in names) + " |")
+    print("|---|---|---|" + "---|" * len(names))
     for label, points in series.items():
         for k, r in points:
-            cells = [f"{r[m]:.1f} [{r[f'{m}_low']:.1f}, {r[f'{m}_high']:.1f}]" for m in ("AR", "OR", "CR", "PR")]
+            cells = [f"{r[m]:.1f} [{r[f'{m}_low']:.1f}, {r[f'{m}_high']:.1f}]" for m in names]
             print(f"| {label} | {k} | {100 * k / total:g} % | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3]))
+    main(Path(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3]), "-arrival" if sys.argv[4:] == ["arrival"] else "")

@@ -38,7 +38,7 @@ class SimConfig:
     first_step: int = CURRENT_STEP  # t of the first controlled step (log copied for 0..first_step)
     last_step: int = LAST_STEP  # episodes end at t = last_step at the latest
     arrival_progress: float = 0.9  # arrival: PR > this with no collision and no offroad so far
-    end_on_arrival: bool = True  # evaluation: an episode ends at arrival (SPEC)
+    end_on_arrival: bool = True  # an episode ends at arrival (SPEC's text); evaluation sets it from its protocol
     end_on_collision: bool = False  # PPO may prefer to end episodes at the first collision
     end_on_offroad: bool = False
     edge_cache_size: int = DEFAULT_CACHE_SIZE  # road-edge points kept per scenario (sim/edges.py)

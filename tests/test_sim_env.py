@@ -75,7 +75,10 @@ def test_expert_on_synthetic_logs_has_no_offroad_or_collision(synth_store):
             r = rollout(Simulator(sc, SimConfig(dynamics=dynamics)), ExpertPlanner(dynamics))
             flags = episode_flags(r.final)
             assert not r.steps["overlap"].any() and not r.steps["offroad"].any(), (split, dynamics)
-            assert rates(flags)["AR"] == 100.0
+            assert rates(flags, "end-at-arrival")["AR"] == 100.0
+            full = episode_flags(rollout(Simulator(sc, SimConfig(dynamics=dynamics, end_on_arrival=False)),
+                                         ExpertPlanner(dynamics)).final)  # fmt: skip
+            assert rates(full)["AR[95:75]"] == 100.0 and (full["steps"] == 80).all()
             if dynamics == "bicycle":
                 assert float(r.steps["log_divergence"].max()) < 2.0
 
