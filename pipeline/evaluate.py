@@ -189,10 +189,10 @@ def table_protocol(episodes: pa.Table, where: object = "episodes") -> Protocol:
 
 
 def estimate(metric: Metric, values: np.ndarray) -> Estimate:
-    """A metric's value and 95 % interval in percent: Wilson for a rate, normal for a mean."""
+    """A metric's value and 95 % interval in percent: Wilson for a rate or a score, normal for a mean."""
     v = np.asarray(values, dtype=np.float64)
-    if metric.kind == "rate":
-        return wilson(int(np.sum(v)), v.size).scaled(100)
+    if metric.kind in ("rate", "score"):
+        return wilson(float(np.sum(v)), v.size).scaled(100)
     return mean_interval(v).scaled(100)
 
 
@@ -400,10 +400,10 @@ def _fmt(row: dict, m: str) -> str:
 
 def _note(protocol: Protocol) -> str:
     kinds = metrics(protocol)
-    rates = ", ".join(m.name for m in kinds if m.kind == "rate")
+    wilson_ = ", ".join(m.name for m in kinds if m.kind != "mean")
     means = ", ".join(m.name for m in kinds if m.kind == "mean")
-    return (f"Protocol {protocol} (sim/protocol.py). 95 % confidence intervals in brackets: Wilson for {rates}; "
-            f"normal approximation for the means {means}.")  # fmt: skip
+    return (f"Protocol {protocol} (sim/protocol.py). 95 % confidence intervals in brackets: Wilson for {wilson_}; "
+            f"normal approximation for the mean {means}.")  # fmt: skip
 
 
 def markdown_table(rows: list[dict], protocol: Protocol = Protocol.FULL_EPISODE) -> str:

@@ -306,15 +306,24 @@ def _find_leads(
 
 
 def idm_step(
-    s: torch.Tensor, v: torch.Tensor, paths: Paths, has_lead, gap, v_lead, p: IdmParams, dt: float = DT
+    s: torch.Tensor,
+    v: torch.Tensor,
+    paths: Paths,
+    has_lead,
+    gap,
+    v_lead,
+    p: IdmParams,
+    dt: float = DT,
+    acc: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(s_new, v_new) (B, A) after one step along the paths (arc path following).
+    """(s_new, v_new) (B, A) after one step along the paths (arc path following); `acc` replaces
+    the IDM acceleration from the lead where given.
 
     Past the path's end (`p.path_end`): stop = 0 m/s at the end at once (ecd before issue 11);
     brake = keep going along the last yaw while slowing at b (or faster by IDM) to a stop;
     continue and leave = keep going at the IDM speed (leave: the simulator then drops the object).
     """
-    acc = idm_acceleration(v, v_lead, gap, has_lead, p)
+    acc = idm_acceleration(v, v_lead, gap, has_lead, p) if acc is None else acc
     v_new = torch.clamp(v + acc * dt, min=0.0)
     if p.path_end is PathEnd.STOP:
         s_new = torch.minimum(s + 0.5 * (v + v_new) * dt, paths.length)

@@ -21,15 +21,25 @@ tokenise the state. `sim.rollout.rollout` drives any of them.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Protocol
 
 import torch
 
-from sim.choices import Dynamics
+from sim.choices import MAX_ACCEL, Dynamics
 from sim.dynamics import KinematicState, bicycle_inverse, delta_inverse
 from sim.env import SimState, Simulator
 from sim.errors import UserError
-from sim.idm import IdmParams, build_paths, find_leads, idm_step, legacy_params, path_pose
+from sim.idm import (
+    IdmParams,
+    PathEnd,
+    build_paths,
+    find_leads,
+    idm_acceleration,
+    idm_step,
+    legacy_params,
+    path_pose,
+)
 from sim.scenario import DT
 
 REFERENCE_PLANNERS = ("expert", "constant-velocity", "idm")
@@ -66,10 +76,20 @@ class ConstantVelocityPlanner:
 
 
 class IdmPlanner:
-    def __init__(self, dynamics: Dynamics | str = Dynamics.BICYCLE, params: IdmParams | None = None) -> None:
+    """IDM along the SDC's logged route (ecd's IDM conventions). With stop_at_end (the default) the
+    route's end is a stop line: a second IDM term with the end as a lead at rest, without time
+    headway, 1 m spacing and braking up to the bicycle bound (6 m/s²); the lower acceleration wins.
+    The planner then stands at the last logged point instead of driving past it, which only an
+    episode that ends at arrival would not notice (docs/evaluation.md: AR[95:75] 74.75 -> 85.0 on
+    the default validation split, log replay). Past the end it continues along the last yaw."""
+
+    def __init__(
+        self, dynamics: Dynamics | str = Dynamics.BICYCLE, params: IdmParams | None = None, stop_at_end: bool = True
+    ) -> None:
         self.name, self.dynamics = "idm", Dynamics.parse(dynamics)
-        # ecd's conventions with the stop at the route's end this planner has always had
-        self.params = params or legacy_params()
+        self.params = params or replace(legacy_params(), path_end=PathEnd.CONTINUE)
+        self.stop_at_end = stop_at_end
+        self._stop = replace(self.params, time_headway=0.0, min_spacing=1.0, comfort_decel=MAX_ACCEL)
         self._paths: dict[int, object] = {}
 
     def _route(self, sim: Simulator):
@@ -90,9 +110,13 @@ class IdmPlanner:
         cur = sim.sdc_state(state)
         v = cur.speed
         pick = lambda t: t[b, sim.sdc][:, None]  # noqa: E731
-        s_new, v_new = idm_step(
-            state.route_s[:, None], v[:, None], paths, pick(has), pick(gap), pick(v_lead), self.params
-        )
+        s, v = state.route_s[:, None], v[:, None]  # (B, 1)
+        has, gap, v_lead = pick(has), pick(gap), pick(v_lead)
+        acc = idm_acceleration(v, v_lead, gap, has, self.params)
+        if self.stop_at_end:  # the route's end as a stop line: the lower of the two accelerations
+            to_end = (paths.length - s).clamp(min=0.0)
+            acc = torch.minimum(acc, idm_acceleration(v, torch.zeros_like(v), to_end, torch.ones_like(has), self._stop))
+        s_new, v_new = idm_step(s, v, paths, has, gap, v_lead, self.params, acc=acc)
         xy, yaw = path_pose(paths, s_new)  # (B, 1, 2), (B, 1)
         x, y, yaw, v_new = xy[:, 0, 0], xy[:, 0, 1], yaw[:, 0], v_new[:, 0]
         target = KinematicState(x, y, yaw, v_new * torch.cos(yaw), v_new * torch.sin(yaw))

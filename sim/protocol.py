@@ -12,7 +12,9 @@ Two protocols (`sim.choices.Protocol`):
   collision or offroad so far); AR is that flag, OR / CR count the steps before the end, PR is
   the route progress at the end.
 
-Each metric is a "rate" (the mean of a 0/1 column: Wilson interval) or a "mean" (normal interval).
+Each metric is a "rate" (the mean of a 0/1 column: Wilson interval), a "score" (the mean of a
+[0, 1] column that averages rates: the conservative Wilson interval at its mean) or a "mean"
+(normal interval), pipeline/util/stats.py.
 The first metric of a protocol is the one model selection maximises (IL/PPO RUN/best).
 """
 
@@ -34,14 +36,14 @@ def threshold_column(tau: float) -> str:
 class Metric:
     name: str  # as tables show it
     column: str  # the per-episode column it averages
-    kind: str  # "rate" (0/1 column) or "mean"
+    kind: str  # "rate" (0/1 column), "score" ([0, 1] mean of rates) or "mean"
 
 
 _OR = Metric("OR", "offroad", "rate")
 _CR = Metric("CR", "collision", "rate")
 _METRICS = {
     Protocol.FULL_EPISODE: (
-        Metric("AR[95:75]", "ar_mean", "mean"),
+        Metric("AR[95:75]", "ar_mean", "score"),
         Metric("AR90", threshold_column(0.90), "rate"),
         _OR,
         _CR,

@@ -14,12 +14,14 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
+from pipeline.evaluate import estimate
 from pipeline.store.loader import ScenarioStore
-from pipeline.util.stats import mean_interval, paired_difference, wilson
+from pipeline.util.stats import class_mean_interval, mean_interval, paired_difference, wilson
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import find_leads
 from sim.planners import IdmPlanner, make_planner
+from sim.protocol import Metric
 from sim.rollout import rollout
 
 runner = CliRunner()
@@ -44,6 +46,17 @@ def test_wilson_and_intervals_against_hand_values():
     d = paired_difference(np.array([1, 1, 0, 1]), np.array([0, 1, 0, 0]))
     assert d.diff == pytest.approx(0.5) and d.significant == (d.low > 0)
     assert not paired_difference(np.ones(5), np.ones(5)).significant
+    # AR[95:75]: the mean of per-episode scores in [0, 1] gets the Wilson interval at that mean,
+    # which does not collapse at 100 % (the normal one would be [100, 100]).
+    scores = np.array([1.0, 0.8, 0.6, 0.2, 0.4])
+    full = estimate(Metric("AR[95:75]", "ar_mean", "score"), scores)
+    assert (full.low, full.high) == pytest.approx((100 * wilson(3, 5).low, 100 * wilson(3, 5).high))
+    top = estimate(Metric("AR[95:75]", "ar_mean", "score"), np.ones(80))
+    assert top.value == 100 and top.low == pytest.approx(100 * wilson(80, 80).low) and top.low < 100
+    # the mean over classes: the mean of the class means, SE from the per-class variances
+    c = class_mean_interval(np.array([1.0, 0.0, 1.0, 1.0]), np.array(["a", "a", "b", "b"]))
+    se = math.sqrt(0.5 / 2 + 0.0 / 2) / 2  # class a: var 0.5 over 2, class b: 0
+    assert c.value == pytest.approx(0.75) and c.value - c.low == pytest.approx(z * se) and c.high == 1.0
 
 
 def test_eval_outputs_and_summary_match_the_episodes(synth_store, tmp_path):
@@ -201,8 +214,9 @@ def test_idm_planner_follows_the_route_without_a_lead(synth_store):
     sc = store.load("train", store.ids("train"))
     sim = Simulator(sc, SimConfig(dynamics="delta", end_on_arrival=False))
     state = sim.reset()
-    nxt, _ = sim.step(state, IdmPlanner("delta").act(sim, state))
-    # Without a lead, delta dynamics put the SDC on its route where the free-road IDM law takes it.
+    nxt, _ = sim.step(state, IdmPlanner("delta", stop_at_end=False).act(sim, state))
+    # Without a lead (and without the stop line at the route's end, tests/test_protocol.py), delta
+    # dynamics put the SDC on its route where the free-road IDM law takes it.
     has, _, _ = find_leads(
         state.xyz[..., :2], state.yaw, state.vel, sim.length, sim.width, state.valid, sim.sdc_onehot, 10.0
     )

@@ -102,3 +102,17 @@ def test_episode_columns_agree_with_a_loop_reference():
         assert bool(f[f"ar{round(tau * 100)}"][0]) == (bool((prog > tau).any()) and not hit)
     assert float(f["log_progress"][0]) == pytest.approx(float(prog[-1]))
     assert np.isclose(float(f["log_progress_max"][0]), prog.max())
+
+
+def test_the_idm_planner_stops_at_its_route_end():
+    """Full-length episodes see what a planner does after arriving: the IDM planner brakes for the
+    end of its route (a stop line) and stands there, short of the parked car."""
+    from sim.planners import IdmPlanner
+
+    sc = _arrive_then_collide()
+    sim = Simulator(sc, SimConfig(dynamics="bicycle", end_on_arrival=False))
+    r = rollout(sim, IdmPlanner("bicycle"))
+    x_end = float(sc.log.xyz[0, 0, 59, 0])
+    x = float(r.final.xyz[0, 0, 0])
+    assert x_end - 3.0 <= x <= x_end + 0.5 and float(r.final.vel[0, 0].norm()) < 0.2
+    assert rates(episode_flags(r.final))["AR[95:75]"] == 100.0

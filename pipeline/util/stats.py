@@ -3,6 +3,10 @@
 - A rate (AR, OR, CR: share of episodes with a flag): Wilson score interval, which stays inside
   [0, 1] and behaves at 0 % and 100 % (where the normal approximation gives a zero-width interval).
 - A mean (PR: mean final progress): mean ± z·s/√n (normal approximation), clipped to [0, 1].
+- A mean of a [0, 1] score that is itself a mean of rates (AR[95:75]: each episode scores the
+  share of the five thresholds it reached): the Wilson interval at p = the mean. Such a score's
+  variance is at most p(1 − p), so the interval is conservative, and unlike the normal
+  approximation it does not collapse to a point at 0 % or 100 %.
 - A mean over classes (the published "average over classes": the plain mean of the per-class
   means of the classes present): its standard error is √(Σ_k s_k²/n_k) / K over the K classes
   (independent groups), interval ± z·SE, clipped to [0, 1].
@@ -33,7 +37,8 @@ class Estimate:
         return Estimate(self.value * k, self.low * k, self.high * k, self.n)
 
 
-def wilson(successes: int, n: int, z: float = Z95) -> Estimate:
+def wilson(successes: float, n: int, z: float = Z95) -> Estimate:
+    """successes: a count, or the sum of [0, 1] scores (a conservative interval for their mean)."""
     if n == 0:
         return Estimate(math.nan, math.nan, math.nan, 0)
     p = successes / n
