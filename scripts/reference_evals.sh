@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # The numbers of docs/evaluation.md: the reference planners on the default data (data/store, made by
 # `make run`) and on the real WOMD sample, under both protocols, and the Ego-Shifting sweep.
-# Sections: bash scripts/reference_evals.sh [val] [womd] [sweep]   (a finished evaluation is skipped)
+# Sections: bash scripts/reference_evals.sh [val] [womd] [sweep] [idm]   (a finished evaluation is skipped)
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 R=runs/reference-evals
 WOMD=${WOMD:-../shared/data/womd/motion_data_one_example.tfrecord}
-STEPS=${*:-val womd sweep}
+STEPS=${*:-val womd sweep idm}
 mkdir -p $R
 for step in $STEPS; do case $step in
 val)  # the default validation split (80 scenarios), both agent settings, both protocols
@@ -36,5 +36,12 @@ sweep)  # the paper's grid, reactive agents, full-episode protocol (docs/img/swe
   $ECD eval --store data/store --split val --planner expert,constant-velocity,idm --agents reactive --sweep \
       --out $R/sweep-reactive --device cpu
   cp $R/sweep-reactive/sweep.png docs/img/sweep_reference.png ;;
+idm)  # docs/sim.md: the reactive rows with Waymax's and ecd's IDM agents, both protocols
+  for p in full-episode end-at-arrival; do
+    for m in waymax ecd; do
+      $ECD eval --store data/store --split val --planner expert,constant-velocity,idm --agents reactive --idm $m \
+          --protocol $p --out $R/idm-$m-$p --device cpu
+    done
+  done ;;
 *) echo "unknown step $step" >&2; exit 2 ;;
 esac; done

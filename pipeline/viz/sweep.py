@@ -11,7 +11,7 @@ from matplotlib.figure import Figure
 from pipeline.util.atomic import atomic_path
 from sim.protocol import metrics
 
-TITLES = {"AR": "arrival rate", "AR[95:75]": "arrival rate (mean of AR@0.75..0.95)", "OR": "offroad rate",
+TITLES = {"AR": "arrival rate", "AR[95:75]": "arrival rate AR[95:75]", "OR": "offroad rate",
           "CR": "collision rate", "PR": "progress"}  # fmt: skip
 
 
