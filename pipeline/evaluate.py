@@ -325,7 +325,7 @@ def report(rows: list[dict], out: Path) -> str:
     return (
         markdown_table(rows, protocol)
         + f"{timing['episodes']} episodes simulated in {timing['seconds']:.1f} s ({rate:.1f} episodes/s)\n"
-        + f"wrote {out}/episodes.parquet, summary.md/csv/json{sweep}"
+        + f"wrote {out}/episodes.parquet, summary.md/csv/json, summary_intention.csv{sweep}"
     )
 
 

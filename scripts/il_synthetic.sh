@@ -1,14 +1,14 @@
 #!/usr/bin/env bash
 # The IL experiments of docs/results.md on the synthetic benchmark (data/bench-store: 1,600 train,
 # 200 val scenarios from `ecd synth --out data/bench --train 1600 --val 200 --seed 1`), CPU only.
-# Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [ablation] [fractions] [fractions-long] [shift]
+# Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [ablation] [fractions] [fractions-long] [shift] [report]
 # Every evaluation is written twice: OUT under the full-episode protocol (the default, the published
 # numbers' protocol) and OUT-arrival under end-at-arrival (the paper's text), docs/evaluation.md.
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/bench-store
 R=runs/bench
-STEPS=${*:-refs il ablation fractions fractions-long shift}
+STEPS=${*:-refs il ablation fractions fractions-long shift report}
 mkdir -p $R
 [ -f $S/manifest.json ] || { $ECD synth --out data/bench --train 1600 --val 200 --seed 1
   $ECD ingest data/bench/train.tfrecord --out $S --split train; $ECD ingest data/bench/val.tfrecord --out $S --split val; }
@@ -62,6 +62,17 @@ shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agen
     set -- $m
     ev shift-$1 --planner expert,constant-velocity,idm,$R/il-bicycle/checkpoint,$R/il-waypoints/checkpoint \
         --agents reactive --shift both --max-xy $2 --max-yaw $3
+  done ;;
+report)  # the tables of docs/results.md, under both protocols (the plot: scripts/plot_fractions.py)
+  for tail in "" -arrival; do
+    runs=""
+    for a in log reactive; do
+      runs="$runs $R/ref-$a$tail"
+      for r in il-bicycle il-waypoints il-bicycle-raw il-waypoints-raw; do runs="$runs $R/eval-$r-$a$tail"; done
+    done
+    $ECD report $runs --baseline constant-velocity --out $R/report-il$tail
+    $ECD report $R/ref-reactive$tail $R/eval-il-bicycle-reactive$tail $R/eval-il-waypoints-reactive$tail \
+        $R/shift-light$tail $R/shift-heavy$tail --baseline constant-velocity --out $R/report-shift$tail
   done ;;
 *) echo "unknown step $step" >&2; exit 2 ;;
 esac; done
