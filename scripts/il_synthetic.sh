@@ -63,16 +63,17 @@ shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agen
     ev shift-$1 --planner expert,constant-velocity,idm,$R/il-bicycle/checkpoint,$R/il-waypoints/checkpoint \
         --agents reactive --shift both --max-xy $2 --max-yaw $3
   done ;;
-report)  # the tables of docs/results.md, under both protocols (the plot: scripts/plot_fractions.py)
+report)  # the tables of docs/results.md, under both protocols, from the runs made so far (the plot: scripts/plot_fractions.py)
+  have() { for d in "$@"; do [ -f $d/summary.json ] && echo $d; done; true; }
   for tail in "" -arrival; do
-    runs=""
-    for a in log reactive; do
-      runs="$runs $R/ref-$a$tail"
-      for r in il-bicycle il-waypoints il-bicycle-raw il-waypoints-raw; do runs="$runs $R/eval-$r-$a$tail"; done
-    done
-    $ECD report $runs --baseline constant-velocity --out $R/report-il$tail
-    $ECD report $R/ref-reactive$tail $R/eval-il-bicycle-reactive$tail $R/eval-il-waypoints-reactive$tail \
-        $R/shift-light$tail $R/shift-heavy$tail --baseline constant-velocity --out $R/report-shift$tail
+    runs=$(for a in log reactive; do
+      have $R/ref-$a$tail $R/eval-il-bicycle-$a$tail $R/eval-il-waypoints-$a$tail $R/eval-il-bicycle-raw-$a$tail \
+          $R/eval-il-waypoints-raw-$a$tail
+    done)
+    [ -n "$runs" ] && $ECD report $runs --baseline constant-velocity --out $R/report-il$tail
+    runs=$(have $R/ref-reactive$tail $R/eval-il-bicycle-reactive$tail $R/eval-il-waypoints-reactive$tail \
+        $R/shift-light$tail $R/shift-heavy$tail)
+    [ -n "$runs" ] && $ECD report $runs --baseline constant-velocity --out $R/report-shift$tail
   done ;;
 *) echo "unknown step $step" >&2; exit 2 ;;
 esac; done
