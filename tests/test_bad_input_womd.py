@@ -241,6 +241,7 @@ STORE_DAMAGE = {
 }
 
 
+@pytest.mark.slow  # 11 cases x 3 commands, each loading the real scenario (~10 s)
 @pytest.mark.parametrize("case", list(STORE_DAMAGE))
 def test_a_broken_store_of_the_real_record_is_one_line_for_every_reader(womd_store, tmp_path, case):
     damage, needle = STORE_DAMAGE[case]
