@@ -217,6 +217,14 @@ def summarize_by_intention(episodes: pa.Table, protocol: Protocol) -> list[tuple
     return out
 
 
+def estimate_fields(est: dict[str, Estimate], digits: int | None = 4) -> dict[str, float]:
+    """M, M_low, M_high for every metric M of `est` (rounded to `digits`, None: as they are)."""
+    out = {}
+    for m, e in est.items():
+        out[m], out[f"{m}_low"], out[f"{m}_high"] = e.value, e.low, e.high
+    return out if digits is None else {k: round(v, digits) for k, v in out.items()}
+
+
 def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate], protocol: Protocol) -> dict:
     s = setting.shift
     row = {
@@ -224,9 +232,7 @@ def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate
         "shift": s.mode if s.active else "none", "max_xy": s.max_xy, "max_yaw_deg": round(math.degrees(s.max_yaw), 9),
         "seed": s.seed, "protocol": str(protocol), "episodes": next(iter(est.values())).n,
     }  # fmt: skip
-    for m, e in est.items():
-        row[m], row[f"{m}_low"], row[f"{m}_high"] = round(e.value, 4), round(e.low, 4), round(e.high, 4)
-    return row
+    return row | estimate_fields(est)
 
 
 # --------------------------------------------------------------------------- an evaluation
@@ -353,6 +359,7 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
     for spec, setting in runs:
         run_dir = out / "runs" / f"{spec.slug}__{setting.slug}"
         done = run_dir / "summary.json"
+        timing = None  # set when this run is simulated now (not resumed)
         if done.is_file():
             table = pq.read_table(run_dir / "episodes.parquet")
         else:
@@ -373,9 +380,9 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
             with atomic_path(run_dir / "episodes.parquet") as tmp:
                 pq.write_table(table, tmp)
             timing = {"seconds": round(seconds, 3), "episodes_per_s": round(table.num_rows / seconds, 2)}
-            row = _summary_row(spec, setting, summarize(table, plan.protocol), plan.protocol)
-            write_json_atomic(done, {**row, **timing})  # last: marks it done
         row = _summary_row(spec, setting, summarize(table, plan.protocol), plan.protocol)
+        if timing is not None:
+            write_json_atomic(done, {**row, **timing})  # last: marks the run done
         by_class.append((row, summarize_by_intention(table, plan.protocol)))
         timings.append(json.loads(done.read_text()).get("seconds", math.nan))
         rows.append(row)
@@ -398,7 +405,8 @@ def _fmt(row: dict, m: str) -> str:
     return f"{row[m]:.2f} [{row[m + '_low']:.2f}, {row[m + '_high']:.2f}]"
 
 
-def _note(protocol: Protocol) -> str:
+def interval_note(protocol: Protocol) -> str:
+    """Which interval each of the protocol's metrics gets, as one sentence under a table."""
     kinds = metrics(protocol)
     wilson_ = ", ".join(m.name for m in kinds if m.kind != "mean")
     means = ", ".join(m.name for m in kinds if m.kind == "mean")
@@ -418,7 +426,7 @@ def markdown_table(rows: list[dict], protocol: Protocol = Protocol.FULL_EPISODE)
             f"{r['max_yaw_deg']:g} | {r['episodes']} | " + " | ".join(_fmt(r, m) for m in names) + " |"
         )
     lines.append("")
-    lines.append(_note(protocol))
+    lines.append(interval_note(protocol))
     return "\n".join(lines) + "\n"
 
 
@@ -428,10 +436,7 @@ def intention_rows(by_class: list[tuple[dict, list[tuple[str, dict[str, Estimate
     for run, classes in by_class:
         keys = {k: run[k] for k in ("planner", "dynamics", "agents", "shift", "max_xy", "max_yaw_deg", "seed")}
         for label, est in classes:
-            row = {**keys, "intention": label, "episodes": next(iter(est.values())).n}
-            for m, e in est.items():
-                row[m], row[f"{m}_low"], row[f"{m}_high"] = round(e.value, 4), round(e.low, 4), round(e.high, 4)
-            out.append(row)
+            out.append({**keys, "intention": label, "episodes": next(iter(est.values())).n} | estimate_fields(est))
     return out
 
 

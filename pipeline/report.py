@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from pipeline.evaluate import summarize, table_protocol
+from pipeline.evaluate import estimate_fields, interval_note, summarize, table_protocol
 from pipeline.util.atomic import atomic_path
 from pipeline.util.errors import InputError
 from pipeline.util.stats import paired_difference
@@ -129,8 +129,7 @@ def compare(groups: list[Group], baseline: str | None = None) -> list[dict]:
                 "max_xy": g.max_xy, "max_yaw_deg": g.max_yaw_deg, "episodes": g.episodes.num_rows,
                 "baseline": base.name, "protocol": str(g.protocol),
             }  # fmt: skip
-            for m, e in est.items():
-                row[m], row[f"{m}_low"], row[f"{m}_high"] = e.value, e.low, e.high
+            row |= estimate_fields(est, digits=None)
             diffs = None if g is base else _paired(base, g)
             row["paired"] = None if diffs is None else diffs["paired"]
             for m in est:
@@ -164,10 +163,8 @@ def markdown(rows: list[dict]) -> str:
         lines.append("| " + " | ".join([*cells, str(r["episodes"]), *est, *diffs]) + " |")
     lines += [
         "",
-        f"Protocol {protocol}. Estimates in percent with 95 % intervals (Wilson for rates, normal for means). "
-        "Δ: paired "
-        "difference to the setting's baseline over the same scenarios and shifts (percentage points, "
-        "95 % interval); n.s. = not significant (interval contains 0).",
+        interval_note(protocol) + " Δ: paired difference to the setting's baseline over the same scenarios and "
+        "shifts (percentage points, 95 % interval); n.s. = not significant (interval contains 0).",
     ]
     return "\n".join(lines) + "\n"
 

@@ -227,7 +227,7 @@ def _plot(run: Path) -> None:
     a.grid(alpha=0.3)
     if val:
         x = [int(r["samples"]) for r in val]
-        arrival = "AR[95:75]" if "AR[95:75]" in val[0] else "AR"  # full-episode or end-at-arrival validation
+        arrival = _arrival_key(val[0])
         for m, c in ((arrival, "#2ca02c"), ("OR", "#d62728"), ("CR", "#9467bd")):
             b.plot(x, [float(r[m]) for r in val], marker="o", ms=3, color=c, label=m)
         b.legend(fontsize=8)
@@ -236,6 +236,11 @@ def _plot(run: Path) -> None:
     b.grid(alpha=0.3)
     with atomic_path(run / "curves.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
+
+
+def _arrival_key(row: dict) -> str:
+    """The arrival metric a validation row carries: AR[95:75] (full-episode) or AR (end-at-arrival)."""
+    return next(m.name for m in (primary(p) for p in Protocol) if m.name in row)
 
 
 def _best_ar(run: Path, metric: str) -> float:
@@ -430,7 +435,7 @@ def _set_rng_states(states: dict | None, device: torch.device) -> None:
 
 def report(out: Path, summary: dict) -> str:
     val = summary.get("validation")
-    arrival = next((k for k in ("AR[95:75]", "AR") if val and k in val), "AR")
+    arrival = _arrival_key(val) if val else "AR"
     tail = (f"; validation {arrival} {float(val[arrival]):.1f} %, OR {float(val['OR']):.1f} %, "
             f"CR {float(val['CR']):.1f} %" if val else "")  # fmt: skip
     return f"{out}: {summary['steps']} steps, {summary['samples']} samples in {summary['seconds']:.0f} s{tail}"
