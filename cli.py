@@ -16,7 +16,7 @@ import typer
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
-from pipeline.util.choices import Format, LossUnits, LrSchedule, Method, Mode, Policy
+from pipeline.util.choices import Format, HeadInit, LossUnits, LrSchedule, Method, Mode, Policy
 from pipeline.util.defaults import (
     DEFAULT_COUNTS,
     DEFAULT_DATA,
@@ -316,46 +316,164 @@ def tokenise(
                f"{len(man['shards'])} shards")  # fmt: skip
 
 
+PPO = "PPO (--policy ppo)"
+IL = "IL (--policy il)"
+
+
 @app.command()
 @user_errors
 def train(
-    policy: Annotated[Policy, typer.Option(help="Training method: il (behaviour cloning).")] = Policy.IL,
+    policy: Annotated[Policy, typer.Option(help="il (behaviour cloning) or ppo (from an IL checkpoint).")] = Policy.IL,
     dynamics: ModelDynamicsOpt = Dynamics.BICYCLE,
     store: StoreOpt = DEFAULT_STORE,
     split: SplitOpt = "train",
     subset: SubsetOpt = None,
-    tokens: Annotated[Path | None, typer.Option(help="Tokenised shards (default: made in STORE/tokens).")] = None,
     out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/il"),
-    preset: Annotated[str, typer.Option(help="Model size: paper (BERT-mini) or tiny (CPU).")] = "paper",
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-4,
-    lr_schedule: Annotated[LrSchedule, typer.Option(help="constant (paper) or cosine.")] = LrSchedule.CONSTANT,
-    warmup_steps: Annotated[int, typer.Option(help="Linear learning-rate warm-up steps.")] = 0,
-    epochs: Annotated[int, typer.Option(help="Passes over the training samples.")] = 5,
-    batch_size: Annotated[int, typer.Option(help="Samples per step per process (paper: 6 x 500).")] = 3000,
-    weights: Annotated[str | None, typer.Option(help="L1 weights per action dimension.")] = None,
-    loss_units: Annotated[LossUnits, typer.Option(help="Weights on normalized or raw actions.")] = (
-        LossUnits.NORMALIZED
-    ),
-    seed: Annotated[int, typer.Option(help="Seed of initialisation and sample order.")] = 0,
-    val_every: Annotated[int, typer.Option(min=0, help="Closed-loop validation every n epochs (0: never).")] = 1,
+    preset: Annotated[
+        str | None, typer.Option(help="Model size for IL (paper, tiny; default paper); PPO: training scale.")
+    ] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate (IL 1e-4, PPO 3e-4).")] = None,
+    epochs: Annotated[
+        int | None, typer.Option(min=1, help="IL: passes over the samples (5); PPO: per rollout (1).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation, sample order and action sampling.")] = 0,
+    val_every: Annotated[
+        int | None, typer.Option(min=0, help="Closed-loop validation every n epochs (IL, 1) or iterations (PPO, 10).")
+    ] = None,
     val_split: Annotated[str, typer.Option(help="Validation split.")] = "val",
     val_limit: Annotated[int | None, typer.Option(min=1, help="Validate on the first N scenarios only.")] = None,
     val_agents: AgentsOpt = Agents.LOG,
     val_idm: IdmOpt = IdmMode.WAYMAX,
     val_protocol: ProtocolOpt = Protocol.FULL_EPISODE,
     max_minutes: Annotated[float | None, typer.Option(help="Stop (and save) after this many minutes.")] = None,
-    stop_after_steps: Annotated[int | None, typer.Option(min=1, help="Stop (and save) after N steps.")] = None,
-    dropout: Annotated[float | None, typer.Option(help="Override the preset's dropout.")] = None,
-    ego_token: Annotated[bool, typer.Option(help="delta: tokens with the ego token (SPEC omits it).")] = True,
     resume: Annotated[bool, typer.Option(help="Continue the run in --out with the same configuration.")] = False,
     device: DeviceOpt = Device.AUTO,
+    # IL
+    tokens: Annotated[
+        Path | None, typer.Option(help="Tokenised shards (default: made in STORE/tokens).", rich_help_panel=IL)
+    ] = None,
+    lr_schedule: Annotated[
+        LrSchedule, typer.Option(help="constant (paper) or cosine.", rich_help_panel=IL)
+    ] = LrSchedule.CONSTANT,
+    warmup_steps: Annotated[int, typer.Option(help="Linear learning-rate warm-up steps.", rich_help_panel=IL)] = 0,
+    batch_size: Annotated[
+        int, typer.Option(help="Samples per step per process (paper: 6 x 500).", rich_help_panel=IL)
+    ] = 3000,
+    weights: Annotated[str | None, typer.Option(help="L1 weights per action dimension.", rich_help_panel=IL)] = None,
+    loss_units: Annotated[LossUnits, typer.Option(help="Weights on normalized or raw actions.", rich_help_panel=IL)] = (
+        LossUnits.NORMALIZED
+    ),
+    stop_after_steps: Annotated[
+        int | None, typer.Option(min=1, help="Stop (and save) after N steps.", rich_help_panel=IL)
+    ] = None,
+    dropout: Annotated[float | None, typer.Option(help="Override the preset's dropout.", rich_help_panel=IL)] = None,
+    ego_token: Annotated[
+        bool, typer.Option(help="delta: tokens with the ego token (SPEC omits it).", rich_help_panel=IL)
+    ] = True,
+    # PPO
+    init: Annotated[Path | None, typer.Option(help="The IL checkpoint PPO starts from.", rich_help_panel=PPO)] = None,
+    num_envs: Annotated[
+        int | None, typer.Option(min=1, help="Parallel episodes, all processes (tiny 256).", rich_help_panel=PPO)
+    ] = None,
+    rollout_steps: Annotated[
+        int | None, typer.Option(min=1, help="Steps per env per iteration (tiny 20).", rich_help_panel=PPO)
+    ] = None,
+    total_steps: Annotated[
+        int | None, typer.Option(min=1, help="Env-steps in all (tiny 2M, paper 16M).", rich_help_panel=PPO)
+    ] = None,
+    minibatch_size: Annotated[
+        int | None, typer.Option(min=1, help="Samples per optimiser step (paper 2500).", rich_help_panel=PPO)
+    ] = None,
+    gamma: Annotated[float, typer.Option(help="Discount.", rich_help_panel=PPO)] = 0.99,
+    gae_lambda: Annotated[float, typer.Option(help="GAE lambda.", rich_help_panel=PPO)] = 0.9,
+    clip: Annotated[float, typer.Option(help="PPO ratio clipping range.", rich_help_panel=PPO)] = 0.2,
+    max_grad_norm: Annotated[float, typer.Option(help="Global gradient-norm clip.", rich_help_panel=PPO)] = 0.5,
+    ent_coef: Annotated[float, typer.Option(help="w_ent (the paper's table: 1).", rich_help_panel=PPO)] = 1.0,
+    value_coef: Annotated[float, typer.Option(help="w_value (the paper's table: 0.01).", rich_help_panel=PPO)] = 0.01,
+    norm_adv: Annotated[bool, typer.Option(help="Normalise advantages per minibatch.", rich_help_panel=PPO)] = True,
+    clip_value: Annotated[
+        float | None, typer.Option(help="Value-loss clipping range (off).", rich_help_panel=PPO)
+    ] = None,
+    target_kl: Annotated[
+        float | None, typer.Option(help="Stop an update's epochs above this KL.", rich_help_panel=PPO)
+    ] = None,
+    beta_offset: Annotated[
+        float, typer.Option(help="alpha, beta = softplus + this (1 CaRL, 0 Roach).", rich_help_panel=PPO)
+    ] = 1.0,
+    init_heads: Annotated[
+        HeadInit, typer.Option(help="Policy/value heads: fresh or distilled from IL.", rich_help_panel=PPO)
+    ] = HeadInit.FRESH,
+    distill_steps: Annotated[int, typer.Option(min=0, help="distill: optimiser steps.", rich_help_panel=PPO)] = 300,
+    distill_std: Annotated[
+        str, typer.Option(help="distill: initial spread (a [m/s²], κ [1/m]).", rich_help_panel=PPO)
+    ] = "0.5,0.005",
+    beta_param: Annotated[
+        str, typer.Option(help="Beta outputs: alpha-beta (paper) or mean-concentration.", rich_help_panel=PPO)
+    ] = "alpha-beta",
+    value_warmup: Annotated[
+        int, typer.Option(min=0, help="Iterations training the value only.", rich_help_panel=PPO)
+    ] = 0,
+    train_agents: Annotated[
+        Agents, typer.Option(help="Other objects while training.", rich_help_panel=PPO)
+    ] = Agents.LOG,
+    train_idm: Annotated[
+        IdmMode, typer.Option(help="Reactive training agents' conventions.", rich_help_panel=PPO)
+    ] = IdmMode.WAYMAX,
+    end_on_collision: Annotated[
+        bool, typer.Option(help="A collision ends a training episode.", rich_help_panel=PPO)
+    ] = True,
+    end_on_offroad: Annotated[bool, typer.Option(help="Offroad ends a training episode.", rich_help_panel=PPO)] = True,
+    end_on_arrival: Annotated[bool, typer.Option(help="Arrival ends a training episode.", rich_help_panel=PPO)] = False,
+    reward_weights: Annotated[
+        str, typer.Option(help="w_s, w_o, w_c, w_w (SPEC §2).", rich_help_panel=PPO)
+    ] = "1,-1,-1,-1",
+    speed_scale: Annotated[
+        float, typer.Option(help="R_speed = 1 - min(|dv| / this, 1) [m/s].", rich_help_panel=PPO)
+    ] = 5.0,
+    checkpoint_every: Annotated[
+        int, typer.Option(min=1, help="Iterations between checkpoints.", rich_help_panel=PPO)
+    ] = 10,
+    stop_after_iterations: Annotated[
+        int | None, typer.Option(min=1, help="Stop (and save) after N iterations.", rich_help_panel=PPO)
+    ] = None,
 ) -> None:
-    """Train the planner (IL: weighted L1 on expert actions); single process or torchrun (DDP)."""
+    """Train the planner: IL (weighted L1 on expert actions) or PPO (Beta policy in the simulator); single
+    process or torchrun (DDP)."""
+    if policy is Policy.PPO:
+        from pipeline import train_ppo as ppo
+        from sim.config import RewardConfig
+
+        if init is None:
+            raise UserError("--policy ppo needs --init IL_RUN/checkpoint")
+        w = float_list(reward_weights, "--reward-weights", signed=True)
+        if len(w) != 4:
+            raise UserError(f"--reward-weights needs 4 numbers (w_s, w_o, w_c, w_w), got {len(w)}")
+        reward = RewardConfig(*w, speed_scale=speed_scale)
+        cfg = ppo.preset_config(
+            preset or "tiny", dynamics=dynamics, num_envs=num_envs, rollout_steps=rollout_steps,
+            total_steps=total_steps,
+            lr=lr, epochs=epochs, minibatch_size=minibatch_size, gamma=gamma, gae_lambda=gae_lambda, clip=clip,
+            max_grad_norm=max_grad_norm, ent_coef=ent_coef, value_coef=value_coef, norm_adv=norm_adv,
+            clip_value=clip_value, target_kl=target_kl, beta_offset=beta_offset, init_heads=init_heads,
+            distill_steps=distill_steps, distill_std=tuple(float_list(distill_std, "--distill-std")),
+            beta_param=beta_param, value_warmup=value_warmup,
+            train_agents=train_agents, train_idm=train_idm, end_on_collision=end_on_collision,
+            end_on_offroad=end_on_offroad, end_on_arrival=end_on_arrival, reward=reward, seed=seed,
+            val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents, val_idm=val_idm,
+            val_protocol=val_protocol, checkpoint_every=checkpoint_every,
+        )  # fmt: skip
+        control = ppo.PPOControl(store, out, init, subset, split, resume, resolve_device(device), max_minutes,
+                                 stop_after_iterations)  # fmt: skip
+        with _Bars() as bars:
+            summary = ppo.run(cfg, control, bars)
+        typer.echo(ppo.report(out, summary))
+        return
     from pipeline import train_il as stage
 
-    cfg = stage.ILConfig(dynamics, preset, lr, lr_schedule, warmup_steps, epochs, batch_size,
-                         tuple(float_list(weights, "--weights")) if weights else (), loss_units, seed, val_every,
-                         val_split, val_limit, val_agents, val_idm, val_protocol, ego_token, dropout)  # fmt: skip
+    cfg = stage.ILConfig(dynamics, preset or "paper", lr or 1e-4, lr_schedule, warmup_steps, epochs or 5, batch_size,
+                         tuple(float_list(weights, "--weights")) if weights else (), loss_units, seed,
+                         1 if val_every is None else val_every, val_split, val_limit, val_agents, val_idm,
+                         val_protocol, ego_token, dropout)  # fmt: skip
     control = stage.RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
                                stop_after_steps)  # fmt: skip
     with _Bars() as bars:

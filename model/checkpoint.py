@@ -42,7 +42,8 @@ def save_checkpoint(path: Path, model: EasyChauffeur, layout: TokenLayout, info:
     try:
         config = {
             "format": FORMAT, "version": VERSION, "preset": model.preset, "dropout": model.dropout,
-            "dynamics": model.dynamics.value,
+            "dynamics": model.dynamics.value, "beta_offset": model.beta_offset, "head": model.head,
+            "beta_param": model.beta_param,
             "layout": layout.to_dict(), **info,
         }  # fmt: skip
         torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, tmp / "model.pt")
@@ -102,7 +103,8 @@ def load_layout(layout: dict, source: Path | str) -> TokenLayout:
 
 def load_model(path: Path, device: str | torch.device = "cpu") -> tuple[EasyChauffeur, TokenLayout, dict]:
     config = read_config(path)
-    model = EasyChauffeur(config["preset"], config["dynamics"], config.get("dropout"))
+    model = EasyChauffeur(config["preset"], config["dynamics"], config.get("dropout"), config.get("beta_offset", 1.0),
+                          config.get("head", "il"), config.get("beta_param", "alpha-beta"))  # fmt: skip
     try:
         state = torch.load(Path(path) / "model.pt", map_location="cpu", weights_only=True)
         model.load_state_dict(state)

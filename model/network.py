@@ -10,8 +10,10 @@
   waypoints: Δx, Δy, Δyaw). Its outputs are multiplied by `ACTION_SCALE` (a parameterisation that keeps the last
   layer's outputs near unit size; losses are in action units).
 - PPO heads: policy MLP (2 hidden layers of 64) to Beta(α, β) per action dimension with
-  α, β = softplus(·) + 1 (CaRL's +1: unimodal, no mass piling at the bounds), mapped to the action
+  α, β = softplus(·) + beta_offset (default 1, CaRL's +1: unimodal, no mass piling at the
+  bounds; 0 is Roach's and the authors' follow-up code's plain softplus), mapped to the action
   range; deterministic action = the Beta mean. Value MLP (2 hidden layers of 64) to one number.
+  `head` says which head acts in closed loop: `il` (the IL head) or `policy` (the Beta mean).
 
 Presets by name: `paper` (BERT-mini: 4 layers, hidden 256, 4 heads, FFN 1024) and `tiny`
 (2 layers, hidden 64, 2 heads, FFN 128) for CPU runs.
@@ -30,6 +32,14 @@ from sim.choices import Dynamics
 
 ATTRIBUTE_SCALE = (20.0, 20.0, 5.0, 10.0, math.pi, 10.0)  # x, y [m], w, h [m], yaw [rad], attr (index or m/s)
 # IL head output scale per action dimension (a parameterisation; bounds come from `Dynamics`).
+HEADS = ("il", "policy")  # which head acts in closed loop
+# How the policy head's 2·d outputs (x1, x2) give Beta(α, β) per action dimension (o = beta_offset):
+#   alpha-beta (the paper):     α = softplus(x1) + o, β = softplus(x2) + o
+#   mean-concentration (ecd):   m = sigmoid(x1), κ = exp(x2), α = m·κ + o, β = (1 − m)·κ + o
+# The second moves the mean at the same rate whatever the spread: with α-β outputs a sharp Beta
+# (α + β in the thousands, as a steering precision of 0.005 1/m over [-0.3, 0.3] needs) shifts
+# its mean only as fast as the outputs' sums move.
+BETA_PARAMS = ("alpha-beta", "mean-concentration")
 ACTION_SCALE = {Dynamics.BICYCLE: (2.0, 0.05), Dynamics.DELTA: (2.0, 0.05, 0.05)}
 
 
@@ -108,12 +118,25 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 class EasyChauffeur(nn.Module):
     """Encoder + IL head (+ PPO policy and value heads)."""
 
-    def __init__(self, preset: str, dynamics: Dynamics | str, dropout: float | None = None) -> None:
+    def __init__(
+        self,
+        preset: str,
+        dynamics: Dynamics | str,
+        dropout: float | None = None,
+        beta_offset: float = 1.0,
+        head: str = "il",
+        beta_param: str = "alpha-beta",
+    ) -> None:
         super().__init__()
+        if head not in HEADS:
+            raise ValueError(f"unknown head {head!r}; expected one of {', '.join(HEADS)}")
+        if beta_param not in BETA_PARAMS:
+            raise ValueError(f"unknown Beta parameterisation {beta_param!r}; expected one of {', '.join(BETA_PARAMS)}")
         cfg = PRESETS[preset] if dropout is None else replace(PRESETS[preset], dropout=dropout)
         dynamics = Dynamics.parse(dynamics)
         d = dynamics.action_dim
         self.preset, self.dynamics, self.dropout = preset, dynamics, cfg.dropout
+        self.beta_offset, self.head, self.beta_param = float(beta_offset), head, beta_param
         self.encoder = SceneEncoder(cfg)
         self.il_head = _mlp([cfg.hidden, 256, d])
         self.policy_head = _mlp([cfg.hidden, 64, 64, 2 * d])
@@ -128,8 +151,13 @@ class EasyChauffeur(nn.Module):
 
     def policy(self, latent: torch.Tensor) -> torch.distributions.Beta:
         """Beta distribution over [0, 1]^d (map with `to_action`)."""
-        alpha, beta = (nn.functional.softplus(self.policy_head(latent)) + 1.0).chunk(2, dim=-1)
-        return torch.distributions.Beta(alpha, beta)
+        x1, x2 = self.policy_head(latent).chunk(2, dim=-1)
+        if self.beta_param == "alpha-beta":
+            alpha, beta = nn.functional.softplus(x1), nn.functional.softplus(x2)
+        else:
+            m, kappa = torch.sigmoid(x1), torch.exp(x2.clamp(-10.0, 12.0))
+            alpha, beta = m * kappa, (1.0 - m) * kappa
+        return torch.distributions.Beta(alpha + self.beta_offset, beta + self.beta_offset, validate_args=False)
 
     def value(self, latent: torch.Tensor) -> torch.Tensor:
         return self.value_head(latent)[..., 0]
@@ -137,3 +165,13 @@ class EasyChauffeur(nn.Module):
     def to_action(self, unit: torch.Tensor) -> torch.Tensor:
         """[0, 1]^d -> the action range."""
         return self.low + unit * (self.high - self.low)
+
+    def to_unit(self, action: torch.Tensor) -> torch.Tensor:
+        """The action range -> [0, 1]^d (inverse of `to_action`)."""
+        return (action - self.low) / (self.high - self.low)
+
+    def act(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Deterministic closed-loop action (B, d) of the acting head: the IL head, or the Beta mean."""
+        if self.head == "il":
+            return self(values, mask)
+        return self.to_action(self.policy(self.encoder(values, mask)).mean)

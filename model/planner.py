@@ -1,7 +1,8 @@
 """A trained network as a planner (the planner interface of sim/planners.py).
 
 `LearnedPlanner.load(CKPT)` rebuilds the network from a checkpoint directory; `act` tokenises the
-simulator state (model/tokens.py) and runs the IL head, in the checkpoint's dynamics.
+simulator state (model/tokens.py) and runs the checkpoint's acting head (IL: the IL head; PPO:
+the Beta policy's mean), in the checkpoint's dynamics.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from sim.errors import UserError
 
 
 class LearnedPlanner:
-    """Tokenise the state, run the IL head (deterministic)."""
+    """Tokenise the state, run the model's acting head (IL head, or the PPO policy's Beta mean)."""
 
     def __init__(self, model: EasyChauffeur, layout: TokenLayout, name: str) -> None:
         self.model, self.layout, self.name = model, layout, name
@@ -45,6 +46,6 @@ class LearnedPlanner:
         self.model.eval()
         tok = observe(sim, state, self.layout)
         values, mask = compact(tok.values, tok.mask, self.layout)
-        action = self.model(values, mask).to(state.yaw.dtype)
+        action = self.model.act(values, mask).to(state.yaw.dtype)
         self.model.train(was_training)
         return action

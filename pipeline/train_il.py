@@ -403,12 +403,12 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
     return summary
 
 
-def _truncate_csv(path: Path, last_step: int) -> None:
-    """Keep the rows of steps <= last_step (atomically)."""
+def _truncate_csv(path: Path, last_step: int, column: str = "step") -> None:
+    """Keep the rows whose `column` is <= last_step (atomically)."""
     if not path.is_file():
         return
     rows = list(csv.DictReader(path.open()))
-    keep = [r for r in rows if int(r["step"]) <= last_step]
+    keep = [r for r in rows if int(r[column]) <= last_step]
     if len(keep) == len(rows):
         return
     with atomic_path(path) as tmp, tmp.open("w", newline="") as f:

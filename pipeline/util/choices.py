@@ -22,7 +22,15 @@ class Method(StrEnum):
 
 
 class Policy(StrEnum):
-    IL = "il"  # behaviour cloning (this module); PPO lands next
+    IL = "il"  # behaviour cloning (pipeline/train_il.py)
+    PPO = "ppo"  # PPO with a Beta policy in the simulator (pipeline/train_ppo.py)
+
+
+class HeadInit(StrEnum):
+    """How PPO's policy and value heads start (the encoder always comes from the IL checkpoint)."""
+
+    FRESH = "fresh"  # freshly initialised (the paper: only the encoder is pre-trained)
+    DISTILL = "distill"  # the policy head fitted to the IL head first (ecd's option)
 
 
 class LossUnits(StrEnum):

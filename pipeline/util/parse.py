@@ -25,14 +25,15 @@ def int_list(text: str, name: str) -> list[int]:
     return values
 
 
-def float_list(text: str, name: str) -> list[float]:
-    """Comma-separated finite non-negative numbers."""
+def float_list(text: str, name: str, signed: bool = False) -> list[float]:
+    """Comma-separated finite numbers (non-negative unless signed)."""
     try:
         values = [float(v) for v in split_list(text)]
     except ValueError:
         raise InputError(f"{name}: expected comma-separated numbers, got {text!r}") from None
-    if not values or any(v < 0 or not math.isfinite(v) for v in values):
-        raise InputError(f"{name}: expected comma-separated non-negative numbers, got {text!r}")
+    if not values or any((v < 0 and not signed) or not math.isfinite(v) for v in values):
+        kind = "finite" if signed else "non-negative"
+        raise InputError(f"{name}: expected comma-separated {kind} numbers, got {text!r}")
     return values
 
 

@@ -1,0 +1,98 @@
+"""A bank of K scenarios from which a batch of N environment slots draws (PPO's per-slot resets).
+
+The simulator derives static tensors from its scenarios once (route, road-edge points, IDM paths,
+which objects IDM drives; sim/env.py). `ScenarioBank` builds one `Simulator` over all K
+scenarios, then
+
+- `simulator(index)` (N,) gives a Simulator of N slots whose every per-scenario tensor is the
+  bank's row index[i] (a gather, no re-derivation);
+- `assign(sim, slots, index)` loads bank rows `index` (M,) into slots `slots` (M,) of such a
+  simulator in place, so a slot whose episode ended gets its next scenario at a cost that grows
+  with M, not with N or K. Reset the slots afterwards (`sim.reset(state, mask)`).
+
+Slots share the bank's padding (object slots A, road-edge points, route segments), so they mix
+freely. The bank drops the raw roadgraph samples after deriving the road edges from them: the
+simulator and the tokeniser never read them again, and at WOMD sizes they are most of the memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import fields, is_dataclass, replace
+
+import torch
+
+from sim.config import SimConfig
+from sim.env import Simulator
+from sim.scenario import Scenario
+
+_NOT_PER_SCENARIO = ("config", "batch", "slots", "bidx")  # Simulator attributes without a scenario axis
+
+
+def _walk(value, fn):
+    """Apply fn to every tensor of a (nested) dataclass tree or tensor; other values pass through."""
+    if isinstance(value, torch.Tensor):
+        return fn(value)
+    if is_dataclass(value) and not isinstance(value, type):
+        changes = {f.name: _walk(getattr(value, f.name), fn) for f in fields(value)}
+        return replace(value, **{k: v for k, v in changes.items() if k != "scenario_id"})
+    return value
+
+
+def _leaves(value) -> list[torch.Tensor]:
+    """The tensors of a (nested) dataclass tree or tensor, in field order."""
+    if isinstance(value, torch.Tensor):
+        return [value]
+    if is_dataclass(value) and not isinstance(value, type):
+        return [t for f in fields(value) for t in _leaves(getattr(value, f.name))]
+    return []
+
+
+def _strip_roadgraph(sc: Scenario) -> Scenario:
+    rg = sc.roadgraph
+    empty = replace(rg, **{f.name: getattr(rg, f.name)[:, :0] for f in fields(rg)})
+    return replace(sc, roadgraph=empty)
+
+
+class ScenarioBank:
+    def __init__(self, scenario: Scenario, config: SimConfig) -> None:
+        self.source = Simulator(scenario, config)
+        self.source.scenario = _strip_roadgraph(self.source.scenario)
+        self.size = scenario.batch_size
+        self.ids = tuple(scenario.scenario_id)
+        for name, value in vars(self.source).items():
+            if name in _NOT_PER_SCENARIO:
+                continue
+            _walk(value, lambda t, n=name: self._check(n, t))
+
+    def _check(self, name: str, t: torch.Tensor) -> torch.Tensor:
+        if t.dim() == 0 or t.shape[0] != self.size:
+            raise TypeError(f"Simulator.{name}: a tensor of shape {tuple(t.shape)} without the scenario axis")
+        return t
+
+    def simulator(self, index: torch.Tensor) -> Simulator:
+        """A Simulator of len(index) slots, slot i holding bank scenario index[i]."""
+        index = index.to(self.source.bidx.device)
+        sim = Simulator.__new__(Simulator)
+        for name, value in vars(self.source).items():
+            if name not in _NOT_PER_SCENARIO:
+                value = _walk(value, lambda t: t.index_select(0, index))
+            setattr(sim, name, value)
+        n = index.numel()
+        sim.batch, sim.bidx = n, torch.arange(n, device=index.device)
+        sim.scenario = replace(sim.scenario, scenario_id=tuple(self.ids[i] for i in index.tolist()))
+        return sim
+
+    def assign(self, sim: Simulator, slots: torch.Tensor, index: torch.Tensor) -> None:
+        """Slots `slots` (M,) of `sim` (made by `simulator`) now hold bank scenarios `index` (M,)."""
+        if slots.numel() == 0:
+            return
+        slots, index = slots.to(self.source.bidx.device), index.to(self.source.bidx.device)
+        for name, value in vars(self.source).items():
+            if name in _NOT_PER_SCENARIO:
+                continue
+            for src, dst in zip(_leaves(value), _leaves(getattr(sim, name)), strict=True):
+                dst.index_copy_(0, slots, src.index_select(0, index))
+        ids = list(sim.scenario.scenario_id)
+        for s, i in zip(slots.tolist(), index.tolist(), strict=True):
+            ids[s] = self.ids[i]
+        sim.scenario = replace(sim.scenario, scenario_id=tuple(ids))
