@@ -439,43 +439,13 @@ def train(
 ) -> None:
     """Train the planner: IL (weighted L1 on expert actions) or PPO (Beta policy in the simulator); single
     process or torchrun (DDP)."""
+    options = dict(locals())
+    options["device"] = resolve_device(device)
     if policy is Policy.PPO:
-        from pipeline import train_ppo as ppo
-        from sim.config import RewardConfig
-
-        if init is None:
-            raise UserError("--policy ppo needs --init IL_RUN/checkpoint")
-        w = float_list(reward_weights, "--reward-weights", signed=True)
-        if len(w) != 4:
-            raise UserError(f"--reward-weights needs 4 numbers (w_s, w_o, w_c, w_w), got {len(w)}")
-        reward = RewardConfig(*w, speed_scale=speed_scale)
-        cfg = ppo.preset_config(
-            preset or "tiny", dynamics=dynamics, num_envs=num_envs, rollout_steps=rollout_steps,
-            total_steps=total_steps,
-            lr=lr, epochs=epochs, minibatch_size=minibatch_size, gamma=gamma, gae_lambda=gae_lambda, clip=clip,
-            max_grad_norm=max_grad_norm, ent_coef=ent_coef, value_coef=value_coef, norm_adv=norm_adv,
-            clip_value=clip_value, target_kl=target_kl, beta_offset=beta_offset, init_heads=init_heads,
-            distill_steps=distill_steps, distill_std=tuple(float_list(distill_std, "--distill-std")),
-            beta_param=beta_param, value_warmup=value_warmup,
-            train_agents=train_agents, train_idm=train_idm, end_on_collision=end_on_collision,
-            end_on_offroad=end_on_offroad, end_on_arrival=end_on_arrival, reward=reward, seed=seed,
-            val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents, val_idm=val_idm,
-            val_protocol=val_protocol, checkpoint_every=checkpoint_every,
-        )  # fmt: skip
-        control = ppo.PPOControl(store, out, init, subset, split, resume, resolve_device(device), max_minutes,
-                                 stop_after_iterations)  # fmt: skip
-        with _Bars() as bars:
-            summary = ppo.run(cfg, control, bars)
-        typer.echo(ppo.report(out, summary))
-        return
-    from pipeline import train_il as stage
-
-    cfg = stage.ILConfig(dynamics, preset or "paper", lr or 1e-4, lr_schedule, warmup_steps, epochs or 5, batch_size,
-                         tuple(float_list(weights, "--weights")) if weights else (), loss_units, seed,
-                         1 if val_every is None else val_every, val_split, val_limit, val_agents, val_idm,
-                         val_protocol, ego_token, dropout)  # fmt: skip
-    control = stage.RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
-                               stop_after_steps)  # fmt: skip
+        from pipeline import train_ppo as stage
+    else:
+        from pipeline import train_il as stage
+    cfg, control = stage.from_options(options)
     with _Bars() as bars:
         summary = stage.run(cfg, control, bars)
     typer.echo(stage.report(out, summary))
@@ -572,6 +542,26 @@ def bench_sim(
                                tuple(choice_list(agents, "--agents", [a.value for a in Agents])),
                                tuple(int_list(slots, "--slots")), tuple(int_list(edge_cache, "--edge-cache")),
                                resolve_device(device), idm)  # fmt: skip
+    typer.echo(stage.run(cfg))
+
+
+@bench_app.command("ppo")
+@user_errors
+def bench_ppo(
+    store: StoreOpt = DEFAULT_STORE,
+    split: SplitOpt = "train",
+    envs: Annotated[str, typer.Option(help="Comma-separated env counts N.")] = "64,256,1024",
+    preset: Annotated[str, typer.Option(help="PPO preset (tiny, paper).")] = "tiny",
+    agents: AgentsOpt = Agents.LOG,
+    iterations: Annotated[int, typer.Option(min=2, help="Iterations per N (the first is a warm-up).")] = 4,
+    init: Annotated[Path | None, typer.Option(help="IL checkpoint (default: an untrained model).")] = None,
+    device: DeviceOpt = Device.AUTO,
+) -> None:
+    """PPO env-steps/s end to end (rollout + update) next to the simulator alone, per env count."""
+    from pipeline.bench import ppo as stage
+
+    cfg = stage.BenchPPOConfig(store, split, tuple(int_list(envs, "--envs")), preset, str(agents),
+                               resolve_device(device), iterations, init)  # fmt: skip
     typer.echo(stage.run(cfg))
 
 

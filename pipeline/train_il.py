@@ -52,6 +52,7 @@ from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.choices import LossUnits, LrSchedule
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
+from pipeline.util.parse import float_list
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
@@ -152,6 +153,18 @@ class Dist:
     def barrier(self) -> None:
         if self.world > 1:
             torch.distributed.barrier()
+
+
+def from_options(o: dict) -> tuple[ILConfig, RunControl]:
+    """The configuration and run control from `ecd train`'s options (a dict by option name)."""
+    weights = tuple(float_list(o["weights"], "--weights")) if o["weights"] else ()
+    cfg = ILConfig(o["dynamics"], o["preset"] or "paper", o["lr"] or 1e-4, o["lr_schedule"], o["warmup_steps"],
+                   o["epochs"] or 5, o["batch_size"], weights, o["loss_units"], o["seed"],
+                   1 if o["val_every"] is None else o["val_every"], o["val_split"], o["val_limit"], o["val_agents"],
+                   o["val_idm"], o["val_protocol"], o["ego_token"], o["dropout"])  # fmt: skip
+    control = RunControl(o["store"], o["out"], o["split"], o["subset"], o["tokens"], o["resume"], o["device"],
+                         o["max_minutes"], o["stop_after_steps"])  # fmt: skip
+    return cfg, control
 
 
 def init_distributed(device: str) -> Dist:

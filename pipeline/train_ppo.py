@@ -76,6 +76,7 @@ from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.choices import HeadInit
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
+from pipeline.util.parse import float_list
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from sim.bank import ScenarioBank
@@ -207,6 +208,26 @@ def preset_config(preset: str, **overrides) -> PPOConfig:
     return PPOConfig(preset=preset, **values)
 
 
+def from_options(o: dict) -> tuple[PPOConfig, PPOControl]:
+    """The configuration and run control from `ecd train`'s options (a dict by option name)."""
+    if o["init"] is None:
+        raise InputError("--policy ppo needs --init IL_RUN/checkpoint")
+    w = float_list(o["reward_weights"], "--reward-weights", signed=True)
+    if len(w) != 4:
+        raise InputError(f"--reward-weights needs 4 numbers (w_s, w_o, w_c, w_w), got {len(w)}")
+    names = ("dynamics", "num_envs", "rollout_steps", "total_steps", "lr", "epochs", "minibatch_size", "gamma",
+             "gae_lambda", "clip", "max_grad_norm", "ent_coef", "value_coef", "norm_adv", "clip_value", "target_kl",
+             "beta_offset", "beta_param", "init_heads", "distill_steps", "value_warmup", "train_agents", "train_idm",
+             "end_on_collision", "end_on_offroad", "end_on_arrival", "seed", "val_every", "val_split", "val_limit",
+             "val_agents", "val_idm", "val_protocol", "checkpoint_every")  # fmt: skip
+    cfg = preset_config(o["preset"] or "tiny", **{k: o[k] for k in names},
+                        distill_std=tuple(float_list(o["distill_std"], "--distill-std")),
+                        reward=RewardConfig(*w, speed_scale=o["speed_scale"]))  # fmt: skip
+    control = PPOControl(o["store"], o["out"], o["init"], o["subset"], o["split"], o["resume"], o["device"],
+                         o["max_minutes"], o["stop_after_iterations"])  # fmt: skip
+    return cfg, control
+
+
 # --------------------------------------------------------------------------- scenario stream
 
 
@@ -237,6 +258,65 @@ class ScenarioStream:
         self.order, self.pos = d["order"], int(d["pos"])
 
 
+# --------------------------------------------------------------------------- environment slots
+
+
+@dataclass(frozen=True)
+class EnvStep:
+    """One step of every slot, each (N,) unless noted."""
+
+    reward: torch.Tensor  # float32
+    ended: torch.Tensor  # bool: the episode ended at this step (the slot has restarted since)
+    truncated: torch.Tensor  # bool: it ended by the time limit or arrival (bootstrap), not a terminal
+    final_tokens: tuple[torch.Tensor, torch.Tensor] | None  # (values, mask) of the truncated slots' final states
+    finished: dict[str, torch.Tensor] | None  # episode_flags of the ended slots (M,)
+
+
+class TrainingEnvs:
+    """N slots of a ScenarioBank: step them all, restart the ones whose episode ended on their next
+    scenario from the stream (a gather and reset of those M slots only)."""
+
+    def __init__(self, bank: ScenarioBank, envs: int, seed: int, cfg: PPOConfig, layout: TokenLayout) -> None:
+        self.bank, self.cfg, self.layout = bank, cfg, layout
+        self.stream = ScenarioStream(bank.size, seed)
+        self.slot_scenario = self.stream.next(envs).to(bank.source.bidx.device)  # (N,) bank index per slot
+        self.sim = bank.simulator(self.slot_scenario)
+        self.state = self.sim.reset()
+
+    def observe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return _observe(self.sim, self.state, self.layout)
+
+    def step(self, action: torch.Tensor) -> EnvStep:
+        state, out = self.sim.step(self.state, action)
+        ended = out.ended
+        truncated = ended & ~terminal_end(state, self.cfg)
+        reward = out.reward.to(torch.float32)
+        final_tokens = finished = None
+        if bool(ended.any()):  # one host sync per step
+            slots = torch.nonzero(ended, as_tuple=True)[0]
+            finished = {k: v[slots] for k, v in episode_flags(state).items()}
+            trunc = torch.nonzero(truncated, as_tuple=True)[0]
+            if trunc.numel():
+                values, mask = _observe(self.sim, state, self.layout)
+                final_tokens = (values[trunc], mask[trunc])
+            nxt = self.stream.next(slots.numel()).to(slots.device)
+            self.bank.assign(self.sim, slots, nxt)
+            self.slot_scenario = self.slot_scenario.index_copy(0, slots, nxt)
+            state = tree_put(state, slots, self.bank.simulator(nxt).reset())
+        self.state = state
+        return EnvStep(reward, ended, truncated, final_tokens, finished)
+
+    def state_dict(self) -> dict:
+        return {"stream": self.stream.state_dict(), "slot_scenario": self.slot_scenario.cpu(),
+                "state": tree_to_dict(self.state)}  # fmt: skip
+
+    def load_state_dict(self, d: dict) -> None:
+        self.stream.load_state_dict(d["stream"])
+        self.slot_scenario = d["slot_scenario"].to(self.slot_scenario.device)
+        self.sim = self.bank.simulator(self.slot_scenario)
+        self.state = tree_from_dict(self.state, d["state"], device=self.slot_scenario.device)
+
+
 # --------------------------------------------------------------------------- state trees
 
 
@@ -264,6 +344,30 @@ def tree_from_dict(template, d: dict[str, torch.Tensor], prefix: str = "", devic
         key = prefix + f.name
         changes[f.name] = d[key].to(device) if isinstance(v, torch.Tensor) else tree_from_dict(v, d, key + ".", device)
     return replace(template, **changes)
+
+
+# --------------------------------------------------------------------------- returns
+
+
+def terminal_end(state: SimState, cfg: PPOConfig) -> torch.Tensor:
+    """(B,) bool: an episode that ended here ended in an MDP terminal (a collision or offroad that
+    ends training episodes); every other end (t = 90, arrival) is a truncation to bootstrap."""
+    return (state.collision & cfg.end_on_collision) | (state.offroad & cfg.end_on_offroad)
+
+
+def gae(rewards, values, dones, next_value, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(advantages, returns), each (T, N), by GAE(γ, λ). rewards, values, dones (T, N): dones[k] = 1
+    where the episode ended after step k (the next value is then another episode's; a truncated
+    end's bootstrap is already in its reward); next_value (N,): the value after the last step."""
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(next_value)
+    for k in reversed(range(rewards.shape[0])):  # a loop over time steps only, batched over slots
+        nv = next_value if k == rewards.shape[0] - 1 else values[k + 1]
+        live = 1.0 - dones[k]
+        delta = rewards[k] + gamma * nv * live - values[k]
+        last = delta + gamma * lam * live * last
+        adv[k] = last
+    return adv, adv + values
 
 
 # --------------------------------------------------------------------------- the policy
@@ -462,6 +566,14 @@ def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: PPOConfig, store: 
 # --------------------------------------------------------------------------- the run
 
 
+def _last_good(out: Path) -> str:
+    path = out / "checkpoint" / "config.json"
+    if not path.is_file():
+        return "stopped before the first checkpoint"
+    iteration = read_config(out / "checkpoint").get("iteration")
+    return f"stopped; the last good checkpoint is {out / 'checkpoint'} (iteration {iteration})"
+
+
 def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -> dict:
     store, out = Path(control.store), Path(control.out)
     dist = init_distributed(control.device)
@@ -491,10 +603,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
-    stream = ScenarioStream(bank.size, cfg.seed * 1_000_003 + dist.rank)
-    slot_scenario = stream.next(envs).to(device)
-    sim = bank.simulator(slot_scenario)
-    state = sim.reset()
+    env = TrainingEnvs(bank, envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
     iteration, env_steps = 0, 0
     if control.resume:
         loaded, _, _ = load_model(out / "checkpoint", device)
@@ -506,10 +615,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         if len(ranks) != dist.world:
             raise InputError(f"{out}: the run was made with {len(ranks)} processes, not {dist.world}")
         mine = ranks[dist.rank]
-        stream.load_state_dict(mine["stream"])
-        slot_scenario = mine["slot_scenario"].to(device)
-        sim = bank.simulator(slot_scenario)
-        state = tree_from_dict(state, mine["state"], device=device)
+        env.load_state_dict(mine["env"])
         _set_rng_states(mine["rng"], device)
         if dist.main:
             for name in ("iterations.csv", "validation.csv"):
@@ -544,45 +650,23 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         finished: list[dict[str, torch.Tensor]] = []
         with torch.no_grad():
             for k in range(t_steps):
-                values, mask = _observe(sim, state, layout)
+                values, mask = env.observe()
                 buf_values[k], buf_mask[k] = values, mask
                 unit, logp, _, value = policy(*compact(values, mask, layout))
-                state, out_step = sim.step(state, model.to_action(unit))
-                reward = out_step.reward.to(torch.float32)
-                ended = out_step.ended
-                terminal = ended & ((state.collision & cfg.end_on_collision) | (state.offroad & cfg.end_on_offroad))
-                truncated = ended & ~terminal
-                any_ended, finite = torch.stack([ended.any(), torch.isfinite(reward).all()]).tolist()
-                if not finite:
-                    raise InputError(f"{out}: iteration {iteration}: non-finite reward; the last good checkpoint is "
-                                     f"{out / 'checkpoint'}")  # fmt: skip
-                if any_ended:
-                    slots = torch.nonzero(ended, as_tuple=True)[0]
-                    flags = episode_flags(state)
-                    finished.append({k2: v[slots] for k2, v in flags.items()})
-                    trunc = torch.nonzero(truncated, as_tuple=True)[0]
-                    if trunc.numel():  # bootstrap the time limit (and arrival) with V(final state)
-                        fv, fm = _observe(sim, state, layout)
-                        _, _, _, v_final = policy(*compact(fv[trunc], fm[trunc], layout))
-                        reward = reward.index_add(0, trunc, cfg.gamma * v_final.to(reward.dtype))
-                    nxt = stream.next(slots.numel()).to(device)
-                    bank.assign(sim, slots, nxt)
-                    slot_scenario = slot_scenario.index_copy(0, slots, nxt)
-                    state = tree_put(state, slots, bank.simulator(nxt).reset())
+                step = env.step(model.to_action(unit))
+                reward = step.reward
+                if step.final_tokens is not None:  # bootstrap the time limit (and arrival) with V(final state)
+                    v_final = policy(*compact(*step.final_tokens, layout))[3]
+                    reward = reward.index_add(0, torch.nonzero(step.truncated, as_tuple=True)[0], cfg.gamma * v_final)
+                if step.finished is not None:
+                    finished.append(step.finished)
                 buf_unit[k], buf_logp[k], buf_value[k] = unit, logp, value
-                buf_reward[k], buf_done[k] = reward, ended.to(torch.float32)
+                buf_reward[k], buf_done[k] = reward, step.ended.to(torch.float32)
+            if not bool(torch.isfinite(buf_reward).all()):
+                raise InputError(f"{out}: iteration {iteration}: non-finite reward; {_last_good(out)}")
             # ------------------------------------------------------------ GAE
-            values, mask = _observe(sim, state, layout)
-            next_value = policy(*compact(values, mask, layout))[3]
-            adv = torch.zeros_like(buf_reward)
-            last = torch.zeros(envs, device=device)
-            for k in reversed(range(t_steps)):
-                nv = next_value if k == t_steps - 1 else buf_value[k + 1]
-                live = 1.0 - buf_done[k]
-                delta = buf_reward[k] + cfg.gamma * nv * live - buf_value[k]
-                last = delta + cfg.gamma * cfg.gae_lambda * live * last
-                adv[k] = last
-            returns = adv + buf_value
+            next_value = policy(*compact(*env.observe(), layout))[3]
+            adv, returns = gae(buf_reward, buf_value, buf_done, next_value, cfg.gamma, cfg.gae_lambda)
         t_rollout = time.perf_counter() - t0
 
         # ---------------------------------------------------------------- update
@@ -618,10 +702,9 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                     approx_kl = ((ratio - 1) - logratio).mean()
                     clipfrac = ((ratio - 1).abs() > cfg.clip).float().mean()
                 vals = torch.cat([terms, approx_kl[None], clipfrac[None]]).tolist()
-                for name, v in zip(("policy", "value", "entropy", "total"), vals[:4], strict=True):
-                    if not math.isfinite(v):
-                        raise InputError(f"{out}: iteration {iteration}: non-finite {name} loss; the last good "
-                                         f"checkpoint is {out / 'checkpoint'}")  # fmt: skip
+                for name, v in (("value", vals[1]), ("entropy", vals[2]), ("policy", vals[0]), ("total", vals[3])):
+                    if not math.isfinite(v):  # the value first: non-finite values make the advantages so
+                        raise InputError(f"{out}: iteration {iteration}: non-finite {name} loss; {_last_good(out)}")
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
@@ -672,8 +755,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         stopped = over and not last_iteration
         save = last_iteration or over or iteration % cfg.checkpoint_every == 0
         # every rank's trainer state (its envs, its stream, its RNG) goes into rank 0's checkpoint
-        mine = {"stream": stream.state_dict(), "slot_scenario": slot_scenario.cpu(), "state": tree_to_dict(state),
-                "rng": _rng_states(device)} if save else None  # fmt: skip
+        mine = {"env": env.state_dict(), "rng": _rng_states(device)} if save else None
         ranks = [mine]
         if save and dist.world > 1:
             ranks = [None] * dist.world

@@ -180,7 +180,7 @@ def test_bad_input(synth_store, tokens, tmp_path):
     for args, msg in (
         (["--dynamics", "delta", "--tokens", str(tokens)], "carry bicycle actions"),
         (["--no-ego-token"], "delta only"),
-        (["--policy", "ppo"], "Invalid value"),
+        (["--policy", "ppo"], "needs --init"),
         (["--dynamics", "waypoints"], "Invalid value"),
         (["--preset", "huge"], "unknown preset"),
         (["--weights", "1,2,3"], "needs 2 numbers"),

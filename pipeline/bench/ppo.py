@@ -1,0 +1,123 @@
+"""`ecd bench ppo`: PPO end to end (rollout + update) in env-steps/s, next to the bare simulator.
+
+Each N runs in a fresh subprocess (peak memory belongs to it alone). In it:
+- `ecd bench sim`'s measurement at the same N (log replay, the closed-loop expert, 128 object
+  slots, every SDC metric), for the ratio of what the policy and the update cost;
+- a PPO run of the preset (tiny: 20 steps per env per iteration, minibatches of 1,280; the
+  model from --init, or an untrained one of the preset's size) on the store's split as the bank,
+  `iterations` iterations without validation; the first is a warm-up and is not counted. The
+  rates are the run's own iterations.csv columns (rollout, update, end to end).
+Peak memory: max RSS above the process after loading (CPU) or torch's peak allocation (CUDA);
+the growth per added env is the slope between consecutive N.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import platform
+import subprocess
+import sys
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from pipeline.ingest import ensure_store
+
+
+@dataclass(frozen=True)
+class Case:
+    store: str
+    split: str
+    envs: int
+    preset: str
+    agents: str
+    device: str
+    iterations: int
+    init: str | None = None
+
+
+def run_case(case: Case) -> dict:
+    from model.checkpoint import save_checkpoint
+    from model.network import EasyChauffeur
+    from model.tokens import TokenLayout
+    from pipeline.bench.sim import Case as SimCase
+    from pipeline.bench.sim import _peak_mb
+    from pipeline.bench.sim import run_case as sim_case
+    from pipeline.train_ppo import PRESETS, PPOControl, preset_config
+    from pipeline.train_ppo import run as train
+
+    sim = sim_case(SimCase(case.store, case.split, case.envs, case.agents, 128, 512, case.device, repeats=1))
+    with tempfile.TemporaryDirectory() as tmp:
+        init = Path(case.init) if case.init else Path(tmp) / "init"
+        if not case.init:
+            torch.manual_seed(0)
+            model = EasyChauffeur(case.preset, "bicycle")
+            save_checkpoint(init, model, TokenLayout.for_dynamics("bicycle"), {"policy": "il"})
+        total = case.iterations * case.envs * PRESETS[case.preset]["rollout_steps"]
+        cfg = preset_config(case.preset, num_envs=case.envs, val_every=0, train_agents=case.agents,
+                            checkpoint_every=10**6, total_steps=total)  # fmt: skip
+        base = _peak_mb("cpu")
+        if case.device == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        out = Path(tmp) / "run"
+        train(cfg, PPOControl(Path(case.store), out, init, split=case.split, device=case.device))
+        rows = list(csv.DictReader((out / "iterations.csv").open()))[1:]  # the first is a warm-up
+        peak = _peak_mb(case.device) - (0 if case.device == "cuda" else base)
+    mean = lambda k: len(rows) / sum(1.0 / float(r[k]) for r in rows)  # noqa: E731  (harmonic: time-weighted)
+    return {**asdict(case), "sim_steps_per_s": sim["scenario_steps_per_s"], "rollout_steps_per_s": mean("sps_rollout"),
+            "update_steps_per_s": mean("sps_update"), "steps_per_s": mean("sps"),
+            "rollout_steps": cfg.rollout_steps, "minibatch": cfg.minibatch_size, "peak_mb": peak,
+            "threads": torch.get_num_threads()}  # fmt: skip
+
+
+def _in_subprocess(case: Case) -> dict:
+    code = (
+        "import json, sys; from pipeline.bench.ppo import Case, run_case; "
+        "print(json.dumps(run_case(Case(**json.loads(sys.argv[1])))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code, json.dumps(asdict(case))], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark case {case} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@dataclass(frozen=True)
+class BenchPPOConfig:
+    store: Path
+    split: str = "train"  # the bank (its scenarios cycle through the slots)
+    envs: tuple[int, ...] = (64, 256, 1024)
+    preset: str = "tiny"
+    agents: str = "log"
+    device: str = "cpu"
+    iterations: int = 4  # per N, the first a warm-up
+    init: Path | None = None  # an IL checkpoint (default: an untrained model of the preset's size)
+
+
+def run(cfg: BenchPPOConfig) -> str:
+    """The benchmark's Markdown table."""
+    ensure_store(cfg.store)
+    rows = [_in_subprocess(Case(str(cfg.store), cfg.split, n, cfg.preset, cfg.agents, cfg.device, cfg.iterations,
+                                str(cfg.init) if cfg.init else None)) for n in cfg.envs]  # fmt: skip
+    cpu = platform.processor() or platform.machine()
+    r0 = rows[0]
+    lines = [
+        f"ecd bench ppo: {cfg.store} split={cfg.split}, preset {cfg.preset} ({r0['rollout_steps']} steps per env per "
+        f"iteration, minibatches of {r0['minibatch']}), {cfg.agents} agents, device={cfg.device} ({cpu}, "
+        f"{r0['threads']} torch threads); {cfg.iterations - 1} timed iterations per N",
+        "",
+        "| N envs | sim alone steps/s | PPO rollout steps/s | PPO update steps/s | PPO end to end steps/s "
+        "| end to end / sim | peak MB | MB per added env |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for i, r in enumerate(rows):
+        prev = rows[i - 1] if i else None
+        slope = f"{(r['peak_mb'] - prev['peak_mb']) / (r['envs'] - prev['envs']):.2f}" if prev else ""
+        lines.append(
+            f"| {r['envs']} | {r['sim_steps_per_s']:,.0f} | {r['rollout_steps_per_s']:,.0f} | "
+            f"{r['update_steps_per_s']:,.0f} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / r['sim_steps_per_s']:.2f} "
+            f"| {r['peak_mb']:,.0f} | {slope} |"
+        )
+    return "\n".join(lines)
