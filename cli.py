@@ -16,7 +16,7 @@ import typer
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
-from pipeline.util.choices import Format, HeadInit, LossUnits, LrSchedule, Method, Mode, Policy
+from pipeline.util.choices import Critic, Format, HeadInit, LossUnits, LrSchedule, Method, Mode, Policy
 from pipeline.util.defaults import (
     DEFAULT_COUNTS,
     DEFAULT_DATA,
@@ -372,6 +372,9 @@ def train(
     ] = True,
     # PPO
     init: Annotated[Path | None, typer.Option(help="The IL checkpoint PPO starts from.", rich_help_panel=PPO)] = None,
+    value_lr: Annotated[
+        float | None, typer.Option(help="The value's learning rate (default: --lr).", rich_help_panel=PPO)
+    ] = None,
     num_envs: Annotated[
         int | None, typer.Option(min=1, help="Parallel episodes, all processes (tiny 256).", rich_help_panel=PPO)
     ] = None,
@@ -404,15 +407,18 @@ def train(
         HeadInit, typer.Option(help="Policy/value heads: fresh or distilled from IL.", rich_help_panel=PPO)
     ] = HeadInit.FRESH,
     distill_steps: Annotated[int, typer.Option(min=0, help="distill: optimiser steps.", rich_help_panel=PPO)] = 300,
-    distill_std: Annotated[
-        str, typer.Option(help="distill: initial spread (a [m/s²], κ [1/m]).", rich_help_panel=PPO)
+    init_std: Annotated[
+        str, typer.Option(help="Initial spread (a [m/s²], κ [1/m]) of non-alpha-beta policies.", rich_help_panel=PPO)
     ] = "0.5,0.005",
     beta_param: Annotated[
-        str, typer.Option(help="Beta outputs: alpha-beta (paper) or mean-concentration.", rich_help_panel=PPO)
+        str, typer.Option(help="Beta outputs: alpha-beta (paper), mean-concentration, il-mean.", rich_help_panel=PPO)
     ] = "alpha-beta",
     value_warmup: Annotated[
         int, typer.Option(min=0, help="Iterations training the value only.", rich_help_panel=PPO)
     ] = 0,
+    critic: Annotated[
+        Critic, typer.Option(help="The value's encoder: separate copy, shared or detached.", rich_help_panel=PPO)
+    ] = Critic.SEPARATE,
     train_agents: Annotated[
         Agents, typer.Option(help="Other objects while training.", rich_help_panel=PPO)
     ] = Agents.LOG,

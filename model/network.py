@@ -36,10 +36,13 @@ HEADS = ("il", "policy")  # which head acts in closed loop
 # How the policy head's 2·d outputs (x1, x2) give Beta(α, β) per action dimension (o = beta_offset):
 #   alpha-beta (the paper):     α = softplus(x1) + o, β = softplus(x2) + o
 #   mean-concentration (ecd):   m = sigmoid(x1), κ = exp(x2), α = m·κ + o, β = (1 − m)·κ + o
-# The second moves the mean at the same rate whatever the spread: with α-β outputs a sharp Beta
-# (α + β in the thousands, as a steering precision of 0.005 1/m over [-0.3, 0.3] needs) shifts
-# its mean only as fast as the outputs' sums move.
-BETA_PARAMS = ("alpha-beta", "mean-concentration")
+#   il-mean (ecd):              m = the IL head's action on [0, 1] (clipped to the bounds), κ = exp(x2),
+#                               α = m·κ + o, β = (1 − m)·κ + o (x1 unused)
+# The second and third move the mean at the same rate whatever the spread: with α-β outputs a
+# sharp Beta (α + β in the thousands, as a steering precision of 0.005 1/m over [-0.3, 0.3] needs)
+# shifts its mean only as fast as the outputs' sums move. The third starts PPO from the IL policy
+# itself: closed-loop driving is that sensitive to the curvature's mean (docs/ppo.md).
+BETA_PARAMS = ("alpha-beta", "mean-concentration", "il-mean")
 ACTION_SCALE = {Dynamics.BICYCLE: (2.0, 0.05), Dynamics.DELTA: (2.0, 0.05, 0.05)}
 
 
@@ -155,9 +158,24 @@ class EasyChauffeur(nn.Module):
         if self.beta_param == "alpha-beta":
             alpha, beta = nn.functional.softplus(x1), nn.functional.softplus(x2)
         else:
-            m, kappa = torch.sigmoid(x1), torch.exp(x2.clamp(-10.0, 12.0))
+            if self.beta_param == "il-mean":
+                il = torch.minimum(torch.maximum(self.il_head(latent) * self.action_scale, self.low), self.high)
+                m = self.to_unit(il).clamp(1e-4, 1.0 - 1e-4)
+            else:
+                m = torch.sigmoid(x1)
+            kappa = torch.exp(x2.clamp(-10.0, 12.0))
             alpha, beta = m * kappa, (1.0 - m) * kappa
         return torch.distributions.Beta(alpha + self.beta_offset, beta + self.beta_offset, validate_args=False)
+
+    def init_spread(self, std: tuple[float, ...]) -> None:
+        """Start the Beta concentrations κ (mean-concentration, il-mean) where the standard deviation
+        at the mean 0.5 is `std` in action units per dimension: κ = 0.25 / std_unit² − 1."""
+        std_unit = torch.tensor(std) / (self.high - self.low).cpu()
+        last = self.policy_head[-1]
+        d = self.dynamics.action_dim
+        with torch.no_grad():
+            last.weight[d:] *= 0.01
+            last.bias[d:] = torch.log(0.25 / std_unit**2 - 1.0).to(last.bias)
 
     def value(self, latent: torch.Tensor) -> torch.Tensor:
         return self.value_head(latent)[..., 0]

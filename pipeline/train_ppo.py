@@ -47,6 +47,7 @@ its trainer state.
 
 from __future__ import annotations
 
+import copy
 import csv
 import math
 import time
@@ -73,7 +74,7 @@ from pipeline.train_il import (
     weight_digest,
 )
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.choices import HeadInit
+from pipeline.util.choices import Critic, HeadInit
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.parse import float_list
@@ -119,6 +120,7 @@ class PPOConfig:
     rollout_steps: int = 20  # steps per slot per iteration
     total_steps: int = 2_000_000  # env-steps over all processes
     lr: float = 3e-4
+    value_lr: float | None = None  # the value head's (and separate critic's) learning rate (None: lr)
     epochs: int = 1  # passes over each rollout
     minibatch_size: int = 1280  # samples per optimiser step per process (at most)
     gamma: float = 0.99
@@ -131,11 +133,12 @@ class PPOConfig:
     clip_value: float | None = None  # value-loss clipping range (None: unclipped)
     target_kl: float | None = None  # stop an update once a minibatch's approx-KL exceeds 1.5x this (SB3)
     beta_offset: float = 1.0  # α, β = softplus(·) + beta_offset (1: CaRL; 0: plain softplus)
-    beta_param: str = "alpha-beta"  # or mean-concentration (model/network.py BETA_PARAMS)
+    beta_param: str = "alpha-beta"  # or mean-concentration, il-mean (model/network.py BETA_PARAMS)
     init_heads: HeadInit = HeadInit.FRESH
     distill_steps: int = 300  # init_heads=distill: optimiser steps fitting the policy head to the IL head
-    distill_std: tuple[float, ...] = (0.5, 0.005)  # ... and the spread it starts with (a [m/s²], κ [1/m])
+    init_std: tuple[float, ...] = (0.5, 0.005)  # mean-concentration, il-mean: the spread κ starts with (a, κ)
     value_warmup: int = 0  # iterations that train the value head only
+    critic: Critic = Critic.SEPARATE  # the value's encoder: shared with the policy, detached from it, or its own copy
     train_agents: Agents = Agents.LOG
     train_idm: IdmMode = IdmMode.WAYMAX
     end_on_collision: bool = True
@@ -155,7 +158,7 @@ class PPOConfig:
         for name, parse in (("dynamics", Dynamics.parse), ("train_agents", Agents.parse),
                             ("val_agents", Agents.parse), ("val_protocol", Protocol.parse)):  # fmt: skip
             object.__setattr__(self, name, parse(getattr(self, name)))
-        for name, kind in (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode)):
+        for name, kind in (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode), ("critic", Critic)):
             try:
                 object.__setattr__(self, name, kind(getattr(self, name)))
             except ValueError:
@@ -171,13 +174,17 @@ class PPOConfig:
             (self.num_envs >= 1, "--num-envs must be >= 1"),
             (self.rollout_steps >= 1, "--rollout-steps must be >= 1"),
             (self.total_steps >= 1, "--total-steps must be >= 1"),
-            (self.lr > 0, "--lr must be > 0"),
+            (self.lr > 0 and (self.value_lr is None or self.value_lr > 0), "--lr and --value-lr must be > 0"),
             (self.epochs >= 1 and self.minibatch_size >= 1, "--epochs and --minibatch-size must be >= 1"),
             (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "--gamma and --gae-lambda must be in [0, 1]"),
             (self.clip > 0 and self.max_grad_norm > 0, "--clip and --max-grad-norm must be > 0"),
             (self.beta_offset >= 0, "--beta-offset must be >= 0"),
-            (min(self.distill_std, default=0) > 0 and self.distill_steps >= 0, "--distill-* must be positive"),
-            (len(self.distill_std) == self.dynamics.action_dim, "--distill-std needs one number per action dimension"),
+            (min(self.init_std, default=0) > 0 and self.distill_steps >= 0, "--init-std, --distill-steps must be > 0"),
+            (len(self.init_std) == self.dynamics.action_dim, "--init-std needs one number per action dimension"),
+            (
+                self.beta_param != "il-mean" or self.init_heads is HeadInit.FRESH,
+                "--beta-param il-mean is the IL head's own mean: there is nothing to distill (--init-heads fresh)",
+            ),
             (self.beta_param in BETA_PARAMS, f"--beta-param must be one of {', '.join(BETA_PARAMS)}"),
             (self.val_every >= 0 and self.checkpoint_every >= 1, "--val-every >= 0, --checkpoint-every >= 1"),
         )
@@ -215,13 +222,14 @@ def from_options(o: dict) -> tuple[PPOConfig, PPOControl]:
     w = float_list(o["reward_weights"], "--reward-weights", signed=True)
     if len(w) != 4:
         raise InputError(f"--reward-weights needs 4 numbers (w_s, w_o, w_c, w_w), got {len(w)}")
-    names = ("dynamics", "num_envs", "rollout_steps", "total_steps", "lr", "epochs", "minibatch_size", "gamma",
-             "gae_lambda", "clip", "max_grad_norm", "ent_coef", "value_coef", "norm_adv", "clip_value", "target_kl",
-             "beta_offset", "beta_param", "init_heads", "distill_steps", "value_warmup", "train_agents", "train_idm",
+    names = ("dynamics", "num_envs", "rollout_steps", "total_steps", "lr", "value_lr", "epochs", "minibatch_size",
+             "gamma", "gae_lambda", "clip", "max_grad_norm", "ent_coef", "value_coef", "norm_adv", "clip_value", "target_kl",
+             "beta_offset", "beta_param", "init_heads", "distill_steps", "value_warmup", "critic", "train_agents",
+             "train_idm",
              "end_on_collision", "end_on_offroad", "end_on_arrival", "seed", "val_every", "val_split", "val_limit",
              "val_agents", "val_idm", "val_protocol", "checkpoint_every")  # fmt: skip
     cfg = preset_config(o["preset"] or "tiny", **{k: o[k] for k in names},
-                        distill_std=tuple(float_list(o["distill_std"], "--distill-std")),
+                        init_std=tuple(float_list(o["init_std"], "--init-std")),
                         reward=RewardConfig(*w, speed_scale=o["speed_scale"]))  # fmt: skip
     control = PPOControl(o["store"], o["out"], o["init"], o["subset"], o["split"], o["resume"], o["device"],
                          o["max_minutes"], o["stop_after_iterations"])  # fmt: skip
@@ -374,11 +382,17 @@ def gae(rewards, values, dones, next_value, gamma: float, lam: float) -> tuple[t
 
 
 class ActorCritic(nn.Module):
-    """The model's encoder + Beta policy + value as one module (so DDP sees one forward)."""
+    """The model's encoder + Beta policy, and the value, as one module (so DDP sees one forward).
 
-    def __init__(self, model: EasyChauffeur) -> None:
+    critic: `shared` (the value head on the policy's latent: the value loss trains the encoder too,
+    SB3's default), `detached` (on the policy's latent without gradient into the encoder) or
+    `separate` (the value head on its own encoder, a copy of the IL encoder: cleanrl's separate
+    networks; the policy's encoder then only learns from the policy loss)."""
+
+    def __init__(self, model: EasyChauffeur, critic: Critic = Critic.SEPARATE) -> None:
         super().__init__()
-        self.model = model
+        self.model, self.critic = model, Critic(critic)
+        self.critic_encoder = copy.deepcopy(model.encoder) if self.critic is Critic.SEPARATE else None
 
     def forward(self, values, mask, unit=None):
         """(unit action (B, d), log-prob (B,), entropy (B,), value (B,)); samples when unit is None."""
@@ -386,7 +400,15 @@ class ActorCritic(nn.Module):
         dist = self.model.policy(latent)
         if unit is None:
             unit = dist.sample().clamp(UNIT_EPS, 1.0 - UNIT_EPS)
-        return unit, dist.log_prob(unit).sum(-1), dist.entropy().sum(-1), self.model.value(latent)
+        if self.critic is Critic.SEPARATE:
+            value_in = self.critic_encoder(values, mask)
+        else:
+            value_in = latent.detach() if self.critic is Critic.DETACHED else latent
+        return unit, dist.log_prob(unit).sum(-1), dist.entropy().sum(-1), self.model.value(value_in)
+
+    def critic_state(self) -> dict:
+        """What the checkpoint's model.pt does not hold (the separate critic's encoder)."""
+        return {} if self.critic_encoder is None else self.critic_encoder.state_dict()
 
 
 def _observe(sim: Simulator, state: SimState, layout: TokenLayout):
@@ -398,7 +420,7 @@ def _observe(sim: Simulator, state: SimState, layout: TokenLayout):
 def distill_heads(model: EasyChauffeur, bank: ScenarioBank, layout: TokenLayout, cfg: PPOConfig, device) -> dict:
     """Fit the policy head to the IL head (encoder frozen): the Beta mean to the IL action
     (weighted L1 on normalised actions, IL's weights), log(α + β) to the log of the concentration
-    whose standard deviation at the mean 0.5 is distill_std (κ = 0.25 / std_unit² − 1).
+    whose standard deviation at the mean 0.5 is init_std (κ = 0.25 / std_unit² − 1).
     States: one deterministic IL episode of every bank scenario (at most num_envs of them)."""
     n = min(bank.size, cfg.num_envs)
     sim = bank.simulator(torch.arange(n))
@@ -416,7 +438,7 @@ def distill_heads(model: EasyChauffeur, bank: ScenarioBank, layout: TokenLayout,
         state, _ = sim.step(state, action)
     lat, tgt = torch.cat(latents), torch.cat(targets).clamp(UNIT_EPS, 1 - UNIT_EPS)
     weights = torch.tensor((1.0, 5.0), device=device) * 2.0  # IL's (1, 5) on [-1, 1] = 2x on [0, 1]
-    std_unit = torch.tensor(cfg.distill_std, device=device) / (model.high - model.low)
+    std_unit = torch.tensor(cfg.init_std, device=device) / (model.high - model.low)
     log_conc = torch.log(0.25 / std_unit**2 - 1.0)  # (d,)
     opt = torch.optim.Adam(model.policy_head.parameters(), lr=1e-3)
     g = torch.Generator(device=lat.device).manual_seed(cfg.seed)
@@ -455,6 +477,8 @@ def load_init(cfg: PPOConfig, init: Path, device) -> tuple[EasyChauffeur, TokenL
         raise InputError(f"{init}: tokens without the ego token; the bicycle policy needs its speed")
     model = EasyChauffeur(cfg.preset, cfg.dynamics, 0.0, cfg.beta_offset, "policy", cfg.beta_param).to(device)
     model.load_state_dict(il.state_dict())
+    if cfg.beta_param != "alpha-beta":
+        model.init_spread(cfg.init_std)
     return model, layout, config
 
 
@@ -595,20 +619,28 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
 
     torch.manual_seed(cfg.seed)
     model, layout, _ = load_init(cfg, Path(control.init), device)
-    model.il_head.requires_grad_(False)  # PPO trains the encoder, the policy and the value heads
+    if cfg.beta_param != "il-mean":  # PPO trains the encoder, the policy and the value heads (il-mean: the IL head too)
+        model.il_head.requires_grad_(False)
     bank = ScenarioBank(reader.load(control.split, ids, device=device), cfg.sim_config())
     memory = _memory_check(bank, envs, cfg, layout, device)
     distill = distill_heads(model, bank, layout, cfg, device) if cfg.init_heads is HeadInit.DISTILL else None
-    policy = ActorCritic(model)
+    policy = ActorCritic(model, cfg.critic).to(device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    critic_ids = {id(p) for p in model.value_head.parameters()}
+    if policy.critic_encoder is not None:
+        critic_ids |= {id(p) for p in policy.critic_encoder.parameters()}
+    groups = [{"params": [p for p in params if id(p) not in critic_ids], "lr": cfg.lr},
+              {"params": [p for p in params if id(p) in critic_ids], "lr": cfg.value_lr or cfg.lr}]  # fmt: skip
+    opt = torch.optim.Adam(groups, eps=1e-5)
     env = TrainingEnvs(bank, envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
     iteration, env_steps = 0, 0
     if control.resume:
         loaded, _, _ = load_model(out / "checkpoint", device)
         model.load_state_dict(loaded.state_dict())
         trainer = load_trainer(out / "checkpoint")
+        if policy.critic_encoder is not None:
+            policy.critic_encoder.load_state_dict(trainer["critic"])
         opt.load_state_dict(trainer["optimizer"])
         iteration, env_steps = int(trainer["iteration"]), int(trainer["env_steps"])
         ranks = trainer["ranks"]
@@ -641,6 +673,15 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     buf_mask = torch.zeros(t_steps, envs, n_tok, dtype=torch.bool, device=device)
     buf_unit = torch.zeros(t_steps, envs, d, device=device)
     buf_logp, buf_value, buf_reward, buf_done = (torch.zeros(t_steps, envs, device=device) for _ in range(4))
+    if dist.main and cfg.val_every and iteration == 0:  # where PPO starts from, for the curves and RUN/best
+        rng = _rng_states(device)
+        val = _validate(model, layout, cfg, store, device)
+        _set_rng_states(rng, device)
+        _truncate_csv(out / "validation.csv", -1, "iteration")
+        _append_csv(out / "validation.csv", [{"iteration": 0, "env_steps": 0, **val}])
+        info = {"policy": "ppo", "iteration": 0, "env_steps": 0, "run": str(out), "fingerprint": key}
+        save_checkpoint(out / "best", model, layout, {**info, "validation": val})
+    dist.barrier()
     start = time.perf_counter()
     iterations_this_run, stopped = 0, False
     while iteration < cfg.iterations:
@@ -796,7 +837,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         dist.barrier()
         if over:
             break
-    digest = weight_digest(model)
+    digest = weight_digest(policy)
     (out / "ranks").mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         out / "ranks" / f"rank-{dist.rank}.json", {"rank": dist.rank, "world": dist.world, "sha256": digest}

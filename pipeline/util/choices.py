@@ -33,6 +33,14 @@ class HeadInit(StrEnum):
     DISTILL = "distill"  # the policy head fitted to the IL head first (ecd's option)
 
 
+class Critic(StrEnum):
+    """Where PPO's value head reads its input (pipeline/train_ppo.py ActorCritic)."""
+
+    SEPARATE = "separate"  # its own copy of the IL encoder (ecd's default)
+    SHARED = "shared"  # the policy's latent, trained by both losses (SB3's default; the paper's w_value weighs it)
+    DETACHED = "detached"  # the policy's latent without gradient
+
+
 class LossUnits(StrEnum):
     NORMALIZED = "normalized"  # weights apply to actions / half their range (Waymax's normalize_actions)
     RAW = "raw"
