@@ -223,11 +223,10 @@ def from_options(o: dict) -> tuple[PPOConfig, PPOControl]:
     if len(w) != 4:
         raise InputError(f"--reward-weights needs 4 numbers (w_s, w_o, w_c, w_w), got {len(w)}")
     names = ("dynamics", "num_envs", "rollout_steps", "total_steps", "lr", "value_lr", "epochs", "minibatch_size",
-             "gamma", "gae_lambda", "clip", "max_grad_norm", "ent_coef", "value_coef", "norm_adv", "clip_value", "target_kl",
-             "beta_offset", "beta_param", "init_heads", "distill_steps", "value_warmup", "critic", "train_agents",
-             "train_idm",
-             "end_on_collision", "end_on_offroad", "end_on_arrival", "seed", "val_every", "val_split", "val_limit",
-             "val_agents", "val_idm", "val_protocol", "checkpoint_every")  # fmt: skip
+             "gamma", "gae_lambda", "clip", "max_grad_norm", "ent_coef", "value_coef", "norm_adv", "clip_value",
+             "target_kl", "beta_offset", "beta_param", "init_heads", "distill_steps", "value_warmup", "critic",
+             "train_agents", "train_idm", "end_on_collision", "end_on_offroad", "end_on_arrival", "seed", "val_every",
+             "val_split", "val_limit", "val_agents", "val_idm", "val_protocol", "checkpoint_every")  # fmt: skip
     cfg = preset_config(o["preset"] or "tiny", **{k: o[k] for k in names},
                         init_std=tuple(float_list(o["init_std"], "--init-std")),
                         reward=RewardConfig(*w, speed_scale=o["speed_scale"]))  # fmt: skip
@@ -823,12 +822,8 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                 "fingerprint": key,
             }
             if save:
-                trainer = {
-                    "optimizer": opt.state_dict(),
-                    "iteration": iteration,
-                    "env_steps": env_steps,
-                    "ranks": ranks,
-                }
+                trainer = {"optimizer": opt.state_dict(), "iteration": iteration, "env_steps": env_steps,
+                           "ranks": ranks, "critic": policy.critic_state()}  # fmt: skip
                 save_checkpoint(out / "checkpoint", model, layout, info, trainer)
             if val is not None and val[best_metric] > _best_ar(out, best_metric):
                 save_checkpoint(out / "best", model, layout, {**info, "validation": val})

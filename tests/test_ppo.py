@@ -167,6 +167,22 @@ def test_the_policy_head_acts_with_the_beta_mean_inside_the_bounds(param):
     assert torch.allclose(model.to_unit(model.to_action(dist.mean)), dist.mean, atol=1e-6)
 
 
+def test_the_il_mean_policy_starts_as_the_il_head(il_checkpoint):
+    cfg = PPOConfig(beta_param="il-mean", beta_offset=0.0, init_std=(0.4, 0.004))
+    model, _, _ = load_init(cfg, il_checkpoint, torch.device("cpu"))
+    il, _, _ = load_model(il_checkpoint)
+    g = torch.Generator().manual_seed(1)
+    values = torch.randn(5, 10, 7, generator=g) * 5
+    values[..., 0] = torch.randint(0, 4, (5, 10), generator=g).float()
+    mask = torch.rand(5, 10, generator=g) < 0.8
+    with torch.no_grad():
+        expected = torch.minimum(torch.maximum(il(values, mask), il.low), il.high)
+        assert torch.allclose(model.act(values, mask), expected, atol=1e-5)
+        std = model.policy(model.encoder(values, mask)).stddev * (model.high - model.low)
+    # the spread starts where init_std puts it (std at the mean 0.5; the means here are near 0.5)
+    assert torch.allclose(std.mean(0), torch.tensor([0.4, 0.004]), rtol=0.1), std.mean(0)
+
+
 def test_distilled_heads_follow_the_il_head(procedural_store, il_checkpoint):
     reader = ScenarioStore(procedural_store)
     sc = reader.load("train", reader.ids("train"))
@@ -207,10 +223,10 @@ def test_a_ppo_run_writes_its_logs_and_plugs_into_the_evaluator(procedural_store
         assert key in rows[0]
     assert [int(r["updates"]) for r in rows] == [3, 3, 3, 3]  # 48 samples in minibatches of at most 16
     val = list(csv.DictReader((out / "validation.csv").open()))
-    assert [int(r["iteration"]) for r in val] == [2, 4]
+    assert [int(r["iteration"]) for r in val] == [0, 2, 4]  # 0: the initial policy
     config = json.loads((out / "config.json").read_text())
     assert config["policy"] == "ppo" and config["init"] == str(il_checkpoint) and config["code_version"]
-    assert config["config"]["ent_coef"] == 1.0 and config["config"]["value_coef"] == 0.01  # the paper's table
+    assert config["config"]["critic"] == "separate" and config["config"]["beta_param"] == PPOConfig().beta_param
     model, _, ck = load_model(out / "checkpoint")
     assert ck["policy"] == "ppo" and ck["head"] == "policy" and model.head == "policy"
     il, _, _ = load_model(il_checkpoint)
@@ -261,6 +277,7 @@ def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, 
         (tmp_path / "missing", [], "not a checkpoint"),
         (il_checkpoint, ["--num-envs", "1000000000"], "GiB"),
         (il_checkpoint, ["--beta-param", "gauss"], "--beta-param"),
+        (il_checkpoint, ["--beta-param", "il-mean", "--init-heads", "distill"], "nothing to distill"),
         (il_checkpoint, ["--reward-weights", "1,-1"], "needs 4 numbers"),
         (nan, [], "iteration 0: non-finite value loss"),
     )
