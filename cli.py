@@ -332,7 +332,7 @@ def train(
     preset: Annotated[
         str | None, typer.Option(help="Model size for IL (paper, tiny; default paper); PPO: training scale.")
     ] = None,
-    lr: Annotated[float | None, typer.Option(help="Adam learning rate (IL 1e-4, PPO 3e-4).")] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate (IL 1e-4; PPO 3e-5, the paper 3e-4).")] = None,
     epochs: Annotated[
         int | None, typer.Option(min=1, help="IL: passes over the samples (5); PPO: per rollout (1).")
     ] = None,
@@ -373,7 +373,7 @@ def train(
     # PPO
     init: Annotated[Path | None, typer.Option(help="The IL checkpoint PPO starts from.", rich_help_panel=PPO)] = None,
     value_lr: Annotated[
-        float | None, typer.Option(help="The value's learning rate (default: --lr).", rich_help_panel=PPO)
+        float | None, typer.Option(help="The value's learning rate (1e-3).", rich_help_panel=PPO)
     ] = None,
     num_envs: Annotated[
         int | None, typer.Option(min=1, help="Parallel episodes, all processes (tiny 256).", rich_help_panel=PPO)
@@ -391,8 +391,12 @@ def train(
     gae_lambda: Annotated[float, typer.Option(help="GAE lambda.", rich_help_panel=PPO)] = 0.9,
     clip: Annotated[float, typer.Option(help="PPO ratio clipping range.", rich_help_panel=PPO)] = 0.2,
     max_grad_norm: Annotated[float, typer.Option(help="Global gradient-norm clip.", rich_help_panel=PPO)] = 0.5,
-    ent_coef: Annotated[float, typer.Option(help="w_ent (the paper's table: 1).", rich_help_panel=PPO)] = 1.0,
-    value_coef: Annotated[float, typer.Option(help="w_value (the paper's table: 0.01).", rich_help_panel=PPO)] = 0.01,
+    ent_coef: Annotated[
+        float | None, typer.Option(help="w_ent (0.01; the paper's table: 1).", rich_help_panel=PPO)
+    ] = None,
+    value_coef: Annotated[
+        float | None, typer.Option(help="w_value (0.5; the paper's table: 0.01).", rich_help_panel=PPO)
+    ] = None,
     norm_adv: Annotated[bool, typer.Option(help="Normalise advantages per minibatch.", rich_help_panel=PPO)] = True,
     clip_value: Annotated[
         float | None, typer.Option(help="Value-loss clipping range (off).", rich_help_panel=PPO)
@@ -411,11 +415,12 @@ def train(
         str, typer.Option(help="Initial spread (a [m/s²], κ [1/m]) of non-alpha-beta policies.", rich_help_panel=PPO)
     ] = "0.5,0.005",
     beta_param: Annotated[
-        str, typer.Option(help="Beta outputs: alpha-beta (paper), mean-concentration, il-mean.", rich_help_panel=PPO)
-    ] = "alpha-beta",
+        str | None,
+        typer.Option(help="Beta outputs: alpha-beta (paper), mean-concentration, il-mean.", rich_help_panel=PPO),
+    ] = None,
     value_warmup: Annotated[
-        int, typer.Option(min=0, help="Iterations training the value only.", rich_help_panel=PPO)
-    ] = 0,
+        int | None, typer.Option(min=0, help="Iterations training the value only (20).", rich_help_panel=PPO)
+    ] = None,
     critic: Annotated[
         Critic, typer.Option(help="The value's encoder: separate copy, shared or detached.", rich_help_panel=PPO)
     ] = Critic.SEPARATE,

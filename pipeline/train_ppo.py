@@ -119,25 +119,25 @@ class PPOConfig:
     num_envs: int = 256  # environment slots over all processes
     rollout_steps: int = 20  # steps per slot per iteration
     total_steps: int = 2_000_000  # env-steps over all processes
-    lr: float = 3e-4
-    value_lr: float | None = None  # the value head's (and separate critic's) learning rate (None: lr)
+    lr: float = 3e-5  # the policy's (encoder, heads); the paper's 3e-4 moves a precise policy too far (docs/ppo.md)
+    value_lr: float | None = 1e-3  # the value head's and the separate critic's (None: lr)
     epochs: int = 1  # passes over each rollout
     minibatch_size: int = 1280  # samples per optimiser step per process (at most)
     gamma: float = 0.99
     gae_lambda: float = 0.9
     clip: float = 0.2
     max_grad_norm: float = 0.5
-    ent_coef: float = 1.0  # the paper's table: w_ent, w_value = 1, 0.01 (SPEC §5)
-    value_coef: float = 0.01
+    ent_coef: float = 0.01  # the paper's table: w_ent, w_value = 1, 0.01 (SPEC §5); w_ent = 1 drives the Beta
+    value_coef: float = 0.5  # to uniform (docs/ppo.md). w_value only weighs a critic that shares the encoder
     norm_adv: bool = True  # advantages normalised per minibatch
     clip_value: float | None = None  # value-loss clipping range (None: unclipped)
     target_kl: float | None = None  # stop an update once a minibatch's approx-KL exceeds 1.5x this (SB3)
     beta_offset: float = 1.0  # α, β = softplus(·) + beta_offset (1: CaRL; 0: plain softplus)
-    beta_param: str = "alpha-beta"  # or mean-concentration, il-mean (model/network.py BETA_PARAMS)
+    beta_param: str = "il-mean"  # or alpha-beta (the paper), mean-concentration (model/network.py BETA_PARAMS)
     init_heads: HeadInit = HeadInit.FRESH
     distill_steps: int = 300  # init_heads=distill: optimiser steps fitting the policy head to the IL head
     init_std: tuple[float, ...] = (0.5, 0.005)  # mean-concentration, il-mean: the spread κ starts with (a, κ)
-    value_warmup: int = 0  # iterations that train the value head only
+    value_warmup: int = 20  # iterations that train the value only (the policy waits for useful advantages)
     critic: Critic = Critic.SEPARATE  # the value's encoder: shared with the policy, detached from it, or its own copy
     train_agents: Agents = Agents.LOG
     train_idm: IdmMode = IdmMode.WAYMAX

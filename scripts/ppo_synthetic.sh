@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# The PPO experiments of docs/results.md on the synthetic benchmark (data/bench-store, the IL issue's
+# 1,600 / 200 scenarios; make it and the IL runs with `bash scripts/il_synthetic.sh refs il shift`), CPU only.
+# Sections can be run alone: bash scripts/ppo_synthetic.sh [train] [eval] [shift] [report]
+# Every run stops after MAX_MINUTES (default 40) and a re-run resumes it where it stopped (bit for bit).
+set -euo pipefail
+ECD=${ECD:-.venv/bin/ecd}
+S=data/bench-store
+R=runs/bench
+P=runs/ppo
+SEEDS=${SEEDS:-0 1}
+MAX_MINUTES=${MAX_MINUTES:-40}
+STEPS=${*:-train eval shift report}
+mkdir -p $P
+# PPO-bicycle on K = 400 training scenarios (runs/bench/subset-400.json: `ecd sample --k 400 --seed 0`, as in the
+# IL fraction study) from the IL-bicycle checkpoint, ecd's defaults (docs/ppo.md), 2 M env-steps
+train() {  # train OUT SEED [extra train options...]
+  local out=$1 seed=$2; shift 2
+  [ -f $P/$out/summary.json ] && grep -q '"stopped_early": false' $P/$out/summary.json && return 0
+  local resume=; [ -f $P/$out/checkpoint/trainer.pt ] && resume=--resume
+  $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$out \
+      --seed $seed --total-steps 2000000 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu \
+      $resume "$@"
+}
+ev() {  # ev OUT [eval options...]: one evaluation under both protocols
+  local out=$1; shift
+  [ -f $P/$out/summary.json ] || $ECD eval --store $S --split val --device cpu "$@" --out $P/$out
+  [ -f $P/$out-arrival/summary.json ] || $ECD eval --store $S --split val --device cpu "$@" --protocol end-at-arrival \
+      --out $P/$out-arrival
+}
+for step in $STEPS; do case $step in
+train)
+  for s in $SEEDS; do train ppo-s$s $s; done ;;
+eval)  # RUN/checkpoint (the last), both agent settings
+  for s in $SEEDS; do for a in log reactive; do ev eval-ppo-s$s-$a --planner $P/ppo-s$s/checkpoint --agents $a; done; done ;;
+shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents: the same shifts as the IL runs'
+  for s in $SEEDS; do for m in "light 1 4" "heavy 5 20"; do
+    set -- $m
+    ev shift-ppo-s$s-$1 --planner $P/ppo-s$s/checkpoint --agents reactive --shift both --max-xy $2 --max-yaw $3
+  done; done ;;
+report)  # the tables of docs/results.md (both protocols), the robustness comparison and the curves
+  for tail in "" -arrival; do
+    runs=""
+    for a in log reactive; do
+      runs="$runs $R/ref-$a$tail $R/eval-il-bicycle-$a$tail $R/eval-il-waypoints-$a$tail"
+      for s in $SEEDS; do runs="$runs $P/eval-ppo-s$s-$a$tail"; done
+    done
+    $ECD report $runs --baseline il-bicycle:il-bicycle --out $P/report-ppo$tail
+    runs="$R/ref-reactive$tail $R/eval-il-bicycle-reactive$tail $R/shift-light$tail $R/shift-heavy$tail"
+    for s in $SEEDS; do runs="$runs $P/eval-ppo-s$s-reactive$tail $P/shift-ppo-s$s-light$tail $P/shift-ppo-s$s-heavy$tail"; done
+    $ECD report $runs --baseline il-bicycle:il-bicycle --out $P/report-ppo-shift$tail
+  done
+  .venv/bin/python scripts/ppo_robustness.py $R/eval-il-bicycle-reactive $R/shift-heavy \
+      $(for s in $SEEDS; do echo $P/eval-ppo-s$s-reactive $P/shift-ppo-s$s-heavy; done) > $P/robustness.md
+  .venv/bin/python scripts/plot_ppo.py $P/ppo-s* --out docs/img/ppo_curves.png ;;
+*) echo "unknown step $step" >&2; exit 2 ;;
+esac; done
