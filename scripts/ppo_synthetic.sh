@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The PPO experiments of docs/results.md on the synthetic benchmark (data/bench-store, the IL issue's
 # 1,600 / 200 scenarios; make it and the IL runs with `bash scripts/il_synthetic.sh refs il shift`), CPU only.
-# Sections can be run alone: bash scripts/ppo_synthetic.sh [train] [eval] [shift] [report]
+# Sections can be run alone: bash scripts/ppo_synthetic.sh [train] [eval] [shift] [report] [ablation]
 # Every run stops after MAX_MINUTES (default 40) and a re-run resumes it where it stopped (bit for bit).
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
@@ -53,5 +53,31 @@ report)  # the tables of docs/results.md (both protocols), the robustness compar
   .venv/bin/python scripts/ppo_robustness.py $R/eval-il-bicycle-reactive $R/shift-heavy \
       $(for s in $SEEDS; do echo $P/eval-ppo-s$s-reactive $P/shift-ppo-s$s-heavy; done) > $P/robustness.md
   .venv/bin/python scripts/plot_ppo.py $P/ppo-s* --out docs/img/ppo_curves.png ;;
+ablation)  # each option the paper leaves open, one at a time against ecd's defaults, 300 K env-steps (seed 0);
+  # the baseline is ppo-s0's own validation at 300 K steps (the same seed and stream)
+  while read -r name opts; do
+    [ -n "$name" ] || continue
+    ab=abl-$name
+    [ -f $P/$ab/summary.json ] && grep -q '"stopped_early": false' $P/$ab/summary.json && continue
+    resume=; [ -f $P/$ab/checkpoint/trainer.pt ] && resume=--resume
+    # shellcheck disable=SC2086
+    $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$ab \
+        --total-steps 307200 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts
+  done <<'LIST'
+paper --beta-param alpha-beta --critic shared --lr 3e-4 --value-lr 3e-4 --ent-coef 1 --value-coef 0.01 --value-warmup 0
+ent1 --ent-coef 1
+offset0 --beta-offset 0
+shared --critic shared
+detached --critic detached
+no-termination --no-end-on-collision --no-end-on-offroad
+no-adv-norm --no-norm-adv
+clip-value --clip-value 10
+epochs2 --epochs 2
+target-kl --target-kl 0.02
+end-on-arrival --end-on-arrival
+reactive --train-agents reactive
+lr1e-4 --lr 1e-4
+LIST
+  ;;
 *) echo "unknown step $step" >&2; exit 2 ;;
 esac; done

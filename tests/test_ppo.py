@@ -55,7 +55,8 @@ def il_checkpoint(tmp_path_factory):
 def _ppo_args(store, init, out, *extra):
     return ["train", "--policy", "ppo", "--store", str(store), "--init", str(init), "--out", str(out),
             "--num-envs", "6", "--rollout-steps", "8", "--minibatch-size", "16", "--total-steps", "192",
-            "--val-limit", "2", "--val-every", "2", "--checkpoint-every", "1", "--device", "cpu", *extra]  # fmt: skip
+            "--val-limit", "2", "--val-every", "2", "--checkpoint-every", "1", "--value-warmup", "1", "--device", "cpu",
+            *extra]  # fmt: skip
 
 
 # --------------------------------------------------------------------------- returns
@@ -231,8 +232,8 @@ def test_a_ppo_run_writes_its_logs_and_plugs_into_the_evaluator(procedural_store
     assert ck["policy"] == "ppo" and ck["head"] == "policy" and model.head == "policy"
     il, _, _ = load_model(il_checkpoint)
     trained, init = model.state_dict(), il.state_dict()
-    assert torch.equal(trained["il_head.0.weight"], init["il_head.0.weight"])  # IL head frozen
     assert not torch.equal(trained["encoder.query"], init["encoder.query"])  # the encoder trains
+    assert not torch.equal(trained["il_head.0.weight"], init["il_head.0.weight"])  # il-mean: the IL head is the mean
     assert (out / "best" / "config.json").is_file() and (out / "curves.png").is_file()
     res = _ok(["eval", "--store", str(procedural_store), "--planner", str(out / "checkpoint"), "--device", "cpu",
                "--agents", "reactive", "--out", str(tmp_path / "ev")])  # fmt: skip
@@ -305,3 +306,14 @@ def test_two_gloo_processes_end_with_identical_weights(procedural_store, il_chec
     il, _, _ = load_model(il_checkpoint)
     model, _, _ = load_model(run / "checkpoint")
     assert not torch.equal(model.state_dict()["encoder.query"], il.state_dict()["encoder.query"])
+
+
+@pytest.mark.slow
+def test_bench_ppo_prints_a_row_per_env_count(procedural_store):
+    res = _ok(
+        ["bench", "ppo", "--store", str(procedural_store), "--envs", "4,8", "--iterations", "2", "--device", "cpu"]
+    )
+    rows = [line for line in res.output.splitlines() if line.startswith("| 4 |") or line.startswith("| 8 |")]
+    assert len(rows) == 2, res.output
+    cells = [c.strip() for c in rows[1].split("|")[1:-1]]
+    assert all(float(c.replace(",", "")) > 0 for c in cells[1:5]), rows  # four positive rates
