@@ -375,6 +375,9 @@ def train(
     value_lr: Annotated[
         float | None, typer.Option(help="The value's learning rate (1e-3).", rich_help_panel=PPO)
     ] = None,
+    spread_lr: Annotated[
+        float | None, typer.Option(help="il-mean: the spread's learning rate (1e-3).", rich_help_panel=PPO)
+    ] = None,
     num_envs: Annotated[
         int | None, typer.Option(min=1, help="Parallel episodes, all processes (tiny 256).", rich_help_panel=PPO)
     ] = None,

@@ -28,10 +28,7 @@ resumed run ends with the same weights as an uninterrupted one. How long one inv
 from __future__ import annotations
 
 import csv
-import hashlib
-import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,6 +52,15 @@ from pipeline.util.outdir import claim_output_dir
 from pipeline.util.parse import float_list
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.training import (
+    append_csv,
+    best_validation,
+    init_distributed,
+    rng_states,
+    set_rng_states,
+    truncate_csv,
+    weight_digest,
+)
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.protocol import primary
 from sim.shift import ShiftConfig
@@ -140,21 +146,6 @@ class ILConfig:
         return d
 
 
-@dataclass
-class Dist:
-    rank: int
-    world: int
-    device: torch.device
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    def barrier(self) -> None:
-        if self.world > 1:
-            torch.distributed.barrier()
-
-
 def from_options(o: dict) -> tuple[ILConfig, RunControl]:
     """The configuration and run control from `ecd train`'s options (a dict by option name)."""
     weights = tuple(float_list(o["weights"], "--weights")) if o["weights"] else ()
@@ -165,30 +156,6 @@ def from_options(o: dict) -> tuple[ILConfig, RunControl]:
     control = RunControl(o["store"], o["out"], o["split"], o["subset"], o["tokens"], o["resume"], o["device"],
                          o["max_minutes"], o["stop_after_steps"])  # fmt: skip
     return cfg, control
-
-
-def init_distributed(device: str) -> Dist:
-    """One process, or the process group torchrun describes in the environment."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
-        return Dist(0, 1, torch.device(device))
-    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    if device == "cuda":
-        torch.cuda.set_device(local)
-        dev = torch.device("cuda", local)
-    else:
-        dev = torch.device("cpu")
-    if not torch.distributed.is_initialized():
-        torch.distributed.init_process_group(backend="nccl" if device == "cuda" else "gloo")
-    return Dist(rank, world, dev)
-
-
-def weight_digest(model: nn.Module) -> str:
-    h = hashlib.sha256()
-    for k, v in sorted(model.state_dict().items()):
-        h.update(k.encode())
-        h.update(v.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 def lr_at(cfg: ILConfig, step: int, total_steps: int) -> float:
@@ -206,15 +173,6 @@ def weighted_l1(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor)
     """(loss, per-dimension mean |error| (d,)): mean over the batch of Σ_d w_d·|pred_d − target_d|."""
     err = (pred - target).abs()
     return (err * weights).sum(-1).mean(), err.mean(0).detach()
-
-
-def _append_csv(path: Path, rows: list[dict]) -> None:
-    new = not path.is_file()
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        if new:
-            w.writeheader()
-        w.writerows(rows)
 
 
 def _plot(run: Path) -> None:
@@ -254,12 +212,6 @@ def _plot(run: Path) -> None:
 def _arrival_key(row: dict) -> str:
     """The arrival metric a validation row carries: AR[95:75] (full-episode) or AR (end-at-arrival)."""
     return next(m.name for m in (primary(p) for p in Protocol) if m.name in row)
-
-
-def _best_ar(run: Path, metric: str) -> float:
-    """Validation `metric` (the protocol's AR) of RUN/best (-1 if none yet)."""
-    path = run / "best" / "config.json"
-    return float(json.loads(path.read_text())["validation"][metric]) if path.is_file() else -1.0
 
 
 def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: Path, device) -> dict:
@@ -315,10 +267,10 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
         opt.load_state_dict(trainer["optimizer"])
         epoch0, step, samples = int(trainer["epoch"]), int(trainer["step"]), int(trainer["samples"])
         step0_in_epoch = int(trainer.get("epoch_step", 0))
-        _set_rng_states(trainer.get("rng"), dist.device)
+        set_rng_states(trainer.get("rng"), dist.device)
         if dist.main:  # rows written after that checkpoint (a kill during validation) are done again
             for name in ("losses.csv", "validation.csv"):
-                _truncate_csv(out / name, step)
+                truncate_csv(out / name, step)
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
         if not resume:
@@ -379,22 +331,22 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
         epoch_done = not stopped or k + 1 == steps_per_epoch
         done_epochs = epoch + 1 if epoch_done else epoch
         if dist.main:
-            _append_csv(out / "losses.csv", rows)
+            append_csv(out / "losses.csv", rows)
             val = None
             every = max(cfg.val_every, 1)
             due = bool(cfg.val_every) and epoch_done and (done_epochs % every == 0 or done_epochs == cfg.epochs)
             if due or (cfg.val_every and stopped):
-                rng = _rng_states(dist.device)  # validation draws nothing, but keep training's streams exact
+                rng = rng_states(dist.device)  # validation draws nothing, but keep training's streams exact
                 val = _validate(model, layout, cfg, store, dist.device)
-                _set_rng_states(rng, dist.device)
-                _append_csv(out / "validation.csv", [{"epoch": epoch, "step": step, "samples": samples, **val}])
+                set_rng_states(rng, dist.device)
+                append_csv(out / "validation.csv", [{"epoch": epoch, "step": step, "samples": samples, **val}])
             trainer = {"optimizer": opt.state_dict(), "epoch": done_epochs, "epoch_step": 0 if epoch_done else k + 1,
-                       "step": step, "samples": samples, "rng": _rng_states(dist.device)}  # fmt: skip
+                       "step": step, "samples": samples, "rng": rng_states(dist.device)}  # fmt: skip
             info = {"policy": "il", "epoch": done_epochs, "step": step, "samples": samples, "run": str(out),
                     "fingerprint": key}  # fmt: skip
             save_checkpoint(out / "checkpoint", model, layout, info, trainer)
             best = primary(cfg.val_protocol).name
-            if val is not None and val[best] > _best_ar(out, best):  # the best validation AR so far
+            if val is not None and val[best] > best_validation(out, best):  # the best validation AR so far
                 save_checkpoint(out / "best", model, layout, {**info, "validation": val})
             _plot(out)
         dist.barrier()
@@ -414,36 +366,6 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
         write_json_atomic(out / "summary.json", summary)
     dist.barrier()
     return summary
-
-
-def _truncate_csv(path: Path, last_step: int, column: str = "step") -> None:
-    """Keep the rows whose `column` is <= last_step (atomically)."""
-    if not path.is_file():
-        return
-    rows = list(csv.DictReader(path.open()))
-    keep = [r for r in rows if int(r[column]) <= last_step]
-    if len(keep) == len(rows):
-        return
-    with atomic_path(path) as tmp, tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(keep)
-
-
-def _rng_states(device: torch.device) -> dict:
-    """The global torch RNG states (dropout draws from them) as tensors (weights_only-loadable)."""
-    states = {"cpu": torch.get_rng_state()}
-    if device.type == "cuda":
-        states["cuda"] = torch.cuda.get_rng_state(device)
-    return states
-
-
-def _set_rng_states(states: dict | None, device: torch.device) -> None:
-    if not states:
-        return
-    torch.set_rng_state(states["cpu"])
-    if device.type == "cuda" and "cuda" in states:
-        torch.cuda.set_rng_state(states["cuda"], device)
 
 
 def report(out: Path, summary: dict) -> str:

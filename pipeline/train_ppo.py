@@ -64,15 +64,6 @@ from model.tokens import TokenLayout, observe
 from pipeline.evaluate import Setting, run_episodes, summarize
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.tokenise import read_subset
-from pipeline.train_il import (
-    _append_csv,
-    _best_ar,
-    _rng_states,
-    _set_rng_states,
-    _truncate_csv,
-    init_distributed,
-    weight_digest,
-)
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.choices import Critic, HeadInit
 from pipeline.util.errors import InputError
@@ -80,6 +71,15 @@ from pipeline.util.outdir import claim_output_dir
 from pipeline.util.parse import float_list
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.training import (
+    append_csv,
+    best_validation,
+    init_distributed,
+    rng_states,
+    set_rng_states,
+    truncate_csv,
+    weight_digest,
+)
 from sim.bank import ScenarioBank
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.config import RewardConfig, SimConfig
@@ -121,6 +121,7 @@ class PPOConfig:
     total_steps: int = 2_000_000  # env-steps over all processes
     lr: float = 3e-5  # the policy's (encoder, heads); the paper's 3e-4 moves a precise policy too far (docs/ppo.md)
     value_lr: float | None = 1e-3  # the value head's and the separate critic's (None: lr)
+    spread_lr: float | None = 1e-3  # il-mean: the policy head's, which only sets the spread κ (None: lr)
     epochs: int = 1  # passes over each rollout
     minibatch_size: int = 1280  # samples per optimiser step per process (at most)
     gamma: float = 0.99
@@ -174,7 +175,10 @@ class PPOConfig:
             (self.num_envs >= 1, "--num-envs must be >= 1"),
             (self.rollout_steps >= 1, "--rollout-steps must be >= 1"),
             (self.total_steps >= 1, "--total-steps must be >= 1"),
-            (self.lr > 0 and (self.value_lr is None or self.value_lr > 0), "--lr and --value-lr must be > 0"),
+            (
+                self.lr > 0 and min(self.value_lr or 1, self.spread_lr or 1) > 0,
+                "--lr, --value-lr, --spread-lr must be > 0",
+            ),
             (self.epochs >= 1 and self.minibatch_size >= 1, "--epochs and --minibatch-size must be >= 1"),
             (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "--gamma and --gae-lambda must be in [0, 1]"),
             (self.clip > 0 and self.max_grad_norm > 0, "--clip and --max-grad-norm must be > 0"),
@@ -222,7 +226,8 @@ def from_options(o: dict) -> tuple[PPOConfig, PPOControl]:
     w = float_list(o["reward_weights"], "--reward-weights", signed=True)
     if len(w) != 4:
         raise InputError(f"--reward-weights needs 4 numbers (w_s, w_o, w_c, w_w), got {len(w)}")
-    names = ("dynamics", "num_envs", "rollout_steps", "total_steps", "lr", "value_lr", "epochs", "minibatch_size",
+    names = ("dynamics", "num_envs", "rollout_steps", "total_steps", "lr", "value_lr", "spread_lr", "epochs",
+             "minibatch_size",
              "gamma", "gae_lambda", "clip", "max_grad_norm", "ent_coef", "value_coef", "norm_adv", "clip_value",
              "target_kl", "beta_offset", "beta_param", "init_heads", "distill_steps", "value_warmup", "critic",
              "train_agents", "train_idm", "end_on_collision", "end_on_offroad", "end_on_arrival", "seed", "val_every",
@@ -589,6 +594,22 @@ def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: PPOConfig, store: 
 # --------------------------------------------------------------------------- the run
 
 
+def _param_groups(policy: ActorCritic, cfg: PPOConfig) -> list[dict]:
+    """Adam groups: the policy's mean (encoder, IL head or policy head) at lr; the critic at
+    value_lr; with il-mean the policy head, which then only sets the spread, at spread_lr."""
+    model = policy.model
+    critic = list(model.value_head.parameters())
+    if policy.critic_encoder is not None:
+        critic += list(policy.critic_encoder.parameters())
+    spread = list(model.policy_head.parameters()) if cfg.beta_param == "il-mean" else []
+    taken = {id(p) for p in critic + spread}
+    mean = [p for p in policy.parameters() if p.requires_grad and id(p) not in taken]
+    groups = [{"params": mean, "lr": cfg.lr}, {"params": critic, "lr": cfg.value_lr or cfg.lr}]
+    if spread:
+        groups.append({"params": spread, "lr": cfg.spread_lr or cfg.lr})
+    return groups
+
+
 def _last_good(out: Path) -> str:
     path = out / "checkpoint" / "config.json"
     if not path.is_file():
@@ -626,12 +647,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     policy = ActorCritic(model, cfg.critic).to(device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
     params = [p for p in policy.parameters() if p.requires_grad]
-    critic_ids = {id(p) for p in model.value_head.parameters()}
-    if policy.critic_encoder is not None:
-        critic_ids |= {id(p) for p in policy.critic_encoder.parameters()}
-    groups = [{"params": [p for p in params if id(p) not in critic_ids], "lr": cfg.lr},
-              {"params": [p for p in params if id(p) in critic_ids], "lr": cfg.value_lr or cfg.lr}]  # fmt: skip
-    opt = torch.optim.Adam(groups, eps=1e-5)
+    opt = torch.optim.Adam(_param_groups(policy, cfg), eps=1e-5)
     env = TrainingEnvs(bank, envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
     iteration, env_steps = 0, 0
     if control.resume:
@@ -647,10 +663,10 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
             raise InputError(f"{out}: the run was made with {len(ranks)} processes, not {dist.world}")
         mine = ranks[dist.rank]
         env.load_state_dict(mine["env"])
-        _set_rng_states(mine["rng"], device)
+        set_rng_states(mine["rng"], device)
         if dist.main:
             for name in ("iterations.csv", "validation.csv"):
-                _truncate_csv(out / name, iteration, "iteration")
+                truncate_csv(out / name, iteration, "iteration")
     if dist.main and not control.resume:
         out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(out / "config.json", {
@@ -673,11 +689,11 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     buf_unit = torch.zeros(t_steps, envs, d, device=device)
     buf_logp, buf_value, buf_reward, buf_done = (torch.zeros(t_steps, envs, device=device) for _ in range(4))
     if dist.main and cfg.val_every and iteration == 0:  # where PPO starts from, for the curves and RUN/best
-        rng = _rng_states(device)
+        rng = rng_states(device)
         val = _validate(model, layout, cfg, store, device)
-        _set_rng_states(rng, device)
-        _truncate_csv(out / "validation.csv", -1, "iteration")
-        _append_csv(out / "validation.csv", [{"iteration": 0, "env_steps": 0, **val}])
+        set_rng_states(rng, device)
+        truncate_csv(out / "validation.csv", -1, "iteration")
+        append_csv(out / "validation.csv", [{"iteration": 0, "env_steps": 0, **val}])
         info = {"policy": "ppo", "iteration": 0, "env_steps": 0, "run": str(out), "fingerprint": key}
         save_checkpoint(out / "best", model, layout, {**info, "validation": val})
     dist.barrier()
@@ -795,24 +811,24 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         stopped = over and not last_iteration
         save = last_iteration or over or iteration % cfg.checkpoint_every == 0
         # every rank's trainer state (its envs, its stream, its RNG) goes into rank 0's checkpoint
-        mine = {"env": env.state_dict(), "rng": _rng_states(device)} if save else None
+        mine = {"env": env.state_dict(), "rng": rng_states(device)} if save else None
         ranks = [mine]
         if save and dist.world > 1:
             ranks = [None] * dist.world
             torch.distributed.all_gather_object(ranks, mine)
         if dist.main:
-            _append_csv(out / "iterations.csv", [row])
+            append_csv(out / "iterations.csv", [row])
             board.log(row, env_steps, "train")
             if progress:
                 ret = f"{row['return']:.2f}" if n_ep else "-"
                 progress(f"train ppo ({cfg.preset}) return {ret}", min(env_steps, cfg.total_steps), cfg.total_steps)
             val = None
             if cfg.val_every and (iteration % cfg.val_every == 0 or last_iteration):
-                rng = _rng_states(device)
+                rng = rng_states(device)
                 val = _validate(model, layout, cfg, store, device)
-                _set_rng_states(rng, device)
+                set_rng_states(rng, device)
                 vrow = {"iteration": iteration, "env_steps": env_steps, **val}
-                _append_csv(out / "validation.csv", [vrow])
+                append_csv(out / "validation.csv", [vrow])
                 board.log(vrow, env_steps, "validation")
             info = {
                 "policy": "ppo",
@@ -825,7 +841,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                 trainer = {"optimizer": opt.state_dict(), "iteration": iteration, "env_steps": env_steps,
                            "ranks": ranks, "critic": policy.critic_state()}  # fmt: skip
                 save_checkpoint(out / "checkpoint", model, layout, info, trainer)
-            if val is not None and val[best_metric] > _best_ar(out, best_metric):
+            if val is not None and val[best_metric] > best_validation(out, best_metric):
                 save_checkpoint(out / "best", model, layout, {**info, "validation": val})
             if save:
                 _plot(out)
