@@ -7,8 +7,9 @@ Each N runs in a fresh subprocess (peak memory belongs to it alone). In it:
   model from --init, or an untrained one of the preset's size) on the store's split as the bank,
   `iterations` iterations without validation; the first is a warm-up and is not counted. The
   rates are the run's own iterations.csv columns (rollout, update, end to end).
-Peak memory: max RSS above the process after loading (CPU) or torch's peak allocation (CUDA);
-the growth per added env is the slope between consecutive N.
+Peak memory: max RSS of the PPO run above the process before it (CPU; the simulator alone is
+measured after it) or torch's peak allocation (CUDA); the growth per added env is the slope
+between consecutive N.
 """
 
 from __future__ import annotations
@@ -49,7 +50,6 @@ def run_case(case: Case) -> dict:
     from pipeline.train_ppo import PRESETS, PPOControl, preset_config
     from pipeline.train_ppo import run as train
 
-    sim = sim_case(SimCase(case.store, case.split, case.envs, case.agents, 128, 512, case.device, repeats=1))
     with tempfile.TemporaryDirectory() as tmp:
         init = Path(case.init) if case.init else Path(tmp) / "init"
         if not case.init:
@@ -66,6 +66,8 @@ def run_case(case: Case) -> dict:
         train(cfg, PPOControl(Path(case.store), out, init, split=case.split, device=case.device))
         rows = list(csv.DictReader((out / "iterations.csv").open()))[1:]  # the first is a warm-up
         peak = _peak_mb(case.device) - (0 if case.device == "cuda" else base)
+    sim = sim_case(SimCase(case.store, case.split, case.envs, case.agents, 128, 512, case.device, repeats=1))  # after:
+    # its own peak would hide PPO's (max RSS only grows)
     mean = lambda k: len(rows) / sum(1.0 / float(r[k]) for r in rows)  # noqa: E731  (harmonic: time-weighted)
     return {**asdict(case), "sim_steps_per_s": sim["scenario_steps_per_s"], "rollout_steps_per_s": mean("sps_rollout"),
             "update_steps_per_s": mean("sps_update"), "steps_per_s": mean("sps"),
