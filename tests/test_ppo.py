@@ -213,6 +213,7 @@ def test_distilled_heads_follow_the_il_head(procedural_store, il_checkpoint):
 # --------------------------------------------------------------------------- the run
 
 
+@pytest.mark.slow
 def test_a_ppo_run_writes_its_logs_and_plugs_into_the_evaluator(procedural_store, il_checkpoint, tmp_path):
     out = tmp_path / "ppo"
     res = _ok(_ppo_args(procedural_store, il_checkpoint, out))
@@ -244,6 +245,7 @@ def _strip(path):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(path.open())]
 
 
+@pytest.mark.slow
 def test_resume_continues_bit_for_bit(procedural_store, il_checkpoint, tmp_path):
     extra = ["--train-agents", "reactive", "--val-every", "0"]
     _ok(_ppo_args(procedural_store, il_checkpoint, tmp_path / "straight", *extra))
