@@ -2,14 +2,16 @@
 
 The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5):
 
-1. Start from an IL checkpoint: its encoder (and token layout); fresh policy and value heads, or
-   heads distilled from the checkpoint's IL head (`init_heads`). Dropout is off throughout (a
-   PPO ratio needs the same network at rollout and update).
+1. Start from an IL checkpoint: its encoder and token layout, and (`beta_param` il-mean, the
+   default) its IL head as the Beta policy's mean, so PPO starts where IL is; or a fresh (or
+   distilled, `init_heads`) policy head (alpha-beta: the paper). The value has its own copy of
+   the encoder (`critic`). Dropout is off throughout (a PPO ratio needs the same network at
+   rollout and update). docs/ppo.md gives the reasons for every default.
 2. The K training scenarios of the subset manifest become a `ScenarioBank` (sim/bank.py). N
    environment slots run in one batched `Simulator`; a slot whose episode ends draws its next
    scenario from the K (a seeded stream of shuffled passes over them) and restarts alone.
-3. Rollout: `rollout_steps` steps of every slot. Per step: tokens of the N states, one encoder
-   pass, Beta(α, β) per action dimension on [0, 1] (α, β = softplus(·) + beta_offset), a sample
+3. Rollout: `rollout_steps` steps of every slot. Per step: tokens of the N states, the encoder
+   passes, Beta(α, β) per action dimension on [0, 1] (model/network.py BETA_PARAMS), a sample
    mapped to the action bounds, a simulator step, the reward of SPEC §2 (sim/config.py).
    An episode ends at t = 90 (a time limit: truncation), at the first collision or offroad when
    `end_on_collision`/`end_on_offroad` (terminal), or at arrival when `end_on_arrival` (treated
@@ -19,11 +21,13 @@ The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5):
 5. Update: `epochs` passes over the N·rollout_steps samples in minibatches of at most
    `minibatch_size`: clipped surrogate, value loss (optionally clipped), entropy bonus,
    loss = L_pg + ent_coef·(−entropy) + value_coef·L_value (the paper's table gives
-   w_ent, w_value = 1, 0.01; SPEC §5), global gradient-norm clipping, Adam; an optional
-   target-KL stop of the epoch loop. The first `value_warmup` iterations train the value only.
+   w_ent, w_value = 1, 0.01; SPEC §5), global gradient-norm clipping, Adam (the policy's mean at
+   lr, the critic at value_lr, il-mean's spread at spread_lr); an optional target-KL stop. The
+   first `value_warmup` iterations train the value only.
 
 Everything runs on the simulator's device as batched tensors: no per-environment Python, no
-numpy round trips (one host sync per step: did any episode end, is the reward finite).
+numpy round trips (one host sync per step: did any episode end; one per iteration: is every
+reward finite).
 
 Multi-process (torchrun, DDP): each rank simulates num_envs / world slots with its own scenario
 stream, gradients are averaged, rank 0 logs (statistics summed over ranks) and validates.
