@@ -54,6 +54,8 @@ def _strip_roadgraph(sc: Scenario) -> Scenario:
 
 
 class ScenarioBank:
+    """The simulator of K scenarios whose rows N environment slots gather (module docstring)."""
+
     def __init__(self, scenario: Scenario, config: SimConfig) -> None:
         self.source = Simulator(scenario, config)
         self.source.scenario = _strip_roadgraph(self.source.scenario)
