@@ -178,6 +178,28 @@ def run_episodes(
     return pa.table(cols)
 
 
+def validate(
+    model,
+    layout,
+    store: Path,
+    split: str,
+    limit: int | None,
+    agents: Agents,
+    idm: IdmMode,
+    protocol: Protocol,
+    device,
+    name: str,
+) -> dict:
+    """A trainer's closed-loop validation: the model's acting head on the first `limit` scenarios
+    of `split` (all when None), unshifted; the protocol's metrics rounded to 4 digits, episodes."""
+    reader = ScenarioStore(store)
+    ids = reader.ids(split)
+    ids = ids[:limit] if limit else ids
+    table = run_episodes(reader, split, ids, LearnedPlanner(model, layout, name), Setting(agents, ShiftConfig()), 64,
+                         str(device), idm=IdmMode(idm).params(), protocol=protocol)  # fmt: skip
+    return {m: round(e.value, 4) for m, e in summarize(table, protocol).items()} | {"episodes": table.num_rows}
+
+
 def table_protocol(episodes: pa.Table, where: object = "episodes") -> Protocol:
     """The one protocol of an episodes table (tables written before protocols existed: end-at-arrival)."""
     if "protocol" not in episodes.column_names:

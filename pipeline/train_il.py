@@ -27,7 +27,6 @@ resumed run ends with the same weights as an uninterrupted one. How long one inv
 
 from __future__ import annotations
 
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -39,10 +38,8 @@ from torch import nn
 
 from model.checkpoint import load_model, load_trainer, save_checkpoint
 from model.network import PRESETS, EasyChauffeur, compact
-from model.planner import LearnedPlanner
-from model.tokens import TokenLayout
-from pipeline.evaluate import Setting, run_episodes, summarize
-from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.evaluate import validate
+from pipeline.store.loader import store_hash
 from pipeline.tokenise import TokeniseConfig, load_shards, read_manifest
 from pipeline.tokenise import run as tokenise
 from pipeline.util.atomic import atomic_path, write_json_atomic
@@ -54,8 +51,10 @@ from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.training import (
     append_csv,
+    arrival_key,
     best_validation,
     init_distributed,
+    read_rows,
     rng_states,
     set_rng_states,
     truncate_csv,
@@ -63,7 +62,6 @@ from pipeline.util.training import (
 )
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.protocol import primary
-from sim.shift import ShiftConfig
 
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
 
@@ -179,8 +177,7 @@ def _plot(run: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    losses = list(csv.DictReader((run / "losses.csv").open())) if (run / "losses.csv").is_file() else []
-    val = list(csv.DictReader((run / "validation.csv").open())) if (run / "validation.csv").is_file() else []
+    losses, val = read_rows(run / "losses.csv"), read_rows(run / "validation.csv")
     fig = Figure(figsize=(10, 3.4), constrained_layout=True)
     FigureCanvasAgg(fig)
     a, b = fig.subplots(1, 2)
@@ -198,7 +195,7 @@ def _plot(run: Path) -> None:
     a.grid(alpha=0.3)
     if val:
         x = [int(r["samples"]) for r in val]
-        arrival = _arrival_key(val[0])
+        arrival = arrival_key(val[0])
         for m, c in ((arrival, "#2ca02c"), ("OR", "#d62728"), ("CR", "#9467bd")):
             b.plot(x, [float(r[m]) for r in val], marker="o", ms=3, color=c, label=m)
         b.legend(fontsize=8)
@@ -207,24 +204,6 @@ def _plot(run: Path) -> None:
     b.grid(alpha=0.3)
     with atomic_path(run / "curves.png") as tmp:
         fig.savefig(tmp, format="png", dpi=110)
-
-
-def _arrival_key(row: dict) -> str:
-    """The arrival metric a validation row carries: AR[95:75] (full-episode) or AR (end-at-arrival)."""
-    return next(m.name for m in (primary(p) for p in Protocol) if m.name in row)
-
-
-def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: ILConfig, store: Path, device) -> dict:
-    reader = ScenarioStore(store)
-    ids = reader.ids(cfg.val_split)
-    ids = ids[: cfg.val_limit] if cfg.val_limit else ids
-    planner = LearnedPlanner(model, layout, "il")
-    setting = Setting(cfg.val_agents, ShiftConfig())
-    table = run_episodes(
-        reader, cfg.val_split, ids, planner, setting, 64, str(device), idm=IdmMode(cfg.val_idm).params(),
-        protocol=cfg.val_protocol,
-    )  # fmt: skip
-    return {m: round(e.value, 4) for m, e in summarize(table, cfg.val_protocol).items()} | {"episodes": table.num_rows}
 
 
 def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) -> dict:
@@ -337,7 +316,8 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
             due = bool(cfg.val_every) and epoch_done and (done_epochs % every == 0 or done_epochs == cfg.epochs)
             if due or (cfg.val_every and stopped):
                 rng = rng_states(dist.device)  # validation draws nothing, but keep training's streams exact
-                val = _validate(model, layout, cfg, store, dist.device)
+                val = validate(model, layout, store, cfg.val_split, cfg.val_limit, cfg.val_agents, cfg.val_idm,
+                               cfg.val_protocol, dist.device, "il")  # fmt: skip
                 set_rng_states(rng, dist.device)
                 append_csv(out / "validation.csv", [{"epoch": epoch, "step": step, "samples": samples, **val}])
             trainer = {"optimizer": opt.state_dict(), "epoch": done_epochs, "epoch_step": 0 if epoch_done else k + 1,
@@ -361,8 +341,8 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
     summary = {"epochs": done_epochs, "steps": step, "samples": samples, "seconds": seconds,
                "stopped_early": stopped, "weights_sha256": digest}  # fmt: skip
     if dist.main:
-        if (out / "validation.csv").is_file():
-            summary["validation"] = list(csv.DictReader((out / "validation.csv").open()))[-1]
+        if rows := read_rows(out / "validation.csv"):
+            summary["validation"] = rows[-1]
         write_json_atomic(out / "summary.json", summary)
     dist.barrier()
     return summary
@@ -370,7 +350,7 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
 
 def report(out: Path, summary: dict) -> str:
     val = summary.get("validation")
-    arrival = _arrival_key(val) if val else "AR"
+    arrival = arrival_key(val) if val else "AR"
     tail = (f"; validation {arrival} {float(val[arrival]):.1f} %, OR {float(val['OR']):.1f} %, "
             f"CR {float(val['CR']):.1f} %" if val else "")  # fmt: skip
     return f"{out}: {summary['steps']} steps, {summary['samples']} samples in {summary['seconds']:.0f} s{tail}"

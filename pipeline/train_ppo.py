@@ -52,7 +52,6 @@ its trainer state.
 from __future__ import annotations
 
 import copy
-import csv
 import math
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -63,9 +62,8 @@ from torch import nn
 
 from model.checkpoint import load_model, load_trainer, read_config, save_checkpoint
 from model.network import BETA_PARAMS, EasyChauffeur, compact
-from model.planner import LearnedPlanner
 from model.tokens import TokenLayout, observe
-from pipeline.evaluate import Setting, run_episodes, summarize
+from pipeline.evaluate import validate
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.tokenise import read_subset
 from pipeline.util.atomic import atomic_path, write_json_atomic
@@ -77,8 +75,10 @@ from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.training import (
     append_csv,
+    arrival_key,
     best_validation,
     init_distributed,
+    read_rows,
     rng_states,
     set_rng_states,
     truncate_csv,
@@ -90,7 +90,6 @@ from sim.config import RewardConfig, SimConfig
 from sim.env import SimState, Simulator
 from sim.protocol import metrics, primary
 from sim.rollout import episode_flags
-from sim.shift import ShiftConfig
 
 UNIT_EPS = 1e-6  # Beta samples are kept inside [eps, 1 - eps] (the density may diverge at 0 and 1)
 
@@ -316,9 +315,9 @@ class TrainingEnvs:
                 values, mask = _observe(self.sim, state, self.layout)
                 final_tokens = (values[trunc], mask[trunc])
             nxt = self.stream.next(slots.numel()).to(slots.device)
-            self.bank.assign(self.sim, slots, nxt)
+            fresh = self.bank.assign(self.sim, slots, nxt).reset()
             self.slot_scenario = self.slot_scenario.index_copy(0, slots, nxt)
-            state = tree_put(state, slots, self.bank.simulator(nxt).reset())
+            state = tree_put(state, slots, fresh)
         self.state = state
         return EnvStep(reward, ended, truncated, final_tokens, finished)
 
@@ -493,17 +492,7 @@ def load_init(cfg: PPOConfig, init: Path, device) -> tuple[EasyChauffeur, TokenL
 def _memory_check(bank: ScenarioBank, envs: int, cfg: PPOConfig, layout: TokenLayout, device) -> dict:
     """Bytes one slot needs (its simulator rows, its rollout buffer, activations) against what
     the device has free; refuses a --num-envs that cannot fit."""
-    per_row = 0
-    for name, value in vars(bank.source).items():
-        if name in ("config", "batch", "slots", "bidx"):
-            continue
-        stack = [value]
-        while stack:
-            v = stack.pop()
-            if isinstance(v, torch.Tensor):
-                per_row += v.element_size() * v.numel() // max(bank.size, 1)
-            elif hasattr(v, "__dataclass_fields__"):
-                stack.extend(getattr(v, f) for f in v.__dataclass_fields__)
+    per_row = bank.bytes_per_scenario()
     tokens = layout.num_tokens
     buffer = cfg.rollout_steps * (tokens * 8 * 4 + 64)  # tokens, mask, actions, log-probs, values, rewards
     activations = tokens * 1024 * 4 * 6  # encoder activations of one observation (rollout forward)
@@ -534,8 +523,7 @@ def _plot(run: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    rows = list(csv.DictReader((run / "iterations.csv").open())) if (run / "iterations.csv").is_file() else []
-    val = list(csv.DictReader((run / "validation.csv").open())) if (run / "validation.csv").is_file() else []
+    rows, val = read_rows(run / "iterations.csv"), read_rows(run / "validation.csv")
     fig = Figure(figsize=(10, 3.4), constrained_layout=True)
     FigureCanvasAgg(fig)
     a, b = fig.subplots(1, 2)
@@ -546,13 +534,11 @@ def _plot(run: Path) -> None:
     a.set_ylabel("episode return (training)")
     a.grid(alpha=0.3)
     if done:
-        key = primary(
-            Protocol.END_AT_ARRIVAL if "AR" in done[0] and "AR[95:75]" not in done[0] else Protocol.FULL_EPISODE
-        )
-        b.plot([int(r["env_steps"]) for r in done], [float(r[key.name]) for r in done], lw=1, color="#9ecae1",
-               label=f"training {key.name}")  # fmt: skip
+        key = arrival_key(done[0])
+        b.plot([int(r["env_steps"]) for r in done], [float(r[key]) for r in done], lw=1, color="#9ecae1",
+               label=f"training {key}")  # fmt: skip
     if val:
-        key = primary(Protocol.FULL_EPISODE).name if "AR[95:75]" in val[0] else "AR"
+        key = arrival_key(val[0])
         b.plot([int(r["env_steps"]) for r in val], [float(r[key]) for r in val], marker="o", ms=3, color="#2ca02c",
                label=f"validation {key}")  # fmt: skip
     b.set_xlabel("env-steps")
@@ -583,16 +569,6 @@ class _Board:
             if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
                 self.writer.add_scalar(f"{prefix}/{k}", v, step)
         self.writer.flush()
-
-
-def _validate(model: EasyChauffeur, layout: TokenLayout, cfg: PPOConfig, store: Path, device) -> dict:
-    reader = ScenarioStore(store)
-    ids = reader.ids(cfg.val_split)
-    ids = ids[: cfg.val_limit] if cfg.val_limit else ids
-    planner = LearnedPlanner(model, layout, "ppo")
-    table = run_episodes(reader, cfg.val_split, ids, planner, Setting(cfg.val_agents, ShiftConfig()), 64, str(device),
-                         idm=cfg.val_idm.params(), protocol=cfg.val_protocol)  # fmt: skip
-    return {m: round(e.value, 4) for m, e in summarize(table, cfg.val_protocol).items()} | {"episodes": table.num_rows}
 
 
 # --------------------------------------------------------------------------- the run
@@ -694,7 +670,8 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     buf_logp, buf_value, buf_reward, buf_done = (torch.zeros(t_steps, envs, device=device) for _ in range(4))
     if dist.main and cfg.val_every and iteration == 0:  # where PPO starts from, for the curves and RUN/best
         rng = rng_states(device)
-        val = _validate(model, layout, cfg, store, device)
+        val = validate(model, layout, store, cfg.val_split, cfg.val_limit, cfg.val_agents, cfg.val_idm,
+                       cfg.val_protocol, device, "ppo")  # fmt: skip
         set_rng_states(rng, device)
         truncate_csv(out / "validation.csv", -1, "iteration")
         append_csv(out / "validation.csv", [{"iteration": 0, "env_steps": 0, **val}])
@@ -829,7 +806,8 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
             val = None
             if cfg.val_every and (iteration % cfg.val_every == 0 or last_iteration):
                 rng = rng_states(device)
-                val = _validate(model, layout, cfg, store, device)
+                val = validate(model, layout, store, cfg.val_split, cfg.val_limit, cfg.val_agents, cfg.val_idm,
+                       cfg.val_protocol, device, "ppo")  # fmt: skip
                 set_rng_states(rng, device)
                 vrow = {"iteration": iteration, "env_steps": env_steps, **val}
                 append_csv(out / "validation.csv", [vrow])
@@ -860,10 +838,8 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     summary = {"iterations": iteration, "env_steps": env_steps, "seconds": round(time.perf_counter() - start, 2),
                "stopped_early": stopped, "weights_sha256": digest}  # fmt: skip
     if dist.main:
-        if (out / "validation.csv").is_file():
-            rows = list(csv.DictReader((out / "validation.csv").open()))
-            if rows:
-                summary["validation"] = rows[-1]
+        if rows := read_rows(out / "validation.csv"):
+            summary["validation"] = rows[-1]
         write_json_atomic(out / "summary.json", summary)
     dist.barrier()
     return summary
@@ -873,7 +849,7 @@ def report(out: Path, summary: dict) -> str:
     val = summary.get("validation")
     tail = ""
     if val:
-        arrival = "AR[95:75]" if "AR[95:75]" in val else "AR"
+        arrival = arrival_key(val)
         tail = (f"; validation {arrival} {float(val[arrival]):.1f} %, OR {float(val['OR']):.1f} %, "
                 f"CR {float(val['CR']):.1f} %")  # fmt: skip
     steps = f"{summary['iterations']} iterations, {summary['env_steps']} env-steps"

@@ -8,7 +8,8 @@ scenarios, then
   bank's row index[i] (a gather, no re-derivation);
 - `assign(sim, slots, index)` loads bank rows `index` (M,) into slots `slots` (M,) of such a
   simulator in place, so a slot whose episode ended gets its next scenario at a cost that grows
-  with M, not with N or K. Reset the slots afterwards (`sim.reset(state, mask)`).
+  with M, not with N or K. It returns the M-slot simulator it copied from: reset that and put its
+  state into the slots (or `sim.reset(state, mask)`, which resets all N).
 
 Slots share the bank's padding (object slots A, road-edge points, route segments), so they mix
 freely. The bank drops the raw roadgraph samples after deriving the road edges from them: the
@@ -84,17 +85,26 @@ class ScenarioBank:
         sim.scenario = replace(sim.scenario, scenario_id=tuple(self.ids[i] for i in index.tolist()))
         return sim
 
-    def assign(self, sim: Simulator, slots: torch.Tensor, index: torch.Tensor) -> None:
-        """Slots `slots` (M,) of `sim` (made by `simulator`) now hold bank scenarios `index` (M,)."""
+    def assign(self, sim: Simulator, slots: torch.Tensor, index: torch.Tensor) -> Simulator:
+        """Slots `slots` (M,) of `sim` (made by `simulator`) now hold bank scenarios `index` (M,).
+        Returns the M-slot simulator of those scenarios the rows were copied from (to reset them)."""
+        sub = self.simulator(index)
         if slots.numel() == 0:
-            return
-        slots, index = slots.to(self.source.bidx.device), index.to(self.source.bidx.device)
-        for name, value in vars(self.source).items():
+            return sub
+        slots = slots.to(self.source.bidx.device)
+        for name in vars(self.source):
             if name in _NOT_PER_SCENARIO:
                 continue
-            for src, dst in zip(_leaves(value), _leaves(getattr(sim, name)), strict=True):
-                dst.index_copy_(0, slots, src.index_select(0, index))
+            for src, dst in zip(_leaves(getattr(sub, name)), _leaves(getattr(sim, name)), strict=True):
+                dst.index_copy_(0, slots, src)
         ids = list(sim.scenario.scenario_id)
-        for s, i in zip(slots.tolist(), index.tolist(), strict=True):
-            ids[s] = self.ids[i]
+        for s, sid in zip(slots.tolist(), sub.scenario.scenario_id, strict=True):
+            ids[s] = sid
         sim.scenario = replace(sim.scenario, scenario_id=tuple(ids))
+        return sub
+
+    def bytes_per_scenario(self) -> int:
+        """Bytes of one scenario's rows in the simulator's per-scenario tensors."""
+        total = sum(t.element_size() * t.numel() for name, v in vars(self.source).items()
+                    if name not in _NOT_PER_SCENARIO for t in _leaves(v))  # fmt: skip
+        return total // max(self.size, 1)

@@ -15,16 +15,14 @@ between consecutive N.
 from __future__ import annotations
 
 import csv
-import json
 import platform
-import subprocess
-import sys
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 
+from pipeline.bench import in_subprocess
 from pipeline.ingest import ensure_store
 
 
@@ -75,17 +73,6 @@ def run_case(case: Case) -> dict:
             "threads": torch.get_num_threads()}  # fmt: skip
 
 
-def _in_subprocess(case: Case) -> dict:
-    code = (
-        "import json, sys; from pipeline.bench.ppo import Case, run_case; "
-        "print(json.dumps(run_case(Case(**json.loads(sys.argv[1])))))"
-    )
-    out = subprocess.run([sys.executable, "-c", code, json.dumps(asdict(case))], capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(f"benchmark case {case} failed:\n{out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 @dataclass(frozen=True)
 class BenchPPOConfig:
     store: Path
@@ -101,8 +88,10 @@ class BenchPPOConfig:
 def run(cfg: BenchPPOConfig) -> str:
     """The benchmark's Markdown table."""
     ensure_store(cfg.store)
-    rows = [_in_subprocess(Case(str(cfg.store), cfg.split, n, cfg.preset, cfg.agents, cfg.device, cfg.iterations,
-                                str(cfg.init) if cfg.init else None)) for n in cfg.envs]  # fmt: skip
+    init = str(cfg.init) if cfg.init else None
+    cases = [Case(str(cfg.store), cfg.split, n, cfg.preset, cfg.agents, cfg.device, cfg.iterations, init)
+             for n in cfg.envs]  # fmt: skip
+    rows = [in_subprocess("pipeline.bench.ppo", case) for case in cases]
     cpu = platform.processor() or platform.machine()
     r0 = rows[0]
     lines = [

@@ -9,17 +9,15 @@ then times reset + 80 steps of the bicycle expert with every SDC metric computed
 
 from __future__ import annotations
 
-import json
 import platform
 import resource
-import subprocess
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
 
+from pipeline.bench import in_subprocess
 from pipeline.ingest import ensure_store
 
 
@@ -89,17 +87,6 @@ def run_case(case: Case) -> dict:
     }
 
 
-def _in_subprocess(case: Case) -> dict:
-    code = (
-        "import json, sys; from pipeline.bench.sim import Case, run_case; "
-        "print(json.dumps(run_case(Case(**json.loads(sys.argv[1])))))"
-    )
-    out = subprocess.run([sys.executable, "-c", code, json.dumps(asdict(case))], capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError(f"benchmark case {case} failed:\n{out.stderr[-2000:]}")
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
 def run_bench(
     store: Path,
     split: str,
@@ -115,7 +102,9 @@ def run_bench(
         for s in slots:
             for k in edge_caches:
                 for b in batches:
-                    rows.append(_in_subprocess(Case(str(store), split, b, a, s, k, device, idm=idm)))
+                    rows.append(
+                        in_subprocess("pipeline.bench.sim", Case(str(store), split, b, a, s, k, device, idm=idm))
+                    )
     cpu = platform.processor() or platform.machine()
     lines = [
         f"ecd bench sim: {store} split={split}, device={device} ({cpu}, {rows[0]['threads']} torch threads)",

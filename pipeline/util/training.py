@@ -1,5 +1,5 @@
 """What both trainers (IL, PPO) share: the process group, weight digests, CSV logs, RNG states,
-RUN/best's metric."""
+RUN/best's metric and which arrival metric a validation row carries."""
 
 from __future__ import annotations
 
@@ -14,6 +14,8 @@ import torch
 from torch import nn
 
 from pipeline.util.atomic import atomic_path
+from sim.choices import Protocol
+from sim.protocol import primary
 
 
 @dataclass
@@ -98,3 +100,13 @@ def set_rng_states(states: dict | None, device: torch.device) -> None:
     torch.set_rng_state(states["cpu"])
     if device.type == "cuda" and "cuda" in states:
         torch.cuda.set_rng_state(states["cuda"], device)
+
+
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a CSV log (none if it does not exist yet)."""
+    return list(csv.DictReader(path.open())) if path.is_file() else []
+
+
+def arrival_key(row: dict) -> str:
+    """The arrival metric a validation row carries: AR[95:75] (full-episode) or AR (end-at-arrival)."""
+    return next(m.name for m in (primary(p) for p in Protocol) if m.name in row)
