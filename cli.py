@@ -28,7 +28,7 @@ from pipeline.util.defaults import (
 from pipeline.util.device import Device, resolve_device
 from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.womd.tfrecord import Compression
-from sim.choices import Agents, Dynamics, IdmMode, Protocol, ShiftMode
+from sim.choices import Agents, Dynamics, IdmMode, ProgressForm, Protocol, ShiftMode
 from sim.errors import UserError
 
 
@@ -264,6 +264,9 @@ def eval_command(
     sweep_xy: Annotated[str, typer.Option(help="--sweep: max xy values [m].")] = ",".join(map(str, DEFAULT_SWEEP_XY)),
     sweep_yaw: Annotated[str, typer.Option(help="--sweep: max yaw [deg].")] = ",".join(map(str, DEFAULT_SWEEP_YAW)),
     limit: Annotated[int | None, typer.Option(min=1, help="Only the split's first N scenarios.")] = None,
+    subset: Annotated[
+        Path | None, typer.Option(help="A subset manifest: only its scenarios (e.g. PPO's training K).")
+    ] = None,
     batch: Annotated[int, typer.Option(min=1, help="Scenarios simulated together.")] = 64,
     device: DeviceOpt = Device.AUTO,
     out: Annotated[Path, typer.Option(help="Output directory (resumes with the same arguments).")] = Path("runs/eval"),
@@ -274,7 +277,7 @@ def eval_command(
     cfg = stage.EvalConfig(
         store, out, split, tuple(split_list(planner)), dynamics, agents, shift, max_xy, max_yaw, seed, sweep,
         tuple(float_list(sweep_xy, "--sweep-xy")), tuple(float_list(sweep_yaw, "--sweep-yaw")), limit, batch,
-        resolve_device(device), idm, protocol,
+        resolve_device(device), idm, protocol, subset,
     )  # fmt: skip
     with _Bars() as bars:
         rows = stage.run(cfg, bars)
@@ -444,6 +447,22 @@ def train(
     speed_scale: Annotated[
         float, typer.Option(help="R_speed = 1 - min(|dv| / this, 1) [m/s].", rich_help_panel=PPO)
     ] = 5.0,
+    progress_weight: Annotated[
+        float,
+        typer.Option(
+            help="w_progress of the arrival-aligned progress term (0: off; sim/config.py).", rich_help_panel=PPO
+        ),
+    ] = 0.0,
+    progress_cap: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Progress beyond this earns nothing.", rich_help_panel=PPO)
+    ] = 0.95,
+    progress_form: Annotated[
+        ProgressForm,
+        typer.Option(help="linear: capped progress; levels: the AR[95:75] levels passed.", rich_help_panel=PPO),
+    ] = ProgressForm.LINEAR,
+    progress_forfeit: Annotated[
+        bool, typer.Option(help="The first offroad or collision forfeits the progress earned.", rich_help_panel=PPO)
+    ] = True,
     checkpoint_every: Annotated[
         int, typer.Option(min=1, help="Iterations between checkpoints.", rich_help_panel=PPO)
     ] = 10,
@@ -569,13 +588,14 @@ def bench_ppo(
     agents: AgentsOpt = Agents.LOG,
     iterations: Annotated[int, typer.Option(min=2, help="Iterations per N (the first is a warm-up).")] = 4,
     init: Annotated[Path | None, typer.Option(help="IL checkpoint (default: an untrained model).")] = None,
+    slots: Annotated[str, typer.Option(help="Object-slot counts of the memory table.")] = "32,64,128,256",
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """PPO env-steps/s end to end (rollout + update) next to the simulator alone, per env count."""
     from pipeline.bench import ppo as stage
 
     cfg = stage.BenchPPOConfig(store, split, tuple(int_list(envs, "--envs")), preset, str(agents),
-                               resolve_device(device), iterations, init)  # fmt: skip
+                               resolve_device(device), iterations, init, tuple(int_list(slots, "--slots")))  # fmt: skip
     typer.echo(stage.run(cfg))
 
 

@@ -38,6 +38,7 @@ import pyarrow.parquet as pq
 from model.checkpoint import is_checkpoint
 from model.planner import LearnedPlanner
 from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.tokenise import read_subset
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
 from pipeline.util.errors import InputError
@@ -271,9 +272,11 @@ class EvalPlan:
     sweep: bool
     idm: IdmParams = field(default_factory=IdmParams)  # reactive agents' conventions
     protocol: Protocol = Protocol.FULL_EPISODE
+    subset: Path | None = None  # a subset manifest: only its scenarios (then the first `limit` of them)
 
     def to_dict(self) -> dict:
-        return {
+        subset = {"subset": str(self.subset)} if self.subset else {}  # absent when unset: older runs still resume
+        return subset | {
             "store": str(self.store), "split": self.split,
             "planners": [{"name": p.name, "dynamics": str(p.dynamics), "label": p.display} for p in self.planners],
             "settings": [
@@ -308,6 +311,7 @@ class EvalConfig:
     device: str = "cpu"
     idm: IdmMode = IdmMode.WAYMAX  # reactive agents: Waymax's IDM conventions or ecd's (sim/idm.py)
     protocol: Protocol = Protocol.FULL_EPISODE  # full-episode (published numbers) or end-at-arrival (sim/protocol.py)
+    subset: Path | None = None  # a subset manifest (`ecd sample`): only its scenarios, e.g. PPO's training K
 
     def plan(self) -> EvalPlan:
         if not self.planners:
@@ -327,7 +331,7 @@ class EvalConfig:
         idm = IdmMode(self.idm).params()
         protocol = Protocol.parse(self.protocol)
         return EvalPlan(self.store, self.split, tuple(specs), settings, self.limit, self.batch, self.sweep, idm,
-                        protocol)  # fmt: skip
+                        protocol, self.subset)  # fmt: skip
 
 
 def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
@@ -363,7 +367,16 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
     if plan.split not in reader.splits:
         have = ", ".join(reader.splits) or "none"
         raise InputError(f"{plan.store}: no split {plan.split!r} (the store has {have})")
-    ids = reader.ids(plan.split)[: plan.limit] if plan.limit is not None else reader.ids(plan.split)
+    ids = reader.ids(plan.split)
+    if plan.subset is not None:
+        wanted = read_subset(plan.subset)
+        missing = sorted(set(wanted) - set(ids))
+        if missing:
+            raise InputError(f"{plan.subset}: {len(missing)} scenario ids are not in split {plan.split!r} of "
+                             f"{plan.store} (first: {missing[0]})")  # fmt: skip
+        keep = set(wanted)
+        ids = [i for i in ids if i in keep]  # store order
+    ids = ids[: plan.limit] if plan.limit is not None else ids
     if not ids:
         raise InputError(f"{plan.store}: split {plan.split!r} has no scenarios to evaluate")
     manifest = store_hash(plan.store)

@@ -237,7 +237,9 @@ def from_options(o: dict) -> tuple[PPOConfig, PPOControl]:
              "val_split", "val_limit", "val_agents", "val_idm", "val_protocol", "checkpoint_every")  # fmt: skip
     cfg = preset_config(o["preset"] or "tiny", **{k: o[k] for k in names},
                         init_std=tuple(float_list(o["init_std"], "--init-std")),
-                        reward=RewardConfig(*w, speed_scale=o["speed_scale"]))  # fmt: skip
+                        reward=RewardConfig(*w, speed_scale=o["speed_scale"], w_progress=o["progress_weight"],
+                                            progress_cap=o["progress_cap"], progress_forfeit=o["progress_forfeit"],
+                                            progress_form=o["progress_form"]))  # fmt: skip
     control = PPOControl(o["store"], o["out"], o["init"], o["subset"], o["split"], o["resume"], o["device"],
                          o["max_minutes"], o["stop_after_iterations"])  # fmt: skip
     return cfg, control

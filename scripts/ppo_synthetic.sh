@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The PPO experiments of docs/results.md on the synthetic benchmark (data/bench-store, the IL issue's
 # 1,600 / 200 scenarios; make it and the IL runs with `bash scripts/il_synthetic.sh refs il shift`), CPU only.
-# Sections can be run alone: bash scripts/ppo_synthetic.sh [train] [eval] [shift] [report] [ablation]
+# Sections can be run alone: bash scripts/ppo_synthetic.sh [train] [eval] [shift] [report] [why] [ablation]
 # Every run stops after MAX_MINUTES (default 40) and a re-run resumes it where it stopped (bit for bit).
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
@@ -50,9 +50,34 @@ report)  # the tables of docs/results.md (both protocols), the robustness compar
     for s in $SEEDS; do runs="$runs $P/eval-ppo-s$s-reactive$tail $P/shift-ppo-s$s-light$tail $P/shift-ppo-s$s-heavy$tail"; done
     $ECD report $runs --baseline il-bicycle:il-bicycle --out $P/report-ppo-shift$tail
   done
-  .venv/bin/python scripts/ppo_robustness.py $R/eval-il-bicycle-reactive $R/shift-heavy \
-      $(for s in $SEEDS; do echo $P/eval-ppo-s$s-reactive $P/shift-ppo-s$s-heavy; done) > $P/robustness.md
+  il=il-bicycle:il-bicycle  # the IL runs hold several planners: name IL-bicycle's
+  for tail in "" -arrival; do
+    .venv/bin/python scripts/ppo_robustness.py "$R/eval-il-bicycle-reactive$tail#$il" "$R/shift-heavy$tail#$il" \
+        $(for s in $SEEDS; do echo $P/eval-ppo-s$s-reactive$tail $P/shift-ppo-s$s-heavy$tail; done) > $P/robustness$tail.md
+  done
   .venv/bin/python scripts/plot_ppo.py $P/ppo-s* --out docs/img/ppo_curves.png ;;
+why)  # why PPO does not beat IL here (docs/results.md): the deterministic policies on their own K = 400 training
+  # scenarios, then reward and exploration-noise pilots (seed 0, 409,600 env-steps, against ppo-s0's own curve)
+  $ECD eval --store $S --split train --subset $R/subset-400.json --agents log --device cpu \
+      --planner $R/il-bicycle/checkpoint,$P/ppo-s0/checkpoint,$P/pilots/w-prog50/checkpoint --out $P/diag/train-k400-log
+  $ECD report $P/diag/train-k400-log --baseline il-bicycle:il-bicycle --out $P/diag/report-train-k400
+  while read -r name opts; do
+    [ -n "$name" ] || continue
+    pilot=pilots/$name
+    [ -f $P/$pilot/summary.json ] && grep -q '"stopped_early": false' $P/$pilot/summary.json && continue
+    resume=; [ -f $P/$pilot/checkpoint/trainer.pt ] && resume=--resume
+    # shellcheck disable=SC2086
+    $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$pilot \
+        --seed 0 --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts
+  done <<'LIST'
+w-prog50 --progress-weight 50
+w-prog100 --progress-weight 100
+lv-a --progress-weight 50 --progress-form levels
+lv-b --progress-weight 50 --progress-form levels --reward-weights 0,-1,-1,-1
+std-a --init-std 0.3,0.002
+std-b --init-std 0.3,0.002 --progress-weight 50
+LIST
+  .venv/bin/python scripts/plot_ppo.py $P/ppo-s0 $P/pilots/{w-prog50,w-prog100,lv-a,lv-b,std-a} --out docs/img/ppo_why.png ;;
 ablation)  # each option the paper leaves open, one at a time against ecd's defaults, 300 K env-steps (seed 0);
   # the baseline is ppo-s0's own validation at 300 K steps (the same seed and stream)
   while read -r name opts; do

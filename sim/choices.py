@@ -111,6 +111,17 @@ class IdmMode(StrEnum):
         return IdmParams.waymax() if self is IdmMode.WAYMAX else IdmParams.ecd()
 
 
+class ProgressForm(StrEnum):
+    """The optional PPO progress reward's shape (sim/config.py RewardConfig)."""
+
+    LINEAR = "linear"  # the gain in capped maximum progress
+    LEVELS = "levels"  # the gain in the fraction of AR[95:75]'s levels passed: the return is the AR score
+
+    @classmethod
+    def parse(cls, name: str | ProgressForm) -> ProgressForm:
+        return _parse(cls, name, "progress form")
+
+
 class Protocol(StrEnum):
     """How episodes are run and scored (`--protocol`; sim/protocol.py defines the metrics).
 

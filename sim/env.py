@@ -20,6 +20,7 @@ from dataclasses import dataclass, fields, replace
 
 import torch
 
+from sim.choices import ProgressForm
 from sim.config import SimConfig
 from sim.dynamics import KinematicState, bicycle_forward, bicycle_inverse, delta_forward, delta_inverse
 from sim.edges import EdgeCache, RoadEdges, build_cache, cached_signed_distance
@@ -42,6 +43,7 @@ from sim.metrics import kinematic_infeasibility, log_divergence, wrong_way
 from sim.offroad import Z_WEIGHT
 from sim.overlap import box_corners, boxes_overlap
 from sim.progress import build_route, log_progress, progress_ratio, project
+from sim.protocol import ARRIVAL_THRESHOLDS
 from sim.scenario import DT, Scenario, _TensorTree
 from sim.shift import apply_shift, candidate_shifts
 
@@ -294,10 +296,11 @@ class Simulator:
         route_s = project(self.route, sdc_xy, state.route_s)
         progress = progress_ratio(self.route, sdc_xy, route_s, state.route_s0)
         log_prog = log_progress(self.route, sdc_xy)
-        reward = self._reward(nxt.speed, t_next, log_ok, offroad, overlap, wrong)
-
         collision_any = state.collision | overlap
         offroad_any = state.offroad | offroad
+        reward = self._reward(nxt.speed, t_next, log_ok, offroad, overlap, wrong)
+        if cfg.reward.w_progress:
+            reward = reward + cfg.reward.w_progress * self._progress_reward(state, log_prog, offroad | overlap)
         arrived = state.arrived | ((progress > cfg.arrival_progress) & ~collision_any & ~offroad_any)
         done = t_next >= cfg.last_step
         if cfg.end_on_arrival:
@@ -383,6 +386,23 @@ class Simulator:
             + r.w_collision * overlap.to(speed.dtype)
             + r.w_wrongway * wrong.to(speed.dtype)
         )
+
+    def _progress_reward(self, state: SimState, log_prog: torch.Tensor, fails: torch.Tensor) -> torch.Tensor:
+        """(B,) R_progress (RewardConfig): the gain in f(maximum full-episode progress); what was earned
+        is forfeited at the first offroad or collision, nothing is earned after it."""
+        r = self.config.reward
+        before = torch.maximum(state.log_progress_max, state.log_progress)  # P(t−1)
+        after = torch.maximum(before, log_prog)  # P(t)
+        if r.progress_form is ProgressForm.LEVELS:  # f(p): the fraction of AR[95:75]'s levels passed
+            levels = before.new_tensor(ARRIVAL_THRESHOLDS)
+            before, after = ((p[:, None] > levels).to(p.dtype).mean(-1) for p in (before, after))
+        else:  # f(p) = min(p, cap)
+            before, after = before.clamp(max=r.progress_cap), after.clamp(max=r.progress_cap)
+        failed = state.offroad | state.collision
+        gain = torch.where(failed | fails, torch.zeros_like(after), after - before)
+        if r.progress_forfeit:
+            gain = torch.where(fails & ~failed, -before, gain)
+        return gain
 
     # ------------------------------------------------------------------ expert
 

@@ -282,6 +282,7 @@ def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, 
         (il_checkpoint, ["--beta-param", "gauss"], "--beta-param"),
         (il_checkpoint, ["--beta-param", "il-mean", "--init-heads", "distill"], "nothing to distill"),
         (il_checkpoint, ["--reward-weights", "1,-1"], "needs 4 numbers"),
+        (il_checkpoint, ["--progress-cap", "2"], "--progress-cap"),
         (nan, [], "iteration 0: non-finite value loss"),
     )
     for init, extra, needle in cases:
@@ -312,9 +313,13 @@ def test_two_gloo_processes_end_with_identical_weights(procedural_store, il_chec
 
 @pytest.mark.slow
 def test_bench_ppo_prints_a_row_per_env_count(procedural_store):
-    res = _ok(
-        ["bench", "ppo", "--store", str(procedural_store), "--envs", "4,8", "--iterations", "2", "--device", "cpu"]
-    )
+    args = ["bench", "ppo", "--store", str(procedural_store), "--envs", "4,8", "--iterations", "2", "--device", "cpu"]
+    res = _ok([*args, "--slots", "16,32,64"])
+    mem = {int(line.split("|")[1]): [float(c.replace(",", "")) for c in line.split("|")[2:-1]]
+           for line in res.output.splitlines() if line.startswith(("| 16 |", "| 32 |", "| 64 |"))}  # fmt: skip
+    (r16, s16, b16, _), (r32, s32, _, _), (r64, s64, b64, _) = mem[16], mem[32], mem[64]
+    assert r16 < r32 < r64 and s16 <= s32 <= s64 and s16 < s64 and b16 == b64  # the buffer does not grow with A
+    assert r64 - r32 == pytest.approx(2 * (r32 - r16), abs=2)  # linear in the slots (KB, rounded)
     rows = [line for line in res.output.splitlines() if line.startswith("| 4 |") or line.startswith("| 8 |")]
     assert len(rows) == 2, res.output
     cells = [c.strip() for c in rows[1].split("|")[1:-1]]

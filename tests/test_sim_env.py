@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import shapely
@@ -196,6 +198,38 @@ def test_reward_terms():
     k = int(hit.nonzero()[0])
     assert float(r.steps["reward"][0, k]) == pytest.approx(1.0 - 1.0, abs=1e-5)
     assert int(r.final.first_collision[0]) == 11 + k and r.final.collision[0]
+
+
+def test_progress_reward_sums_to_capped_progress_and_is_forfeited_at_a_collision():
+    # Route: the log at 10 m/s over t = 0..90, 90 m; the SDC starts 10 m along it at t = 10.
+    reward = RewardConfig(w_speed=0.0, w_progress=2.0, progress_cap=0.95)
+    sim = Simulator(_lane_scenario(10.0), SimConfig(reward=reward, end_on_arrival=False))
+    r = rollout(sim, ConstantVelocityPlanner())
+    per_step = r.steps["reward"][0]
+    assert bool((per_step >= 0).all())
+    # 0.95 of the route is 85.5 m; the SDC reaches it after 7.55 s, then earns nothing more.
+    assert float(per_step.sum()) == pytest.approx(2.0 * (0.95 - 10.0 / 90.0), abs=1e-4)
+    assert float(per_step[0]) == pytest.approx(2.0 * 1.0 / 90.0, abs=1e-4)  # 1 m of 90 m in the first step
+    assert float(per_step[-1]) == 0.0
+    blocker = constant_speed_track(15.0, 0.0, 0.0, 0.0)  # parked ahead: the first overlap at t = 11
+    sim = Simulator(_lane_scenario(10.0, blocker), SimConfig(reward=reward, end_on_arrival=False))
+    r = rollout(sim, ConstantVelocityPlanner())
+    per_step = r.steps["reward"][0]
+    k = int(r.steps["overlap"][0].nonzero()[0])
+    assert float(per_step[:k].sum()) == pytest.approx(2.0 * k / 90.0, abs=1e-4)
+    # w_collision·1 plus the forfeit of P(t−1); afterwards the collision penalty only.
+    assert float(per_step[k]) == pytest.approx(-1.0 - 2.0 * (10.0 + k) / 90.0, abs=1e-4)
+    assert torch.equal(per_step[k + 1 :], -r.steps["overlap"][0, k + 1 :].to(per_step.dtype))
+    keep = Simulator(_lane_scenario(10.0, blocker),
+                     SimConfig(reward=replace(reward, progress_forfeit=False), end_on_arrival=False))  # fmt: skip
+    assert float(rollout(keep, ConstantVelocityPlanner()).steps["reward"][0, k]) == -1.0
+    # levels: 0.2·w_progress per AR[95:75] level passed (P > 0.75 first at 68 m of 90), 2.0 in all.
+    levels = Simulator(_lane_scenario(10.0), SimConfig(reward=replace(reward, progress_form="levels"),
+                                                       end_on_arrival=False))  # fmt: skip
+    per_step = rollout(levels, ConstantVelocityPlanner()).steps["reward"][0]
+    assert float(per_step.sum()) == pytest.approx(2.0, abs=1e-5)
+    paid = per_step.nonzero()[:, 0]
+    assert len(paid) == 5 and int(paid[0]) == 68 - 11 and torch.allclose(per_step[paid], torch.tensor(0.4))
 
 
 def test_infeasible_jump_and_arrival_step():

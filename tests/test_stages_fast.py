@@ -148,3 +148,22 @@ def test_an_interrupted_token_folder_resumes_by_any_path(procedural_store, tmp_p
     monkeypatch.chdir(procedural_store.parent)  # the same store by a relative path
     res = _ok([*args, "--store", procedural_store.name])
     assert "6 scenarios" in res.output and sorted(p.name for p in out.iterdir()) == whole
+
+
+def test_eval_subset_keeps_only_the_manifests_scenarios(procedural_store, tmp_path):
+    from pipeline.store.loader import ScenarioStore
+
+    ids = ScenarioStore(procedural_store).ids("val")
+    manifest = tmp_path / "subset.json"
+    manifest.write_text(json.dumps({"ids": [ids[3], ids[1]]}))
+    out = tmp_path / "ev"
+    _ok(["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--subset", str(manifest),
+         "--device", "cpu", "--out", str(out)])  # fmt: skip
+    episodes = pq.read_table(out / "episodes.parquet").column("scenario_id").to_pylist()
+    assert episodes == [ids[1], ids[3]]  # store order
+    assert json.loads((out / "config.json").read_text())["subset"] == str(manifest)
+    manifest.write_text(json.dumps({"ids": [ids[0], "no-such-scenario"]}))
+    res = runner.invoke(app, ["eval", "--store", str(procedural_store), "--subset", str(manifest), "--device", "cpu",
+                              "--out", str(tmp_path / "ev2")])  # fmt: skip
+    assert res.exit_code == 2 and "1 scenario ids are not in split 'val'" in res.output, res.output
+    assert not (tmp_path / "ev2").exists()

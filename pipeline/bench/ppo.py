@@ -10,6 +10,10 @@ Each N runs in a fresh subprocess (peak memory belongs to it alone). In it:
 Peak memory: max RSS of the PPO run above the process before it (CPU; the simulator alone is
 measured after it) or torch's peak allocation (CUDA); the growth per added env is the slope
 between consecutive N.
+
+A second table counts memory as a function of the object slots A (scenarios fitted to A slots), in
+exact tensor bytes rather than RSS: per scenario of the bank, and per env (its slot's rows in the
+simulator, its state, its rollout buffer); everything but the buffer grows linearly with A.
 """
 
 from __future__ import annotations
@@ -73,6 +77,29 @@ def run_case(case: Case) -> dict:
             "threads": torch.get_num_threads()}  # fmt: skip
 
 
+def slot_bytes(store: str, split: str, slots: int, preset: str) -> dict:
+    """Bytes at `slots` object slots: per bank scenario, and per env its simulator rows, state, rollout buffer."""
+    from model.tokens import TokenLayout
+    from pipeline.store.loader import ScenarioStore
+    from pipeline.train_ppo import PRESETS
+    from sim.bank import ScenarioBank, _leaves
+    from sim.batching import fit_objects
+    from sim.config import SimConfig
+
+    reader = ScenarioStore(store)
+    bank = ScenarioBank(fit_objects(reader.load(split, reader.ids(split)[:8]), slots), SimConfig())
+    state = bank.simulator(torch.zeros(1, dtype=torch.long)).reset()
+    tokens = TokenLayout.for_dynamics("bicycle").num_tokens
+    buffer = PRESETS[preset]["rollout_steps"] * (tokens * 8 * 4 + 64)  # as pipeline/train_ppo.py _memory_check
+    rows = bank.bytes_per_scenario()  # a slot holds one scenario's rows, as the bank does per scenario
+    return {
+        "slots": slots,
+        "rows": rows,
+        "state": sum(t.element_size() * t.numel() for t in _leaves(state)),
+        "buffer": buffer,
+    }
+
+
 @dataclass(frozen=True)
 class BenchPPOConfig:
     store: Path
@@ -83,6 +110,7 @@ class BenchPPOConfig:
     device: str = "cpu"
     iterations: int = 4  # per N, the first a warm-up
     init: Path | None = None  # an IL checkpoint (default: an untrained model of the preset's size)
+    slots: tuple[int, ...] = (32, 64, 128, 256)  # object slots of the memory-per-env table
 
 
 def run(cfg: BenchPPOConfig) -> str:
@@ -111,4 +139,17 @@ def run(cfg: BenchPPOConfig) -> str:
             f"{r['update_steps_per_s']:,.0f} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / r['sim_steps_per_s']:.2f} "
             f"| {r['peak_mb']:,.0f} | {slope} |"
         )
+    lines += [
+        "",
+        "Memory by object slots A (exact tensor bytes): per scenario of the bank (K of them), and per env "
+        "(its slot's scenario rows, its state, its rollout buffer):",
+        "",
+        "| object slots A | scenario rows KB (bank and env) | env: state KB | env: rollout buffer KB | MB per env |",
+        "|---|---|---|---|---|",
+    ]
+    for a in cfg.slots:
+        b = slot_bytes(str(cfg.store), cfg.split, a, cfg.preset)
+        per_env = b["rows"] + b["state"] + b["buffer"]
+        lines.append(f"| {a} | {b['rows'] / 1024:,.0f} | {b['state'] / 1024:,.0f} | "
+                     f"{b['buffer'] / 1024:,.0f} | {per_env / 2**20:.2f} |")  # fmt: skip
     return "\n".join(lines)
