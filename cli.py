@@ -486,18 +486,48 @@ def train(
 
 @app.command()
 @user_errors
-def sample(
-    method: Annotated[Method, typer.Option(help="Sampling method.")] = Method.RANDOM,
-    k: Annotated[int, typer.Option(help="Scenarios to choose.")] = 400,
+def embed(
+    checkpoint: Annotated[Path, typer.Option(help="IL (or PPO) checkpoint whose encoder embeds.")],
     store: StoreOpt = DEFAULT_STORE,
     split: SplitOpt = "train",
-    seed: Annotated[int, typer.Option(help="Seed.")] = 0,
+    subset: Annotated[Path | None, typer.Option(help="Only the scenarios of a subset manifest.")] = None,
+    chunk: Annotated[int, typer.Option(min=1, help="Scenarios per shard.")] = 512,
+    batch: Annotated[int, typer.Option(min=1, help="Scenarios per encoder pass.")] = 128,
+    device: DeviceOpt = Device.AUTO,
+    out: Annotated[Path, typer.Option(help="Output directory (resumes with the same arguments).")] = Path(
+        "runs/embeddings"
+    ),
+) -> None:
+    """Encoder scene latents (the CLS output at t = 10) of every scenario, as Parquet shards (for SNE-Sampling)."""
+    from pipeline import embed as stage
+
+    cfg = stage.EmbedConfig(store, checkpoint, out, split, subset, chunk, batch, str(resolve_device(device)))
+    with _Bars() as bars:
+        manifest = stage.run(cfg, bars)
+    typer.echo(stage.report_line(cfg, manifest))
+
+
+@app.command()
+@user_errors
+def sample(
+    method: Annotated[Method, typer.Option(help="Sampling method.")] = Method.RANDOM,
+    k: Annotated[int, typer.Option(min=1, help="Scenarios to choose.")] = 400,
+    store: StoreOpt = DEFAULT_STORE,
+    split: SplitOpt = "train",
+    seed: Annotated[int, typer.Option(help="Seed (pool, t-SNE, k-means; random: the draw).")] = 0,
+    embeddings: Annotated[Path | None, typer.Option(help="sne: `ecd embed` output.")] = None,
+    pool: Annotated[int | None, typer.Option(min=1, help="sne: pool size M (default min(N, 20000)).")] = None,
+    perplexity: Annotated[float, typer.Option(min=1.0, help="sne: t-SNE perplexity.")] = 30.0,
+    n_iter: Annotated[int, typer.Option(min=1, help="sne: t-SNE iterations after early exaggeration.")] = 500,
+    kmeans_n_init: Annotated[int, typer.Option(min=1, help="sne: k-means restarts.")] = 4,
+    jobs: Annotated[int, typer.Option(help="sne: t-SNE threads (-1: all cores; results do not depend on it).")] = -1,
     out: Annotated[Path, typer.Option(help="Subset manifest to write (JSON).")] = Path("runs/subset.json"),
 ) -> None:
-    """Write a subset manifest of K training scenarios (for --subset)."""
+    """Write a subset manifest of K training scenarios (for --subset): random, or SNE-Sampling over embeddings."""
     from pipeline import sample as stage
 
-    cfg = stage.SampleConfig(store, out, method, k, split, seed)
+    sne = stage.SneSettings(perplexity=perplexity, n_iter=n_iter, kmeans_n_init=kmeans_n_init, n_jobs=jobs)
+    cfg = stage.SampleConfig(store, out, method, k, split, seed, embeddings, pool, sne)
     typer.echo(stage.report(cfg, stage.run(cfg)))
 
 
@@ -575,6 +605,25 @@ def bench_sim(
                                tuple(choice_list(agents, "--agents", [a.value for a in Agents])),
                                tuple(int_list(slots, "--slots")), tuple(int_list(edge_cache, "--edge-cache")),
                                resolve_device(device), idm)  # fmt: skip
+    typer.echo(stage.run(cfg))
+
+
+@bench_app.command("sample")
+@user_errors
+def bench_sample(
+    store: StoreOpt = DEFAULT_STORE,
+    split: SplitOpt = "train",
+    preset: Annotated[str, typer.Option(help="Comma-separated model presets to embed with.")] = "tiny,paper",
+    pools: Annotated[str, typer.Option(help="Comma-separated SNE pool sizes (synthetic latents).")] = "10000,100000",
+    k: Annotated[int, typer.Option(min=1, help="Scenarios to choose.")] = 400,
+    dims: Annotated[int, typer.Option(min=2, help="Synthetic latent width (paper: 256).")] = 256,
+    device: DeviceOpt = Device.AUTO,
+) -> None:
+    """`ecd embed` scenarios/s per preset next to the loader, and SNE-Sampling time and memory per pool size."""
+    from pipeline.bench import sample as stage
+
+    cfg = stage.BenchSampleConfig(store, split, tuple(split_list(preset)), tuple(int_list(pools, "--pools")), k, dims,
+                                  str(resolve_device(device)))  # fmt: skip
     typer.echo(stage.run(cfg))
 
 

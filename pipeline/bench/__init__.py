@@ -1,4 +1,4 @@
-"""`ecd bench ingest|synth|sim|model|ppo`: throughput benchmarks (results in docs/benchmarks.md)."""
+"""`ecd bench ingest|synth|sim|model|ppo|sample`: throughput benchmarks (results in docs/benchmarks.md)."""
 
 from __future__ import annotations
 

@@ -18,7 +18,8 @@ class Format(StrEnum):
 
 
 class Method(StrEnum):
-    RANDOM = "random"
+    RANDOM = "random"  # K uniformly
+    SNE = "sne"  # SNE-Sampling: t-SNE + k-means over encoder latents (pipeline/sample.py)
 
 
 class Policy(StrEnum):

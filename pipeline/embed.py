@@ -1,0 +1,236 @@
+"""`ecd embed`: the encoder's scene latent of every scenario, for SNE-Sampling (SPEC §6).
+
+For every scenario of the split (streamed from the store in chunks, never the whole split at once)
+the simulator is reset at t = 10 (the log copied up to the current step, nothing shifted), the
+observation tokens are built exactly as the planner sees them (model/tokens.py `observe`), and the
+checkpoint's scene encoder maps them to its latent: the query (CLS) output, `hidden` wide (128 for
+`tiny`, 256 for `paper`).
+
+    EMB/plan.json              what is being written (fingerprint of store, ids, checkpoint)
+    EMB/part-00000.parquet ... one shard per chunk: scenario_id, vector (float32 × hidden),
+                               family (synthetic ids: the network family, else null) and
+                               intention (the SDC's manoeuvre class, sim/intention.py)
+    EMB/manifest.json          written last: shards, rows, dims, the checkpoint's sha256, the
+                               store's manifest sha256, the code version
+
+Re-running with the same arguments resumes (finished shards are kept; each is written atomically);
+other arguments into the same directory are refused. A non-finite latent stops the stage with the
+scenario named.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from model.checkpoint import load_model, read_config
+from model.network import compact
+from model.tokens import TokenLayout, observe
+from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.tokenise import read_subset
+from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.errors import InputError
+from pipeline.util.outdir import claim_output_dir
+from pipeline.util.progress import Progress, report
+from pipeline.util.provenance import code_version, fingerprint
+from sim.intention import INTENTIONS, sdc_intention
+from sim.scenario import CURRENT_STEP
+
+FORMAT = "ecd-embeddings"
+_FAMILY = re.compile(r"^synth-(?:train|val|test)-([a-z]+)-")
+
+
+@dataclass(frozen=True)
+class EmbedConfig:
+    store: Path
+    checkpoint: Path  # an IL (or PPO) checkpoint: its encoder is used
+    out: Path
+    split: str = "train"
+    subset: Path | None = None  # only the scenarios of a subset manifest
+    chunk: int = 512  # scenarios per shard (the streaming unit)
+    batch: int = 128  # scenarios per encoder pass
+    device: str = "cpu"
+
+
+def family_of(scenario_id: str) -> str | None:
+    """The network family of a synthetic scenario id (synth-train-grid-...); None for other ids."""
+    m = _FAMILY.match(scenario_id)
+    return m.group(1) if m else None
+
+
+def checkpoint_sha256(path: Path) -> str:
+    """sha256 of the checkpoint's weights file (model.pt)."""
+    h = hashlib.sha256()
+    with (Path(path) / "model.pt").open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class _LogState:
+    """What `observe` reads of a simulator and its state, taken straight from the log at t = 10:
+    the state Simulator.reset() starts from when nothing is shifted (tested equal), without the
+    simulator's road-edge and route set-up, which the observation does not use."""
+
+    scenario: object
+    bidx: torch.Tensor  # (B,)
+    sdc: torch.Tensor  # (B,)
+    sdc_onehot: torch.Tensor  # (B, A)
+    length: torch.Tensor  # (B, A)
+    width: torch.Tensor
+    xyz: torch.Tensor  # (B, A, 3) at t = 10
+    yaw: torch.Tensor  # (B, A)
+    vel: torch.Tensor  # (B, A, 2)
+    valid: torch.Tensor  # (B, A)
+
+    @classmethod
+    def at_current_step(cls, sc) -> _LogState:
+        log, t = sc.log, CURRENT_STEP
+        b = torch.arange(sc.batch_size, device=log.valid.device)
+        sdc = sc.objects.sdc_index
+        onehot = torch.zeros_like(log.valid[:, :, t])
+        onehot[b, sdc] = True
+        return cls(sc, b, sdc, onehot, log.dims[..., 0], log.dims[..., 1], log.xyz[:, :, t], log.yaw[:, :, t],
+                   log.vel[:, :, t], log.valid[:, :, t])  # fmt: skip
+
+
+@torch.no_grad()
+def embed_batch(model, layout: TokenLayout, sc) -> tuple[torch.Tensor, torch.Tensor]:
+    """(latents (B, hidden) float32, intention codes (B,)) of a batch of scenarios at t = 10."""
+    view = _LogState.at_current_step(sc)
+    tok = observe(view, view, layout)
+    values, mask = compact(tok.values, tok.mask, layout)
+    return model.encoder(values, mask).to(torch.float32), sdc_intention(sc)
+
+
+def _schema(dims: int) -> pa.Schema:
+    return pa.schema([
+        ("scenario_id", pa.string()), ("vector", pa.list_(pa.float32(), dims)),
+        ("family", pa.string()), ("intention", pa.string()),
+    ])  # fmt: skip
+
+
+def embed_chunk(reader: ScenarioStore, split: str, ids: list[str], model, layout, batch: int, device) -> pa.Table:
+    vectors, intentions = [], []
+    for sc in reader.batches(split, batch, device=device, ids=ids):
+        z, code = embed_batch(model, layout, sc)
+        bad = ~torch.isfinite(z).all(dim=1)
+        if bool(bad.any()):
+            sid = sc.scenario_id[int(bad.nonzero()[0])]
+            raise InputError(f"{reader.root}: scenario {sid!r} of split {split!r}: non-finite encoder latent")
+        vectors.append(z.cpu().numpy())
+        intentions += [INTENTIONS[int(c)] for c in code.cpu()]
+    flat = np.concatenate(vectors)
+    dims = flat.shape[1]
+    return pa.table(
+        [
+            pa.array(ids, pa.string()),
+            pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1), pa.float32()), dims),
+            pa.array([family_of(i) for i in ids], pa.string()), pa.array(intentions, pa.string()),
+        ],
+        schema=_schema(dims),
+    )  # fmt: skip
+
+
+def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
+    """Write the embedding shards and manifest into cfg.out (resuming finished shards); the manifest."""
+    store, split, out = Path(cfg.store), cfg.split, Path(cfg.out)
+    reader = ScenarioStore(store)
+    if split not in reader.splits:
+        raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
+    ids = reader.ids(split)
+    if cfg.subset is not None:
+        wanted, known = read_subset(cfg.subset), set(ids)
+        missing = [i for i in wanted if i not in known]
+        if missing:
+            raise InputError(f"{cfg.subset}: scenario id {missing[0]!r} is not in split {split!r} of {store}")
+        ids = wanted
+    if not ids:
+        raise InputError(f"{store}: split {split!r} has no scenarios to embed")
+    config = read_config(cfg.checkpoint)
+    model, layout, _ = load_model(cfg.checkpoint, cfg.device)
+    chunks = [ids[i : i + cfg.chunk] for i in range(0, len(ids), cfg.chunk)]
+    plan = {
+        "format": FORMAT, "store": str(store.resolve()), "split": split, "store_manifest_sha256": store_hash(store),
+        "subset": str(Path(cfg.subset).resolve()) if cfg.subset else None,
+        "checkpoint": str(Path(cfg.checkpoint).resolve()), "checkpoint_sha256": checkpoint_sha256(cfg.checkpoint),
+        "preset": config["preset"], "dynamics": config["dynamics"], "latent": "encoder query (CLS) output at t = 10",
+        "chunks": chunks,
+    }  # fmt: skip
+    key = fingerprint(plan)
+    claim_output_dir(out, "plan.json", key, "embeddings")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
+    rows = []
+    for k, part_ids in enumerate(chunks):
+        path = out / f"part-{k:05d}.parquet"
+        if not path.is_file():
+            table = embed_chunk(reader, split, part_ids, model, layout, cfg.batch, cfg.device)
+            with atomic_path(path) as tmp:
+                pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+        rows.append(pq.read_metadata(path).num_rows)
+        report(progress, f"embed {split}", k + 1, len(chunks))
+    manifest = {
+        **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
+        "dims": _dims(out / "part-00000.parquet"),
+        "shards": [f"part-{k:05d}.parquet" for k in range(len(chunks))], "rows": rows,
+        "code_version": code_version(),
+    }  # fmt: skip
+    write_json_atomic(out / "manifest.json", manifest)
+    return manifest
+
+
+def _dims(path: Path) -> int:
+    return pq.read_schema(path).field("vector").type.list_size
+
+
+@dataclass(frozen=True)
+class Embeddings:
+    ids: list[str]
+    vectors: np.ndarray  # (N, dims) float32
+    family: list[str | None]
+    intention: list[str]
+    manifest: dict
+
+
+def read_embeddings(path: Path) -> Embeddings:
+    """All embeddings of an `ecd embed` output directory (checked: complete, readable, finite)."""
+    path = Path(path)
+    man = path / "manifest.json"
+    if not man.is_file():
+        raise InputError(f"{path}: no embeddings (manifest.json missing; run `ecd embed`)")
+    try:
+        manifest = json.loads(man.read_text())
+    except ValueError:
+        raise InputError(f"{man}: not JSON") from None
+    if manifest.get("format") != FORMAT:
+        raise InputError(f"{man}: not an ecd embeddings manifest")
+    tables = []
+    for name in manifest["shards"]:
+        file = path / name
+        try:
+            tables.append(pq.read_table(file, page_checksum_verification=True))
+        except Exception as exc:  # a truncated or foreign file
+            raise InputError(f"{file}: unreadable embedding shard ({str(exc).splitlines()[0]})") from None
+    table = pa.concat_tables(tables)
+    vectors = table.column("vector").combine_chunks().values.to_numpy().reshape(table.num_rows, -1)
+    ids = table.column("scenario_id").to_pylist()
+    bad = ~np.isfinite(vectors).all(axis=1)
+    if bad.any():
+        raise InputError(f"{path}: scenario {ids[int(np.argmax(bad))]!r}: non-finite latent (field 'vector')")
+    return Embeddings(ids, vectors.astype(np.float32), table.column("family").to_pylist(),
+                      table.column("intention").to_pylist(), manifest)  # fmt: skip
+
+
+def report_line(cfg: EmbedConfig, manifest: dict) -> str:
+    return (f"wrote {cfg.out}: {manifest['scenarios']} latents of {manifest['dims']} dims (split {cfg.split!r}, "
+            f"{len(manifest['shards'])} shards)")  # fmt: skip
