@@ -200,3 +200,13 @@ def test_bad_sampling_input_is_one_line_with_exit_2(procedural_store, checkpoint
         assert res.exit_code == 2 and needle in res.output and "Traceback" not in res.output, (args, res.output)
         assert len(res.output.strip().splitlines()) == 1, res.output
     assert not (tmp_path / "s.json").exists()
+
+
+@pytest.mark.slow
+def test_bench_sample_prints_rates_and_a_row_per_pool(procedural_store):
+    res = _ok(["bench", "sample", "--store", str(procedural_store), "--preset", "tiny", "--pools", "200,300",
+               "--k", "5", "--dims", "8", "--device", "cpu"])  # fmt: skip
+    rates = [line for line in res.output.splitlines() if line.startswith(("| store loader", "| ecd embed"))]
+    assert len(rates) == 2 and all(float(r.split("|")[3].replace(",", "")) > 0 for r in rates), res.output
+    pools = [line.split("|") for line in res.output.splitlines() if line.startswith(("| 200 |", "| 300 |"))]
+    assert len(pools) == 2 and all(float(p[2].replace(",", "")) > 0 and float(p[3].replace(",", "")) > 0 for p in pools)
