@@ -52,10 +52,11 @@ eval)  # both agent settings, all 200 validation scenarios, the last checkpoints
     e=$P/eval-$(basename $run)-$a
     [ -f $e/summary.json ] || $ECD eval --store $S --split val --planner $run/checkpoint --agents $a --device cpu --out $e
   done; done ;;
-report)
+report)  # every run against IL-bicycle (both settings), then SNE against random, paired per seed and K
   for a in log reactive; do
     # shellcheck disable=SC2046
     $ECD report $R/eval-il-bicycle-$a $(ls -d $P/eval-*-$a 2>/dev/null) --baseline il-bicycle:il-bicycle \
         --out $P/report-$a
-  done ;;
+  done
+  for t in ppo il; do .venv/bin/python scripts/sne_table.py $P --trainer $t > $P/sne-vs-random-$t.md; done ;;
 esac; done
