@@ -39,6 +39,7 @@ from pipeline.util.errors import InputError
 from pipeline.util.provenance import code_version
 
 DEFAULT_POOL = 20_000
+MIN_POOL = 8  # fewer points do not make a t-SNE map (openTSNE needs 3·perplexity < M)
 
 
 @dataclass(frozen=True)
@@ -144,8 +145,8 @@ class SneResult:
 def sne_sample(vectors: np.ndarray, k: int, pool: int, seed: int, s: SneSettings) -> SneResult:
     """SNE-Sampling of K of the (N, D) latents (module docstring); a pure function of its arguments."""
     n = len(vectors)
-    if not 1 <= pool <= n:
-        raise InputError(f"--pool must be in 1..{n} (the embeddings hold {n} scenarios), got {pool}")
+    if not MIN_POOL <= pool <= n:
+        raise InputError(f"--pool must be in {MIN_POOL}..{n} (the embeddings hold {n} scenarios), got {pool}")
     if not 1 <= k <= pool:
         raise InputError(f"--k must be in 1..{pool} (the pool's size), got {k}")
     rng = np.random.default_rng(seed)

@@ -23,6 +23,7 @@ from pipeline.sample import SneSettings, nearest_unique, sne_sample, tsne_map
 from pipeline.store.loader import ScenarioStore
 from sim.config import SimConfig
 from sim.env import Simulator
+from sim.intention import INTENTIONS
 
 runner = CliRunner()
 
@@ -112,8 +113,7 @@ def test_embed_is_the_planners_encoder_at_t10_and_resumes(procedural_store, chec
     with torch.no_grad():
         ref = model.encoder(*compact(tok.values, tok.mask, layout)).numpy()
     assert np.allclose(emb.vectors, ref, atol=1e-5)
-    assert set(emb.intention) <= {"stationary", "straight", "turning_left", "turning_right", "u_turn_left",
-                                  "u_turn_right", "left_change_lane", "right_change_lane"}  # fmt: skip
+    assert set(emb.intention) <= set(INTENTIONS) and len(emb.intention) == len(emb.ids)
     assert emb.manifest["dims"] == 64 and len(emb.manifest["checkpoint_sha256"]) == 64
     first = (out / "part-00000.parquet").stat().st_mtime_ns
     (out / "part-00002.parquet").unlink()  # an interrupted run: the last shard missing
@@ -186,7 +186,8 @@ def test_bad_sampling_input_is_one_line_with_exit_2(procedural_store, checkpoint
     sne = ["sample", "--method", "sne", "--store", str(procedural_store), "--out", str(tmp_path / "s.json")]
     cases = [
         ([*sne, "--k", "13", "--embeddings", str(emb)], "--k must be in 1..12"),
-        ([*sne, "--k", "4", "--pool", "40", "--embeddings", str(emb)], "--pool must be in 1..12"),
+        ([*sne, "--k", "4", "--pool", "40", "--embeddings", str(emb)], "--pool must be in 8..12"),
+        ([*sne, "--k", "2", "--pool", "3", "--embeddings", str(emb)], "--pool must be in 8..12"),
         ([*sne, "--k", "4"], "needs --embeddings"),
         ([*sne, "--k", "4", "--embeddings", str(nan)], "non-finite latent"),
         ([*sne, "--k", "4", "--embeddings", str(other)], "embeddings of another store"),
