@@ -3,6 +3,8 @@
 # 1,600 / 200 scenarios; make it and the IL runs with `bash scripts/il_synthetic.sh refs il shift`), CPU only.
 # Sections can be run alone: bash scripts/ppo_synthetic.sh [train] [eval] [shift] [report] [why] [ablation]
 # Every run stops after MAX_MINUTES (default 40) and a re-run resumes it where it stopped (bit for bit).
+# STOP=N stops a run after N iterations of this invocation: the runs of docs/results.md stand at
+# iteration 94 (seed 0) and 96 (seed 1), so `SEEDS=0 STOP=94` from scratch reproduces seed 0's checkpoint.
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/bench-store
@@ -20,7 +22,7 @@ train() {  # train OUT SEED [extra train options...]
   local resume=; [ -f $P/$out/checkpoint/trainer.pt ] && resume=--resume
   $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$out \
       --seed $seed --total-steps 2000000 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu \
-      $resume "$@"
+      ${STOP:+--stop-after-iterations $STOP} $resume "$@"
 }
 ev() {  # ev OUT [eval options...]: one evaluation under both protocols
   local out=$1; shift
