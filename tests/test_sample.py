@@ -27,7 +27,11 @@ def test_sample_command(synth_store, tmp_path):
     assert res.exit_code == 0, res.output
     man = json.loads(out.read_text())
     assert len(man["ids"]) == 3 and set(man["ids"]) <= set(ScenarioStore(synth_store).ids("train"))
-    for args, msg in ((["--k", "99"], "--k must be"), (["--method", "sne"], "Invalid value for '--method'")):
+    for args, msg in (
+        (["--k", "99"], "--k must be"),
+        (["--method", "tsne"], "Invalid value for '--method'"),
+        (["--method", "sne"], "needs --embeddings"),
+    ):
         res = runner.invoke(app, ["sample", "--store", str(synth_store), "--out", str(out), *args])
         assert res.exit_code == 2 and msg in res.output
 
