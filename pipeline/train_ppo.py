@@ -617,6 +617,13 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     key = fingerprint({"config": cfg.to_dict(), "store": store_hash(store), "ids": ids,
                        "init": init_cfg.get("fingerprint") or str(Path(control.init).resolve())})  # fmt: skip
     claim_output_dir(out, "config.json", key, "a training run", resume=control.resume)
+    if control.resume and not (out / "checkpoint" / "trainer.pt").is_file():
+        # Interrupted before its first checkpoint: nothing to continue, so the same run starts over
+        # (its logs held only rows of the lost iterations).
+        control = replace(control, resume=False)
+        if dist.main:
+            for name in ("iterations.csv", "validation.csv"):
+                (out / name).unlink(missing_ok=True)
     dist.barrier()
 
     torch.manual_seed(cfg.seed)

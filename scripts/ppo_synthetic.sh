@@ -19,7 +19,7 @@ mkdir -p $P
 train() {  # train OUT SEED [extra train options...]
   local out=$1 seed=$2; shift 2
   [ -f $P/$out/summary.json ] && grep -q '"stopped_early": false' $P/$out/summary.json && return 0
-  local resume=; [ -f $P/$out/checkpoint/trainer.pt ] && resume=--resume
+  local resume=; [ -f $P/$out/config.json ] && resume=--resume  # (none saved yet: starts over)
   $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$out \
       --seed $seed --total-steps 2000000 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu \
       ${STOP:+--stop-after-iterations $STOP} $resume "$@"
@@ -67,7 +67,7 @@ why)  # why PPO does not beat IL here (docs/results.md): the deterministic polic
     [ -n "$name" ] || continue
     pilot=pilots/$name
     [ -f $P/$pilot/summary.json ] && grep -q '"stopped_early": false' $P/$pilot/summary.json && continue
-    resume=; [ -f $P/$pilot/checkpoint/trainer.pt ] && resume=--resume
+    resume=; [ -f $P/$pilot/config.json ] && resume=--resume  # (none saved yet: starts over)
     # shellcheck disable=SC2086
     $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$pilot \
         --seed 0 --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts
@@ -86,7 +86,7 @@ ablation)  # each option the paper leaves open, one at a time against ecd's defa
     [ -n "$name" ] || continue
     ab=abl-$name
     [ -f $P/$ab/summary.json ] && grep -q '"stopped_early": false' $P/$ab/summary.json && continue
-    resume=; [ -f $P/$ab/checkpoint/trainer.pt ] && resume=--resume
+    resume=; [ -f $P/$ab/config.json ] && resume=--resume  # (none saved yet: starts over)
     # shellcheck disable=SC2086
     $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$ab \
         --total-steps 307200 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts

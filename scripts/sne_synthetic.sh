@@ -33,7 +33,7 @@ ppo)  # PPO-bicycle from IL-bicycle on each subset, ecd's defaults, the same bud
   for k in $KS; do for s in $SEEDS; do for m in sne random; do
     out=$P/ppo-$m-$k-s$s
     [ -f $out/summary.json ] && grep -q '"stopped_early": false' $out/summary.json && continue
-    resume=; [ -f $out/checkpoint/trainer.pt ] && resume=--resume
+    resume=; [ -f $out/config.json ] && resume=--resume  # (none saved yet: starts over)
     $ECD train --policy ppo --store $S --subset $P/$m-$k-s$s.json --init $R/il-bicycle/checkpoint --out $out \
         --seed $s --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume
   done; done; done ;;

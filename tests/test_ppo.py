@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 from types import SimpleNamespace
@@ -324,3 +325,16 @@ def test_bench_ppo_prints_a_row_per_env_count(procedural_store):
     assert len(rows) == 2, res.output
     cells = [c.strip() for c in rows[1].split("|")[1:-1]]
     assert all(float(c.replace(",", "")) > 0 for c in cells[1:5]), rows  # four positive rates
+
+
+@pytest.mark.slow
+def test_resume_before_the_first_checkpoint_starts_the_same_run_over(procedural_store, il_checkpoint, tmp_path):
+    extra = ["--val-every", "0"]
+    _ok(_ppo_args(procedural_store, il_checkpoint, tmp_path / "straight", *extra))
+    lost = tmp_path / "lost"
+    _ok(_ppo_args(procedural_store, il_checkpoint, lost, *extra, "--stop-after-iterations", "2"))
+    shutil.rmtree(lost / "checkpoint")  # as if killed before the first checkpoint was written
+    _ok(_ppo_args(procedural_store, il_checkpoint, lost, *extra, "--resume"))
+    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("straight", "lost"))
+    assert b["iterations"] == 4 and a["weights_sha256"] == b["weights_sha256"]
+    assert _strip(tmp_path / "straight" / "iterations.csv") == _strip(lost / "iterations.csv")
