@@ -35,11 +35,11 @@ from model.checkpoint import load_model, read_config
 from model.network import compact
 from model.tokens import TokenLayout, observe
 from pipeline.store.loader import ScenarioStore, store_hash
-from pipeline.tokenise import read_subset
-from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.tokenise import split_ids, write_shards
+from pipeline.util.atomic import write_json_atomic
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
-from pipeline.util.progress import Progress, report
+from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from sim.intention import INTENTIONS, sdc_intention
 from sim.scenario import CURRENT_STEP
@@ -147,13 +147,7 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
     reader = ScenarioStore(store)
     if split not in reader.splits:
         raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
-    ids = reader.ids(split)
-    if cfg.subset is not None:
-        wanted, known = read_subset(cfg.subset), set(ids)
-        missing = [i for i in wanted if i not in known]
-        if missing:
-            raise InputError(f"{cfg.subset}: scenario id {missing[0]!r} is not in split {split!r} of {store}")
-        ids = wanted
+    ids = split_ids(reader.ids(split), cfg.subset, split, store)
     if not ids:
         raise InputError(f"{store}: split {split!r} has no scenarios to embed")
     config = read_config(cfg.checkpoint)
@@ -170,15 +164,8 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
     claim_output_dir(out, "plan.json", key, "embeddings")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
-    rows = []
-    for k, part_ids in enumerate(chunks):
-        path = out / f"part-{k:05d}.parquet"
-        if not path.is_file():
-            table = embed_chunk(reader, split, part_ids, model, layout, cfg.batch, cfg.device)
-            with atomic_path(path) as tmp:
-                pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
-        rows.append(pq.read_metadata(path).num_rows)
-        report(progress, f"embed {split}", k + 1, len(chunks))
+    embed_part = lambda part: embed_chunk(reader, split, part, model, layout, cfg.batch, cfg.device)  # noqa: E731
+    rows = write_shards(out, chunks, embed_part, progress, f"embed {split}")
     manifest = {
         **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
         "dims": _dims(out / "part-00000.parquet"),

@@ -97,6 +97,32 @@ def read_subset(path: Path) -> list[str]:
     return list(ids)
 
 
+def split_ids(ids: list[str], subset: Path | None, split: str, store: Path) -> list[str]:
+    """The split's ids, or the subset manifest's (in its order) when given; an id the split lacks is an error."""
+    if subset is None:
+        return ids
+    wanted, known = read_subset(subset), set(ids)
+    missing = [i for i in wanted if i not in known]
+    if missing:
+        raise InputError(f"{subset}: scenario id {missing[0]!r} is not in split {split!r} of {store}")
+    return wanted
+
+
+def write_shards(out: Path, chunks: list[list[str]], make_table, progress: Progress | None, label: str) -> list[int]:
+    """OUT/part-NNNNN.parquet for every chunk of ids (make_table(ids) -> pa.Table), each written
+    atomically; shards already there are kept (a resume). Returns every shard's row count."""
+    rows = []
+    for k, part_ids in enumerate(chunks):
+        path = out / f"part-{k:05d}.parquet"
+        if not path.is_file():
+            table = make_table(part_ids)
+            with atomic_path(path) as tmp:
+                pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+        rows.append(pq.read_metadata(path).num_rows)
+        report(progress, label, k + 1, len(chunks))
+    return rows
+
+
 def _schema(layout: TokenLayout, d: int) -> pa.Schema:
     n = layout.num_tokens
     return pa.schema([
@@ -146,14 +172,7 @@ def run(cfg: TokeniseConfig, progress: Progress | None = None) -> dict:
     reader = ScenarioStore(store)
     if split not in reader.splits:
         raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
-    ids = reader.ids(split)
-    if subset is not None:
-        wanted = read_subset(subset)
-        known = set(ids)
-        missing = [i for i in wanted if i not in known]
-        if missing:
-            raise InputError(f"{subset}: scenario id {missing[0]!r} is not in split {split!r} of {store}")
-        ids = wanted
+    ids = split_ids(reader.ids(split), subset, split, store)
     layout = TokenLayout.for_dynamics(dynamics, ego_token=cfg.ego_token)
     chunks = [ids[i : i + cfg.chunk] for i in range(0, len(ids), cfg.chunk)]
     plan = {
@@ -167,15 +186,8 @@ def run(cfg: TokeniseConfig, progress: Progress | None = None) -> dict:
     claim_output_dir(out, "plan.json", key, "tokens")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
-    rows = []
-    for k, part_ids in enumerate(chunks):
-        path = out / f"part-{k:05d}.parquet"
-        if not path.is_file():
-            table = tokenise_chunk(reader, split, part_ids, dynamics, layout, cfg.device)
-            with atomic_path(path) as tmp:
-                pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
-        rows.append(pq.read_metadata(path).num_rows)
-        report(progress, f"tokenise {split} ({dynamics})", k + 1, len(chunks))
+    rows = write_shards(out, chunks, lambda part: tokenise_chunk(reader, split, part, dynamics, layout, cfg.device),
+                        progress, f"tokenise {split} ({dynamics})")  # fmt: skip
     manifest = {
         **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
         "shards": [f"part-{k:05d}.parquet" for k in range(len(chunks))], "rows": rows, "total_rows": sum(rows),

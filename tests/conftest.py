@@ -87,3 +87,18 @@ def womd_store(womd_sample, tmp_path_factory) -> Path:
     res = CliRunner().invoke(app, ["ingest", str(womd_sample), "--out", str(store), "--split", "val"])
     assert res.exit_code == 0, res.output
     return store
+
+
+@pytest.fixture(scope="module")
+def il_checkpoint(tmp_path_factory):
+    """An untrained tiny bicycle model saved as an IL checkpoint (PPO and embedding only need its shape)."""
+    import torch
+
+    from model.checkpoint import save_checkpoint
+    from model.network import EasyChauffeur
+    from model.tokens import TokenLayout
+
+    torch.manual_seed(3)
+    path = tmp_path_factory.mktemp("il") / "checkpoint"
+    save_checkpoint(path, EasyChauffeur("tiny", "bicycle"), TokenLayout.for_dynamics("bicycle"), {"policy": "il"})
+    return path

@@ -15,9 +15,9 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from model.checkpoint import load_model, save_checkpoint
-from model.network import EasyChauffeur, compact
-from model.tokens import TokenLayout, observe
+from model.checkpoint import load_model
+from model.network import compact
+from model.tokens import observe
 from pipeline.embed import family_of, read_embeddings
 from pipeline.sample import SneSettings, nearest_unique, sne_sample, tsne_map
 from pipeline.store.loader import ScenarioStore
@@ -26,14 +26,6 @@ from sim.env import Simulator
 from sim.intention import INTENTIONS
 
 runner = CliRunner()
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch.manual_seed(5)
-    path = tmp_path_factory.mktemp("ck") / "checkpoint"
-    save_checkpoint(path, EasyChauffeur("tiny", "bicycle"), TokenLayout.for_dynamics("bicycle"), {"policy": "il"})
-    return path
 
 
 def _ok(args):
@@ -99,14 +91,14 @@ def test_sne_is_the_same_in_another_process():
     assert outs[0] == outs[1] and json.loads(outs[0]) == here.pool[here.chosen].tolist()
 
 
-def test_embed_is_the_planners_encoder_at_t10_and_resumes(procedural_store, checkpoint, tmp_path):
+def test_embed_is_the_planners_encoder_at_t10_and_resumes(procedural_store, il_checkpoint, tmp_path):
     out = tmp_path / "emb"
-    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(checkpoint), "--chunk", "5", "--batch", "3",
+    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(il_checkpoint), "--chunk", "5", "--batch", "3",
          "--device", "cpu", "--out", str(out)])  # fmt: skip
     emb = read_embeddings(out)
     reader = ScenarioStore(procedural_store)
     assert emb.ids == reader.ids("train") and len(emb.manifest["shards"]) == 3
-    model, layout, _ = load_model(checkpoint)
+    model, layout, _ = load_model(il_checkpoint)
     sc = reader.load("train", reader.ids("train"))
     sim = Simulator(sc, SimConfig())  # the reference: the simulator's own reset and observation
     tok = observe(sim, sim.reset(), layout)
@@ -117,16 +109,16 @@ def test_embed_is_the_planners_encoder_at_t10_and_resumes(procedural_store, chec
     assert emb.manifest["dims"] == 64 and len(emb.manifest["checkpoint_sha256"]) == 64
     first = (out / "part-00000.parquet").stat().st_mtime_ns
     (out / "part-00002.parquet").unlink()  # an interrupted run: the last shard missing
-    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(checkpoint), "--chunk", "5", "--batch", "3",
+    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(il_checkpoint), "--chunk", "5", "--batch", "3",
          "--device", "cpu", "--out", str(out)])  # fmt: skip
     assert (out / "part-00000.parquet").stat().st_mtime_ns == first  # finished shards kept
     assert np.array_equal(read_embeddings(out).vectors, emb.vectors)
 
 
 @pytest.mark.slow
-def test_sample_sne_writes_manifest_map_picture_and_spread(procedural_store, checkpoint, tmp_path):
+def test_sample_sne_writes_manifest_map_picture_and_spread(procedural_store, il_checkpoint, tmp_path):
     emb = tmp_path / "emb"
-    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(checkpoint), "--device", "cpu",
+    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(il_checkpoint), "--device", "cpu",
          "--out", str(emb)])  # fmt: skip
     out = tmp_path / "sne.json"
     args = ["sample", "--method", "sne", "--k", "4", "--store", str(procedural_store), "--embeddings", str(emb),
@@ -162,9 +154,9 @@ def test_sample_sne_writes_manifest_map_picture_and_spread(procedural_store, che
     )  # fmt: skip  (the manifest is a subset like random's)
 
 
-def test_bad_sampling_input_is_one_line_with_exit_2(procedural_store, checkpoint, tmp_path):
+def test_bad_sampling_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, tmp_path):
     emb = tmp_path / "emb"
-    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(checkpoint), "--device", "cpu",
+    _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(il_checkpoint), "--device", "cpu",
          "--out", str(emb)])  # fmt: skip
     nan = tmp_path / "nan"
     nan.mkdir()

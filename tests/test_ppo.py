@@ -44,15 +44,6 @@ def _ok(args):
     return res
 
 
-@pytest.fixture(scope="module")
-def il_checkpoint(tmp_path_factory):
-    """An untrained tiny bicycle model saved as an IL checkpoint (PPO only needs its shape)."""
-    torch.manual_seed(3)
-    path = tmp_path_factory.mktemp("il") / "checkpoint"
-    save_checkpoint(path, EasyChauffeur("tiny", "bicycle"), TokenLayout.for_dynamics("bicycle"), {"policy": "il"})
-    return path
-
-
 def _ppo_args(store, init, out, *extra):
     return ["train", "--policy", "ppo", "--store", str(store), "--init", str(init), "--out", str(out),
             "--num-envs", "6", "--rollout-steps", "8", "--minibatch-size", "16", "--total-steps", "192",
