@@ -236,12 +236,25 @@ def render_episodes(
     out: Annotated[Path, typer.Option(help="Directory for the pictures.")] = Path("renders/episodes"),
     ids: IdsOpt = None,
     failed: Annotated[bool, typer.Option(help="Only episodes with a collision or offroad.")] = False,
+    planner: Annotated[
+        str | None, typer.Option(help="Only this planner's episodes (a name, or a checkpoint's run name).")
+    ] = None,
     limit: LimitOpt = None,
     format: Annotated[Format, typer.Option(help="gif (animation) or png (4 frames, 2 x 2).")] = Format.GIF,
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Re-simulate episodes of an eval run and animate them (deterministic, checked against the run)."""
-    _render(Mode.EPISODES, run, out, ids=_ids(ids), failed=failed, limit=limit, format=format, device=device)
+    _render(
+        Mode.EPISODES,
+        run,
+        out,
+        ids=_ids(ids),
+        failed=failed,
+        planner=planner,
+        limit=limit,
+        format=format,
+        device=device,
+    )
 
 
 @app.command("eval")
@@ -554,6 +567,64 @@ def rollout(
     cfg = stage.RolloutConfig(store, out, split, scenario, planner, dynamics, agents, idm, protocol, view, every,
                               dpi, resolve_device(device))  # fmt: skip
     typer.echo(stage.report(*stage.run(cfg)))
+
+
+@app.command()
+@user_errors
+def quickstart(
+    out: Annotated[Path, typer.Option(help="Output directory (a re-run skips the finished stages).")] = Path(
+        "runs/quickstart"
+    ),
+    budget_minutes: Annotated[
+        float, typer.Option(help="Time budget; training sizes follow it (20: about 20 minutes on 2 CPU cores).")
+    ] = 20.0,
+    workers: Annotated[int, typer.Option(min=1, help="Processes for data generation and ingest.")] = 2,
+    device: DeviceOpt = Device.AUTO,
+) -> None:
+    """The whole pipeline at smoke scale: synth, ingest, IL, embed, SNE sample, PPO, eval, report."""
+    from pipeline import quickstart as stage
+
+    cfg = stage.QuickstartConfig(out, budget_minutes, resolve_device(device), workers)
+    page = stage.Quickstart(cfg, lambda line: typer.echo(line, err=True)).run()
+    typer.echo(f"report: {page} (and {page.with_suffix('.md')})")
+
+
+@app.command()
+@user_errors
+def reproduce(
+    store: StoreOpt = DEFAULT_STORE,
+    out: Annotated[Path, typer.Option(help="Output directory (a re-run skips the finished steps).")] = Path(
+        "runs/reproduce"
+    ),
+    preset: Annotated[str, typer.Option(help="Model size and PPO budget: paper or tiny.")] = "paper",
+    gpus: Annotated[int, typer.Option(min=1, help="GPUs per training step (torchrun when > 1).")] = 1,
+    ks: Annotated[str, typer.Option(help="PPO subset sizes K.")] = "100,400,3150",
+    fractions: Annotated[str, typer.Option(help="IL data-fraction ablation: fractions of the training split.")] = (
+        "0.1,0.25,0.5"
+    ),
+    seed: Annotated[int, typer.Option(help="Seed of every subset and training run.")] = 0,
+    limit: Annotated[
+        int | None, typer.Option(min=1, help="Shrink every step (L scenarios, one epoch, short PPO): a trial run.")
+    ] = None,
+    dry_run: Annotated[bool, typer.Option(help="Print the plan with compute estimates; run nothing.")] = False,
+    device: DeviceOpt = Device.AUTO,
+) -> None:
+    """The paper's experiments as one resumable plan: IL, the data-fraction ablation, PPO on SNE and random
+    subsets, evaluations, the Ego-Shifting sweep, reports."""
+    import shutil
+    import sys
+
+    from pipeline import reproduce as stage
+
+    cfg = stage.ReproduceConfig(store, out, preset, gpus, resolve_device(device), limit, seed,
+                                tuple(int_list(ks, "--ks")), tuple(float_list(fractions, "--fractions")))  # fmt: skip
+    if dry_run:
+        steps, notes = stage.plan(cfg)
+        ecd = shutil.which("ecd") or str(Path(sys.executable).with_name("ecd"))
+        typer.echo(stage.describe(steps, notes, cfg, ecd))
+        return
+    outcome = stage.execute(cfg, lambda line: typer.echo(line, err=True))
+    typer.echo(f"{cfg.out}: {len(outcome.ran)} steps run, {len(outcome.skipped)} skipped")
 
 
 @bench_app.command("ingest")

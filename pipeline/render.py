@@ -47,6 +47,7 @@ class RenderConfig:
     view: float = 60.0  # scenes, grid: half-width of the window around the SDC [m]; 0 = whole map
     group: str = DEFAULT_GROUP  # grid: regex whose first group names a panel
     failed: bool = False  # episodes: only those with a collision or offroad
+    planner: str | None = None  # episodes: only this planner's (its name, or the run name of a checkpoint)
     format: Format = Format.GIF
     device: str = "cpu"
 
@@ -55,7 +56,7 @@ def run(cfg: RenderConfig) -> list[Path]:
     """Write the pictures; returns their paths."""
     ids = list(cfg.ids) or None
     if cfg.mode is Mode.EPISODES:
-        return render_episodes(cfg.source, cfg.out, ids, cfg.failed, cfg.limit, cfg.format, cfg.device)
+        return render_episodes(cfg.source, cfg.out, ids, cfg.failed, cfg.limit, cfg.format, cfg.device, cfg.planner)
     if cfg.mode is Mode.SCENES:
         return render_store(cfg.source, cfg.split, cfg.out, ids=ids, match=cfg.match, limit=cfg.limit, t=cfg.t,
                             view=cfg.view or None)  # fmt: skip
@@ -89,6 +90,7 @@ def render_episodes(
     limit: int | None,
     fmt: Format | str,
     device: str = "cpu",
+    planner: str | None = None,
 ) -> list[Path]:
     """Re-simulate chosen episodes of an `ecd eval` output directory and render each (deterministic:
     the same planner, dynamics, agents and shift give the same episode)."""
@@ -99,6 +101,11 @@ def render_episodes(
     fmt = Format(fmt)
     config = json.loads(cfg_path.read_text())
     rows = pq.read_table(ep_path).to_pylist()
+    if planner is not None:  # "ppo" matches "ppo-bicycle:ppo" (a checkpoint's run name) and a reference name
+        names = sorted({r["planner"] for r in rows})
+        rows = [r for r in rows if planner in (r["planner"], r["planner"].split(":", 1)[-1])]
+        if not rows:
+            raise InputError(f"{run_dir}: no episodes of planner {planner!r} (planners: {', '.join(names)})")
     if ids:
         known = {r["scenario_id"] for r in rows}
         missing = [i for i in ids if i not in known]

@@ -14,6 +14,7 @@ P=runs/sne
 SEEDS=${SEEDS:-0 1}
 KS=${KS:-100 400}
 MAX_MINUTES=${MAX_MINUTES:-40}
+IL_STEPS=${IL_STEPS:-2500}
 STEPS=${*:-data subsets ppo eval report}
 mkdir -p $P
 for step in $STEPS; do case $step in
@@ -38,13 +39,14 @@ ppo)  # PPO-bicycle from IL-bicycle on each subset, ecd's defaults, the same bud
         --seed $s --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume
   done; done; done ;;
 il)  # the cheaper question: IL-bicycle trained on each subset alone, the IL issue's recipe (tiny, batch 128,
-  # lr 5e-4 cosine) at its main runs' 10,000 optimiser steps (epochs = 10 x 1600 / K, as its fractions-long study)
+  # lr 5e-4 cosine) at IL_STEPS optimiser steps (default 2,500, the fractions study's short budget; 10,000 is
+  # its long one): epochs = IL_STEPS x 1.6 / K, as a scenario gives ~80 samples and a batch is 128
   for k in $KS; do for s in $SEEDS; do for m in sne random; do
     out=$P/il-$m-$k-s$s
     [ -f $out/summary.json ] && grep -q '"stopped_early": false' $out/summary.json && continue
     resume=; [ -f $out/checkpoint/trainer.pt ] && resume=--resume
     $ECD train --policy il --dynamics bicycle --store $S --subset $P/$m-$k-s$s.json --seed $s --out $out \
-        --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $((16000 / k)) --val-every 0 \
+        --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $((IL_STEPS * 16 / 10 / k)) --val-every 0 \
         --max-minutes $MAX_MINUTES --device cpu $resume
   done; done; done ;;
 eval)  # both agent settings, all 200 validation scenarios, the last checkpoints

@@ -1,0 +1,264 @@
+"""`ecd quickstart`: the whole EasyChauffeur pipeline at smoke scale on generated data, as one
+resumable command that ends in one report.
+
+Stages, each with its outputs in OUT/<stage> (a re-run skips the finished ones, an interrupted
+one resumes through the stage's own resume):
+
+    data          ecd synth: WOMD-format TFRecords (the embedded default data's generator)
+    store         ecd ingest: both splits into OUT/store
+    il-bicycle    ecd train --policy il --dynamics bicycle, `tiny`
+    il-waypoints  ecd train --policy il --dynamics delta (the paper's waypoints), `tiny`
+    embed         ecd embed: il-bicycle's latents of the training split
+    sample        ecd sample --method sne --k K
+    ppo           ecd train --policy ppo from il-bicycle on the K scenarios
+    eval          ecd eval: expert, IDM, both IL planners and PPO with log replay and reactive
+                  agents; the learned planners again under the LIGHT and HEAVY Ego-Shift
+    render        one success and one failure of the PPO planner (reactive agents)
+    report        OUT/report.md and the self-contained OUT/report.html
+
+Sizes follow the time budget (`scale_for_budget`): the data sets are fixed, the optimiser steps
+and env-steps shrink or grow with it. OUT/quickstart.json records the resolved configuration; a
+finished stage writes OUT/stages/<stage>.json (its seconds) last, so it is skipped on the next run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from pipeline.util.atomic import write_json_atomic
+from pipeline.util.errors import InputError
+from pipeline.util.provenance import code_version, fingerprint
+from sim.choices import Agents, Dynamics, ShiftMode
+
+REFERENCE_MINUTES = 20.0  # the budget the sizes below are calibrated for (2-core CPU, docs/quickstart.md)
+SHIFTS = {"light": (1.0, 4.0), "heavy": (5.0, 20.0)}  # the paper's Ego-Shift settings: max xy [m], max yaw [deg]
+
+
+@dataclass(frozen=True)
+class QuickScale:
+    """How big each stage is."""
+
+    train: int = 320  # training scenarios generated
+    val: int = 80  # validation scenarios generated (every evaluation uses all of them)
+    il_epochs: int = 10  # per IL run (320 scenarios: 200 optimiser steps of 128 samples per epoch)
+    k: int = 64  # SNE-sampled training scenarios for PPO
+    ppo_steps: int = 102_400  # env-steps (80 iterations of 64 envs x 20 steps)
+    ppo_envs: int = 64
+    seed: int = 0
+
+
+def scale_for_budget(minutes: float) -> QuickScale:
+    """The sizes for a time budget: training (most of the time) in proportion to it, data fixed."""
+    if minutes <= 0:
+        raise InputError(f"--budget-minutes must be > 0, got {minutes:g}")
+    base = QuickScale()
+    f = minutes / REFERENCE_MINUTES
+    per_iteration = base.ppo_envs * 20
+    return replace(
+        base,
+        il_epochs=max(1, round(base.il_epochs * f)),
+        ppo_steps=max(2, round(base.ppo_steps * f / per_iteration)) * per_iteration,
+    )
+
+
+@dataclass(frozen=True)
+class QuickstartConfig:
+    out: Path = Path("runs/quickstart")
+    budget_minutes: float = REFERENCE_MINUTES
+    device: str = "cpu"
+    workers: int = 2  # ecd synth and ingest processes
+
+    @property
+    def scale(self) -> QuickScale:
+        return scale_for_budget(self.budget_minutes)
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    estimate_s: float  # the cost model's estimate on the reference machine
+    run: Callable[[], None]
+
+
+def _estimates(s: QuickScale) -> dict[str, float]:
+    """Seconds per stage on the reference 2-core CPU (measured rates, docs/quickstart.md)."""
+    il_steps = s.il_epochs * s.train * 80 / 128
+    evaluations = s.val * (5 * 2 + 3 * 2)  # 5 planners x 2 agent settings + 3 learned x 2 shifts
+    return {
+        "data": (s.train + s.val) / 6.0, "store": (s.train + s.val) / 40.0, "il-bicycle": 15 + il_steps / 11.0,
+        "il-waypoints": 15 + il_steps / 11.0, "embed": 5.0, "sample": 10.0, "ppo": 20 + s.ppo_steps / 550.0,
+        "eval": evaluations / 8.0, "render": 20.0, "report": 5.0,
+    }  # fmt: skip
+
+
+def _fmt_s(seconds: float) -> str:
+    m, s = divmod(round(seconds), 60)
+    return f"{m}m{s:02d}s" if m else f"{s}s"
+
+
+class Quickstart:
+    """The stages of one quickstart directory and their execution."""
+
+    def __init__(self, cfg: QuickstartConfig, say: Callable[[str], None] = print) -> None:
+        self.cfg, self.scale, self.say = cfg, cfg.scale, say
+        self.out = Path(cfg.out)
+        self.store = self.out / "store"
+        self.data = self.out / "data"
+
+    # ------------------------------------------------------------------ paths
+    def run_dir(self, name: str) -> Path:
+        return self.out / name
+
+    @property
+    def subset(self) -> Path:
+        return self.out / "sample" / f"sne-{self.scale.k}.json"
+
+    def eval_dir(self, setting: str) -> Path:
+        return self.out / "eval" / setting
+
+    # ------------------------------------------------------------------ stages
+    def stages(self) -> list[Stage]:
+        est = _estimates(self.scale)
+        steps = [
+            ("data", self._data), ("store", self._store), ("il-bicycle", lambda: self._il(Dynamics.BICYCLE)),
+            ("il-waypoints", lambda: self._il(Dynamics.DELTA)), ("embed", self._embed), ("sample", self._sample),
+            ("ppo", self._ppo), ("eval", self._eval), ("render", self._render), ("report", self._report),
+        ]  # fmt: skip
+        return [Stage(name, est[name], fn) for name, fn in steps]
+
+    def _data(self) -> None:
+        from pipeline.synth.run import SynthConfig, synth, synth_is_current
+
+        cfg = SynthConfig(out=self.data, train=self.scale.train, val=self.scale.val, seed=self.scale.seed)
+        if not synth_is_current(cfg):
+            synth(cfg, workers=self.cfg.workers)
+
+    def _store(self) -> None:
+        from pipeline.store.ingest import IngestConfig
+        from pipeline.store.ingest import run as ingest
+
+        for split in ("train", "val"):
+            ingest(IngestConfig(sources=(str(self.data / f"{split}.tfrecord"),), out=self.store, split=split),
+                   workers=self.cfg.workers)  # fmt: skip
+
+    def _il(self, dynamics: Dynamics) -> None:
+        from pipeline import train_il
+
+        name = "il-bicycle" if dynamics is Dynamics.BICYCLE else "il-waypoints"
+        out = self.run_dir(name)
+        epochs = self.scale.il_epochs
+        cfg = train_il.ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
+                                seed=self.scale.seed, val_every=max(1, epochs // 5))  # fmt: skip
+        control = train_il.RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
+                                      device=self.cfg.device)  # fmt: skip
+        train_il.run(cfg, control)
+
+    def _embed(self) -> None:
+        from pipeline import embed
+
+        embed.run(embed.EmbedConfig(self.store, self.run_dir("il-bicycle") / "checkpoint", self.run_dir("embed"),
+                                    "train", device=self.cfg.device))  # fmt: skip
+
+    def _sample(self) -> None:
+        from pipeline import sample
+        from pipeline.util.choices import Method
+
+        cfg = sample.SampleConfig(self.store, self.subset, Method.SNE, self.scale.k, "train", self.scale.seed,
+                                  self.run_dir("embed"))  # fmt: skip
+        sample.run(cfg)
+
+    def _ppo(self) -> None:
+        from pipeline import train_ppo
+
+        out = self.run_dir("ppo")
+        iterations = self.scale.ppo_steps // (self.scale.ppo_envs * 20)
+        cfg = train_ppo.preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=self.scale.ppo_steps,
+                                      seed=self.scale.seed, val_every=max(1, iterations // 8),
+                                      checkpoint_every=max(1, iterations // 8))  # fmt: skip
+        control = train_ppo.PPOControl(self.store, out, self.run_dir("il-bicycle") / "checkpoint", self.subset,
+                                       resume=(out / "config.json").is_file(), device=self.cfg.device)  # fmt: skip
+        train_ppo.run(cfg, control)
+
+    def planners(self) -> dict[str, str]:
+        """Name in the report -> what `ecd eval --planner` takes."""
+        return {"expert": "expert", "idm": "idm", "il-bicycle": str(self.run_dir("il-bicycle") / "checkpoint"),
+                "il-waypoints": str(self.run_dir("il-waypoints") / "checkpoint"),
+                "ppo": str(self.run_dir("ppo") / "checkpoint")}  # fmt: skip
+
+    def settings(self) -> dict[str, tuple[Agents, ShiftMode, float, float, tuple[str, ...]]]:
+        """Evaluation folder -> (agents, shift mode, max xy, max yaw, planners)."""
+        every, learned = tuple(self.planners()), ("il-bicycle", "il-waypoints", "ppo")
+        out = {"log": (Agents.LOG, ShiftMode.NONE, 0.0, 0.0, every),
+               "reactive": (Agents.REACTIVE, ShiftMode.NONE, 0.0, 0.0, every)}  # fmt: skip
+        for name, (xy, yaw) in SHIFTS.items():
+            out[f"reactive-{name}"] = (Agents.REACTIVE, ShiftMode.BOTH, xy, yaw, learned)
+        return out
+
+    def _eval(self) -> None:
+        from pipeline import evaluate
+
+        planners = self.planners()
+        for folder, (agents, shift, xy, yaw, names) in self.settings().items():
+            cfg = evaluate.EvalConfig(self.store, self.eval_dir(folder), "val", tuple(planners[n] for n in names),
+                                      agents=agents, shift=shift, max_xy=xy or 1.0, max_yaw_deg=yaw or 4.0,
+                                      device=self.cfg.device)  # fmt: skip
+            evaluate.run(cfg)
+
+    def _render(self) -> None:
+        from pipeline.quickstart_report import render_examples
+
+        render_examples(self, self.out / "render")
+
+    def _report(self) -> None:
+        from pipeline.quickstart_report import write_report
+
+        write_report(self)
+
+    # ------------------------------------------------------------------ execution
+    def claim(self) -> None:
+        """Record the resolved configuration; refuse a folder made with another one."""
+        record = {"budget_minutes": self.cfg.budget_minutes, "scale": asdict(self.scale)}
+        key = fingerprint(record)
+        path = self.out / "quickstart.json"
+        if path.is_file():
+            old = json.loads(path.read_text())
+            if old.get("fingerprint") != key:
+                raise InputError(f"{self.out}: holds a quickstart with another budget or scale "
+                                 f"({old.get('budget_minutes')} minutes); choose another --out")  # fmt: skip
+            return
+        if self.out.exists() and any(self.out.iterdir()):
+            raise InputError(f"{self.out}: exists and does not hold an ecd quickstart; choose another --out")
+        self.out.mkdir(parents=True, exist_ok=True)
+        extra = {"fingerprint": key, "device": self.cfg.device, "code_version": code_version()}
+        write_json_atomic(path, record | extra)
+
+    def done(self, stage: str) -> dict | None:
+        path = self.out / "stages" / f"{stage}.json"
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def run(self) -> Path:
+        self.claim()
+        stages = self.stages()
+        t0 = time.perf_counter()
+        ratio = 1.0  # measured / estimated seconds of the stages run so far
+        measured = estimated = 0.0
+        for i, stage in enumerate(stages, 1):
+            head = f"[{i}/{len(stages)}] {stage.name}"
+            if (prior := self.done(stage.name)) is not None:
+                self.say(f"{head}: done earlier ({_fmt_s(prior['seconds'])}), skipped")
+                continue
+            left = ratio * sum(s.estimate_s for s in stages[i - 1 :])
+            self.say(f"{head}: running (elapsed {_fmt_s(time.perf_counter() - t0)}, about {_fmt_s(left)} left)")
+            start = time.perf_counter()
+            stage.run()
+            seconds = time.perf_counter() - start
+            write_json_atomic(self.out / "stages" / f"{stage.name}.json", {"seconds": round(seconds, 2)})
+            measured, estimated = measured + seconds, estimated + stage.estimate_s
+            ratio = measured / estimated if estimated else 1.0
+            self.say(f"{head}: done in {_fmt_s(seconds)}")
+        self.say(f"quickstart finished in {_fmt_s(time.perf_counter() - t0)}")
+        return self.out / "report.html"

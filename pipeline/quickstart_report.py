@@ -1,0 +1,241 @@
+"""The quickstart's report: OUT/report.md, and OUT/report.html with every picture embedded.
+
+Both come from one list of blocks (headings, paragraphs, tables, pictures), so they say the same.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from pipeline.util.atomic import atomic_path
+
+PLANNER_LABELS = {"expert": "expert (log)", "idm": "IDM", "il-bicycle": "IL-bicycle", "il-waypoints": "IL-waypoints",
+                  "ppo": "PPO-bicycle (SNE subset)"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Block:
+    kind: str  # "h1", "h2", "p", "table" (text: header row | rows as lists), "img" (path, caption)
+    text: str = ""
+    rows: tuple[tuple[str, ...], ...] = ()
+    path: Path | None = None
+
+
+def planner_key(planner_column: str) -> str:
+    """The report's planner name of an episodes table's `planner` value ("ppo-bicycle:ppo" -> "ppo")."""
+    return planner_column.split(":", 1)[1] if ":" in planner_column else planner_column
+
+
+# ---------------------------------------------------------------------------------------- pictures
+
+
+def pick_examples(episodes: Path, planner: str) -> dict[str, str]:
+    """Scenario ids of one success and one failure of `planner` in an episodes table ("success",
+    "failure"; a kind is missing when no episode is of it): the first in store order."""
+    t = pq.read_table(episodes).to_pylist()
+    mine = [r for r in t if planner_key(r["planner"]) == planner]
+    out = {}
+    for r in mine:
+        failed = bool(r["collision"] or r["offroad"])
+        kind = "failure" if failed else "success"
+        if kind == "success" and not r.get("arrived_full", r.get("arrived", True)):
+            continue
+        out.setdefault(kind, r["scenario_id"])
+    return out
+
+
+def render_examples(qs, out_dir: Path) -> None:
+    """PNG filmstrips of a success and a failure of the PPO planner, reactive agents."""
+    from pipeline.render import render_episodes
+
+    source = qs.eval_dir("reactive")
+    picks = pick_examples(source / "episodes.parquet", "ppo")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for kind, sid in picks.items():
+        paths = render_episodes(source, out_dir / kind, [sid], False, None, "png", qs.cfg.device, planner="ppo")
+        if paths:
+            (out_dir / f"{kind}.json").write_text(json.dumps({"scenario_id": sid, "path": str(paths[0])}))
+
+
+def shift_figure(rows: list[dict], path: Path, metric: str) -> None:
+    """AR of each learned planner without a shift, under LIGHT and under HEAVY (reactive agents)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.4), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    levels = ["none", "light", "heavy"]
+    for i, name in enumerate(("il-bicycle", "il-waypoints", "ppo")):
+        pts = [r for r in rows if r["key"] == name and r["agents"] == "reactive"]
+        by = {r["level"]: r for r in pts}
+        xs = [j for j, lv in enumerate(levels) if lv in by]
+        if not xs:
+            continue
+        ys = [by[levels[j]][metric] for j in xs]
+        lo = [by[levels[j]][f"{metric}_low"] for j in xs]
+        hi = [by[levels[j]][f"{metric}_high"] for j in xs]
+        colour = ("#1f77b4", "#2ca02c", "#d62728")[i]
+        ax.plot(xs, ys, marker="o", color=colour, label=PLANNER_LABELS[name])
+        ax.fill_between(xs, lo, hi, color=colour, alpha=0.15, lw=0)
+    ax.set_xticks(range(3), ["no shift", "LIGHT (1 m, 4°)", "HEAVY (5 m, 20°)"])
+    ax.set_ylabel(f"{metric} [%]")
+    ax.set_title("Ego-Shifting, reactive agents (95 % intervals)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+
+
+# ---------------------------------------------------------------------------------------- tables
+
+
+def summary_rows(qs) -> tuple[list[dict], list[str]]:
+    """One row per (planner, setting) of every quickstart evaluation, with the protocol's metrics."""
+    from pipeline.evaluate import summarize
+    from pipeline.report import load_groups
+
+    rows, names = [], []
+    for folder in qs.settings():
+        d = qs.eval_dir(folder)
+        if not (d / "episodes.parquet").is_file():
+            continue
+        for g in load_groups([d]):
+            est = summarize(g.episodes, g.protocol)
+            names = list(est)
+            level = "none" if g.shift == "none" else folder.split("-", 1)[1]
+            row = {"key": planner_key(g.planner), "agents": g.agents, "level": level, "episodes": g.episodes.num_rows}
+            for m, e in est.items():
+                row |= {m: e.value, f"{m}_low": e.low, f"{m}_high": e.high}
+            rows.append(row)
+    return rows, names
+
+
+def main_table(rows: list[dict], names: list[str]) -> Block:
+    """The paper's layout: planners down, settings across, each metric with its interval."""
+    settings = [("log", "none", "log replay"), ("reactive", "none", "reactive"),
+                ("reactive", "light", "reactive, LIGHT shift"),
+                ("reactive", "heavy", "reactive, HEAVY shift")]  # fmt: skip
+    header = ("planner", "setting", *[f"{m} [%]" for m in names])
+    body = []
+    for key, label in PLANNER_LABELS.items():
+        for agents, level, setting in settings:
+            r = next((r for r in rows if (r["key"], r["agents"], r["level"]) == (key, agents, level)), None)
+            if r is None:
+                continue
+            cells = [f"{r[m]:.1f} [{r[m + '_low']:.1f}, {r[m + '_high']:.1f}]" for m in names]
+            body.append((label, setting, *cells))
+    return Block("table", rows=(header, *body))
+
+
+def _image_data(path: Path) -> str:
+    return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode("ascii")
+
+
+def to_markdown(blocks: list[Block], base: Path) -> str:
+    out = []
+    for b in blocks:
+        if b.kind in ("h1", "h2"):
+            out.append(("# " if b.kind == "h1" else "## ") + b.text)
+        elif b.kind == "p":
+            out.append(b.text)
+        elif b.kind == "table":
+            head, *body = b.rows
+            out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            out += ["| " + " | ".join(r) + " |" for r in body]
+        elif b.kind == "img" and b.path is not None:
+            out.append(f"![{b.text}]({Path(b.path).resolve().relative_to(base.resolve())})")
+            out.append(f"*{b.text}*")
+        out.append("")
+    return "\n".join(out)
+
+
+def to_html(blocks: list[Block], title: str) -> str:
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
+             "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
+             "table{border-collapse:collapse;font-size:0.85em}td,th{border:1px solid #ccc;padding:3px 8px}"
+             "th{background:#f3f3f3}img{max-width:100%}figcaption{font-size:0.85em;color:#555}"
+             "</style></head><body>"]  # fmt: skip
+    for b in blocks:
+        if b.kind in ("h1", "h2"):
+            parts.append(f"<{b.kind}>{html.escape(b.text)}</{b.kind}>")
+        elif b.kind == "p":
+            parts.append(f"<p>{html.escape(b.text)}</p>")
+        elif b.kind == "table":
+            head, *body = b.rows
+            parts.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>")
+            parts += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body]
+            parts.append("</table>")
+        elif b.kind == "img" and b.path is not None:
+            parts.append(f"<figure><img src='{_image_data(b.path)}' alt='{html.escape(b.text)}'>"
+                         f"<figcaption>{html.escape(b.text)}</figcaption></figure>")  # fmt: skip
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report(qs) -> tuple[Path, Path]:
+    out = Path(qs.out)
+    rows, names = summary_rows(qs)
+    primary = names[0] if names else "AR"
+    fig_dir = out / "figures"
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    shift_png = fig_dir / "ego_shifting.png"
+    shift_figure(rows, shift_png, primary)
+    stages = {p.stem: json.loads(p.read_text())["seconds"] for p in sorted((out / "stages").glob("*.json"))}
+    used = sum(stages.values())
+    s = qs.scale
+    blocks = [
+        Block("h1", "ecd quickstart: EasyChauffeur end to end on generated data"),
+        Block(
+            "p",
+            f"Smoke scale, not a benchmark: {s.train} training and {s.val} validation scenarios from ecd "
+            f"synth, IL with the tiny preset for {s.il_epochs} epochs, PPO for {s.ppo_steps:,} env-steps on "
+            f"K = {s.k} SNE-sampled scenarios. Budget {qs.cfg.budget_minutes:g} minutes, used "
+            f"{used / 60:.1f} minutes of stage time (device {qs.cfg.device}). The benchmark recipes "
+            "(scripts/il_synthetic.sh, scripts/ppo_synthetic.sh, scripts/sne_synthetic.sh; docs/results.md) "
+            "make the real numbers.",
+        ),
+        Block("h2", "Closed-loop results (all validation scenarios, full-episode protocol)"),
+        main_table(rows, names),
+        Block(
+            "p",
+            "95 % intervals (Wilson for rates, normal for PR). LIGHT and HEAVY are the paper's Ego-Shift "
+            "settings (uniform shifts of the SDC's initial position and heading up to 1 m / 4° and "
+            "5 m / 20°).",
+        ),
+        Block("h2", "Ego-Shifting"),
+        Block("img", f"{primary} of the learned planners under the Ego-Shift settings", path=shift_png),
+        Block("h2", "SNE-Sampling"),
+        Block(
+            "img",
+            f"t-SNE map of the training scenarios' encoder latents, the K = {s.k} chosen marked",
+            path=qs.subset.with_suffix(".png"),
+        ),
+        Block("h2", "Training curves"),
+    ]
+    for name in ("il-bicycle", "il-waypoints", "ppo"):
+        curves = qs.run_dir(name) / "curves.png"
+        if curves.is_file():
+            blocks.append(Block("img", f"{PLANNER_LABELS[name]} training", path=curves))
+    blocks.append(Block("h2", "Rollouts of the PPO planner (reactive agents)"))
+    for kind in ("success", "failure"):
+        meta = out / "render" / f"{kind}.json"
+        if meta.is_file():
+            m = json.loads(meta.read_text())
+            blocks.append(Block("img", f"a {kind}: {m['scenario_id']}", path=Path(m["path"])))
+        else:
+            blocks.append(Block("p", f"No {kind} among the PPO planner's episodes."))
+    blocks.append(Block("h2", "Stage times"))
+    blocks.append(Block("table", rows=(("stage", "seconds"), *((k, f"{v:.0f}") for k, v in stages.items()))))
+    md, page = out / "report.md", out / "report.html"
+    with atomic_path(md) as tmp:
+        tmp.write_text(to_markdown(blocks, out))
+    with atomic_path(page) as tmp:
+        tmp.write_text(to_html(blocks, "ecd quickstart"))
+    return md, page

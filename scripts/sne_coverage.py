@@ -1,0 +1,102 @@
+"""How well each subset covers its pool: SNE-sampled against random subsets of the same pool.
+
+    .venv/bin/python scripts/sne_coverage.py runs/sne/emb-train runs/sne > runs/sne/coverage.md
+
+For every pair of manifests RUNS/{sne,random}-{K}-s{seed}.json (scripts/sne_synthetic.sh) one row per
+method with:
+- latent gap: the mean, over the pool, of the Euclidean distance from a scenario's encoder latent to
+  the nearest chosen scenario's latent (smaller = the subset leaves fewer scenarios far from any
+  chosen one); its 95th percentile beside it;
+- map gap: the same on the 2-D t-SNE map of the SNE manifest of that K and seed (RUNS/sne-K-sS.map.parquet),
+  the space SNE optimises;
+- family TV / manoeuvre TV: the total-variation distance between the subset's and the pool's
+  family and manoeuvre shares (0 = the same make-up), in percentage points;
+- rarest: how many of the pool's rarest manoeuvre the subset holds, against the count proportional
+  to its share.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from pipeline.embed import read_embeddings
+
+_MANIFEST = re.compile(r"^(?P<method>sne|random)-(?P<k>\d+)-s(?P<seed>\d+)\.json$")
+
+
+def nearest_gap(points: np.ndarray, chosen: np.ndarray, chunk: int = 2048) -> np.ndarray:
+    """(N,) distance from each point (N, D) to its nearest chosen point (K, D)."""
+    out = np.empty(len(points))
+    c2 = (chosen.astype(np.float64) ** 2).sum(1)
+    for s in range(0, len(points), chunk):
+        p = points[s : s + chunk].astype(np.float64)
+        d2 = (p**2).sum(1)[:, None] + c2[None, :] - 2.0 * p @ chosen.T.astype(np.float64)
+        out[s : s + chunk] = np.sqrt(np.maximum(d2.min(1), 0.0))
+    return out
+
+
+def total_variation(labels: list, chosen: np.ndarray) -> float:
+    """Half the L1 distance between the chosen rows' label shares and all rows' shares, in %."""
+    pool, sub = Counter(labels), Counter(v for v, c in zip(labels, chosen, strict=True) if c)
+    n, k = len(labels), int(chosen.sum())
+    return 50.0 * sum(abs(pool[v] / n - sub[v] / k) for v in pool)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("embeddings", type=Path)
+    ap.add_argument("runs", type=Path)
+    args = ap.parse_args()
+    emb = read_embeddings(args.embeddings)
+    row = {sid: i for i, sid in enumerate(emb.ids)}
+    rarest = min(Counter(emb.intention).items(), key=lambda kv: (kv[1], kv[0]))
+    lines = [
+        "| K | seed | method | latent gap (mean / p95) | map gap (mean / p95) | family TV [pp] | "
+        f"manoeuvre TV [pp] | {rarest[0]} (proportional) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    found = sorted(
+        (int(m["k"]), int(m["seed"]), m["method"] == "random", p)
+        for p in args.runs.glob("*.json")
+        if (m := _MANIFEST.match(p.name))
+    )
+    for k, seed, _, path in found:
+        method = path.name.split("-")[0]
+        map_file = args.runs / f"sne-{k}-s{seed}.map.parquet"
+        ids = json.loads(path.read_text())["ids"]
+        chosen = np.zeros(len(emb.ids), bool)
+        chosen[[row[i] for i in ids]] = True
+        gap = nearest_gap(emb.vectors, emb.vectors[chosen])
+        cells = [f"{gap.mean():.3f} / {np.percentile(gap, 95):.3f}"]
+        if map_file.is_file():
+            t = pq.read_table(map_file)
+            if t.num_rows != len(emb.ids):  # the map is of a pool smaller than the embeddings: not comparable
+                cells.append("—")
+            else:
+                xy = np.zeros((len(emb.ids), 2))
+                xy[[row[i] for i in t.column("scenario_id").to_pylist()]] = np.stack(
+                    [t.column("x").to_numpy(), t.column("y").to_numpy()], 1
+                )
+                mgap = nearest_gap(xy, xy[chosen])
+                cells.append(f"{mgap.mean():.2f} / {np.percentile(mgap, 95):.2f}")
+        else:
+            cells.append("—")
+        fam = total_variation(emb.family, chosen) if any(f is not None for f in emb.family) else float("nan")
+        man = total_variation(emb.intention, chosen)
+        n_rare = sum(emb.intention[i] == rarest[0] for i in np.flatnonzero(chosen))
+        expected = k * rarest[1] / len(emb.ids)
+        lines.append(
+            f"| {k} | {seed} | {method} | {cells[0]} | {cells[1]} | {fam:.1f} | {man:.1f} | {n_rare} ({expected:.1f}) |"
+        )
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
