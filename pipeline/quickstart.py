@@ -16,9 +16,9 @@ one resumes through the stage's own resume):
     render        one success and one failure of the PPO planner (reactive agents)
     report        OUT/report.md and the self-contained OUT/report.html
 
-Sizes follow the time budget (`scale_for_budget`): the data sets are fixed, the optimiser steps
-and env-steps shrink or grow with it. OUT/quickstart.json records the resolved configuration; a
-finished stage writes OUT/stages/<stage>.json (its seconds) last, so it is skipped on the next run.
+Sizes follow the time budget (`scale_for_budget`): scenarios, K and env-steps in proportion to
+it. OUT/quickstart.json records the resolved configuration; a finished stage writes
+OUT/stages/<stage>.json (its seconds) last, so it is skipped on the next run.
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ class QuickScale:
 
 
 def scale_for_budget(minutes: float) -> QuickScale:
-    """The sizes for a time budget: training (most of the time) in proportion to it, data fixed."""
+    """The sizes for a time budget: every size (scenarios, K, env-steps) in proportion to it, with
+    floors that keep each stage meaningful (a scenario run per network family, a t-SNE pool)."""
     if minutes <= 0:
         raise InputError(f"--budget-minutes must be > 0, got {minutes:g}")
     base = QuickScale()
@@ -60,7 +61,9 @@ def scale_for_budget(minutes: float) -> QuickScale:
     per_iteration = base.ppo_envs * 20
     return replace(
         base,
-        il_epochs=max(1, round(base.il_epochs * f)),
+        train=max(40, round(base.train * f)),
+        val=max(10, round(base.val * f)),
+        k=max(8, round(base.k * f)),
         ppo_steps=max(2, round(base.ppo_steps * f / per_iteration)) * per_iteration,
     )
 

@@ -124,7 +124,7 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
         train_subset = ("--subset", str(subset))
         notes.append(
             f"--limit {cfg.limit}: {n} training and {min(n_val, cfg.limit)} validation scenarios, one IL "
-            "epoch, PPO of 20 iterations"
+            "epoch, PPO of 4 iterations"
         )
     epochs = ("--epochs", "1") if cfg.limit is not None else ()
     il_epochs = 1 if cfg.limit is not None else 5
@@ -206,7 +206,7 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
     total = PPO_TOTAL_STEPS.get(p, PPO_TOTAL_STEPS["tiny"])
     ppo_extra: tuple[str, ...] = ()
     if cfg.limit is not None:
-        total = 20 * 64 * 20
+        total = 4 * 64 * 20
         ppo_extra = ("--num-envs", "64", "--val-limit", str(min(n_val, cfg.limit)))
     ppo_runs = []
     for k in ks:

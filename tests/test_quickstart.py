@@ -1,0 +1,60 @@
+"""`ecd quickstart`: sizes from the budget, and a whole run at the smallest scale that is interrupted,
+resumed, finished, re-run (all skipped) and refused with another budget."""
+
+from __future__ import annotations
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from pipeline import quickstart as qs_module
+from pipeline.quickstart import REFERENCE_MINUTES, Quickstart, QuickstartConfig, scale_for_budget
+from pipeline.util.errors import InputError
+
+runner = CliRunner()
+
+
+def test_sizes_follow_the_budget_with_floors():
+    ref = scale_for_budget(REFERENCE_MINUTES)
+    assert (ref.train, ref.val, ref.k, ref.ppo_steps) == (320, 80, 64, 102_400)
+    double = scale_for_budget(2 * REFERENCE_MINUTES)
+    assert (double.train, double.val, double.k, double.ppo_steps) == (640, 160, 128, 204_800)
+    tiny = scale_for_budget(0.5)
+    assert (tiny.train, tiny.val, tiny.k, tiny.ppo_steps) == (40, 10, 8, 2 * 64 * 20)
+    with pytest.raises(InputError):
+        scale_for_budget(0)
+
+
+@pytest.mark.slow
+def test_quickstart_end_to_end_resumes_and_skips(tmp_path, monkeypatch):
+    out = tmp_path / "qs"
+    cfg = QuickstartConfig(out, budget_minutes=0.5, device="cpu")
+    real = Quickstart._ppo
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(qs_module.Quickstart, "_ppo", interrupted)
+    lines: list[str] = []
+    with pytest.raises(KeyboardInterrupt):
+        Quickstart(cfg, lines.append).run()
+    assert (out / "stages" / "sample.json").is_file() and not (out / "stages" / "ppo.json").is_file()
+    monkeypatch.setattr(qs_module.Quickstart, "_ppo", real)
+
+    lines.clear()
+    page = Quickstart(cfg, lines.append).run()
+    assert any("[1/10] data: done earlier" in line for line in lines)
+    assert any(line.startswith("[7/10] ppo: done in") for line in lines)
+    html = page.read_text()
+    assert html.count("data:image/png;base64,") >= 5  # shift figure, map, 3 curves (+ rollouts)
+    md = (out / "report.md").read_text()
+    for row in ("| IL-bicycle | log replay |", "| IL-bicycle | reactive |", "| PPO-bicycle (SNE subset) | reactive |",
+                "| PPO-bicycle (SNE subset) | reactive, HEAVY shift |", "| IDM | log replay |"):  # fmt: skip
+        assert row in md, row
+    assert "Smoke scale, not a benchmark" in md
+
+    res = runner.invoke(app, ["quickstart", "--out", str(out), "--budget-minutes", "0.5", "--device", "cpu"])
+    assert res.exit_code == 0, res.output
+    assert res.output.count("skipped") == 10 and "report:" in res.output
+    res = runner.invoke(app, ["quickstart", "--out", str(out), "--budget-minutes", "2", "--device", "cpu"])
+    assert res.exit_code == 2 and "another budget" in res.output

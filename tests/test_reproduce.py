@@ -1,0 +1,78 @@
+"""`ecd reproduce`: the plan (steps, K capped at the data, resume, torchrun), its dry run, bad
+options, and a whole trial run with a small --limit."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from pipeline.reproduce import ReproduceConfig, command, plan
+
+runner = CliRunner()
+
+
+def _names(steps):
+    return [s.name for s in steps]
+
+
+def test_plan_covers_the_papers_experiments_and_caps_k(procedural_store, tmp_path):
+    cfg = ReproduceConfig(procedural_store, tmp_path / "r", preset="tiny", ks=(4, 100), fractions=(0.5,))
+    steps, notes = plan(cfg)
+    names = _names(steps)
+    assert names == [
+        "il-bicycle", "il-waypoints", "subset-frac-0.5", "frac-0.5", "embed",
+        "subset-sne-4", "ppo-sne-4", "subset-random-4", "ppo-random-4",
+        "subset-sne-12", "ppo-sne-12", "subset-random-12", "ppo-random-12",
+        "eval-log", "eval-reactive", "sweep", "report",
+    ]  # fmt: skip
+    assert any("K = 100 > 12" in n for n in notes)
+    by = {s.name: s for s in steps}
+    assert "--subset" in by["frac-0.5"].argv and by["subset-frac-0.5"].argv[4] == "6"  # half of 12
+    assert by["subset-sne-4"].argv[-2:] == ("--embeddings", str(tmp_path / "r" / "emb-train"))
+    ev = by["eval-reactive"].argv
+    planners = ev[ev.index("--planner") + 1].split(",")
+    assert len(planners) == 1 + 2 + 4  # IDM, both ILs, four PPO runs
+    assert "--sweep" in by["sweep"].argv
+
+
+def test_training_resumes_and_goes_distributed(procedural_store, tmp_path):
+    cfg = ReproduceConfig(procedural_store, tmp_path / "r", preset="tiny", gpus=4, device="cuda", ks=(4,))
+    step = next(s for s in plan(cfg)[0] if s.name == "il-bicycle")
+    argv = command(step, cfg, "ecd")
+    assert argv[:3] == ["torchrun", "--standalone", "--nproc-per-node=4"] and "--resume" not in argv
+    step.resume_marker.parent.mkdir(parents=True)
+    step.resume_marker.write_bytes(b"")
+    assert command(step, cfg, "ecd")[-1] == "--resume"
+    evals = next(s for s in plan(cfg)[0] if s.name == "eval-log")
+    assert command(evals, cfg, "ecd")[0] == "ecd"  # evaluation is one process
+
+
+def test_dry_run_prints_the_plan_and_bad_options_are_one_line(procedural_store, tmp_path):
+    res = runner.invoke(app, ["reproduce", "--store", str(procedural_store), "--preset", "tiny", "--dry-run",
+                              "--device", "cpu", "--out", str(tmp_path / "r")])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "| ppo-sne-12 | to run |" in res.output and "estimated compute left" in res.output
+    assert not (tmp_path / "r").exists()  # a dry run writes nothing
+    res = runner.invoke(app, ["reproduce", "--store", str(procedural_store), "--gpus", "2", "--device", "cpu",
+                              "--dry-run"])  # fmt: skip
+    assert res.exit_code == 2 and res.output.startswith("error:") and "torchrun" in res.output
+    res = runner.invoke(app, ["reproduce", "--store", str(procedural_store), "--fractions", "1.5", "--dry-run"])
+    assert res.exit_code == 2 and "--fractions" in res.output
+
+
+@pytest.mark.slow
+def test_a_limited_run_completes_and_a_rerun_skips_everything(procedural_store, tmp_path):
+    out = tmp_path / "r"
+    args = ["reproduce", "--store", str(procedural_store), "--preset", "tiny", "--limit", "8", "--ks", "8",
+            "--fractions", "0.5", "--device", "cpu", "--out", str(out)]  # fmt: skip
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    steps = json.loads((out / "plan.json").read_text())["steps"]
+    assert (out / "report-reactive.md").is_file() and (out / "sweep" / "sweep.png").is_file()
+    summary = json.loads((out / "ppo-sne-8" / "summary.json").read_text())
+    assert summary["stopped_early"] is False
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and f"0 steps run, {len(steps)} skipped" in res.output
