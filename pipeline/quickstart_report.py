@@ -44,7 +44,7 @@ def pick_examples(episodes: Path, planner: str) -> dict[str, str]:
     for r in mine:
         failed = bool(r["collision"] or r["offroad"])
         kind = "failure" if failed else "success"
-        if kind == "success" and not r.get("arrived_full", r.get("arrived", True)):
+        if kind == "success" and not r["arrived"]:  # a success arrives without a collision or offroad
             continue
         out.setdefault(kind, r["scenario_id"])
     return out
