@@ -6,7 +6,7 @@ store's split, shards written as `ecd embed` does; the loader alone iterates the
 SNE: synthetic latents (a mixture of 64 Gaussian clusters in `dims` dimensions, float32, seeded)
 stand in for a large store's; each pool size runs in a fresh subprocess (its peak RSS is its own)
 with the full `sne_sample` (the t-SNE map, k-means with K centres, the nearest points); peak MB is
-that process's max RSS (without torch: the SNE path does not import it), and the growth above the
+that process's peak RSS (VmHWM; without torch: the SNE path does not import it), and the growth above the
 RSS it had with the latents in memory.
 """
 
@@ -39,15 +39,27 @@ def synthetic_latents(n: int, dims: int, seed: int) -> np.ndarray:
     return centres[rng.integers(0, 64, n)] + rng.normal(0.0, 1.0, (n, dims)).astype(np.float32)
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory [MB]: VmHWM on Linux (it belongs to the process image, so
+    it starts afresh at exec), else ru_maxrss (which Linux carries over from a large parent)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def run_case(case: Case) -> dict:
     from pipeline.sample import SneSettings, sne_sample
 
     x = synthetic_latents(case.pool, case.dims, case.seed)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    base = peak_rss_mb()
     t0 = time.perf_counter()
     sne_sample(x, case.k, case.pool, case.seed, SneSettings())
     seconds = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = peak_rss_mb()
     return {"pool": case.pool, "seconds": seconds, "peak_mb": peak, "above_input_mb": peak - base}  # RSS, MB
 
 
