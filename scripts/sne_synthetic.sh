@@ -5,7 +5,7 @@
 # the synthetic benchmark's 200 (data/bench, from scripts/il_synthetic.sh), so every number is
 # comparable with the IL and PPO tables. Sections can be run alone:
 #   bash scripts/sne_synthetic.sh [data] [subsets] [ppo] [il] [eval] [report]
-# Training runs stop after MAX_MINUTES (default 40) and a re-run resumes them where they stopped.
+# Training runs stop after MAX_MINUTES (default 60) and a re-run resumes them where they stopped.
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/pool-store
@@ -13,7 +13,7 @@ R=runs/bench
 P=runs/sne
 SEEDS=${SEEDS:-0 1}
 KS=${KS:-100 400}
-MAX_MINUTES=${MAX_MINUTES:-40}
+MAX_MINUTES=${MAX_MINUTES:-60}  # a run stopped by it resumes on the next call (40 was too short on a loaded machine)
 IL_STEPS=${IL_STEPS:-2500}
 STEPS=${*:-data subsets ppo eval report}
 mkdir -p $P
