@@ -95,32 +95,19 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
     ppo_rate = _rate(PPO_STEPS_PER_S, (p, dev))
     eval_rate = _rate(EVAL_EPISODES_PER_S, dev)
     scale = cfg.gpus
+
+    def sample_step(name: str, method: str, k: int, subset: Path, est: float, emb: Path | None = None) -> Step:
+        argv = ("sample", "--method", method, "--k", str(k), "--seed", str(cfg.seed), "--store", str(cfg.store),
+                "--out", str(subset))  # fmt: skip
+        return Step(name, argv + (("--embeddings", str(emb)) if method == "sne" else ()), subset, est)
+
     steps: list[Step] = []
     train_subset: tuple[str, ...] = ()
     n = n_train
     if cfg.limit is not None:
         n = min(n_train, cfg.limit)
         subset = o / "subsets" / f"limit-{n}.json"
-        steps.append(
-            Step(
-                f"subset-limit-{n}",
-                (
-                    "sample",
-                    "--method",
-                    "random",
-                    "--k",
-                    str(n),
-                    "--seed",
-                    str(cfg.seed),
-                    "--store",
-                    str(cfg.store),
-                    "--out",
-                    str(subset),
-                ),
-                subset,
-                1.0,
-            )
-        )
+        steps.append(sample_step(f"subset-limit-{n}", "random", n, subset, 1.0))
         train_subset = ("--subset", str(subset))
         notes.append(
             f"--limit {cfg.limit}: {n} training and {min(n_val, cfg.limit)} validation scenarios, one IL "
@@ -156,26 +143,7 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
     for f in cfg.fractions:
         k = max(1, round(f * n))
         subset = o / "subsets" / f"frac-{f:g}.json"
-        steps.append(
-            Step(
-                f"subset-frac-{f:g}",
-                (
-                    "sample",
-                    "--method",
-                    "random",
-                    "--k",
-                    str(k),
-                    "--seed",
-                    str(cfg.seed),
-                    "--store",
-                    str(cfg.store),
-                    "--out",
-                    str(subset),
-                ),
-                subset,
-                1.0,
-            )
-        )
+        steps.append(sample_step(f"subset-frac-{f:g}", "random", k, subset, 1.0))
         steps.append(il_step(f"frac-{f:g}", "delta", ("--subset", str(subset)), k))
     emb = o / "emb-train"
     embed_rate = _rate(EMBED_PER_S, dev)
@@ -212,22 +180,7 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
     for k in ks:
         for method in ("sne", "random"):
             subset = o / "subsets" / f"{method}-{k}.json"
-            argv = (
-                "sample",
-                "--method",
-                method,
-                "--k",
-                str(k),
-                "--seed",
-                str(cfg.seed),
-                "--store",
-                str(cfg.store),
-                "--out",
-                str(subset),
-            )
-            if method == "sne":
-                argv += ("--embeddings", str(emb))
-            steps.append(Step(f"subset-{method}-{k}", argv, subset, 30.0 + k / 20))
+            steps.append(sample_step(f"subset-{method}-{k}", method, k, subset, 30.0 + k / 20, emb))
             run = o / f"ppo-{method}-{k}"
             ppo_runs.append(run)
             est = total / (ppo_rate * scale) if ppo_rate else None
