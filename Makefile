@@ -15,12 +15,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# The main job on the embedded default data: ingest it into data/store, inspect the store, and
-# evaluate the reference planners in closed loop (runs/reference: episodes and summary tables).
+# The main job: the whole EasyChauffeur pipeline on generated data (synth, ingest, IL bicycle and
+# waypoints, embed, SNE sample, PPO, closed-loop evaluation with and without Ego-Shifting) in about
+# 20 minutes on 2 CPU cores, ending in runs/quickstart/report.html. A re-run skips finished stages.
 run: $(STAMP)
-	$(BIN)/ecd ingest --out data/store
-	$(BIN)/ecd inspect data/store
-	$(BIN)/ecd eval --store data/store --split val --planner expert,constant-velocity,idm --agents reactive --out runs/reference
+	$(BIN)/ecd quickstart --out runs/quickstart
 
 # The whole suite (what CI runs); the 15 slowest tests are listed at the end.
 test: $(STAMP)
@@ -38,4 +37,4 @@ bench: $(STAMP)
 	$(BIN)/ecd bench ingest --records 200 --workers 1,2
 
 clean:
-	rm -rf data/default data/store
+	rm -rf data/default data/store runs/quickstart

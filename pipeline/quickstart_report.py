@@ -206,8 +206,8 @@ def write_report(qs) -> tuple[Path, Path]:
         Block(
             "p",
             "95 % intervals (Wilson for rates, normal for PR). LIGHT and HEAVY are the paper's Ego-Shift "
-            "settings (uniform shifts of the SDC's initial position and heading up to 1 m / 4° and "
-            "5 m / 20°).",
+            "settings: the SDC's initial position and heading are shifted by Gaussian draws (σ = half the "
+            "maximum, clipped at it) of at most 1 m / 4° and 5 m / 20°, the same draws for every planner.",
         ),
         Block("h2", "Ego-Shifting"),
         Block("img", f"{primary} of the learned planners under the Ego-Shift settings", path=shift_png),

@@ -4,7 +4,7 @@
 # 400, two seeds each (the seed draws the subset and seeds the training). The validation split is
 # the synthetic benchmark's 200 (data/bench, from scripts/il_synthetic.sh), so every number is
 # comparable with the IL and PPO tables. Sections can be run alone:
-#   bash scripts/sne_synthetic.sh [data] [subsets] [ppo] [il] [eval] [report]
+#   bash scripts/sne_synthetic.sh [data] [subsets] [ppo] [il] [eval] [shift] [report]
 # Training runs stop after MAX_MINUTES (default 60) and a re-run resumes them where they stopped.
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
@@ -54,6 +54,15 @@ eval)  # both agent settings, all 200 validation scenarios, the last checkpoints
     e=$P/eval-$(basename $run)-$a
     [ -f $e/summary.json ] || $ECD eval --store $S --split val --planner $run/checkpoint --agents $a --device cpu --out $e
   done; done ;;
+shift)  # the paper's finding (4): IL-bicycle and the K = 400 PPO runs with reactive agents under a position-only
+  # (5 m), a yaw-only (20 deg) and the HEAVY (5 m, 20 deg) Ego-Shift; the same draws for every planner
+  for run in $R/il-bicycle $P/ppo-*-400-s*; do [ -d $run/checkpoint ] || continue
+    for m in "axis 5 0" "yaw 0 20" "both 5 20"; do set -- $m
+      e=$P/shift-$(basename $run)-$1
+      [ -f $e/summary.json ] || $ECD eval --store $S --split val --planner $run/checkpoint --agents reactive \
+          --shift $1 --max-xy $2 --max-yaw $3 --device cpu --out $e
+    done
+  done ;;
 report)  # every run against IL-bicycle (both settings), then SNE against random, paired per seed and K
   for a in log reactive; do
     # shellcheck disable=SC2046
