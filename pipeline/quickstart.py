@@ -88,13 +88,14 @@ class Stage:
 
 
 def _estimates(s: QuickScale) -> dict[str, float]:
-    """Seconds per stage on the reference 2-core CPU (measured rates, docs/quickstart.md)."""
+    """Seconds per stage on the reference 2-core CPU: rates measured by a whole `make run` on a
+    fresh clone (2026-12-17, docs/quickstart.md); IL includes its closed-loop validations."""
     il_steps = s.il_epochs * s.train * 80 / 128
     evaluations = s.val * (5 * 2 + 3 * 2)  # 5 planners x 2 agent settings + 3 learned x 2 shifts
     return {
-        "data": (s.train + s.val) / 6.0, "store": (s.train + s.val) / 40.0, "il-bicycle": 15 + il_steps / 11.0,
-        "il-waypoints": 15 + il_steps / 11.0, "embed": 5.0, "sample": 10.0, "ppo": 20 + s.ppo_steps / 550.0,
-        "eval": evaluations / 8.0, "render": 20.0, "report": 5.0,
+        "data": (s.train + s.val) / 8.9, "store": (s.train + s.val) / 40.0, "il-bicycle": 10 + il_steps / 8.3,
+        "il-waypoints": 10 + il_steps / 8.3, "embed": 1 + s.train / 500.0, "sample": 10.0,
+        "ppo": 20 + s.ppo_steps / 370.0, "eval": evaluations / 18.5, "render": 5.0, "report": 1.0,
     }  # fmt: skip
 
 

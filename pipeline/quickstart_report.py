@@ -35,19 +35,32 @@ def planner_key(planner_column: str) -> str:
 # ---------------------------------------------------------------------------------------- pictures
 
 
+# Which episodes show the most: a turn before going straight, a stationary SDC (whose "arrival" is
+# standing still) last
+_SHOWCASE_ORDER = ("turning_left", "turning_right", "u_turn_left", "u_turn_right", "straight")
+
+
 def pick_examples(episodes: Path, planner: str) -> dict[str, str]:
     """Scenario ids of one success and one failure of `planner` in an episodes table ("success",
-    "failure"; a kind is missing when no episode is of it): the first in store order."""
+    "failure"; a kind is missing when no episode is of it). A success arrives without a collision
+    or offroad; a failure collides or leaves the road. Of each kind the first in store order of
+    the most telling manoeuvre (_SHOWCASE_ORDER, then any other)."""
     t = pq.read_table(episodes).to_pylist()
     mine = [r for r in t if planner_key(r["planner"]) == planner]
-    out = {}
+
+    def rank(r: dict) -> int:
+        intention = r.get("intention")
+        return _SHOWCASE_ORDER.index(intention) if intention in _SHOWCASE_ORDER else len(_SHOWCASE_ORDER)
+
+    out: dict[str, tuple[int, str]] = {}
     for r in mine:
         failed = bool(r["collision"] or r["offroad"])
-        kind = "failure" if failed else "success"
-        if kind == "success" and not r["arrived"]:  # a success arrives without a collision or offroad
+        if not failed and not r["arrived"]:
             continue
-        out.setdefault(kind, r["scenario_id"])
-    return out
+        kind = "failure" if failed else "success"
+        if kind not in out or rank(r) < out[kind][0]:
+            out[kind] = (rank(r), r["scenario_id"])
+    return {kind: sid for kind, (_, sid) in out.items()}
 
 
 def render_examples(qs, out_dir: Path) -> None:
@@ -187,7 +200,9 @@ def write_report(qs) -> tuple[Path, Path]:
     fig_dir.mkdir(parents=True, exist_ok=True)
     shift_png = fig_dir / "ego_shifting.png"
     shift_figure(rows, shift_png, primary)
-    stages = {p.stem: json.loads(p.read_text())["seconds"] for p in sorted((out / "stages").glob("*.json"))}
+    order = [st.name for st in qs.stages()]
+    times = {p.stem: json.loads(p.read_text())["seconds"] for p in (out / "stages").glob("*.json")}
+    stages = {name: times[name] for name in order if name in times}  # in pipeline order
     used = sum(stages.values())
     s = qs.scale
     blocks = [
@@ -232,7 +247,10 @@ def write_report(qs) -> tuple[Path, Path]:
         else:
             blocks.append(Block("p", f"No {kind} among the PPO planner's episodes."))
     blocks.append(Block("h2", "Stage times"))
-    blocks.append(Block("table", rows=(("stage", "seconds"), *((k, f"{v:.0f}") for k, v in stages.items()))))
+    blocks.append(Block("p", "Seconds of each stage's last run (a resumed stage counts only its last part); "
+                             "the report itself is written after this table."))  # fmt: skip
+    rows = (("stage", "seconds"), *((k, f"{v:.0f}") for k, v in stages.items()), ("all stages", f"{used:.0f}"))
+    blocks.append(Block("table", rows=rows))
     md, page = out / "report.md", out / "report.html"
     with atomic_path(md) as tmp:
         tmp.write_text(to_markdown(blocks, out))

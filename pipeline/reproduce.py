@@ -36,7 +36,7 @@ SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps) per training scenario
 IL_SAMPLES_PER_S = {("tiny", "cpu"): 1_700, ("paper", "cpu"): 40}
 PPO_STEPS_PER_S = {("tiny", "cpu"): 550}  # paper: not measured
 EVAL_EPISODES_PER_S = {"cpu": 10}
-EMBED_PER_S = {"cpu": 500}
+EMBED_PER_S = {("tiny", "cpu"): 470, ("paper", "cpu"): 190}  # ecd bench sample
 PPO_TOTAL_STEPS = {"tiny": 2_000_000, "paper": 16_000_000}  # the presets' budgets (model/network.py PRESETS)
 
 
@@ -146,7 +146,7 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
         steps.append(sample_step(f"subset-frac-{f:g}", "random", k, subset, 1.0))
         steps.append(il_step(f"frac-{f:g}", "delta", ("--subset", str(subset)), k))
     emb = o / "emb-train"
-    embed_rate = _rate(EMBED_PER_S, dev)
+    embed_rate = _rate(EMBED_PER_S, (p, dev))
     steps.append(
         Step(
             "embed",

@@ -3,12 +3,15 @@ resumed, finished, re-run (all skipped) and refused with another budget."""
 
 from __future__ import annotations
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
 from cli import app
 from pipeline import quickstart as qs_module
 from pipeline.quickstart import REFERENCE_MINUTES, Quickstart, QuickstartConfig, scale_for_budget
+from pipeline.quickstart_report import pick_examples
 from pipeline.util.errors import InputError
 
 runner = CliRunner()
@@ -23,6 +26,26 @@ def test_sizes_follow_the_budget_with_floors():
     assert (tiny.train, tiny.val, tiny.k, tiny.ppo_steps) == (40, 10, 8, 2 * 64 * 20)
     with pytest.raises(InputError):
         scale_for_budget(0)
+
+
+def test_examples_are_a_telling_success_and_a_failure_of_the_planner(tmp_path):
+    rows = [  # (scenario, planner, intention, arrived, offroad, collision)
+        ("a", "ppo-bicycle:ppo", "stationary", True, False, False),  # arrives by standing still
+        ("b", "ppo-bicycle:ppo", "straight", False, False, False),  # neither: runs out of time
+        ("c", "il-bicycle:il-bicycle", "turning_left", True, False, False),  # another planner
+        ("d", "ppo-bicycle:ppo", "straight", True, False, False),
+        ("e", "ppo-bicycle:ppo", "turning_right", True, False, False),  # the success: a turn
+        ("f", "ppo-bicycle:ppo", "straight", True, False, True),  # arrived, but collided: a failure
+        ("g", "ppo-bicycle:ppo", "turning_left", False, True, False),  # the failure: a turn
+    ]
+    names = ("scenario_id", "planner", "intention", "arrived", "offroad", "collision")
+    path = tmp_path / "episodes.parquet"
+    pq.write_table(pa.table({n: [r[i] for r in rows] for i, n in enumerate(names)}), path)
+    assert pick_examples(path, "ppo") == {"success": "e", "failure": "g"}
+    assert pick_examples(path, "il-bicycle") == {"success": "c"}
+    only_still = tmp_path / "still.parquet"
+    pq.write_table(pa.table({n: [rows[0][i]] for i, n in enumerate(names)}), only_still)
+    assert pick_examples(only_still, "ppo") == {"success": "a"}
 
 
 @pytest.mark.slow

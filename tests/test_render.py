@@ -258,7 +258,7 @@ def test_window(batch):
     assert ax.get_xlim() == pytest.approx((x - 20, x + 20))
     assert ax.get_ylim() == pytest.approx((y - 20, y + 20))
     assert ax.get_aspect() == 1.0
-    assert str(30) in ax.get_title() and batch.scenario_id[b] in ax.get_title()
+    assert str(30) in ax.get_title("left") and batch.scenario_id[b] in ax.get_title("left")
     assert ax.get_xlabel() == "x [m]" and ax.get_ylabel() == "y [m]"
 
     ax = _axes()
@@ -268,7 +268,7 @@ def test_window(batch):
     assert x0 < pts[:, 0].min() and x1 > pts[:, 0].max() and y0 < pts[:, 1].min() and y1 > pts[:, 1].max()
     assert x1 - x0 == pytest.approx(y1 - y0)
     assert x1 - x0 < np.ptp(pts, axis=0).max() + 20  # fitted, not a fixed huge window
-    assert ax.get_title().startswith("family A")
+    assert ax.get_title("left").startswith("family A")
 
     with pytest.raises(UserError, match="t=91"):
         draw_scenario(_axes(), batch, b, 91)

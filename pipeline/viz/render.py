@@ -286,7 +286,8 @@ def _draw(ax: Axes, scenario: Scenario, b: int, t: int, view: float | None, titl
     ax.tick_params(labelsize=7)
     ax.ticklabel_format(useOffset=False, style="plain")
     name = title if title is not None else scenario.scenario_id[b]
-    ax.set_title(f"{name}   t = {t} ({(t - CURRENT_STEP) * DT:+.1f} s)", fontsize=9)
+    # two lines, left-aligned: a long episode title would be cut off above the square axes
+    ax.set_title(f"{name}\nt = {t} ({(t - CURRENT_STEP) * DT:+.1f} s)", fontsize=9, loc="left")
     return entries
 
 
