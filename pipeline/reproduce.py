@@ -34,7 +34,7 @@ from pipeline.util.errors import InputError
 SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps) per training scenario
 # Rates of the reference machine (docs/benchmarks.md): (preset, device) -> per second
 IL_SAMPLES_PER_S = {("tiny", "cpu"): 1_700, ("paper", "cpu"): 40}
-PPO_STEPS_PER_S = {("tiny", "cpu"): 550}  # paper: not measured
+PPO_STEPS_PER_S = {("tiny", "cpu"): 550, ("paper", "cpu"): 19}  # paper: the --limit trial (64 envs), docs/quickstart.md
 EVAL_EPISODES_PER_S = {"cpu": 10}
 EMBED_PER_S = {("tiny", "cpu"): 470, ("paper", "cpu"): 190}  # ecd bench sample
 PPO_TOTAL_STEPS = {"tiny": 2_000_000, "paper": 16_000_000}  # the presets' budgets (model/network.py PRESETS)
@@ -113,7 +113,8 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
             f"--limit {cfg.limit}: {n} training and {min(n_val, cfg.limit)} validation scenarios, one IL "
             "epoch, PPO of 4 iterations"
         )
-    epochs = ("--epochs", "1") if cfg.limit is not None else ()
+    # a trial: one IL epoch, validated on the trial's validation scenarios only
+    epochs = ("--epochs", "1", "--val-limit", str(min(n_val, cfg.limit))) if cfg.limit is not None else ()
     il_epochs = 1 if cfg.limit is not None else 5
 
     def il_step(name: str, dynamics: str, extra: tuple[str, ...], scenarios: int) -> Step:
@@ -303,7 +304,9 @@ def _fmt(seconds: float | None) -> str:
         return f"{seconds:.0f} s"
     if seconds < 7200:
         return f"{seconds / 60:.0f} min"
-    return f"{seconds / 3600:.1f} h"
+    if seconds < 2 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
 
 
 def describe(steps: list[Step], notes: list[str], cfg: ReproduceConfig, ecd: str) -> str:
@@ -324,7 +327,7 @@ def describe(steps: list[Step], notes: list[str], cfg: ReproduceConfig, ecd: str
         "",
         f"estimated compute left: {_fmt(sum(known))}"
         + (f" (+ {unknown} steps without a measured rate for {cfg.preset} on {cfg.device})" if unknown else "")
-        + "; rates of docs/benchmarks.md on the reference machine",
+        + "; rates measured on the reference machine (docs/benchmarks.md, docs/quickstart.md)",
     ]
     return "\n".join(lines)
 
