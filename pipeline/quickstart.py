@@ -53,7 +53,9 @@ class QuickScale:
 
 def scale_for_budget(minutes: float) -> QuickScale:
     """The sizes for a time budget: every size (scenarios, K, env-steps) in proportion to it, with
-    floors that keep each stage meaningful (a scenario run per network family, a t-SNE pool)."""
+    floors that keep each stage meaningful (a scenario run per network family, a t-SNE pool).
+    Below the reference budget IL's epochs shrink too (to at least 2), because the floor on the
+    scenarios would otherwise leave IL most of a small budget."""
     if minutes <= 0:
         raise InputError(f"--budget-minutes must be > 0, got {minutes:g}")
     base = QuickScale()
@@ -62,6 +64,7 @@ def scale_for_budget(minutes: float) -> QuickScale:
     return replace(
         base,
         train=max(40, round(base.train * f)),
+        il_epochs=min(base.il_epochs, max(2, round(base.il_epochs * f))),
         val=max(10, round(base.val * f)),
         k=max(8, round(base.k * f)),
         ppo_steps=max(2, round(base.ppo_steps * f / per_iteration)) * per_iteration,

@@ -15,7 +15,8 @@ Each step is one `ecd` command (training under `torchrun` with --gpus > 1), run 
 with its output in OUT/logs/STEP.log; a step whose result exists is skipped, a training step
 interrupted earlier resumes (`--resume`). `--dry-run` prints the plan with each step's estimated
 compute from the rates measured in docs/benchmarks.md; `--limit L` shrinks every step (L
-training scenarios, L validation scenarios, one epoch, short PPO) for a trial of the whole plan.
+training scenarios, L validation scenarios, one epoch, short PPO, the sweep grid's four corners)
+for a trial of the whole plan.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.util.atomic import write_json_atomic
+from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
 from pipeline.util.errors import InputError
 
 SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps) per training scenario
@@ -111,7 +113,7 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
         train_subset = ("--subset", str(subset))
         notes.append(
             f"--limit {cfg.limit}: {n} training and {min(n_val, cfg.limit)} validation scenarios, one IL "
-            "epoch, PPO of 4 iterations"
+            "epoch, PPO of 4 iterations, the sweep grid's corners"
         )
     # a trial: one IL epoch, validated on the trial's validation scenarios only
     epochs = ("--epochs", "1", "--val-limit", str(min(n_val, cfg.limit))) if cfg.limit is not None else ()
@@ -245,7 +247,14 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
         )
     sweep_planners = [planners[1], planners[2], str(o / f"ppo-sne-{ks[-1]}" / "checkpoint")]
     sweep = o / "sweep"
-    est = n_eval * len(sweep_planners) * 30 / eval_rate if eval_rate else None  # the paper's grid: 30 settings
+    # the paper's grid (5 max yaws x 6 max xy: 30 settings); a trial takes only its corners
+    xy, yaw = DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
+    grid: tuple[str, ...] = ()
+    settings = len(xy) * len(yaw)
+    if cfg.limit is not None:
+        grid = ("--sweep-xy", f"{min(xy):g},{max(xy):g}", "--sweep-yaw", f"{min(yaw):g},{max(yaw):g}")
+        settings = 4
+    est = n_eval * len(sweep_planners) * settings / eval_rate if eval_rate else None
     steps.append(
         Step(
             "sweep",
@@ -259,6 +268,7 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
                 "--agents",
                 "reactive",
                 "--sweep",
+                *grid,
                 *lim,
                 "--out",
                 str(sweep),
