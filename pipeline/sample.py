@@ -53,6 +53,10 @@ class SneSettings:
     kmeans_n_init: int = 4
     candidates: int = 16  # nearest points considered per centre before the fallback
     n_jobs: int = -1  # t-SNE gradient threads (-1: all cores); the result does not depend on it
+    # pools smaller than this use Barnes-Hut gradients on one thread: FFT's interpolation grid
+    # costs ~20 s per map however few the points (BH: < 1 s for 200), and BH on several threads
+    # would make the map depend on the thread count
+    bh_below: int = 256
 
 
 @dataclass(frozen=True)
@@ -81,8 +85,9 @@ def tsne_map(vectors: np.ndarray, seed: int, s: SneSettings) -> np.ndarray:
     """(M, 2) float64 t-SNE map of (M, D) latents; the same for any thread count.
 
     openTSNE's approximate neighbour search (Annoy) gives different neighbours with more threads,
-    so it runs on one thread; the gradient iterations, where the time goes, use `n_jobs` (their
-    result does not depend on it: tested)."""
+    so it runs on one thread; the FFT gradient iterations, where the time goes, use `n_jobs` (their
+    result does not depend on it: tested). Pools under `bh_below` points use Barnes-Hut on one
+    thread instead (FFT's fixed cost dominates there)."""
     from openTSNE import TSNE, affinity, initialization
 
     x = vectors.astype(np.float64)
@@ -93,8 +98,11 @@ def tsne_map(vectors: np.ndarray, seed: int, s: SneSettings) -> np.ndarray:
     else:
         init = initialization.random(len(x), random_state=seed)
     jobs = s.n_jobs if s.n_jobs > 0 else (os.cpu_count() or 1)
+    method = "fft"
+    if len(x) < s.bh_below:
+        method, jobs = "bh", 1
     tsne = TSNE(n_components=2, early_exaggeration_iter=s.early_exaggeration_iter, n_iter=s.n_iter,
-                negative_gradient_method="fft", n_jobs=jobs, random_state=seed, verbose=False)  # fmt: skip
+                negative_gradient_method=method, n_jobs=jobs, random_state=seed, verbose=False)  # fmt: skip
     return np.asarray(tsne.fit(affinities=aff, initialization=init), dtype=np.float64)
 
 

@@ -66,6 +66,16 @@ def test_tsne_map_does_not_depend_on_the_thread_count():
     assert np.array_equal(one, two)
 
 
+def test_a_small_pool_uses_one_thread_barnes_hut_and_keeps_its_clusters_apart():
+    x = _clusters(n_per=20, centres=3)  # 60 points: under bh_below
+    one, two = (tsne_map(x, 3, SneSettings(n_jobs=j)) for j in (1, 2))
+    assert np.array_equal(one, two)  # BH would depend on the thread count if it used more than one
+    centroid = np.stack([one[i * 20 : (i + 1) * 20].mean(axis=0) for i in range(3)])
+    spread = max(np.linalg.norm(one[i * 20 : (i + 1) * 20] - centroid[i], axis=1).max() for i in range(3))
+    gaps = [np.linalg.norm(centroid[i] - centroid[j]) for i in range(3) for j in range(i + 1, 3)]
+    assert min(gaps) > spread  # three separate islands, as the latents are
+
+
 def test_sne_picks_one_scenario_per_cluster_and_covers_every_mode():
     x = _clusters(n_per=60, centres=5)
     res = sne_sample(x, k=10, pool=300, seed=0, s=SneSettings(early_exaggeration_iter=100, n_iter=150))
