@@ -95,9 +95,10 @@ def _estimates(s: QuickScale) -> dict[str, float]:
     fresh clone (2026-12-17, docs/quickstart.md); IL includes its closed-loop validations."""
     il_steps = s.il_epochs * s.train * 80 / 128
     evaluations = s.val * (5 * 2 + 3 * 2)  # 5 planners x 2 agent settings + 3 learned x 2 shifts
+    il = 10 + il_steps / 8.3  # either action space
     return {
-        "data": (s.train + s.val) / 8.9, "store": (s.train + s.val) / 40.0, "il-bicycle": 10 + il_steps / 8.3,
-        "il-waypoints": 10 + il_steps / 8.3, "embed": 1 + s.train / 500.0, "sample": 10.0,
+        "data": (s.train + s.val) / 8.9, "store": (s.train + s.val) / 40.0, "il-bicycle": il,
+        "il-waypoints": il, "embed": 1 + s.train / 500.0, "sample": 10.0,
         "ppo": 20 + s.ppo_steps / 370.0, "eval": evaluations / 18.5, "render": 5.0, "report": 1.0,
     }  # fmt: skip
 

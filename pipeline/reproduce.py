@@ -250,10 +250,10 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
     # the paper's grid (5 max yaws x 6 max xy: 30 settings); a trial takes only its corners
     xy, yaw = DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
     grid: tuple[str, ...] = ()
-    settings = len(xy) * len(yaw)
     if cfg.limit is not None:
-        grid = ("--sweep-xy", f"{min(xy):g},{max(xy):g}", "--sweep-yaw", f"{min(yaw):g},{max(yaw):g}")
-        settings = 4
+        xy, yaw = (min(xy), max(xy)), (min(yaw), max(yaw))
+        grid = ("--sweep-xy", ",".join(f"{v:g}" for v in xy), "--sweep-yaw", ",".join(f"{v:g}" for v in yaw))
+    settings = len(xy) * len(yaw)
     est = n_eval * len(sweep_planners) * settings / eval_rate if eval_rate else None
     steps.append(
         Step(
