@@ -39,6 +39,7 @@ class RoadType(IntEnum):
     LANE_FREEWAY = 1
     LANE_SURFACE_STREET = 2
     LANE_BIKE = 3
+    ROAD_LINE_UNKNOWN = 5
     BROKEN_SINGLE_WHITE = 6
     SOLID_SINGLE_WHITE = 7
     SOLID_DOUBLE_WHITE = 8
@@ -53,6 +54,7 @@ class RoadType(IntEnum):
     STOP_SIGN = 17
     CROSSWALK = 18
     SPEED_BUMP = 19
+    DRIVEWAY = 20  # WOMD v1.2+ (Scenario protos); ecd's number, kept as its own type
 
 
 LANE_TYPES = (RoadType.LANE_FREEWAY, RoadType.LANE_SURFACE_STREET, RoadType.LANE_BIKE)

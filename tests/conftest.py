@@ -29,6 +29,15 @@ def womd_sample() -> Path:
 
 
 @pytest.fixture(scope="session")
+def womd_scenario_sample() -> Path:
+    """The real Scenario-proto sample (scenario 637f20cafde22ff8)."""
+    path = WOMD_SAMPLE.parent / "motion_data_one_scenario.tfrecord"
+    if not path.is_file():
+        pytest.skip(f"real WOMD Scenario sample not found at {path} (it lives in ../shared)")
+    return path
+
+
+@pytest.fixture(scope="session")
 def procedural_file(tmp_path_factory) -> Path:
     """Twelve procedural scenarios in one uncompressed TFRecord."""
     return write_scenarios(tmp_path_factory.mktemp("proc") / "proc.tfrecord", 12, seed=7, prefix="proc")

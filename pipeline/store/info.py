@@ -93,6 +93,8 @@ def describe(store: Path) -> str:
             + (" (dirty)" if code.get("git_dirty") else ""),
             f"  segments: {entry['config']['segments']}",
         ]
+        if "dataset" in entry:  # stores made before the dataset record lack it
+            lines.append("  " + dataset_line(entry["dataset"]))
         if not files:
             continue
         # Every read goes through read_shard: a missing or damaged shard (page checksums) is one line.
@@ -120,3 +122,15 @@ def describe(store: Path) -> str:
                 totals[name] += int(((types == code) & present).sum())
         lines.append("  objects valid at any step: " + ", ".join(f"{k} {v}" for k, v in totals.items()))
     return "\n".join(lines)
+
+
+def dataset_line(dataset: dict) -> str:
+    """`ecd inspect`'s line on what a split was made from (pipeline.store.ingest.dataset_info)."""
+    formats = ", ".join(f"{n} {kind}" for kind, n in dataset["formats"].items()) or "no records"
+    points = dataset["roadgraph_points"]
+    if dataset["capacity"]:
+        version = f" (WOMD {dataset['womd_version']})" if dataset["womd_version"] else ""
+        capacity = f"{dataset['capacity']} roadgraph points per scenario{version}"
+    else:
+        capacity = f"roadgraph points vary per scenario ({points['min']}-{points['max']}); no one capacity"
+    return f"records: {formats}; {capacity}"

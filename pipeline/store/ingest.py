@@ -34,7 +34,9 @@ from pipeline.store.segments import SegmentConfig
 from pipeline.util.atomic import atomic_path, remove_stale_temps, write_json_atomic
 from pipeline.util.errors import InputError, RecordLocation
 from pipeline.util.provenance import code_version, fingerprint
-from pipeline.womd.features import decode_scenario, fallback_scenario_id
+from pipeline.womd.capacity import SCENARIO_DEFAULT_CAPACITY, WOMD_CAPACITIES, check_capacity, fit_roadgraph
+from pipeline.womd.features import WomdScenario, decode_scenario, fallback_scenario_id
+from pipeline.womd.scenario_proto import decode_scenario_proto, is_scenario_proto
 from pipeline.womd.tfrecord import Compression, RecordSpan, expand_sources, open_records, read_span, scan_records
 
 MANIFEST = "manifest.json"
@@ -59,6 +61,9 @@ class IngestConfig:
     row_group_size: int = 16
     parquet_compression: str = "zstd"
     parquet_compression_level: int = 3
+    # Roadgraph points per scenario (20,000 as WOMD v1.0-v1.1, 30,000 as v1.2+); None: a tf.Example's
+    # own R, and SCENARIO_DEFAULT_CAPACITY for Scenario protos (pipeline/womd/capacity.py).
+    roadgraph_points: int | None = None
 
     def validate(self) -> None:
         if self.split not in SPLITS:
@@ -69,6 +74,7 @@ class IngestConfig:
             raise InputError("--records-per-shard and --row-group-size must be positive")
         if self.segments.route_epsilon < 0 or self.segments.edge_epsilon < 0 or self.segments.max_segment_length < 0:
             raise InputError("RDP tolerances and --max-segment-length must be >= 0")
+        check_capacity(self.roadgraph_points)
 
     def content_config(self) -> dict:
         """The part of the config that defines shard content (recorded, compared on resume)."""
@@ -77,6 +83,7 @@ class IngestConfig:
             "compression": self.compression.value, "segments": self.segments.to_dict(),
             "row_group_size": self.row_group_size, "parquet_compression": self.parquet_compression,
             "parquet_compression_level": self.parquet_compression_level, "schema_version": SCHEMA_VERSION,
+            "roadgraph_points": self.roadgraph_points,
         }  # fmt: skip
 
 
@@ -190,6 +197,16 @@ def _reject(location: RecordLocation, err: InputError) -> dict:
             "feature": err.feature, "error": err.reason}  # fmt: skip
 
 
+def decode_record(data: bytes, fallback_id: str, roadgraph_points: int | None) -> tuple[WomdScenario, str]:
+    """A record, tf.Example or Scenario proto (told apart by content) -> (scenario fitted to the
+    store's roadgraph capacity, format name)."""
+    if is_scenario_proto(data):
+        scenario = decode_scenario_proto(data, fallback_id)
+        return fit_roadgraph(scenario, roadgraph_points or SCENARIO_DEFAULT_CAPACITY), "scenario"
+    scenario = decode_scenario(data, fallback_id)
+    return (fit_roadgraph(scenario, roadgraph_points) if roadgraph_points else scenario), "tf_example"
+
+
 def process_unit(unit: Unit, cfg: IngestConfig) -> tuple[str, int, int]:
     """Decode, validate and convert a unit's records; write its shard atomically.
 
@@ -197,14 +214,17 @@ def process_unit(unit: Unit, cfg: IngestConfig) -> tuple[str, int, int]:
     cfg.skip_bad, in which case bad records are listed in the shard's footer metadata.
     """
     rows, rejects = [], []
+    formats: dict[str, int] = {}
     if unit.spans:
         with open_records(unit.path, cfg.compression) as f:
             for span in unit.spans:
                 where = RecordLocation(unit.path, span.index, span.offset)
                 try:
                     data = read_span(f, unit.path, span)
-                    scenario = decode_scenario(data, fallback_scenario_id(unit.path, span.index))
+                    fallback = fallback_scenario_id(unit.path, span.index)
+                    scenario, kind = decode_record(data, fallback, cfg.roadgraph_points)
                     rows.append(scenario_row(scenario, unit.path, span.index, cfg.segments))
+                    formats[kind] = formats.get(kind, 0) + 1
                 except InputError as err:
                     err = err if err.location is not None else err.at(where)
                     if not cfg.skip_bad:
@@ -223,6 +243,8 @@ def process_unit(unit: Unit, cfg: IngestConfig) -> tuple[str, int, int]:
                 "path": unit.path,
                 "first_record": unit.spans[0].index if unit.spans else None,
                 "num_records": len(unit.spans),
+                "formats": formats,
+                "roadgraph_points": sorted({r["num_roadgraph_points"] for r in rows}),
             },
             sort_keys=True,
         ).encode(),
@@ -382,6 +404,25 @@ def _run(cfg: IngestConfig, workers: int, progress: Callable[[int, int], None] |
     )
 
 
+def dataset_info(shards: list[dict], roadgraph_points: int | None) -> dict:
+    """What a split was made from: record formats, roadgraph points per scenario, the WOMD version
+    that capacity belongs to. `capacity` is the one R of every scenario (None when they differ, as
+    in generated data, whose roadgraphs are cropped per scenario)."""
+    formats: dict[str, int] = {}
+    points: set[int] = set()
+    for s in shards:
+        for kind, n in s["unit"].get("formats", {}).items():
+            formats[kind] = formats.get(kind, 0) + n
+        points.update(s["unit"].get("roadgraph_points", []))
+    capacity = roadgraph_points or (next(iter(points)) if len(points) == 1 else None)
+    return {
+        "formats": dict(sorted(formats.items())),
+        "roadgraph_points": {"min": min(points, default=None), "max": max(points, default=None)},
+        "capacity": capacity,
+        "womd_version": WOMD_CAPACITIES.get(capacity) if capacity else None,
+    }
+
+
 def _finalize(cfg: IngestConfig) -> dict | None:
     """When every job of the array has finished: check ids, write rejects and the manifest."""
     state = _state_dir(cfg.out, cfg.split)
@@ -417,6 +458,7 @@ def _finalize(cfg: IngestConfig) -> dict | None:
         "input_bytes": sum(x["bytes"] for x in inputs),
         "rejects_report": str(rejects_path),
         "config": cfg.content_config(),
+        "dataset": dataset_info(shards, cfg.roadgraph_points),
         "num_jobs": cfg.num_shards,
         "plan_fingerprints": {name: j["plan_fingerprint"] for name, j in jobs},
         "code_version": code_version(),

@@ -85,6 +85,11 @@ def _fields(buf: bytes, start: int, end: int):
         raise ExampleDecodeError("message runs past its end")
 
 
+# The field reader is shared with the Scenario decoder (pipeline/womd/scenario_proto.py).
+iter_fields = _fields
+read_varint = _varint
+
+
 def decode_varints(data: bytes | memoryview) -> np.ndarray:
     """Packed varints -> int64 array (two's complement for negatives), vectorised."""
     b = np.frombuffer(data, dtype=np.uint8)
