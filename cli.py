@@ -55,6 +55,8 @@ bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchm
 render_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Pictures of scenarios and of episodes.")
 app.add_typer(bench_app, name="bench")
 app.add_typer(render_app, name="render")
+merge_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Join the shards of a sharded eval or embed.")
+app.add_typer(merge_app, name="merge")
 
 DeviceOpt = Annotated[Device, typer.Option(help="auto (cuda when available), cpu or cuda.")]
 StoreOpt = Annotated[Path, typer.Option(help="Scenario store.")]
@@ -152,9 +154,19 @@ def ingest(
     route_epsilon: Annotated[float, typer.Option(help="RDP tolerance for the SDC route [m].")] = 0.5,
     edge_epsilon: Annotated[float, typer.Option(help="RDP tolerance for road edges [m].")] = 0.5,
     max_segment_length: Annotated[float, typer.Option(help="Cut longer rectangles [m]; 0 = never.")] = 10.0,
+    roadgraph_points: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="Roadgraph points per scenario: 20000 (WOMD v1.0-v1.1) or 30000 (v1.2+); points "
+            "beyond it are dropped farthest from the SDC first. Default: a tf.Example's own, 30000 for "
+            "Scenario protos.",
+        ),
+    ] = None,
     default_data: Annotated[Path, typer.Option(help="Where the embedded default data is generated.")] = DEFAULT_DATA,
 ) -> None:
-    """Convert WOMD tf.Example TFRecords into the Parquet scenario store (resumable)."""
+    """Convert WOMD TFRecords (tf.Examples or Scenario protos, told apart by content) into the Parquet
+    scenario store (resumable)."""
     from pipeline import ingest as stage
     from pipeline.store.ingest import IngestConfig
     from pipeline.store.segments import SegmentConfig
@@ -162,7 +174,7 @@ def ingest(
     segments = SegmentConfig(route_epsilon, edge_epsilon, max_segment_length)
     store = IngestConfig(sources=tuple(sources or ()), out=out, split=split, shard_index=shard_index,
                          num_shards=num_shards, records_per_shard=records_per_shard, skip_bad=skip_bad,
-                         compression=compression, segments=segments)  # fmt: skip
+                         compression=compression, segments=segments, roadgraph_points=roadgraph_points)  # fmt: skip
     with _Bars() as bars:
         results = stage.run(stage.IngestStageConfig(store, workers, default_data), bars)
     typer.echo(stage.report(out, results))
@@ -257,6 +269,14 @@ def render_episodes(
     )
 
 
+ShardIndexOpt = Annotated[
+    int | None, typer.Option(help="This process's shard, 0..N-1 (default 0, or torchrun's RANK).")
+]
+NumShardsOpt = Annotated[
+    int | None, typer.Option(help="Shards the scenarios are split into (default 1, or torchrun's WORLD_SIZE).")
+]
+
+
 @app.command("eval")
 @user_errors
 def eval_command(
@@ -283,18 +303,26 @@ def eval_command(
     batch: Annotated[int, typer.Option(min=1, help="Scenarios simulated together.")] = 64,
     device: DeviceOpt = Device.AUTO,
     out: Annotated[Path, typer.Option(help="Output directory (resumes with the same arguments).")] = Path("runs/eval"),
+    shard_index: ShardIndexOpt = None,
+    num_shards: NumShardsOpt = None,
 ) -> None:
-    """Closed-loop evaluation: episodes.parquet and AR/OR/CR/PR with 95 % intervals per planner and setting."""
-    from pipeline import evaluate as stage
+    """Closed-loop evaluation: episodes.parquet and AR/OR/CR/PR with 95 % intervals per planner and setting.
 
+    With --num-shards N: only shard --shard-index's block of the scenarios, into OUT/shard-IIIII-of-NNNNN/
+    (join them with `ecd merge eval`)."""
+    from pipeline import evaluate as stage
+    from pipeline.shards import resolve_shard, use_local_gpu
+
+    shard, device = resolve_shard(shard_index, num_shards), resolve_device(device)
+    use_local_gpu(device)
     cfg = stage.EvalConfig(
         store, out, split, tuple(split_list(planner)), dynamics, agents, shift, max_xy, max_yaw, seed, sweep,
         tuple(float_list(sweep_xy, "--sweep-xy")), tuple(float_list(sweep_yaw, "--sweep-yaw")), limit, batch,
-        resolve_device(device), idm, protocol, subset,
+        device, idm, protocol, subset, shard,
     )  # fmt: skip
     with _Bars() as bars:
         rows = stage.run(cfg, bars)
-    typer.echo(stage.report(rows, out))
+    typer.echo(stage.report(rows, cfg.out_dir))
 
 
 @app.command()
@@ -510,14 +538,49 @@ def embed(
     out: Annotated[Path, typer.Option(help="Output directory (resumes with the same arguments).")] = Path(
         "runs/embeddings"
     ),
+    shard_index: ShardIndexOpt = None,
+    num_shards: NumShardsOpt = None,
 ) -> None:
-    """Encoder scene latents (the CLS output at t = 10) of every scenario, as Parquet shards (for SNE-Sampling)."""
-    from pipeline import embed as stage
+    """Encoder scene latents (the CLS output at t = 10) of every scenario, as Parquet shards (for SNE-Sampling).
 
-    cfg = stage.EmbedConfig(store, checkpoint, out, split, subset, chunk, batch, str(resolve_device(device)))
+    With --num-shards N: only shard --shard-index's block of the chunks, into OUT/shard-IIIII-of-NNNNN/
+    (join them with `ecd merge embed`)."""
+    from pipeline import embed as stage
+    from pipeline.shards import resolve_shard, use_local_gpu
+
+    shard, device = resolve_shard(shard_index, num_shards), str(resolve_device(device))
+    use_local_gpu(device)
+    cfg = stage.EmbedConfig(store, checkpoint, out, split, subset, chunk, batch, device, shard)
     with _Bars() as bars:
         manifest = stage.run(cfg, bars)
     typer.echo(stage.report_line(cfg, manifest))
+
+
+MergePartsArg = Annotated[list[Path], typer.Argument(help="The shard folders (OUT/shard-IIIII-of-NNNNN), any order.")]
+
+
+@merge_app.command("eval")
+@user_errors
+def merge_eval(
+    parts: MergePartsArg,
+    out: Annotated[Path, typer.Option(help="Output directory: what one `ecd eval` process writes.")],
+) -> None:
+    """Join the N shards of one `ecd eval --num-shards N` (checked complete and of one run) into OUT."""
+    from pipeline import merge as stage
+
+    typer.echo(stage.report_eval(stage.merge_eval(parts, out), parts, out))
+
+
+@merge_app.command("embed")
+@user_errors
+def merge_embed(
+    parts: MergePartsArg,
+    out: Annotated[Path, typer.Option(help="Output directory: what one `ecd embed` process writes.")],
+) -> None:
+    """Join the N shards of one `ecd embed --num-shards N` (checked complete and of one run) into OUT."""
+    from pipeline import merge as stage
+
+    typer.echo(stage.report_embed(stage.merge_embed(parts, out), parts, out))
 
 
 @app.command()

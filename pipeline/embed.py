@@ -13,6 +13,10 @@ checkpoint's scene encoder maps them to its latent: the query (CLS) output, `hid
     EMB/manifest.json          written last: shards, rows, dims, the checkpoint's sha256, the
                                store's manifest sha256, the code version
 
+With --num-shards N, shard I embeds one contiguous block of whole chunks into
+EMB/shard-IIIII-of-NNNNN/, its part files numbered as in the single run (pipeline/shards.py;
+plan.json and manifest.json record the shard); `ecd merge embed` joins the N parts (pipeline/merge.py).
+
 Re-running with the same arguments resumes (finished shards are kept; each is written atomically);
 other arguments into the same directory are refused. A non-finite latent stops the stage with the
 scenario named.
@@ -34,6 +38,7 @@ import torch
 from model.checkpoint import load_model, read_config
 from model.network import compact
 from model.tokens import TokenLayout, observe
+from pipeline.shards import WHOLE, Shard
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.tokenise import split_ids, write_shards
 from pipeline.util.atomic import write_json_atomic
@@ -58,6 +63,12 @@ class EmbedConfig:
     chunk: int = 512  # scenarios per shard (the streaming unit)
     batch: int = 128  # scenarios per encoder pass
     device: str = "cpu"
+    shard: Shard = WHOLE  # this process's part of the chunks (pipeline/shards.py); default: all
+
+    @property
+    def out_dir(self) -> Path:
+        """Where this process writes: out, or out/shard-IIIII-of-NNNNN/ for one shard of several."""
+        return self.shard.out_dir(self.out)
 
 
 def family_of(scenario_id: str) -> str | None:
@@ -143,7 +154,7 @@ def embed_chunk(reader: ScenarioStore, split: str, ids: list[str], model, layout
 
 def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
     """Write the embedding shards and manifest into cfg.out (resuming finished shards); the manifest."""
-    store, split, out = Path(cfg.store), cfg.split, Path(cfg.out)
+    store, split, out = Path(cfg.store), cfg.split, cfg.out_dir
     reader = ScenarioStore(store)
     if split not in reader.splits:
         raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
@@ -161,16 +172,21 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
         "chunks": chunks,
     }  # fmt: skip
     key = fingerprint(plan)
+    mine, span = range(len(chunks)), range(len(ids))  # the chunks and ids this process embeds
+    if not cfg.shard.whole:  # whole chunks, named as in the single run: merging copies the files
+        mine = cfg.shard.blocks(len(chunks), f"chunks of --chunk {cfg.chunk} over {len(ids)} scenarios")
+        span = range(mine.start * cfg.chunk, min(mine.stop * cfg.chunk, len(ids)))
+        plan["shard"] = cfg.shard.record(span, len(ids), key, batch=cfg.batch, device=cfg.device)
+        key = fingerprint(plan)
     claim_output_dir(out, "plan.json", key, "embeddings")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
     embed_part = lambda part: embed_chunk(reader, split, part, model, layout, cfg.batch, cfg.device)  # noqa: E731
-    rows = write_shards(out, chunks, embed_part, progress, f"embed {split}")
+    rows = write_shards(out, chunks[mine.start : mine.stop], embed_part, progress, f"embed {split}", mine.start)
+    names = [f"part-{k:05d}.parquet" for k in mine]
     manifest = {
-        **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
-        "dims": _dims(out / "part-00000.parquet"),
-        "shards": [f"part-{k:05d}.parquet" for k in range(len(chunks))], "rows": rows,
-        "code_version": code_version(),
+        **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(span),
+        "dims": _dims(out / names[0]), "shards": names, "rows": rows, "code_version": code_version(),
     }  # fmt: skip
     write_json_atomic(out / "manifest.json", manifest)
     return manifest
@@ -219,5 +235,5 @@ def read_embeddings(path: Path) -> Embeddings:
 
 
 def report_line(cfg: EmbedConfig, manifest: dict) -> str:
-    return (f"wrote {cfg.out}: {manifest['scenarios']} latents of {manifest['dims']} dims (split {cfg.split!r}, "
+    return (f"wrote {cfg.out_dir}: {manifest['scenarios']} latents of {manifest['dims']} dims (split {cfg.split!r}, "
             f"{len(manifest['shards'])} shards)")  # fmt: skip

@@ -13,6 +13,11 @@ every chosen scenario in batches and yields one row per episode. Output director
     OUT/summary_intention.csv the per-intention table
     OUT/sweep.{png,svg}      with --sweep: each metric against shift magnitude, per planner
     OUT/runs/KEY/            one finished run: episodes.parquet + summary.json (written last)
+    OUT/timing.json          written last: runs, episodes, seconds
+
+With --num-shards N, shard I evaluates one contiguous block of whole batches of the scenarios and
+writes all of the above for them into OUT/shard-IIIII-of-NNNNN/ (pipeline/shards.py, config.json
+records the shard); `ecd merge eval` joins the N parts into what one process writes (pipeline/merge.py).
 
 Runs are written atomically as they finish; a re-run with the same arguments skips the runs
 already done (an interrupted sweep resumes from the finished settings), and one with different
@@ -37,6 +42,7 @@ import pyarrow.parquet as pq
 
 from model.checkpoint import is_checkpoint
 from model.planner import LearnedPlanner
+from pipeline.shards import WHOLE, Shard
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.tokenise import read_subset
 from pipeline.util.atomic import atomic_path, write_json_atomic
@@ -248,14 +254,22 @@ def estimate_fields(est: dict[str, Estimate], digits: int | None = 4) -> dict[st
     return out if digits is None else {k: round(v, digits) for k, v in out.items()}
 
 
-def _summary_row(planner: PlannerSpec, setting: Setting, est: dict[str, Estimate], protocol: Protocol) -> dict:
+RUN_IDENTITY = ("planner", "dynamics", "agents", "shift", "max_xy", "max_yaw_deg", "seed", "protocol")
+
+
+def run_identity(planner: PlannerSpec, setting: Setting, protocol: Protocol) -> dict:
+    """The fields of a summary row that name its run (RUN_IDENTITY, in that order)."""
     s = setting.shift
-    row = {
+    return {
         "planner": planner.display, "dynamics": str(planner.dynamics), "agents": str(setting.agents),
         "shift": s.mode if s.active else "none", "max_xy": s.max_xy, "max_yaw_deg": round(math.degrees(s.max_yaw), 9),
-        "seed": s.seed, "protocol": str(protocol), "episodes": next(iter(est.values())).n,
+        "seed": s.seed, "protocol": str(protocol),
     }  # fmt: skip
-    return row | estimate_fields(est)
+
+
+def summary_row(identity: dict, est: dict[str, Estimate]) -> dict:
+    """A run's summary row: its identity, the episode count, the estimates."""
+    return {k: identity[k] for k in RUN_IDENTITY} | {"episodes": next(iter(est.values())).n} | estimate_fields(est)
 
 
 # --------------------------------------------------------------------------- an evaluation
@@ -312,6 +326,12 @@ class EvalConfig:
     idm: IdmMode = IdmMode.WAYMAX  # reactive agents: Waymax's IDM conventions or ecd's (sim/idm.py)
     protocol: Protocol = Protocol.FULL_EPISODE  # full-episode (published numbers) or end-at-arrival (sim/protocol.py)
     subset: Path | None = None  # a subset manifest (`ecd sample`): only its scenarios, e.g. PPO's training K
+    shard: Shard = WHOLE  # this process's part of the scenarios (pipeline/shards.py); default: all
+
+    @property
+    def out_dir(self) -> Path:
+        """Where this process writes: out, or out/shard-IIIII-of-NNNNN/ for one shard of several."""
+        return self.shard.out_dir(self.out)
 
     def plan(self) -> EvalPlan:
         if not self.planners:
@@ -339,10 +359,10 @@ def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
 
     A run that fails (a damaged store shard, Ctrl-C) before any (planner, setting) finished leaves
     no folder behind when it created cfg.out; later failures keep the finished runs for a resume."""
-    out = Path(cfg.out)
+    out = cfg.out_dir
     existed = out.exists()
     try:
-        return evaluate(cfg.plan(), out, cfg.device, progress)
+        return evaluate(cfg.plan(), out, cfg.device, progress, cfg.shard)
     except BaseException:
         if not existed and out.is_dir() and not any(out.glob("runs/*/summary.json")):
             shutil.rmtree(out, ignore_errors=True)
@@ -361,8 +381,10 @@ def report(rows: list[dict], out: Path) -> str:
     )
 
 
-def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None = None) -> list[dict]:
-    """Run every (planner, setting) of the plan into `out`; returns the summary rows."""
+def evaluate(
+    plan: EvalPlan, out: Path, device: str, progress: Progress | None = None, shard: Shard = WHOLE
+) -> list[dict]:
+    """Run every (planner, setting) of the plan into `out` (only `shard`'s scenarios); returns the summary rows."""
     reader = ScenarioStore(plan.store)
     if plan.split not in reader.splits:
         have = ", ".join(reader.splits) or "none"
@@ -382,17 +404,23 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
     manifest = store_hash(plan.store)
     # The batch size and device do not change results: they stay out of the fingerprint.
     key = fingerprint({"plan": plan.to_dict(), "ids": ids, "manifest": manifest})
+    runs = [(p, s) for p in plan.planners for s in plan.settings]
+    sharded = {}
+    if not shard.whole:  # whole batches of the single run, so that the merged episodes are its own
+        span = shard.span(len(ids), plan.batch, f"batches of --batch {plan.batch} over {len(ids)} scenarios")
+        record = shard.record(span, len(ids), key, runs=[_run_key(p, s) for p, s in runs])
+        ids, sharded = ids[span.start : span.stop], {"shard": record}
+        key = fingerprint({"run": key, "shard": record})
     out = Path(out)
     claim_output_dir(out, "config.json", key, "an evaluation")
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "config.json", {
         "fingerprint": key, **plan.to_dict(), "scenarios": len(ids), "store_manifest_sha256": manifest,
-        "code_version": code_version(), "batch": plan.batch, "device": device,
+        "code_version": code_version(), "batch": plan.batch, "device": device, **sharded,
     })  # fmt: skip
-    rows, tables, timings, by_class = [], [], [], []
-    runs = [(p, s) for p in plan.planners for s in plan.settings]
+    rows, tables, timings = [], [], []
     for spec, setting in runs:
-        run_dir = out / "runs" / f"{spec.slug}__{setting.slug}"
+        run_dir = out / "runs" / _run_key(spec, setting)
         done = run_dir / "summary.json"
         timing = None  # set when this run is simulated now (not resumed)
         if done.is_file():
@@ -415,22 +443,35 @@ def evaluate(plan: EvalPlan, out: Path, device: str, progress: Progress | None =
             with atomic_path(run_dir / "episodes.parquet") as tmp:
                 pq.write_table(table, tmp)
             timing = {"seconds": round(seconds, 3), "episodes_per_s": round(table.num_rows / seconds, 2)}
-        row = _summary_row(spec, setting, summarize(table, plan.protocol), plan.protocol)
+        row = summary_row(run_identity(spec, setting, plan.protocol), summarize(table, plan.protocol))
         if timing is not None:
             write_json_atomic(done, {**row, **timing})  # last: marks the run done
-        by_class.append((row, summarize_by_intention(table, plan.protocol)))
         timings.append(json.loads(done.read_text()).get("seconds", math.nan))
         rows.append(row)
         tables.append(table)
+    write_evaluation(out, rows, tables, plan.protocol, plan.sweep, timings)
+    return rows
+
+
+def _run_key(spec: PlannerSpec, setting: Setting) -> str:
+    """The folder OUT/runs/KEY/ of one (planner, setting)."""
+    return f"{spec.slug}__{setting.slug}"
+
+
+def write_evaluation(
+    out: Path, rows: list[dict], tables: list[pa.Table], protocol: Protocol, sweep: bool, timings: list[float]
+) -> None:
+    """OUT's tables of finished runs (rows[i]: the summary row of episodes tables[i], timings[i] its seconds):
+    episodes.parquet, summary.*, sweep.* (sweep) and timing.json, written last."""
+    by_class = [(row, summarize_by_intention(table, protocol)) for row, table in zip(rows, tables, strict=True)]
     all_episodes = pa.concat_tables(tables)
     with atomic_path(out / "episodes.parquet") as tmp:
         pq.write_table(all_episodes, tmp)
-    write_summaries(out, rows, plan.protocol, by_class)
-    if plan.sweep:
+    write_summaries(out, rows, protocol, by_class)
+    if sweep:
         plot_sweep(rows, out / "sweep")
     write_json_atomic(out / "timing.json", {"runs": len(rows), "episodes": all_episodes.num_rows,
                                             "seconds": round(float(np.nansum(timings)), 3)})  # fmt: skip
-    return rows
 
 
 # --------------------------------------------------------------------------- tables

@@ -108,12 +108,15 @@ def split_ids(ids: list[str], subset: Path | None, split: str, store: Path) -> l
     return wanted
 
 
-def write_shards(out: Path, chunks: list[list[str]], make_table, progress: Progress | None, label: str) -> list[int]:
-    """OUT/part-NNNNN.parquet for every chunk of ids (make_table(ids) -> pa.Table), each written
-    atomically; shards already there are kept (a resume). Returns every shard's row count."""
+def write_shards(
+    out: Path, chunks: list[list[str]], make_table, progress: Progress | None, label: str, first: int = 0
+) -> list[int]:
+    """OUT/part-NNNNN.parquet for every chunk of ids (make_table(ids) -> pa.Table), numbered from
+    `first`, each written atomically; shards already there are kept (a resume). Returns every
+    shard's row count."""
     rows = []
     for k, part_ids in enumerate(chunks):
-        path = out / f"part-{k:05d}.parquet"
+        path = out / f"part-{first + k:05d}.parquet"
         if not path.is_file():
             table = make_table(part_ids)
             with atomic_path(path) as tmp:

@@ -33,12 +33,18 @@ class Dist:
             torch.distributed.barrier()
 
 
+def torchrun_rank() -> tuple[int, int] | None:
+    """(RANK, WORLD_SIZE) when torchrun started this process as one of several, else None."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return (int(os.environ["RANK"]), world) if world > 1 else None
+
+
 def init_distributed(device: str) -> Dist:
     """One process, or the process group torchrun describes in the environment."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world == 1:
+    launched = torchrun_rank()
+    if launched is None:
         return Dist(0, 1, torch.device(device))
-    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
+    (rank, world), local = launched, int(os.environ.get("LOCAL_RANK", "0"))
     if device == "cuda":
         torch.cuda.set_device(local)
         dev = torch.device("cuda", local)
