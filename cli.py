@@ -16,7 +16,7 @@ import typer
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
-from pipeline.util.choices import Critic, Format, HeadInit, LossUnits, LrSchedule, Method, Mode, Policy
+from pipeline.util.choices import Critic, DataMode, Format, HeadInit, LossUnits, LrSchedule, Method, Mode, Policy
 from pipeline.util.defaults import (
     DEFAULT_COUNTS,
     DEFAULT_DATA,
@@ -414,6 +414,17 @@ def train(
     ego_token: Annotated[
         bool, typer.Option(help="delta: tokens with the ego token (SPEC omits it).", rich_help_panel=IL)
     ] = True,
+    data: Annotated[
+        DataMode,
+        typer.Option(
+            help="memory: every sample in RAM; stream: shards read lazily, memory bounded by "
+            "--shuffle-buffer (docs/model.md).",
+            rich_help_panel=IL,
+        ),
+    ] = DataMode.MEMORY,
+    shuffle_buffer: Annotated[
+        int, typer.Option(min=0, help="stream: samples in the shuffle buffer (0: 10 batches).", rich_help_panel=IL)
+    ] = 0,
     # PPO
     init: Annotated[Path | None, typer.Option(help="The IL checkpoint PPO starts from.", rich_help_panel=PPO)] = None,
     value_lr: Annotated[

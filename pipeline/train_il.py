@@ -40,10 +40,11 @@ from model.checkpoint import load_model, load_trainer, save_checkpoint
 from model.network import PRESETS, EasyChauffeur, compact
 from pipeline.evaluate import validate
 from pipeline.store.loader import store_hash
+from pipeline.token_stream import StreamPlan, TokenStream
 from pipeline.tokenise import TokeniseConfig, load_shards, read_manifest
 from pipeline.tokenise import run as tokenise
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.choices import LossUnits, LrSchedule
+from pipeline.util.choices import DataMode, LossUnits, LrSchedule
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.parse import float_list
@@ -103,6 +104,8 @@ class ILConfig:
     ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
     dropout: float | None = None  # override the preset's dropout (None: the preset's)
     extra: dict = field(default_factory=dict)
+    data: DataMode = DataMode.MEMORY  # memory: all samples in RAM; stream: read lazily (pipeline/token_stream.py)
+    shuffle_buffer: int = 0  # stream: samples in the shuffle buffer (0: 10 batches)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
@@ -124,6 +127,18 @@ class ILConfig:
                 raise InputError(f"unknown --{flag} {getattr(self, name)!r}; expected {choices}") from None
         if self.warmup_steps < 0:
             raise InputError("--warmup-steps must be >= 0")
+        try:
+            object.__setattr__(self, "data", DataMode(self.data))
+        except ValueError:
+            raise InputError(f"unknown --data {self.data!r}; expected memory or stream") from None
+        if self.shuffle_buffer < 0 or (self.shuffle_buffer and self.shuffle_buffer < self.batch_size):
+            raise InputError(
+                f"--shuffle-buffer must hold at least one batch ({self.batch_size}), got {self.shuffle_buffer}"
+            )
+
+    @property
+    def buffer_samples(self) -> int:
+        return self.shuffle_buffer or 10 * self.batch_size
 
     @property
     def loss_weights(self) -> tuple[float, ...]:
@@ -141,6 +156,10 @@ class ILConfig:
         d = asdict(self)
         d["weights"] = list(self.loss_weights)
         d["raw_weights"] = list(self.raw_loss_weights)
+        if self.data is DataMode.MEMORY:  # absent for in-memory runs: runs made before streaming still resume
+            del d["data"], d["shuffle_buffer"]
+        else:
+            d["data"], d["shuffle_buffer"] = str(self.data), self.buffer_samples
         return d
 
 
@@ -150,7 +169,8 @@ def from_options(o: dict) -> tuple[ILConfig, RunControl]:
     cfg = ILConfig(o["dynamics"], o["preset"] or "paper", o["lr"] or 1e-4, o["lr_schedule"], o["warmup_steps"],
                    o["epochs"] or 5, o["batch_size"], weights, o["loss_units"], o["seed"],
                    1 if o["val_every"] is None else o["val_every"], o["val_split"], o["val_limit"], o["val_agents"],
-                   o["val_idm"], o["val_protocol"], o["ego_token"], o["dropout"])  # fmt: skip
+                   o["val_idm"], o["val_protocol"], o["ego_token"], o["dropout"], data=o.get("data", "memory"),
+                   shuffle_buffer=o.get("shuffle_buffer", 0))  # fmt: skip
     control = RunControl(o["store"], o["out"], o["split"], o["subset"], o["tokens"], o["resume"], o["device"],
                          o["max_minutes"], o["stop_after_steps"])  # fmt: skip
     return cfg, control
@@ -206,6 +226,26 @@ def _plot(run: Path) -> None:
         fig.savefig(tmp, format="png", dpi=110)
 
 
+def _epoch_batches(data, plan: StreamPlan | None, cfg: ILConfig, dist, epoch: int, first: int, tokens_dir: Path,
+                   layout):  # fmt: skip
+    """(tokens, mask, action) batches of this rank for steps first.. of `epoch`.
+
+    memory: one seeded permutation of all samples per epoch, rank r takes every world-th of it.
+    stream: the rank's own shards through the shuffle buffer (pipeline/token_stream.py)."""
+    if plan is not None:
+        stream = TokenStream(tokens_dir, plan, layout.num_tokens, dist.rank, epoch, cfg.buffer_samples)
+        yield from stream.batches(skip=first)
+        return
+    m = data.tokens.shape[0]
+    per_rank = m // dist.world
+    g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
+    perm = torch.randperm(m, generator=g)[: per_rank * dist.world]
+    mine = perm[dist.rank :: dist.world]
+    for k in range(first, math.ceil(per_rank / cfg.batch_size)):
+        idx = mine[k * cfg.batch_size : (k + 1) * cfg.batch_size]
+        yield data.tokens[idx], data.mask[idx], data.action[idx]
+
+
 def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) -> dict:
     """Train; returns the final summary (also RUN/summary.json). Tokenises `split` (or the
     subset) into the token directory first when it holds no shards yet."""
@@ -230,9 +270,17 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
     claim_output_dir(out, "config.json", key, "a training run", resume=resume)
     dist.barrier()
 
-    data = load_shards(tokens_dir)
-    if data.tokens.shape[0] < dist.world:
-        raise InputError(f"{tokens_dir}: {data.tokens.shape[0]} samples are too few for {dist.world} processes")
+    plan: StreamPlan | None = None
+    data = None
+    if cfg.data is DataMode.STREAM:
+        plan = StreamPlan(tuple(manifest["shards"]), tuple(manifest["rows"]), dist.world, cfg.batch_size, cfg.seed)
+        if plan.steps(0) < 1:
+            raise InputError(f"{tokens_dir}: the smallest rank's shards hold fewer rows than one batch "
+                             f"({cfg.batch_size}); lower --batch-size or use fewer processes")  # fmt: skip
+    else:
+        data = load_shards(tokens_dir)
+        if data.tokens.shape[0] < dist.world:
+            raise InputError(f"{tokens_dir}: {data.tokens.shape[0]} samples are too few for {dist.world} processes")
     torch.manual_seed(cfg.seed)
     model = EasyChauffeur(cfg.preset, cfg.dynamics, cfg.dropout).to(dist.device)
     for head in (model.policy_head, model.value_head):  # PPO heads: not trained by IL
@@ -261,27 +309,26 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
             })  # fmt: skip
     net = nn.parallel.DistributedDataParallel(model) if dist.world > 1 else model
     weights = torch.tensor(cfg.raw_loss_weights, device=dist.device)
-    m = data.tokens.shape[0]
-    per_rank = m // dist.world
-    steps_per_epoch = math.ceil(per_rank / cfg.batch_size)
-    total_steps = cfg.epochs * steps_per_epoch
+    if plan is None:
+        epoch_steps = [math.ceil(data.tokens.shape[0] // dist.world / cfg.batch_size)] * cfg.epochs
+    else:
+        epoch_steps = [plan.steps(e) for e in range(cfg.epochs)]
+    total_steps = sum(epoch_steps)
     start = time.perf_counter()
     stopped = False
     done_epochs = epoch0
     steps_this_run = 0
     for epoch in range(epoch0, cfg.epochs):
-        g = torch.Generator().manual_seed(cfg.seed * 100_003 + epoch)
-        perm = torch.randperm(m, generator=g)[: per_rank * dist.world]
-        mine = perm[dist.rank :: dist.world]
+        steps_per_epoch = epoch_steps[epoch]
         model.train()
         rows = []
         first = step0_in_epoch if epoch == epoch0 else 0
         k = first
-        for k in range(first, steps_per_epoch):
-            idx = mine[k * cfg.batch_size : (k + 1) * cfg.batch_size]
-            values, mask = compact(data.tokens[idx], data.mask[idx], layout)
+        batches = _epoch_batches(data, plan, cfg, dist, epoch, first, tokens_dir, layout)
+        for k, (batch_tokens, batch_mask, batch_action) in enumerate(batches, start=first):
+            values, mask = compact(batch_tokens, batch_mask, layout)
             pred = net(values.to(dist.device), mask.to(dist.device))
-            loss, per_dim = weighted_l1(pred, data.action[idx].to(dist.device), weights)
+            loss, per_dim = weighted_l1(pred, batch_action.to(dist.device), weights)
             lr = lr_at(cfg, step, total_steps)
             for group in opt.param_groups:
                 group["lr"] = lr
@@ -289,7 +336,7 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
             loss.backward()
             opt.step()
             step += 1
-            samples += len(idx) * dist.world
+            samples += len(batch_action) * dist.world
             loss_value = float(loss.detach())  # one device sync per step
             rows.append({"epoch": epoch, "step": step, "samples": samples, "lr": lr, "loss": loss_value,
                          **{f"l1_{i}": float(v) for i, v in enumerate(per_dim)}})  # fmt: skip

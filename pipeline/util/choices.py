@@ -47,6 +47,18 @@ class LossUnits(StrEnum):
     RAW = "raw"
 
 
+class DataMode(StrEnum):
+    MEMORY = "memory"  # every IL sample in RAM, one exact permutation per epoch
+    STREAM = "stream"  # token shards read lazily through a shuffle buffer, each rank its own shards
+
+
 class LrSchedule(StrEnum):
     CONSTANT = "constant"  # the paper
     COSINE = "cosine"  # to 0 over all epochs' steps
+
+
+class RecordFormat(StrEnum):
+    """What a WOMD TFRecord holds (ingest tells them apart by content; the names of the manifest's "formats")."""
+
+    TF_EXAMPLE = "tf_example"  # tf.train.Example, WOMD's tf_example/ files
+    SCENARIO = "scenario"  # Scenario proto, WOMD's scenario/ files
