@@ -16,7 +16,18 @@ import typer
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
-from pipeline.util.choices import Critic, DataMode, Format, HeadInit, LossUnits, LrSchedule, Method, Mode, Policy
+from pipeline.util.choices import (
+    Critic,
+    DataMode,
+    Format,
+    HeadInit,
+    LossUnits,
+    LrSchedule,
+    Method,
+    Mode,
+    Policy,
+    RecordFormat,
+)
 from pipeline.util.defaults import (
     DEFAULT_COUNTS,
     DEFAULT_DATA,
@@ -704,9 +715,20 @@ def reproduce(
 @bench_app.command("ingest")
 @user_errors
 def bench_ingest(
-    source: Annotated[Path, typer.Option(help="A one-record WOMD TFRecord to replicate.")] = Path(
-        "../shared/data/womd/motion_data_one_example.tfrecord"
-    ),
+    source: Annotated[
+        Path | None,
+        typer.Option(
+            help="A one-record WOMD TFRecord to replicate. Default: ../shared/data/womd/"
+            "motion_data_one_example.tfrecord (tf_example) or motion_data_one_scenario.tfrecord (scenario)."
+        ),
+    ] = None,
+    record_format: Annotated[
+        RecordFormat,
+        typer.Option(
+            "--format",
+            help="What the source holds: tf_example (copies get random poses) or scenario (copies: new ids only).",
+        ),
+    ] = RecordFormat.TF_EXAMPLE,
     records: Annotated[int, typer.Option(min=1, help="Records in the replicated input.")] = 200,
     workers: Annotated[str, typer.Option(help="Comma-separated worker counts to time.")] = "1,2",
     batch: Annotated[int, typer.Option(min=1, help="Loader batch size.")] = 32,
@@ -715,7 +737,8 @@ def bench_ingest(
     """Time ingest (scenarios/s per core) and the loader (scenarios/s) on a replicated real record."""
     from pipeline.bench import ingest as stage
 
-    cfg = stage.BenchIngestConfig(source, records, tuple(int_list(workers, "--workers")), batch, resolve_device(device))
+    cfg = stage.BenchIngestConfig(source, records, tuple(int_list(workers, "--workers")), batch, resolve_device(device),
+                                  record_format)  # fmt: skip
     typer.echo(stage.run(cfg))
 
 
@@ -808,6 +831,28 @@ def bench_model(
 
     cfg = stage.BenchModelConfig(store, split, batch, tuple(split_list(preset)),
                                  tuple(int_list(train_batch, "--train-batch")), resolve_device(device))  # fmt: skip
+    typer.echo(stage.run(cfg))
+
+
+@bench_app.command("scale")
+@user_errors
+def bench_scale(
+    out: Annotated[Path, typer.Option(help="Work and results folder (a re-run skips finished stages).")] = Path(
+        "runs/bench-scale"
+    ),
+    sizes: Annotated[str, typer.Option(help="Comma-separated store sizes (scenarios).")] = "2000,5000,20000",
+    workers: Annotated[str, typer.Option(help="Comma-separated ingest worker counts.")] = "1,2",
+    preset: Annotated[str, typer.Option(help="Model preset of the IL epoch.")] = "tiny",
+    batch_size: Annotated[int, typer.Option(min=1, help="IL samples per step.")] = 3000,
+    agents: Annotated[str, typer.Option(help="Evaluation agents: log or reactive.")] = "reactive",
+    keep_input: Annotated[bool, typer.Option(help="Keep the replicated TFRecords.")] = False,
+) -> None:
+    """Ingest, tokenise, one streaming IL epoch and evaluation at growing store sizes: time and peak memory."""
+    from pipeline.bench import scale as stage
+
+    cfg = stage.BenchScaleConfig(out, tuple(int_list(sizes, "--sizes")), tuple(int_list(workers, "--workers")),
+                                 preset=preset, batch_size=batch_size, agents=agents,
+                                 keep_input=keep_input)  # fmt: skip
     typer.echo(stage.run(cfg))
 
 
