@@ -4,7 +4,8 @@ An evaluation is a set of *runs*, one per (planner, setting), where a setting is
 (log replay or reactive IDM) and one Ego-Shift (mode, max xy, max yaw, seed). Each run rolls out
 every chosen scenario in batches and yields one row per episode. Output directory:
 
-    OUT/config.json          resolved configuration, store manifest hash, code version
+    OUT/config.json          resolved configuration, store manifest hash, the split's dataset record
+                             (store_dataset: roadgraph capacity, formats; null for older stores), code version
     OUT/episodes.parquet     every episode of every run (one row each, with its intention class)
     OUT/summary.{md,csv,json} the protocol's metrics [%] with 95 % confidence intervals, per run
                              (full-episode: AR[95:75], AR90, OR, CR, PR; end-at-arrival: AR, OR,
@@ -414,9 +415,12 @@ def evaluate(
     out = Path(out)
     claim_output_dir(out, "config.json", key, "an evaluation")
     out.mkdir(parents=True, exist_ok=True)
+    # store_dataset (what the split was made from, its roadgraph capacity: `ecd report` compares it) is a function
+    # of the manifest, already fingerprinted: recorded, never fingerprinted, so earlier eval folders still resume.
     write_json_atomic(out / "config.json", {
         "fingerprint": key, **plan.to_dict(), "scenarios": len(ids), "store_manifest_sha256": manifest,
-        "code_version": code_version(), "batch": plan.batch, "device": device, **sharded,
+        "store_dataset": store_dataset(reader, plan.split), "code_version": code_version(), "batch": plan.batch,
+        "device": device, **sharded,
     })  # fmt: skip
     rows, tables, timings = [], [], []
     for spec, setting in runs:
@@ -451,6 +455,12 @@ def evaluate(
         tables.append(table)
     write_evaluation(out, rows, tables, plan.protocol, plan.sweep, timings)
     return rows
+
+
+def store_dataset(reader: ScenarioStore, split: str) -> dict | None:
+    """The split's dataset record in the store manifest (formats, roadgraph points, capacity, WOMD version;
+    pipeline.store.ingest.dataset_info); None for stores made before it was recorded."""
+    return reader.manifest["splits"][split].get("dataset")
 
 
 def _run_key(spec: PlannerSpec, setting: Setting) -> str:

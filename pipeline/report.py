@@ -9,10 +9,23 @@ means of per-episode differences with 95 % intervals (pipeline/util/stats.py); "
 whose interval contains 0. All runs must share one evaluation protocol (sim/protocol.py): the
 metrics, and what an episode is, differ between them; tables written before protocols existed
 are end-at-arrival.
+
+All runs must also come from stores of one roadgraph capacity (the R points per scenario: 20,000
+for WOMD v1.0-v1.1, 30,000 for v1.2+, None when it varies per scenario as in generated data), read
+from each run's config.json ("store_dataset", the evaluated split's dataset record of the store
+manifest): the roadgraph that offroad and the observations see differs between capacities. A run
+whose capacity is not known — config.json without "store_dataset" (evaluated before ecd recorded
+it), or null there (a store made before ingest recorded it) — counts as capacity "unknown", a
+value of its own: runs compare when every run's capacity is the same value (all unknown, as before
+this check, included) and are refused, in one line naming both directories and both capacities,
+when any two differ (unknown against a known capacity included). Re-running the same `ecd eval`
+into an older run's directory records it (every finished run is kept); a store without the
+record must be re-ingested.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +42,67 @@ from sim.choices import Protocol
 from sim.protocol import metrics
 
 
+@dataclass(frozen=True)
+class Capacity:
+    """The roadgraph capacity of the store a run evaluated (module docstring): `known` False when the run
+    does not say; `points` the store's R (None: it varies per scenario), `version` its WOMD version."""
+
+    known: bool
+    points: int | None = None
+    version: str | None = None
+    why: str = ""  # why it is unknown, or the range of a varying capacity
+
+    @property
+    def key(self) -> tuple[bool, int | None]:
+        """What must be equal for two runs to be compared."""
+        return (self.known, self.points)
+
+    def describe(self) -> str:
+        if not self.known:
+            return f"unknown capacity ({self.why})"
+        if self.points is None:
+            return f"varying roadgraph points per scenario ({self.why})"
+        return f"{self.version} ({self.points} points)" if self.version else f"{self.points} points"
+
+
+UNKNOWN = Capacity(False, why="not recorded")
+
+
+def run_capacity(run_dir: Path) -> Capacity:
+    """The capacity that `ecd eval` recorded in run_dir/config.json ("store_dataset")."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        return Capacity(False, why="no config.json")
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, ValueError):
+        raise InputError(f"{path}: unreadable (not JSON)") from None
+    if not isinstance(config, dict) or "store_dataset" not in config:
+        return Capacity(False, why="evaluated before ecd recorded it")
+    dataset = config["store_dataset"]
+    if not isinstance(dataset, dict) or "capacity" not in dataset:
+        return Capacity(False, why="the store predates its dataset record")
+    points = dataset["capacity"]
+    if points is None:
+        r = dataset.get("roadgraph_points") or {}
+        return Capacity(True, None, None, f"{r.get('min')}-{r.get('max')}")
+    return Capacity(True, int(points), dataset.get("womd_version"))
+
+
+def check_capacities(a_source: str, a: Capacity, b_source: str, b: Capacity) -> None:
+    """Refuse to compare runs on stores of different roadgraph capacity (module docstring)."""
+    if a.key != b.key:
+        hint = (
+            "re-run the same `ecd eval` into the older directory to record it, or re-ingest a store that predates it"
+            if not (a.known and b.known)
+            else "ingest both with one --roadgraph-points"
+        )
+        raise InputError(
+            f"{a_source} and {b_source} evaluated stores of different roadgraph capacity: {a.describe()} vs "
+            f"{b.describe()}; their runs cannot be compared ({hint})"
+        )
+
+
 @dataclass
 class Group:
     source: str
@@ -41,6 +115,7 @@ class Group:
     max_yaw_deg: float
     episodes: pa.Table
     protocol: Protocol
+    capacity: Capacity = UNKNOWN
 
     @property
     def name(self) -> str:
@@ -49,10 +124,15 @@ class Group:
 
 def load_groups(run_dirs: list[Path]) -> list[Group]:
     groups: list[Group] = []
+    first: tuple[str, Capacity] | None = None
     for d in run_dirs:
         path = Path(d) / "episodes.parquet"
         if not path.is_file():
             raise InputError(f"{d}: not an ecd eval output directory (no episodes.parquet)")
+        capacity = run_capacity(Path(d))
+        if first is None:
+            first = (str(d), capacity)
+        check_capacities(*first, str(d), capacity)
         try:
             table = pq.read_table(path)
         except Exception as exc:
@@ -74,9 +154,9 @@ def load_groups(run_dirs: list[Path]) -> list[Group]:
             for k, v in zip(keys, combo, strict=True):
                 mask &= table.column(k).to_numpy(zero_copy_only=False) == v
             part = table.filter(pa.array(mask))
-            first = part.slice(0, 1).to_pylist()[0]
+            row = part.slice(0, 1).to_pylist()[0]
             groups.append(
-                Group(str(d), *combo, first["shift_mode"], first["max_xy"], first["max_yaw_deg"], part, protocol)
+                Group(str(d), *combo, row["shift_mode"], row["max_xy"], row["max_yaw_deg"], part, protocol, capacity)
             )
     if not groups:
         raise InputError("no episodes in the given run directories")
@@ -84,6 +164,7 @@ def load_groups(run_dirs: list[Path]) -> list[Group]:
 
 
 def _paired(base: Group, other: Group) -> dict[str, object]:
+    check_capacities(base.source, base.capacity, other.source, other.capacity)
     a = {sid: i for i, sid in enumerate(base.episodes.column("scenario_id").to_pylist())}
     b_ids = other.episodes.column("scenario_id").to_pylist()
     pairs = [(a[sid], j) for j, sid in enumerate(b_ids) if sid in a]

@@ -335,3 +335,36 @@ def test_a_bad_scenario_in_a_file_is_one_line_and_exit_code_2(tmp_path):
     line = res.output.strip()
     assert "\n" not in line and "bad.tfrecord" in line and "record 1" in line and "sdc_track_index" in line
     assert not (tmp_path / "store").exists()
+
+
+@pytest.mark.slow
+def test_a_30000_point_store_works_through_every_stage(womd_scenario_sample, tmp_path):
+    """The Scenario sample at WOMD v1.2+'s capacity, with a driveway added: tokenise, one IL step,
+    reactive evaluation with that checkpoint, embedding, and a rendered scene with every type."""
+    ((_, data),) = list(iter_records(womd_scenario_sample))
+    square = [(-7790.0, -6690.0), (-7785.0, -6690.0), (-7785.0, -6686.0), (-7790.0, -6686.0)]
+    with_driveway = data + sk.lfield(8, sk.map_feature(999_999, "driveway", sk.polygon(square)))
+    source = tmp_path / "v12.tfrecord"
+    with TFRecordWriter(source) as w:
+        w.write(with_driveway)
+    store = tmp_path / "store"
+    for split in ("train", "val"):
+        res = CliRunner().invoke(app, ["ingest", str(source), "--out", str(store), "--split", split])
+        assert res.exit_code == 0, res.output
+    s = ScenarioStore(store).load("val", ["637f20cafde22ff8"])
+    assert s.roadgraph.xyz.shape == (1, 30_000, 3) and 20 in s.roadgraph.type[0].tolist()
+    run = tmp_path / "il"
+    steps = [
+        ["train", "--store", str(store), "--out", str(run), "--preset", "tiny", "--batch-size", "16", "--epochs", "1",
+         "--stop-after-steps", "1", "--val-every", "0", "--device", "cpu"],
+        ["eval", "--store", str(store), "--planner", str(run / "checkpoint"), "--agents", "reactive", "--out",
+         str(tmp_path / "eval"), "--device", "cpu"],
+        ["embed", "--checkpoint", str(run / "checkpoint"), "--store", str(store), "--out", str(tmp_path / "emb"),
+         "--device", "cpu"],
+        ["render", "scenes", str(store), "--out", str(tmp_path / "png")],
+    ]  # fmt: skip
+    for argv in steps:
+        res = CliRunner().invoke(app, argv)
+        assert res.exit_code == 0, (argv[0], res.output)
+    assert (tmp_path / "png" / "637f20cafde22ff8.png").stat().st_size > 10_000
+    assert pq.read_table(tmp_path / "eval" / "episodes.parquet").num_rows == 1

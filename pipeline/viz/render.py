@@ -66,6 +66,7 @@ ROADGRAPH_STYLE: dict[int, dict] = {
     1: _line("#b4bccb", 0.9, "-", 1.0, "lane centre (freeway)"),
     2: _line(_GREY, 0.8, "-", 1.0, "lane centre"),
     3: _line("#5aa55a", 0.9, (0, (4, 2)), 1.1, "bike lane"),
+    5: _line(_WHITE_LINE, 0.7, (0, (2, 3)), 2.0, "road line (unknown)"),
     6: _line(_WHITE_LINE, 0.9, (0, (5, 4)), 2.0, "broken white"),
     7: _line(_WHITE_LINE, 0.9, "-", 2.0, "solid white"),
     8: _line(_WHITE_LINE, 1.8, "-", 2.0, "double white"),
@@ -83,6 +84,8 @@ ROADGRAPH_STYLE: dict[int, dict] = {
          "zorder": 0.5, "label": "crosswalk"},
     19: {"kind": "polygon", "color": "#8e44ad", "facecolor": "#e4cff0", "linewidth": 0.8, "linestyle": "-",
          "zorder": 0.6, "label": "speed bump"},
+    20: {"kind": "polygon", "color": "#9a8f6a", "facecolor": "#eeeadb", "linewidth": 0.6, "linestyle": "-",
+         "zorder": 0.4, "label": "driveway"},
 }  # fmt: skip
 
 
