@@ -17,7 +17,8 @@ from pipeline.store.ingest import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 from pipeline.util.errors import InputError
 from pipeline.womd.capacity import fit_roadgraph
-from pipeline.womd.features import encode_scenario
+from pipeline.womd.example_proto import Feature
+from pipeline.womd.features import encode_scenario, parse_features, scenario_to_features
 from pipeline.womd.scenario_proto import decode_scenario_proto, is_scenario_proto
 from pipeline.womd.tfrecord import TFRecordWriter, iter_records
 
@@ -106,6 +107,16 @@ def test_the_sample_facts(sample):
     assert sorted(set(sample.rg_type.tolist())) == [2, 3, 6, 7, 11, 15, 16, 17, 18, 19]
     assert sample.rg_id.shape == (20574,) and sample.rg_valid.all()
     assert (sample.tl["valid"].sum(axis=1) == 12).all()  # 12 signals at every step
+
+
+def test_the_converted_sample_passes_every_tf_example_check(sample):
+    features = {
+        k: Feature("bytes", v) if isinstance(v, list) else Feature("float" if v.dtype.kind == "f" else "int64", v)
+        for k, v in scenario_to_features(sample).items()
+    }
+    again = parse_features(features, "x")
+    assert again.scenario_id == sample.scenario_id and np.array_equal(again.valid, sample.valid)
+    assert np.array_equal(again.tracks["x"], sample.tracks["x"]) and np.array_equal(again.rg_dir, sample.rg_dir)
 
 
 def test_the_sample_equals_a_field_by_field_reference_parse(sample, sample_bytes):
@@ -309,6 +320,7 @@ def _bad(**changes) -> bytes:
         (_bad(tracks=[sk.track(1, 1, _moving(0.0, 0.0)), sk.track(2, 1, [sk.state(x=math.nan)] * 91)]),
          "tracks[1].states"),
         (_bad(steps=90), "timestamps_seconds"),
+        (_bad(tracks=[sk.track(1, 1, [sk.state(x=1e39)] * 91)]), "tracks[0].states"),
         (_bad(current=11), "current_time_index"),
         (_bad(maps=[]), "map_features"),
         (_bad(predict=[(7, 1)]), "tracks_to_predict[0]"),

@@ -42,8 +42,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.util.errors import InputError
-from pipeline.womd.example_proto import ExampleDecodeError, Feature, decode_varints, iter_fields, read_varint
-from pipeline.womd.features import WomdScenario, parse_features, scenario_to_features
+from pipeline.womd.example_proto import ExampleDecodeError, decode_varints, iter_fields, read_varint
+from pipeline.womd.features import WomdScenario
 from sim.scenario import CURRENT_STEP, NUM_STEPS, RoadType
 
 _VARINT, _I64, _LEN, _I32 = 0, 1, 2, 5
@@ -156,7 +156,10 @@ def _expand(runs: Runs) -> tuple[np.ndarray, np.ndarray]:
     """Runs -> (starts (N,), lengths (N,)) int64 of every entry (entries of a run are size + 2 apart)."""
     if not runs:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    first, count, size = (np.asarray(c, dtype=np.int64) for c in zip(*runs, strict=True))
+    table = np.array(runs, dtype=np.int64)  # (R, 3)
+    first, count, size = table[:, 0], table[:, 1], table[:, 2]
+    if (count == 1).all():
+        return first, size
     index = np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count)
     lengths = np.repeat(size, count)
     return np.repeat(first, count) + index * (lengths + 2), lengths
@@ -264,6 +267,12 @@ def _fixed(buf: bytes, span: tuple[int, int], dtype: str) -> float:
     return float(np.frombuffer(buf, dtype=dtype, count=1, offset=span[0])[0])
 
 
+def _finite32(values: np.ndarray) -> np.ndarray:
+    """Elementwise: finite once rounded to float32 (a double beyond float32's range is not)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.isfinite(values.astype(np.float32))
+
+
 def _rows(buf: bytes, starts: np.ndarray, size: int) -> np.ndarray:
     """(N, size) uint8: the bytes of N entries that all have `size` bytes."""
     windows = np.lib.stride_tricks.sliding_window_view(np.frombuffer(buf, dtype=np.uint8), size)
@@ -356,7 +365,7 @@ def _roadgraph(buf: bytes, spans: list[tuple[int, int]], spacing: float) -> dict
         raise InputError("no map feature with points (offroad could never be flagged)", feature="map_features")
     counts = np.array([_count(f[3]) for f in features])
     points = _points(buf, *_expand([r for f in features for r in f[3]]))
-    bad = np.flatnonzero(~np.isfinite(points).all(axis=1))
+    bad = np.flatnonzero(~_finite32(points).all(axis=1))
     if bad.size:  # before rings are sampled: an infinite edge would ask for infinitely many points
         feature = index[int(np.searchsorted(np.cumsum(counts), bad[0], side="right"))]
         raise InputError("non-finite coordinate", feature=f"map_features[{feature}]")
@@ -399,7 +408,8 @@ def _all_states(buf: bytes, tracks: list[tuple[int, int, Runs]]) -> np.ndarray:
     """(N, T, 10) states of every track; InputError at the first non-finite valid one."""
     states = _states(buf, *_expand([r for t in tracks for r in t[2]]))
     states = states.reshape(len(tracks), NUM_STEPS, 10)
-    bad = np.argwhere(~np.isfinite(states[..., :9]).all(axis=-1) & (states[..., 9] > 0))
+    # Finite as float32 (what is stored): a double beyond float32's range is as bad as a NaN.
+    bad = np.argwhere(~_finite32(states[..., :9]).all(axis=-1) & (states[..., 9] > 0))
     if bad.size:
         raise InputError(f"non-finite value at step {bad[0][1]}, which is valid", feature=f"tracks[{bad[0][0]}].states")
     return states
@@ -456,7 +466,8 @@ def _objects(buf: bytes, top: dict, max_objects: int) -> dict:
         "x": s[..., 0], "y": s[..., 1], "z": s[..., 2], "length": s[..., 3], "width": s[..., 4],
         "height": s[..., 5], "bbox_yaw": s[..., 6], "velocity_x": s[..., 7], "velocity_y": s[..., 8],
     }  # fmt: skip
-    tracks_out = {k: v.astype(np.float32) for k, v in track_values.items()}
+    with np.errstate(over="ignore", invalid="ignore"):  # invalid steps may hold anything: they become -1
+        tracks_out = {k: v.astype(np.float32) for k, v in track_values.items()}
     vx, vy = tracks_out["velocity_x"].astype(np.float64), tracks_out["velocity_y"].astype(np.float64)
     tracks_out["speed"] = np.hypot(vx, vy).astype(np.float32)
     tracks_out["vel_yaw"] = np.arctan2(vy, vx).astype(np.float32)
@@ -498,7 +509,7 @@ def _traffic_lights(buf: bytes, spans: list[tuple[int, int]], max_lights: int) -
     xyz[step, slot] = 0.0  # a light without a stop point is at (0, 0, 0), protobuf's default
     points = _points(buf, stop_starts[has], stop_lengths[has])
     xyz[step[has], slot[has]] = points
-    bad = np.flatnonzero(~np.isfinite(points).all(axis=1))
+    bad = np.flatnonzero(~_finite32(points).all(axis=1))
     if bad.size:
         t, k = step[has][bad[0]], slot[has][bad[0]]
         raise InputError("non-finite stop point", feature=f"dynamic_map_states[{t}].lane_states[{k}]")
@@ -549,6 +560,8 @@ def decode_scenario_proto(
         if len(top["timestamps"]) != NUM_STEPS:
             raise InputError(f"expected {NUM_STEPS} timestamps, got {len(top['timestamps'])}",
                              feature="timestamps_seconds")  # fmt: skip
+        if not (np.isfinite(top["timestamps"]).all() and np.abs(top["timestamps"]).max() < 1e9):
+            raise InputError("timestamps must be finite seconds", feature="timestamps_seconds")
         current = _signed32(top["scalars"].get(10, CURRENT_STEP))
         if current != CURRENT_STEP:
             raise InputError(f"expected {CURRENT_STEP}, got {current}", feature="current_time_index")
@@ -572,9 +585,7 @@ def decode_scenario_proto(
         rg_xyz=rg["xyz"], rg_dir=rg["dir"], rg_id=rg["id"], rg_type=rg["type"], rg_valid=rg["valid"],
         tl=tl, tl_timestamp_micros=stamps,
     )  # fmt: skip
-    # The same checks a tf.Example gets (shapes, flags, finiteness where valid), on the converted arrays.
-    features = {
-        k: Feature("bytes", v) if isinstance(v, list) else Feature("float" if v.dtype.kind == "f" else "int64", v)
-        for k, v in scenario_to_features(scenario).items()
-    }
-    return parse_features(features, fallback_id)
+    # Every check a tf.Example gets holds by construction or was made above (finite float32 values
+    # where valid, one SDC valid now, 0/1 flags, shapes); tests/test_scenario_proto.py re-checks
+    # the converted sample with parse_features.
+    return scenario
