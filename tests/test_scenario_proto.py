@@ -380,3 +380,10 @@ def test_a_30000_point_store_works_through_every_stage(womd_scenario_sample, tmp
         assert res.exit_code == 0, (argv[0], res.output)
     assert (tmp_path / "png" / "637f20cafde22ff8.png").stat().st_size > 10_000
     assert pq.read_table(tmp_path / "eval" / "episodes.parquet").num_rows == 1
+
+
+def test_a_damaged_scenario_is_reported_as_one(sample_bytes):
+    from pipeline.store.ingest import decode_record
+
+    with pytest.raises(InputError, match="not a well-formed Scenario proto"):
+        decode_record(sample_bytes[:5000], "x", None)

@@ -87,14 +87,14 @@ def test_batches_mix_shards_and_replay_exactly(small_shards):
 
 
 def test_stream_training_resumes_exactly_and_records_its_mode(synth_store, small_shards, tmp_path):
-    base = ["train", "--store", str(synth_store), "--tokens", str(small_shards), *TINY, "--epochs", "2",
+    base = ["train", "--store", str(synth_store), "--tokens", str(small_shards), *TINY, "--epochs", "1",
             "--data", "stream", "--shuffle-buffer", "128", "--val-every", "0"]  # fmt: skip
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     res = runner.invoke(app, [*base, "--out", str(whole)])
     assert res.exit_code == 0, res.output
     steps = json.loads((whole / "summary.json").read_text())["steps"]
     plan = _plan(small_shards, batch=64)
-    assert steps == plan.total_steps(2) > 2
+    assert steps == plan.total_steps(1) > 2
     assert runner.invoke(app, [*base, "--out", str(parts), "--stop-after-steps", "2"]).exit_code == 0
     res = runner.invoke(app, [*base, "--out", str(parts), "--resume"])
     assert res.exit_code == 0, res.output

@@ -62,10 +62,12 @@ _POINT_SIZE = 27  # MapPoint with x, y, z set: three (tag, double)
 
 
 def is_scenario_proto(buf: bytes) -> bool:
-    """True when the record's top-level fields are a Scenario's, not a tf.Example's (only field 1)."""
+    """True when the record's top-level fields are a Scenario's: a tf.Example has one field, 1
+    length-delimited; a Scenario starts with its timestamps (field 1 as doubles) and has tracks
+    (2) and an id (5). A record damaged after a Scenario field is still a (bad) Scenario."""
     try:
-        for field, _, _ in iter_fields(buf, 0, len(buf)):
-            if field in _SCENARIO_ONLY_FIELDS:
+        for field, wire, _ in iter_fields(buf, 0, len(buf)):
+            if field in _SCENARIO_ONLY_FIELDS or (field == 1 and wire == _I64):
                 return True
     except ExampleDecodeError:
         return False
