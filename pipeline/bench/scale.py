@@ -5,14 +5,15 @@ as TFRecord files of `FILE_RECORDS` records; size N reads the first N / FILE_REC
 size, every stage runs as its own `ecd` process (so its peak memory is its own):
 
     ingest --workers W (each W; the last store is kept), tokenise (bicycle), one IL epoch with
-    --data stream (tiny preset), evaluation of every scenario by that checkpoint (reactive agents)
+    --data stream (tiny preset, batch 3,000), evaluation of every scenario by that checkpoint
+    (reactive agents, batch 256)
 
-and `/usr/bin/time -v`-free accounting: `os.wait4` gives the process's peak resident set (its
-largest process: for ingest with workers, the largest of the parent and each worker). Results go
-to OUT/results/<size>-<stage>.json as each stage finishes, so a re-run skips finished stages (run
-it with the same OUT after an interruption); OUT/scale.md is the table. A size's store and tokens
-are deleted once its stages are done (disk: ~0.35 MB of store and ~0.42 MB of tokens per
-scenario), the input files at the end unless --keep-input.
+Peak memory is the stage's largest process's peak resident set (`os.wait4`; for ingest with
+workers the largest of the parent and each worker). Results go to
+OUT/results/<size>-<stage>.json as each stage finishes, so a re-run skips finished stages and
+re-runs an interrupted one from scratch; OUT/scale.md is the table. A size's store and tokens are
+deleted once its stages are done (disk: ~0.33 MB of store and ~0.05 MB of tokens per scenario),
+the input files (1.2 MB per scenario) at the end unless --keep-input.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ class BenchScaleConfig:
     preset: str = "tiny"
     batch_size: int = 3000  # IL samples per step
     agents: str = "reactive"
-    eval_batch: int = 64
+    eval_batch: int = 256  # scenarios simulated together (memory grows with it, not with the store)
     keep_input: bool = False
     seed: int = 0
 
@@ -96,10 +97,15 @@ def _run(argv: list[str], log: Path) -> dict:
     return {"seconds": round(seconds, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1)}
 
 
-def _stage(cfg: BenchScaleConfig, size: int, name: str, argv: list[str], extra=None) -> dict:
+def _stage(cfg: BenchScaleConfig, size: int, name: str, argv: list[str], extra=None,
+           output: Path | None = None) -> dict:  # fmt: skip
+    """Run one stage unless its result exists; a stage interrupted before is re-run from scratch
+    (its partial `output` removed), so every time recorded is one whole run."""
     path = cfg.out / "results" / f"{size:06d}-{name}.json"
     if path.is_file():
         return json.loads(path.read_text())
+    if output is not None:
+        shutil.rmtree(output, ignore_errors=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     print(f"size {size}: {name} ...", flush=True)
     result = {"size": size, "stage": name, "argv": argv, **_run(argv, cfg.out / "results" / f"{size:06d}-{name}.log")}
@@ -125,27 +131,26 @@ def run_size(cfg: BenchScaleConfig, size: int, files: list[Path]) -> list[dict]:
         sources = [str(prefix)]
     for w in cfg.workers:
         store = work / f"store-w{w}"
-        if not (cfg.out / "results" / f"{size:06d}-ingest-w{w}.json").is_file():
-            shutil.rmtree(store, ignore_errors=True)
         argv = ["ingest", *sources, "--out", str(store), "--split", "train", "--workers", str(w)]
-        rows.append(_stage(cfg, size, f"ingest-w{w}", argv, lambda s=store: {"store_bytes": _bytes(s)}))
+        rows.append(_stage(cfg, size, f"ingest-w{w}", argv, lambda s=store: {"store_bytes": _bytes(s)}, store))
         if w != cfg.workers[-1]:
             shutil.rmtree(store, ignore_errors=True)  # keep one store on disk
     tokens, run = work / "tokens", work / "il"
     rows.append(_stage(cfg, size, "tokenise", ["tokenise", "--store", str(store), "--split", "train", "--out",
                                                str(tokens), "--device", "cpu"],
                        lambda: {"rows": json.loads((tokens / "manifest.json").read_text())["total_rows"],
-                                "token_bytes": _bytes(tokens)}))  # fmt: skip
+                                "token_bytes": _bytes(tokens)}, tokens))  # fmt: skip
     rows.append(_stage(cfg, size, "il-epoch-stream", [
         "train", "--policy", "il", "--store", str(store), "--split", "train", "--tokens", str(tokens), "--out",
         str(run), "--preset", cfg.preset, "--epochs", "1", "--batch-size", str(cfg.batch_size), "--data", "stream",
         "--val-every", "0", "--device", "cpu"],
-        lambda: {"steps": json.loads((run / "summary.json").read_text())["steps"]}))  # fmt: skip
+        lambda: {"steps": json.loads((run / "summary.json").read_text())["steps"]}, run))  # fmt: skip
     evaluation = work / "eval"
     rows.append(_stage(cfg, size, f"eval-{cfg.agents}", [
         "eval", "--store", str(store), "--split", "train", "--planner", str(run / "checkpoint"), "--agents",
         cfg.agents, "--batch", str(cfg.eval_batch), "--out", str(evaluation), "--device", "cpu"],
-        lambda: {"episodes": json.loads((evaluation / "timing.json").read_text())["episodes"]}))  # fmt: skip
+        lambda: {"episodes": json.loads((evaluation / "timing.json").read_text())["episodes"]},
+        evaluation))  # fmt: skip
     shutil.rmtree(work, ignore_errors=True)
     return rows
 
