@@ -109,6 +109,7 @@ def _stage(cfg: BenchScaleConfig, size: int, name: str, argv: list[str], extra=N
     path.parent.mkdir(parents=True, exist_ok=True)
     print(f"size {size}: {name} ...", flush=True)
     result = {"size": size, "stage": name, "argv": argv, **_run(argv, cfg.out / "results" / f"{size:06d}-{name}.log")}
+    result["finished"] = time.time()
     if extra is not None:
         result.update(extra())
     write_json_atomic(path, result)
@@ -118,6 +119,10 @@ def _stage(cfg: BenchScaleConfig, size: int, name: str, argv: list[str], extra=N
 
 def run_size(cfg: BenchScaleConfig, size: int, files: list[Path]) -> list[dict]:
     work = cfg.out / f"size-{size}"
+    results = sorted((cfg.out / "results").glob(f"{size:06d}-*"))
+    if results and not work.is_dir():  # its store is gone (a finished size re-run): start it over
+        for path in results:
+            path.unlink()
     sources = [str(p) for p in files[: -(-size // FILE_RECORDS)]]
     rows = []
     store = None
@@ -180,13 +185,18 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _all_results(out: Path) -> list[dict]:
+    """Every finished stage in OUT/results (this run's sizes and earlier runs'), by size and time."""
+    rows = [json.loads(p.read_text()) for p in sorted((out / "results").glob("*.json"))]
+    return sorted(rows, key=lambda r: (r["size"], r.get("finished", 0)))
+
+
 def run(cfg: BenchScaleConfig) -> str:
     files = _inputs(cfg)
-    rows = []
     for size in sorted(cfg.sizes):
-        rows += run_size(cfg, size, files)
+        run_size(cfg, size, files)
         with atomic_path(cfg.out / "scale.md") as tmp:
-            tmp.write_text(table(rows) + "\n")
+            tmp.write_text(table(_all_results(cfg.out)) + "\n")
     if not cfg.keep_input:
         shutil.rmtree(cfg.out / "input", ignore_errors=True)
-    return table(rows)
+    return table(_all_results(cfg.out))
