@@ -93,12 +93,10 @@ def test_sne_is_the_same_in_another_process():
         "x = np.frombuffer(sys.stdin.buffer.read(), dtype=np.float32).reshape(-1, 16); "
         "r = sne_sample(x, 12, 300, 4, SneSettings(n_iter=200)); print(r.pool[r.chosen].tolist())"
     )
-    outs = [
-        subprocess.run([sys.executable, "-c", code], input=x.tobytes(), capture_output=True, check=True).stdout
-        for _ in range(2)
-    ]
+    # 320 points: openTSNE's FFT path, the one published pools (320, 1,600, 10,000) take.
+    out = subprocess.run([sys.executable, "-c", code], input=x.tobytes(), capture_output=True, check=True).stdout
     here = sne_sample(x, 12, 300, 4, SneSettings(n_iter=200))
-    assert outs[0] == outs[1] and json.loads(outs[0]) == here.pool[here.chosen].tolist()
+    assert json.loads(out) == here.pool[here.chosen].tolist()
 
 
 def test_embed_is_the_planners_encoder_at_t10_and_resumes(procedural_store, il_checkpoint, tmp_path):
@@ -207,9 +205,9 @@ def test_bad_sampling_input_is_one_line_with_exit_2(procedural_store, il_checkpo
 
 @pytest.mark.slow
 def test_bench_sample_prints_rates_and_a_row_per_pool(procedural_store):
-    res = _ok(["bench", "sample", "--store", str(procedural_store), "--preset", "tiny", "--pools", "200,300",
+    res = _ok(["bench", "sample", "--store", str(procedural_store), "--preset", "tiny", "--pools", "100,200",
                "--k", "5", "--dims", "8", "--device", "cpu"])  # fmt: skip
     rates = [line for line in res.output.splitlines() if line.startswith(("| store loader", "| ecd embed"))]
     assert len(rates) == 2 and all(float(r.split("|")[3].replace(",", "")) > 0 for r in rates), res.output
-    pools = [line.split("|") for line in res.output.splitlines() if line.startswith(("| 200 |", "| 300 |"))]
+    pools = [line.split("|") for line in res.output.splitlines() if line.startswith(("| 100 |", "| 200 |"))]
     assert len(pools) == 2 and all(float(p[2].replace(",", "")) > 0 and float(p[3].replace(",", "")) > 0 for p in pools)

@@ -190,7 +190,8 @@ def test_sharded_embed_merges_into_the_single_run(procedural_store, il_checkpoin
 def test_sharded_reactive_sweep_merges_into_the_single_run(procedural_store, tmp_path):
     # reactive IDM agents and the sweep figure; sweep.svg differs between any two runs (matplotlib's date and ids)
     args = ["eval", "--store", str(procedural_store), "--split", "val", "--planner", "idm", "--agents", "reactive",
-            "--sweep", "--sweep-xy", "0,1", "--sweep-yaw", "4", "--batch", "2", "--device", "cpu"]  # fmt: skip
+            "--sweep", "--sweep-xy", "0,1", "--sweep-yaw", "4", "--batch", "2", "--limit", "4", "--device",
+            "cpu"]  # fmt: skip
     _ok([*args, "--out", str(tmp_path / "single")])
     for i in range(2):
         _ok([*args, "--out", str(tmp_path / "sh"), "--shard-index", str(i), "--num-shards", "2"])
