@@ -38,9 +38,42 @@ def decode_blob(buf: bytes | memoryview, dtype: np.dtype | str) -> np.ndarray:
     return raw.view(dt).ravel().astype(dt.newbyteorder("="))
 
 
+def _plane_bytes(a: np.ndarray, out: np.ndarray) -> None:
+    """Write a's blob bytes into out (uint8, a.nbytes long) without an intermediate copy."""
+    a = np.ascontiguousarray(a).ravel()
+    a = a.astype(a.dtype.newbyteorder("<"), copy=False)
+    raw = a.view(np.uint8)
+    if not _uses_planes(a.dtype):
+        out[:] = raw
+        return
+    planes = out.reshape(a.dtype.itemsize, -1)
+    interleaved = raw.reshape(-1, a.dtype.itemsize)
+    for k in range(a.dtype.itemsize):  # one strided read per plane: ~3x faster than a transpose copy
+        planes[k] = interleaved[:, k]
+
+
+_MAX_BINARY_BYTES = 2**31 - 1  # pa.binary() offsets are int32
+
+
 def blob_array(rows: list[np.ndarray | None]) -> pa.Array:
-    """Rows of arrays (or None) -> a pa.binary() array of blobs."""
-    return pa.array([None if r is None else encode_blob(r) for r in rows], type=pa.binary())
+    """Rows of arrays (or None) -> a pa.binary() array of blobs, written into one buffer.
+
+    Same bytes as `encode_blob` per row; building the Arrow buffers directly is ~4x faster than
+    pa.array over a list of bytes objects (which copies every blob twice).
+    """
+    sizes = np.array([0 if r is None else np.asarray(r).nbytes for r in rows], dtype=np.int64)
+    offsets = np.zeros(len(rows) + 1, dtype=np.int64)
+    np.cumsum(sizes, out=offsets[1:])
+    if offsets[-1] > _MAX_BINARY_BYTES:
+        raise ValueError(f"blob column of {offsets[-1]} bytes exceeds Arrow's 2 GiB binary limit: fewer rows per shard")
+    data = np.empty(int(offsets[-1]), dtype=np.uint8)
+    for r, start, stop in zip(rows, offsets[:-1], offsets[1:], strict=True):
+        if r is not None:
+            _plane_bytes(np.asarray(r), data[start:stop])
+    valid = np.array([r is not None for r in rows], dtype=bool)
+    validity = None if valid.all() else pa.py_buffer(np.packbits(valid, bitorder="little"))
+    buffers = [validity, pa.py_buffer(offsets.astype(np.int32)), pa.py_buffer(data)]
+    return pa.Array.from_buffers(pa.binary(), len(rows), buffers, null_count=int((~valid).sum()))
 
 
 def _values(data: np.ndarray, rows: int, n: int, dt: np.dtype) -> np.ndarray:

@@ -57,9 +57,6 @@ _POLYLINE_FIELD = {3: 8, 4: 2, 5: 2}  # MapFeature kind -> its polyline's field 
 _TYPE_FIELD = {3: 2, 4: 1, 5: 1}
 _SCENARIO_ONLY_FIELDS = frozenset({2, 4, 5, 6, 7, 8, 10, 11})
 
-_STATE_SIZE = 59  # ObjectState with every field set: 3 doubles, 6 floats, 1 bool
-_POINT_SIZE = 27  # MapPoint with x, y, z set: three (tag, double)
-
 
 def is_scenario_proto(buf: bytes) -> bool:
     """True when the record's top-level fields are a Scenario's: a tf.Example has one field, 1
@@ -86,6 +83,8 @@ def _read_field(buf: bytes, pos: int, end: int) -> tuple[int, int, int | tuple[i
         tag, pos = read_varint(buf, pos)
     field, wire = tag >> 3, tag & 7
     if wire == _VARINT:
+        if pos < end and buf[pos] < 0x80:
+            return field, wire, buf[pos], pos + 1
         value, pos = read_varint(buf, pos)
         return field, wire, value, pos
     if wire == _LEN:
@@ -109,36 +108,38 @@ def _read_field(buf: bytes, pos: int, end: int) -> tuple[int, int, int | tuple[i
 Runs = list[tuple[int, int, int]]  # (first entry's payload start, entries, payload bytes each)
 
 
-def _message(buf: bytes, start: int, end: int, repeated: int, size: int) -> tuple[dict, Runs]:
+_ONE_BYTE = [bytes([i]) for i in range(256)]
+_RUN_LOOKAHEAD = 256  # entries compared per strided slice: bounds the work of one step
+
+
+def _message(buf: bytes, start: int, end: int, repeated: int) -> tuple[dict, Runs]:
     """Fields of one message; the length-delimited `repeated` field is returned as runs.
 
     Returns ({field: [(wire, value)]} of the other fields, runs of `repeated`'s entries in record
-    order; expand them with `_expand`). Runs of entries `size` bytes long are stepped over with
-    strided byte slices (a track's valid states, a polyline's points); other entries of
-    `repeated` one by one; everything else field by field.
+    order; expand them with `_expand`). Consecutive entries of one length (a track's valid states,
+    its invalid ones, a polyline's points) are stepped over with strided byte slices: their tag
+    and length bytes repeat every length + 2 bytes. Everything else is read field by field.
     """
     tag = (repeated << 3) | _LEN  # a one-byte tag: repeated < 16
-    stride = size + 2
-    tag_byte, size_byte = bytes([tag]), bytes([size])
+    tag_byte = _ONE_BYTE[tag]
     other: dict[int, list] = {}
     runs: Runs = []
     pos = start
     while pos < end:
         if buf[pos] == tag and pos + 1 < end and buf[pos + 1] < 0x80:
             length = buf[pos + 1]
-            if length == size and pos + stride <= end:
-                n = (end - pos) // stride
-                # Leading entries whose tag and length bytes repeat every `stride` bytes.
-                tags = buf[pos : pos + n * stride : stride]
-                sizes = buf[pos + 1 : pos + n * stride : stride]
-                k = min(n - len(tags.lstrip(tag_byte)), n - len(sizes.lstrip(size_byte)))
-                runs.append((pos + 2, k, size))
-                pos += k * stride
-                continue
-            if pos + 2 + length > end:
+            stride = length + 2
+            if pos + stride > end:
                 raise ExampleDecodeError(f"field {repeated} runs past its message")
-            runs.append((pos + 2, 1, length))
-            pos += 2 + length
+            n = min((end - pos) // stride, _RUN_LOOKAHEAD)
+            k = 1
+            if n > 1:
+                # Leading entries whose tag and length bytes repeat every `stride` bytes.
+                stop = pos + n * stride
+                tags, sizes = buf[pos:stop:stride], buf[pos + 1 : stop : stride]
+                k = min(n - len(tags.lstrip(tag_byte)), n - len(sizes.lstrip(_ONE_BYTE[length])))
+            runs.append((pos + 2, k, length))
+            pos += k * stride
             continue
         field, wire, value, pos = _read_field(buf, pos, end)
         if field == repeated and wire == _LEN:
@@ -167,17 +168,20 @@ def _expand(runs: Runs) -> tuple[np.ndarray, np.ndarray]:
     return np.repeat(first, count) + index * (lengths + 2), lengths
 
 
-def _same_layout(buf: bytes, starts: np.ndarray, length: int) -> tuple[np.ndarray, list[tuple[int, int, int, int]]]:
+def _same_layout(
+    buf: bytes, starts: np.ndarray, length: int
+) -> tuple[np.ndarray, list[tuple[int, int, int, int]], np.ndarray | None]:
     """Entries of one length that share the first entry's field layout, vectorised.
 
-    Returns (mask (N,) of the entries that match, layout [(field, wire, value offset, width)]):
+    Returns (mask (N,) of the entries that match, layout [(field, wire, value offset, width)],
+    the entries' bytes (N, length) uint8, None when nothing matches):
     the one-byte tags agree, the length bytes of sub-messages agree, and each varint has its
     continuation bits where the first entry has them.
     """
     layout, fixed_bytes, pos, first = [], [], 0, int(starts[0])
     continued: list[int] = []  # offsets whose byte must have the continuation bit (varints)
     ends: list[int] = []  # offsets whose byte must not (a varint's last byte)
-    nothing = np.zeros(len(starts), bool), []
+    nothing = np.zeros(len(starts), bool), [], None
     while pos < length:
         field, wire, value, nxt = _read_field(buf, first + pos, first + length)
         if field > 15:
@@ -195,7 +199,7 @@ def _same_layout(buf: bytes, starts: np.ndarray, length: int) -> tuple[np.ndarra
     rows = _rows(buf, starts, length)
     ok = (rows[:, fixed_bytes] == rows[0, fixed_bytes]).all(axis=1)
     ok &= (rows[:, continued] >= 0x80).all(axis=1) & (rows[:, ends] < 0x80).all(axis=1)
-    return ok, layout
+    return ok, layout, rows
 
 
 def _varint_column(rows: np.ndarray, at: int, width: int) -> np.ndarray:
@@ -222,11 +226,12 @@ def _decode_fixed(
     left = np.ones(len(starts), bool)
     for length in np.unique(lengths):
         group = np.flatnonzero(lengths == length)
-        ok, layout = _same_layout(buf, starts[group], int(length))
+        ok, layout, rows = _same_layout(buf, starts[group], int(length))
         if not ok.any():
             continue
-        take = group[ok]
-        rows = _rows(buf, starts[take], int(length))
+        take = group if ok.all() else group[ok]
+        rows = rows if ok.all() else rows[ok]
+        fixed: dict[str, list[tuple[int, int]]] = {}  # dtype -> [(column, byte offset)]
         for field, wire, at, width in layout:
             if field == nested and wire == _LEN:
                 sub_starts[take], sub_lengths[take] = starts[take] + at, width
@@ -236,7 +241,16 @@ def _decode_fixed(
             if wire == _VARINT and not dtype:
                 out[take, col] = _varint_column(rows, at, width)
             elif wire in (_I64, _I32) and dtype and np.dtype(dtype).itemsize == width:
-                out[take, col] = np.ascontiguousarray(rows[:, at : at + width]).view(dtype)[:, 0]
+                fixed.setdefault(dtype, []).append((col, at))
+        for dtype, spots in fixed.items():  # every column of one dtype in one gather
+            cols, at = np.array(spots).T
+            width = np.dtype(dtype).itemsize
+            picked = np.ascontiguousarray(rows[:, (at[:, None] + np.arange(width)).ravel()])  # (n, cols * width)
+            values = picked.view(dtype).astype(out.dtype, copy=False)  # (n, columns)
+            if len(take) == len(out):
+                out[:, cols] = values
+            else:
+                out[take[:, None], cols] = values
         left[take] = False
     for i in np.flatnonzero(left):
         s, e = int(starts[i]), int(starts[i] + lengths[i])
@@ -323,11 +337,13 @@ def directions(xyz: np.ndarray, ids: np.ndarray) -> np.ndarray:
     out = np.zeros((len(xyz), 3), dtype=np.float32)
     if len(xyz) < 2:
         return out
-    p = xyz.astype(np.float64)
-    diff = p[1:] - p[:-1]
+    diff = np.diff(xyz.astype(np.float64), axis=0)  # (R - 1, 3), in place from here on
     norm = np.sqrt(np.einsum("ij,ij->i", diff, diff))
     keep = (ids[1:] == ids[:-1]) & (norm > 0)
-    out[:-1] = np.where(keep[:, None], diff / np.where(keep, norm, 1.0)[:, None], 0.0)
+    norm[~keep] = 1.0
+    diff /= norm[:, None]
+    diff[~keep] = 0.0
+    out[:-1] = diff
     return out
 
 
@@ -335,7 +351,9 @@ def _map_feature(buf: bytes, span: tuple[int, int], index: int) -> tuple[int, in
     """(id, MapFeature kind, roadgraph type, runs of its points) of one MapFeature; None for a
     feature of a kind without points."""
     feature_id, kind, body = 0, None, None
-    for field, wire, value in iter_fields(buf, *span):
+    pos, end = span
+    while pos < end:
+        field, wire, value, pos = _read_field(buf, pos, end)
         if field == 1 and wire == _VARINT:
             feature_id = value - (1 << 64) if value >= 1 << 63 else value
         elif wire == _LEN and field in (3, 4, 5, 7, 8, 9, 10):
@@ -343,18 +361,18 @@ def _map_feature(buf: bytes, span: tuple[int, int], index: int) -> tuple[int, in
     if kind is None:
         return None  # an empty or unknown feature: nothing to sample
     if kind in _POLYLINE_FIELD:
-        other, runs = _message(buf, *body, _POLYLINE_FIELD[kind], _POINT_SIZE)
+        other, runs = _message(buf, *body, _POLYLINE_FIELD[kind])
         sub = _scalar(other, _TYPE_FIELD[kind])
         rg_type = sub if kind == 3 else _LINE_TYPE_BASE[kind] + sub
     elif kind == 7:
-        other, _ = _message(buf, *body, 1, _POINT_SIZE)  # StopSign.lane (1) is packed int64s
+        other, _ = _message(buf, *body, 1)  # StopSign.lane (1) is packed int64s
         positions = [v for w, v in other.get(2, []) if w == _LEN]
         if not positions:
             raise InputError("stop sign without a position", feature=f"map_features[{index}].stop_sign.position")
         (a, b) = positions[-1]
         rg_type, runs = RoadType.STOP_SIGN, [(a, 1, b - a)]
     else:
-        _, runs = _message(buf, *body, 1, _POINT_SIZE)
+        _, runs = _message(buf, *body, 1)
         rg_type = _POLYGON_TYPES[kind]
     return feature_id, kind, int(rg_type), runs
 
@@ -400,7 +418,7 @@ def _states(buf: bytes, starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 
 def _track(buf: bytes, span: tuple[int, int], index: int) -> tuple[int, int, Runs]:
     """(object id, object type, runs of its T states) of one Track."""
-    other, runs = _message(buf, *span, 3, _STATE_SIZE)
+    other, runs = _message(buf, *span, 3)
     if _count(runs) != NUM_STEPS:
         raise InputError(f"expected {NUM_STEPS} states, got {_count(runs)}", feature=f"tracks[{index}].states")
     return _signed32(_scalar(other, 1)), _signed32(_scalar(other, 2)), runs
@@ -494,7 +512,7 @@ def _traffic_lights(buf: bytes, spans: list[tuple[int, int]], max_lights: int) -
     tl = {"state": np.full(shape, -1, np.int64), "valid": np.zeros(shape, np.int64), "id": np.full(shape, -1, np.int64)}
     if spans and len(spans) != NUM_STEPS:
         raise InputError(f"expected {NUM_STEPS} dynamic map states, got {len(spans)}", feature="dynamic_map_states")
-    per_step = [_message(buf, *span, 1, 34)[1] for span in spans]  # a 34-byte lane state is common
+    per_step = [_message(buf, *span, 1)[1] for span in spans]
     counts = np.array([_count(runs) for runs in per_step], dtype=np.int64)
     starts, lengths = _expand([r for runs in per_step for r in runs])
     step = np.repeat(np.arange(len(per_step)), counts)
@@ -523,7 +541,9 @@ def _traffic_lights(buf: bytes, spans: list[tuple[int, int]], max_lights: int) -
 def _top_level(buf: bytes) -> dict:
     top: dict = {"tracks": [], "maps": [], "dynamic": [], "predictions": [], "scalars": {}, "timestamps": []}
     interest: list[int] = []
-    for field, wire, value in iter_fields(buf, 0, len(buf)):
+    pos, end = 0, len(buf)
+    while pos < end:
+        field, wire, value, pos = _read_field(buf, pos, end)
         if field == 1 and wire == _I64:
             top["timestamps"].append(_fixed(buf, value, "<f8"))
         elif field == 1 and wire == _LEN:
