@@ -55,13 +55,19 @@ def rdp_keep(points: np.ndarray, starts: np.ndarray, epsilon: float) -> np.ndarr
         iv = np.searchsorted(kept, active, side="right") - 1  # interval of each active point
         a, b = kept[iv], kept[iv + 1]
         d = point_segment_distance(pts[active], pts[a], pts[b])
-        best = np.full(kept.shape[0], -1.0)
-        np.maximum.at(best, iv, d)
-        splits = best[iv] > epsilon  # (M,) the point's interval splits this round
-        chosen = splits & (d == best[iv])
+        # active is sorted, so iv is non-decreasing: each interval's points are one contiguous run.
+        change = np.ones(iv.shape[0], dtype=bool)
+        change[1:] = iv[1:] != iv[:-1]
+        run_start = np.flatnonzero(change)  # (R,)
+        run_max = np.maximum.reduceat(d, run_start)  # (R,) farthest distance per interval
+        best = np.repeat(run_max, np.diff(np.append(run_start, iv.shape[0])))  # (M,)
+        splits = best > epsilon  # (M,) the point's interval splits this round
+        chosen = np.flatnonzero(splits & (d == best))
         # First point reaching the maximum in each interval (ties -> lowest index, as GEOS).
-        _, first = np.unique(iv[chosen], return_index=True)
-        new = active[np.flatnonzero(chosen)[first]]
+        chosen_iv = iv[chosen]
+        first = np.ones(chosen.shape[0], dtype=bool)
+        first[1:] = chosen_iv[1:] != chosen_iv[:-1]
+        new = active[chosen[first]]
         keep[new] = True
         active = active[splits & ~keep[active]]
     return keep
