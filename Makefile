@@ -25,7 +25,8 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/pytest -q --durations=15
 
-# The quick tier while iterating (under a minute on 2 cores): no SUMO, no subprocesses, no worker processes.
+# The quick tier while iterating (about a minute on 2 cores): no SUMO, no subprocesses, no worker processes,
+# no test of a second or more.
 test-fast: $(STAMP)
 	$(BIN)/pytest -q -m "not slow" --durations=15
 

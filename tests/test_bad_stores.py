@@ -139,6 +139,7 @@ def test_a_png_of_an_episode_shorter_than_three_steps(tmp_path):
     assert path.stat().st_size > 0
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_checkpoints_are_ordinary_folders_and_subsets_match_by_file(procedural_store, tmp_path, monkeypatch):
     subset = tmp_path / "subset.json"
     assert (

@@ -33,6 +33,7 @@ def _eval(store, out, *args):
     return out
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_report_refuses_runs_of_different_capacity(stores, tmp_path):
     a, b = _eval(stores[20_000], tmp_path / "a"), _eval(stores[30_000], tmp_path / "b")
     assert json.loads((a / "config.json").read_text())["store_dataset"]["capacity"] == 20_000
@@ -50,6 +51,7 @@ def test_report_refuses_runs_of_different_capacity(stores, tmp_path):
     assert res.exit_code == 2 and "varying roadgraph points" in res.output and "20000 points" in res.output
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_report_pairs_runs_of_one_capacity(stores, tmp_path):
     a = _eval(stores[30_000], tmp_path / "a")
     b = _eval(stores[30_000], tmp_path / "b", "--dynamics", "bicycle")
@@ -58,6 +60,7 @@ def test_report_pairs_runs_of_one_capacity(stores, tmp_path):
     assert "| expert | bicycle |" in res.output
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_runs_without_the_record_compare_only_with_each_other(stores, tmp_path):
     a, b = _eval(stores[20_000], tmp_path / "a"), _eval(stores[20_000], tmp_path / "b", "--dynamics", "bicycle")
     before = (a / "config.json").read_text()

@@ -56,6 +56,7 @@ def test_inspect_reports_counts_and_types(default_store):
     assert f"objects valid at any step: {expect}, other 0" in train_part
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_gzip_input_gives_the_same_rows(tmp_path, procedural_file):
     gz = tmp_path / "proc.tfrecord.gz"
     gz.write_bytes(gzip.compress(procedural_file.read_bytes()))

@@ -45,6 +45,7 @@ def test_family_of_synthetic_ids():
     assert family_of("1a2b3c4d5e") is None
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_nearest_unique_matches_a_greedy_loop_over_all_pairs():
     rng = np.random.default_rng(1)
     points, centres = rng.normal(size=(60, 2)), rng.normal(size=(25, 2)) * 0.3  # centres crowd: duplicates likely
@@ -60,12 +61,14 @@ def test_nearest_unique_matches_a_greedy_loop_over_all_pairs():
     assert len(set(few.tolist())) == 25
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_tsne_map_does_not_depend_on_the_thread_count():
     x = _clusters(n_per=60)
     one, two = (tsne_map(x, 3, SneSettings(early_exaggeration_iter=50, n_iter=50, n_jobs=j)) for j in (1, 2))
     assert np.array_equal(one, two)
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_a_small_pool_uses_one_thread_barnes_hut_and_keeps_its_clusters_apart():
     x = _clusters(n_per=20, centres=3)  # 60 points: under bh_below
     one, two = (tsne_map(x, 3, SneSettings(n_jobs=j)) for j in (1, 2))
@@ -76,6 +79,7 @@ def test_a_small_pool_uses_one_thread_barnes_hut_and_keeps_its_clusters_apart():
     assert min(gaps) > spread  # three separate islands, as the latents are
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_sne_picks_one_scenario_per_cluster_and_covers_every_mode():
     x = _clusters(n_per=60, centres=5)
     res = sne_sample(x, k=10, pool=300, seed=0, s=SneSettings(early_exaggeration_iter=100, n_iter=150))
@@ -162,6 +166,7 @@ def test_sample_sne_writes_manifest_map_picture_and_spread(procedural_store, il_
     )  # fmt: skip  (the manifest is a subset like random's)
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_bad_sampling_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, tmp_path):
     emb = tmp_path / "emb"
     _ok(["embed", "--store", str(procedural_store), "--checkpoint", str(il_checkpoint), "--device", "cpu",

@@ -198,6 +198,7 @@ def test_missing_store_is_one_line(tmp_path):
     assert res.exit_code == 2 and "Traceback" not in res.output
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_real_sample_rows_in_both_agent_settings(womd_store, tmp_path):
     for agents in ("log", "reactive"):
         out = tmp_path / agents

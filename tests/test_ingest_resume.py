@@ -99,6 +99,7 @@ def test_workers_do_not_change_the_store(big_file, reference, tmp_path):
     assert _shards(out) == _shards(reference)
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_rerun_of_a_finished_ingest_is_a_no_op(big_file, reference, tmp_path):
     out = tmp_path / "store"
     cfg = IngestConfig(sources=(str(big_file),), out=out, records_per_shard=PER_SHARD)

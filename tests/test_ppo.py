@@ -176,6 +176,7 @@ def test_the_il_mean_policy_starts_as_the_il_head(il_checkpoint):
     assert torch.allclose(std.mean(0), torch.tensor([0.4, 0.004]), rtol=0.1), std.mean(0)
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_distilled_heads_follow_the_il_head(procedural_store, il_checkpoint):
     reader = ScenarioStore(procedural_store)
     sc = reader.load("train", reader.ids("train"))
@@ -253,6 +254,7 @@ def test_resume_continues_bit_for_bit(procedural_store, il_checkpoint, tmp_path)
     assert _strip(tmp_path / "straight" / "iterations.csv") == _strip(tmp_path / "split" / "iterations.csv")
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, tmp_path):
     subset = tmp_path / "subset.json"
     subset.write_text(json.dumps({"ids": ["proc-0", "nope-1"]}))

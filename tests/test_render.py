@@ -85,6 +85,7 @@ def _sdc_xy(scenario, b, t):
 # ---------------------------------------------------------------- render_store
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_render_store_one_png_per_scenario(store, tmp_path):
     ids = ScenarioStore(store).ids("train")
     paths = render_store(store, "train", tmp_path / "png")
@@ -95,6 +96,7 @@ def test_render_store_one_png_per_scenario(store, tmp_path):
         assert data.startswith(PNG_MAGIC) and len(data) > 10_000
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_render_store_filters(store, tmp_path):
     ids = ScenarioStore(store).ids("train")
     names = lambda paths: [p.stem for p in paths]  # noqa: E731
@@ -128,6 +130,7 @@ def test_render_store_errors(store, tmp_path):
     assert not out.exists() or not any(out.iterdir())  # nothing written before the error
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_file_names_sanitised_and_distinct(tmp_path):
     assert png_name("a3bb37c25ce56418") == "a3bb37c25ce56418"
     assert png_name("file:12/x y") == "file_12_x_y"
@@ -307,6 +310,7 @@ def _distinct_colours(img: np.ndarray) -> set[tuple[int, ...]]:
     return set(map(tuple, (img[..., :3].reshape(-1, 3) * 255).round().astype(int) // 16))
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_png_is_not_blank(batch, tmp_path):
     path = render_scenario_png(batch, 0, tmp_path / "one.png", dpi=80)
     img = mpimg.imread(path)  # (H, W, 4) float in [0, 1]
@@ -321,6 +325,7 @@ def test_png_is_not_blank(batch, tmp_path):
     assert 0.5 < white.mean() < 0.97  # mostly white paper, but drawn on
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_grid_png(batch, tmp_path):
     panels = [(batch, b, f"panel {b}") for b in range(3)] + [(batch, 0, "again")]
     path = render_grid_png(panels, tmp_path / "grid.png", view=30.0, cols=3, dpi=60)
@@ -332,6 +337,7 @@ def test_grid_png(batch, tmp_path):
         render_grid_png([], tmp_path / "empty.png")
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_womd_sample_renders(womd_sample, tmp_path):
     run(IngestConfig(sources=(str(womd_sample),), out=tmp_path / "store"))
     (path,) = render_store(tmp_path / "store", "train", tmp_path / "png")

@@ -93,6 +93,7 @@ def eval_runs(procedural_store, tmp_path_factory):
     return root, parts
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_sharded_eval_merges_into_the_single_run(eval_runs, procedural_store):
     root, parts = eval_runs
     single, merged = root / "single", root / "merged"
@@ -120,6 +121,7 @@ def test_sharded_eval_merges_into_the_single_run(eval_runs, procedural_store):
     assert (merged / "summary.json").read_bytes() == before
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_merge_eval_refuses_incomplete_or_mismatched_parts(eval_runs, tmp_path):
     root, parts = eval_runs
     p0, p1, p2 = sorted(parts)
@@ -162,6 +164,7 @@ def test_bad_shard_options_are_one_line_exit_2(procedural_store, tmp_path, args,
 # --------------------------------------------------------------------------- embed
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_sharded_embed_merges_into_the_single_run(procedural_store, il_checkpoint, tmp_path):
     # 12 train scenarios in chunks of 3: 4 part files; 3 shards take 2, 1 and 1 of them
     args = ["embed", "--store", str(procedural_store), "--checkpoint", str(il_checkpoint), "--chunk", "3",

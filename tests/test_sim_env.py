@@ -85,6 +85,7 @@ def test_expert_on_synthetic_logs_has_no_offroad_or_collision(synth_store):
                 assert float(r.steps["log_divergence"].max()) < 2.0
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_expert_on_the_real_sample(womd):
     """Per-step SDC overlap/offroad of the expert on real WOMD (printed with -s; values asserted)."""
     report = {}
@@ -200,6 +201,7 @@ def test_reward_terms():
     assert int(r.final.first_collision[0]) == 11 + k and r.final.collision[0]
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_progress_reward_sums_to_capped_progress_and_is_forfeited_at_a_collision():
     # Route: the log at 10 m/s over t = 0..90, 90 m; the SDC starts 10 m along it at t = 10.
     reward = RewardConfig(w_speed=0.0, w_progress=2.0, progress_cap=0.95)

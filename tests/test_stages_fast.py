@@ -23,6 +23,7 @@ def _ok(args):
     return res
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_eval_reference_planners_and_resume(procedural_store, tmp_path):
     out = tmp_path / "ev"
     base = ["eval", "--store", str(procedural_store), "--planner", "expert,idm", "--device", "cpu", "--out", str(out)]
@@ -55,6 +56,7 @@ def test_eval_reference_planners_and_resume(procedural_store, tmp_path):
     _ok(["report", str(out)])
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_constant_velocity_runs_under_both_dynamics(procedural_store, tmp_path):
     for dyn in ("bicycle", "delta"):
         _ok(["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--dynamics", dyn,
@@ -63,6 +65,7 @@ def test_constant_velocity_runs_under_both_dynamics(procedural_store, tmp_path):
     assert a.column("scenario_id").to_pylist() == b.column("scenario_id").to_pylist()
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_sample_tokenise_train_and_evaluate_the_checkpoint(procedural_store, tmp_path):
     subset = tmp_path / "subset.json"
     _ok(["sample", "--store", str(procedural_store), "--k", "4", "--seed", "1", "--out", str(subset)])
@@ -86,6 +89,7 @@ def test_sample_tokenise_train_and_evaluate_the_checkpoint(procedural_store, tmp
     assert torch.equal(init["policy_head.0.weight"], trained["policy_head.0.weight"])
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_rollout_and_render_modes(procedural_store, tmp_path):
     res = _ok(["rollout", str(procedural_store), "--planner", "idm", "--out", str(tmp_path / "r.png"), "--dpi", "30"])
     assert (tmp_path / "r.png").is_file() and "arrived=" in res.output
@@ -120,6 +124,7 @@ def test_bad_options_are_one_line_with_exit_2(args, needle):
     assert "Traceback" not in res.output
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_reactive_evaluations_record_their_idm_conventions(procedural_store, tmp_path):
     base = ["eval", "--store", str(procedural_store), "--planner", "idm", "--agents", "reactive", "--limit", "2",
             "--device", "cpu"]  # fmt: skip
@@ -138,6 +143,7 @@ def test_reactive_evaluations_record_their_idm_conventions(procedural_store, tmp
     assert res.exit_code == 2 and "different arguments" in res.output
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_an_interrupted_token_folder_resumes_by_any_path(procedural_store, tmp_path, monkeypatch):
     out = tmp_path / "tok"
     args = ["tokenise", "--split", "val", "--chunk", "2", "--device", "cpu", "--out", str(out)]

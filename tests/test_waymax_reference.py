@@ -97,6 +97,7 @@ def _object_23(scenario, idm: IdmParams):
     return torch.linalg.vector_norm(torch.diff(xy, dim=0), dim=-1) / 0.1, valid, t
 
 
+@pytest.mark.slow  # seconds: left out of the quick tier
 def test_ecd_idm_at_the_end_of_a_log(scenario):
     """Object 23's log ends at t = 23; ecd's IDM, a little slower than the log, passes the end of
     its path at t = 28 at about 7 m/s. What happens then is `path_end`."""
