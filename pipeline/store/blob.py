@@ -48,7 +48,7 @@ def _plane_bytes(a: np.ndarray, out: np.ndarray) -> None:
         return
     planes = out.reshape(a.dtype.itemsize, -1)
     interleaved = raw.reshape(-1, a.dtype.itemsize)
-    for k in range(a.dtype.itemsize):  # one strided read per plane: ~3x faster than a transpose copy
+    for k in range(a.dtype.itemsize):  # one strided read per plane, written in place
         planes[k] = interleaved[:, k]
 
 
@@ -58,8 +58,8 @@ _MAX_BINARY_BYTES = 2**31 - 1  # pa.binary() offsets are int32
 def blob_array(rows: list[np.ndarray | None]) -> pa.Array:
     """Rows of arrays (or None) -> a pa.binary() array of blobs, written into one buffer.
 
-    Same bytes as `encode_blob` per row; building the Arrow buffers directly is ~4x faster than
-    pa.array over a list of bytes objects (which copies every blob twice).
+    Same bytes as `encode_blob` per row; building the Arrow buffers directly took a shard's blob
+    columns ~2x faster than pa.array over a list of bytes objects (which copies every blob twice).
     """
     sizes = np.array([0 if r is None else np.asarray(r).nbytes for r in rows], dtype=np.int64)
     offsets = np.zeros(len(rows) + 1, dtype=np.int64)
