@@ -387,3 +387,24 @@ def test_a_damaged_scenario_is_reported_as_one(sample_bytes):
 
     with pytest.raises(InputError, match="not a well-formed Scenario proto"):
         decode_record(sample_bytes[:5000], "x", None)
+
+
+def test_runs_of_any_length_cover_exactly_the_repeated_entries():
+    """`_message` steps over runs of equal-length entries with strided slices; the entries it
+    reports must be exactly those a field-by-field walk finds, in order, whatever the lengths."""
+    from pipeline.womd.example_proto import iter_fields
+    from pipeline.womd.scenario_proto import _expand, _message
+
+    rng = np.random.default_rng(3)
+    sizes = [59] * 300 + [11] * 5 + [59, 11, 59] + [0, 0] + [200] * 3 + [11] * 600 + [127, 128, 1]
+    parts = [sk.vfield(1, 7), sk.vfield(2, 300)]
+    for k, size in enumerate(sizes):
+        parts.append(sk.lfield(3, bytes(rng.integers(0, 256, size, dtype=np.uint8))))
+        if k in (150, 304, 900):
+            parts.append(sk.vfield(2, k))  # another field between the entries ends a run
+    buf = b"".join(parts)
+    other, runs = _message(buf, 0, len(buf), 3)
+    starts, lengths = _expand(runs)
+    reference = [(v[0], v[1] - v[0]) for f, w, v in iter_fields(buf, 0, len(buf)) if f == 3 and w == 2]
+    assert list(zip(starts.tolist(), lengths.tolist(), strict=True)) == reference
+    assert [v for _, v in other[2]] == [300, 150, 304, 900] and [v for _, v in other[1]] == [7]
