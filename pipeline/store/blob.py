@@ -20,11 +20,10 @@ def _uses_planes(dt: np.dtype) -> bool:
 
 def encode_blob(a: np.ndarray) -> bytes:
     """1-D (or any) array -> blob bytes (row-major, little endian, floats as byte planes)."""
-    a = np.ascontiguousarray(a).ravel()
-    a = a.astype(a.dtype.newbyteorder("<"), copy=False)
-    if not _uses_planes(a.dtype):
-        return a.tobytes()
-    return a.view(np.uint8).reshape(-1, a.dtype.itemsize).T.tobytes()
+    a = np.asarray(a)
+    out = np.empty(a.nbytes, dtype=np.uint8)
+    _plane_bytes(a, out)
+    return out.tobytes()
 
 
 def decode_blob(buf: bytes | memoryview, dtype: np.dtype | str) -> np.ndarray:

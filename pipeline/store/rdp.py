@@ -58,9 +58,8 @@ def rdp_keep(points: np.ndarray, starts: np.ndarray, epsilon: float) -> np.ndarr
         # active is sorted, so iv is non-decreasing: each interval's points are one contiguous run.
         change = np.ones(iv.shape[0], dtype=bool)
         change[1:] = iv[1:] != iv[:-1]
-        run_start = np.flatnonzero(change)  # (R,)
-        run_max = np.maximum.reduceat(d, run_start)  # (R,) farthest distance per interval
-        best = np.repeat(run_max, np.diff(np.append(run_start, iv.shape[0])))  # (M,)
+        run_max = np.maximum.reduceat(d, np.flatnonzero(change))  # (R,) farthest distance per interval
+        best = run_max[np.cumsum(change) - 1]  # (M,) that of each point's interval
         splits = best > epsilon  # (M,) the point's interval splits this round
         chosen = np.flatnonzero(splits & (d == best))
         # First point reaching the maximum in each interval (ties -> lowest index, as GEOS).

@@ -225,12 +225,12 @@ def _decode_fixed(
     sub_starts, sub_lengths = np.full(len(starts), -1, np.int64), np.zeros(len(starts), np.int64)
     left = np.ones(len(starts), bool)
     for length in np.unique(lengths):
-        group = np.flatnonzero(lengths == length)
-        ok, layout, rows = _same_layout(buf, starts[group], int(length))
+        take = np.flatnonzero(lengths == length)
+        ok, layout, rows = _same_layout(buf, starts[take], int(length))
         if not ok.any():
             continue
-        take = group if ok.all() else group[ok]
-        rows = rows if ok.all() else rows[ok]
+        if not ok.all():
+            take, rows = take[ok], rows[ok]
         fixed: dict[str, list[tuple[int, int]]] = {}  # dtype -> [(column, byte offset)]
         for field, wire, at, width in layout:
             if field == nested and wire == _LEN:
