@@ -322,7 +322,7 @@ def eval_command(
     With --num-shards N: only shard --shard-index's block of the scenarios, into OUT/shard-IIIII-of-NNNNN/
     (join them with `ecd merge eval`)."""
     from pipeline import evaluate as stage
-    from pipeline.shards import resolve_shard, use_local_gpu
+    from pipeline.store.sharding import resolve_shard, use_local_gpu
 
     shard, device = resolve_shard(shard_index, num_shards), resolve_device(device)
     use_local_gpu(device)
@@ -568,7 +568,7 @@ def embed(
     With --num-shards N: only shard --shard-index's block of the chunks, into OUT/shard-IIIII-of-NNNNN/
     (join them with `ecd merge embed`)."""
     from pipeline import embed as stage
-    from pipeline.shards import resolve_shard, use_local_gpu
+    from pipeline.store.sharding import resolve_shard, use_local_gpu
 
     shard, device = resolve_shard(shard_index, num_shards), str(resolve_device(device))
     use_local_gpu(device)
@@ -667,7 +667,7 @@ def quickstart(
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """The whole pipeline at smoke scale: synth, ingest, IL, embed, SNE sample, PPO, eval, report."""
-    from pipeline import quickstart as stage
+    from pipeline.workflows import quickstart as stage
 
     cfg = stage.QuickstartConfig(out, budget_minutes, resolve_device(device), workers)
     page = stage.Quickstart(cfg, lambda line: typer.echo(line, err=True)).run()
@@ -699,7 +699,7 @@ def reproduce(
     import shutil
     import sys
 
-    from pipeline import reproduce as stage
+    from pipeline.workflows import reproduce as stage
 
     cfg = stage.ReproduceConfig(store, out, preset, gpus, resolve_device(device), limit, seed,
                                 tuple(int_list(ks, "--ks")), tuple(float_list(fractions, "--fractions")))  # fmt: skip

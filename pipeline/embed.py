@@ -14,7 +14,7 @@ checkpoint's scene encoder maps them to its latent: the query (CLS) output, `hid
                                store's manifest sha256, the code version
 
 With --num-shards N, shard I embeds one contiguous block of whole chunks into
-EMB/shard-IIIII-of-NNNNN/, its part files numbered as in the single run (pipeline/shards.py;
+EMB/shard-IIIII-of-NNNNN/, its part files numbered as in the single run (pipeline/store/sharding.py;
 plan.json and manifest.json record the shard); `ecd merge embed` joins the N parts (pipeline/merge.py).
 
 Re-running with the same arguments resumes (finished shards are kept; each is written atomically);
@@ -25,22 +25,22 @@ scenario named.
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
 from model.checkpoint import load_model, read_config
 from model.network import compact
 from model.tokens import TokenLayout, observe
-from pipeline.shards import WHOLE, Shard
+from pipeline.store.embeddings import FORMAT, embedding_schema, shard_dims
 from pipeline.store.loader import ScenarioStore, store_hash
-from pipeline.tokenise import split_ids, write_shards
+from pipeline.store.shard_writer import write_shards
+from pipeline.store.sharding import WHOLE, Shard
+from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
@@ -49,7 +49,6 @@ from pipeline.util.provenance import code_version, fingerprint
 from sim.intention import INTENTIONS, sdc_intention
 from sim.scenario import CURRENT_STEP
 
-FORMAT = "ecd-embeddings"
 _FAMILY = re.compile(r"^synth-(?:train|val|test)-([a-z]+)-")
 
 
@@ -63,7 +62,7 @@ class EmbedConfig:
     chunk: int = 512  # scenarios per shard (the streaming unit)
     batch: int = 128  # scenarios per encoder pass
     device: str = "cpu"
-    shard: Shard = WHOLE  # this process's part of the chunks (pipeline/shards.py); default: all
+    shard: Shard = WHOLE  # this process's part of the chunks (pipeline/store/sharding.py); default: all
 
     @property
     def out_dir(self) -> Path:
@@ -123,13 +122,6 @@ def embed_batch(model, layout: TokenLayout, sc) -> tuple[torch.Tensor, torch.Ten
     return model.encoder(values, mask).to(torch.float32), sdc_intention(sc)
 
 
-def _schema(dims: int) -> pa.Schema:
-    return pa.schema([
-        ("scenario_id", pa.string()), ("vector", pa.list_(pa.float32(), dims)),
-        ("family", pa.string()), ("intention", pa.string()),
-    ])  # fmt: skip
-
-
 def embed_chunk(reader: ScenarioStore, split: str, ids: list[str], model, layout, batch: int, device) -> pa.Table:
     vectors, intentions = [], []
     for sc in reader.batches(split, batch, device=device, ids=ids):
@@ -148,7 +140,7 @@ def embed_chunk(reader: ScenarioStore, split: str, ids: list[str], model, layout
             pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1), pa.float32()), dims),
             pa.array([family_of(i) for i in ids], pa.string()), pa.array(intentions, pa.string()),
         ],
-        schema=_schema(dims),
+        schema=embedding_schema(dims),
     )  # fmt: skip
 
 
@@ -158,7 +150,7 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
     reader = ScenarioStore(store)
     if split not in reader.splits:
         raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
-    ids = split_ids(reader.ids(split), cfg.subset, split, store)
+    ids = subset_ids(reader.ids(split), cfg.subset, split, store)
     if not ids:
         raise InputError(f"{store}: split {split!r} has no scenarios to embed")
     config = read_config(cfg.checkpoint)
@@ -186,52 +178,10 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
     names = [f"part-{k:05d}.parquet" for k in mine]
     manifest = {
         **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(span),
-        "dims": _dims(out / names[0]), "shards": names, "rows": rows, "code_version": code_version(),
+        "dims": shard_dims(out / names[0]), "shards": names, "rows": rows, "code_version": code_version(),
     }  # fmt: skip
     write_json_atomic(out / "manifest.json", manifest)
     return manifest
-
-
-def _dims(path: Path) -> int:
-    return pq.read_schema(path).field("vector").type.list_size
-
-
-@dataclass(frozen=True)
-class Embeddings:
-    ids: list[str]
-    vectors: np.ndarray  # (N, dims) float32
-    family: list[str | None]
-    intention: list[str]
-    manifest: dict
-
-
-def read_embeddings(path: Path) -> Embeddings:
-    """All embeddings of an `ecd embed` output directory (checked: complete, readable, finite)."""
-    path = Path(path)
-    man = path / "manifest.json"
-    if not man.is_file():
-        raise InputError(f"{path}: no embeddings (manifest.json missing; run `ecd embed`)")
-    try:
-        manifest = json.loads(man.read_text())
-    except ValueError:
-        raise InputError(f"{man}: not JSON") from None
-    if manifest.get("format") != FORMAT:
-        raise InputError(f"{man}: not an ecd embeddings manifest")
-    tables = []
-    for name in manifest["shards"]:
-        file = path / name
-        try:
-            tables.append(pq.read_table(file, page_checksum_verification=True))
-        except Exception as exc:  # a truncated or foreign file
-            raise InputError(f"{file}: unreadable embedding shard ({str(exc).splitlines()[0]})") from None
-    table = pa.concat_tables(tables)
-    vectors = table.column("vector").combine_chunks().values.to_numpy().reshape(table.num_rows, -1)
-    ids = table.column("scenario_id").to_pylist()
-    bad = ~np.isfinite(vectors).all(axis=1)
-    if bad.any():
-        raise InputError(f"{path}: scenario {ids[int(np.argmax(bad))]!r}: non-finite latent (field 'vector')")
-    return Embeddings(ids, vectors.astype(np.float32), table.column("family").to_pylist(),
-                      table.column("intention").to_pylist(), manifest)  # fmt: skip
 
 
 def report_line(cfg: EmbedConfig, manifest: dict) -> str:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from pipeline.store.ingest import IngestConfig, IngestResult
 from pipeline.store.ingest import run as ingest_split
-from pipeline.synthesize import ensure_default_data
+from pipeline.synth.default_data import ensure_default_data
 from pipeline.util.defaults import DEFAULT_DATA, DEFAULT_STORE
 from pipeline.util.errors import InputError
 from pipeline.util.progress import Progress

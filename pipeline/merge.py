@@ -1,4 +1,4 @@
-"""`ecd merge eval|embed`: the N parts of a sharded `ecd eval` / `ecd embed` (pipeline/shards.py)
+"""`ecd merge eval|embed`: the N parts of a sharded `ecd eval` / `ecd embed` (pipeline/store/sharding.py)
 joined into what one process writes.
 
 First the parts are checked to be the complete set 0..N-1 of one run (shards.order_parts: each
@@ -8,7 +8,7 @@ code version, batch and device); the first missing or mismatching part is named 
 eval  OUT/runs/KEY/episodes.parquet: the parts' runs/KEY/episodes.parquet concatenated in shard
       order (the single run's rows, order and schema); summary.json recomputed from them; then
       OUT/episodes.parquet, summary.{md,csv,json}, summary_intention.csv, sweep.{png,svg} and
-      timing.json as `ecd eval` writes them (evaluate.write_evaluation), and config.json the single
+      timing.json as `ecd eval` writes them (pipeline/episodes/tables.py write_evaluation), and config.json the single
       run's (its fingerprint: `ecd eval` with the same arguments into OUT resumes, every run done).
       Differs from one process: the seconds and episodes_per_s of runs/KEY/summary.json and the
       seconds of timing.json (summed over the parts' times), and sweep.svg, which differs between
@@ -28,8 +28,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline import evaluate
-from pipeline.shards import Part, Shard, order_parts
+from pipeline.episodes.tables import evaluation_report, summarize, summary_row, write_evaluation
+from pipeline.store.sharding import Part, Shard, order_parts
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
@@ -103,7 +103,7 @@ def merge_eval(parts: Sequence[Path], out: Path) -> list[dict]:
     rows, tables, timings = [], [], []
     for key in first.shard["runs"]:  # the single run's order: planner-major, then setting
         table, done = _run_table(ordered, key)
-        row = evaluate.summary_row(done[0], evaluate.summarize(table, protocol))
+        row = summary_row(done[0], summarize(table, protocol))
         seconds = round(math.fsum(d.get("seconds", math.nan) for d in done), 3)
         run_dir = out / "runs" / key
         with atomic_path(run_dir / "episodes.parquet") as tmp:
@@ -113,7 +113,7 @@ def merge_eval(parts: Sequence[Path], out: Path) -> list[dict]:
         rows.append(row)
         tables.append(table)
         timings.append(seconds)
-    evaluate.write_evaluation(out, rows, tables, protocol, bool(config["sweep"]), timings)
+    write_evaluation(out, rows, tables, protocol, bool(config["sweep"]), timings)
     return rows
 
 
@@ -152,7 +152,7 @@ def merge_embed(parts: Sequence[Path], out: Path) -> dict:
 
 
 def report_eval(rows: list[dict], parts: Sequence[Path], out: Path) -> str:
-    return evaluate.report(rows, out) + f"\nmerged {len(parts)} shard folders"
+    return evaluation_report(rows, out) + f"\nmerged {len(parts)} shard folders"
 
 
 def report_embed(manifest: dict, parts: Sequence[Path], out: Path) -> str:

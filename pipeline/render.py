@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from pipeline.evaluate import Setting, make_setting, resolve_planner
+from pipeline.episodes.settings import Setting, make_setting, resolve_planner
 from pipeline.store.loader import ScenarioStore
 from pipeline.util.choices import Format, Mode
 from pipeline.util.errors import InputError

@@ -34,7 +34,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from pipeline.evaluate import estimate_fields, interval_note, summarize, table_protocol
+from pipeline.episodes.tables import estimate_fields, interval_note, summarize, table_protocol
 from pipeline.util.atomic import atomic_path
 from pipeline.util.errors import InputError
 from pipeline.util.stats import paired_difference

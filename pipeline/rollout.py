@@ -5,12 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.evaluate import resolve_planner
+from pipeline.episodes.settings import resolve_planner
 from pipeline.store.loader import ScenarioStore
 from pipeline.viz.rollout_frames import render_rollout
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.config import SimConfig
 from sim.env import Simulator
+from sim.idm import IdmParams
 from sim.rollout import episode_flags, rollout
 
 
@@ -37,7 +38,7 @@ def run(cfg: RolloutConfig) -> tuple[Path, dict]:
     reader = ScenarioStore(cfg.store)
     sid = cfg.scenario or reader.ids(cfg.split)[0]
     sc = reader.load(cfg.split, [sid], device=cfg.device)
-    sim_cfg = SimConfig(dynamics=planner.dynamics, agents=cfg.agents, idm=IdmMode(cfg.idm).params(),
+    sim_cfg = SimConfig(dynamics=planner.dynamics, agents=cfg.agents, idm=IdmParams.for_mode(cfg.idm),
                         end_on_arrival=Protocol.parse(cfg.protocol).end_on_arrival)  # fmt: skip
     result = rollout(Simulator(sc, sim_cfg), planner, record=True)
     flags = {k: v[0].item() for k, v in episode_flags(result.final).items()}

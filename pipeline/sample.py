@@ -181,7 +181,7 @@ def run(cfg: SampleConfig) -> dict:
 
 
 def _sne(cfg: SampleConfig, base: dict, split_ids: list[str]) -> dict:
-    from pipeline.embed import read_embeddings
+    from pipeline.store.embeddings import read_embeddings
 
     if cfg.embeddings is None:
         raise InputError("--method sne needs --embeddings EMB (from `ecd embed`)")

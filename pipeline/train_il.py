@@ -38,11 +38,10 @@ from torch import nn
 
 from model.checkpoint import load_model, load_trainer, save_checkpoint
 from model.network import PRESETS, EasyChauffeur, compact
-from pipeline.evaluate import validate
+from pipeline.episodes.run import validate
 from pipeline.store.loader import store_hash
-from pipeline.token_stream import StreamPlan, TokenStream
-from pipeline.tokenise import TokeniseConfig, load_shards, read_manifest
-from pipeline.tokenise import run as tokenise
+from pipeline.tokens.shards import default_token_dir, load_shards, read_manifest, write_tokens
+from pipeline.tokens.stream import StreamPlan, TokenStream
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.choices import DataMode, LossUnits, LrSchedule
 from pipeline.util.errors import InputError
@@ -104,7 +103,7 @@ class ILConfig:
     ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
     dropout: float | None = None  # override the preset's dropout (None: the preset's)
     extra: dict = field(default_factory=dict)
-    data: DataMode = DataMode.MEMORY  # memory: all samples in RAM; stream: read lazily (pipeline/token_stream.py)
+    data: DataMode = DataMode.MEMORY  # memory: all samples in RAM; stream: read lazily (pipeline/tokens/stream.py)
     shuffle_buffer: int = 0  # stream: samples in the shuffle buffer (0: 10 batches)
 
     def __post_init__(self) -> None:
@@ -231,7 +230,7 @@ def _epoch_batches(data, plan: StreamPlan | None, cfg: ILConfig, dist, epoch: in
     """(tokens, mask, action) batches of this rank for steps first.. of `epoch`.
 
     memory: one seeded permutation of all samples per epoch, rank r takes every world-th of it.
-    stream: the rank's own shards through the shuffle buffer (pipeline/token_stream.py)."""
+    stream: the rank's own shards through the shuffle buffer (pipeline/tokens/stream.py)."""
     if plan is not None:
         stream = TokenStream(tokens_dir, plan, layout.num_tokens, dist.rank, epoch, cfg.buffer_samples)
         yield from stream.batches(skip=first)
@@ -250,11 +249,10 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
     """Train; returns the final summary (also RUN/summary.json). Tokenises `split` (or the
     subset) into the token directory first when it holds no shards yet."""
     store, out, resume, subset = control.store, Path(control.out), control.resume, control.subset
-    tokenise_cfg = TokeniseConfig(store, control.split, cfg.dynamics, subset, control.tokens, ego_token=cfg.ego_token)
-    tokens_dir = tokenise_cfg.target
+    tokens_dir = control.tokens or default_token_dir(store, control.split, cfg.dynamics, subset, cfg.ego_token)
     dist = init_distributed(control.device)
     if dist.main and not (Path(tokens_dir) / "manifest.json").is_file():
-        tokenise(tokenise_cfg)
+        write_tokens(store, control.split, cfg.dynamics, subset, tokens_dir, ego_token=cfg.ego_token)
     dist.barrier()
     manifest = read_manifest(tokens_dir)
     if subset is not None and manifest.get("subset") != str(Path(subset).resolve()):

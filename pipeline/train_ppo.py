@@ -63,9 +63,9 @@ from torch import nn
 from model.checkpoint import load_model, load_trainer, read_config, save_checkpoint
 from model.network import BETA_PARAMS, EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
-from pipeline.evaluate import validate
+from pipeline.episodes.run import validate
 from pipeline.store.loader import ScenarioStore, store_hash
-from pipeline.tokenise import read_subset
+from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.choices import Critic, HeadInit
 from pipeline.util.errors import InputError
@@ -88,6 +88,7 @@ from sim.bank import ScenarioBank
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.config import RewardConfig, SimConfig
 from sim.env import SimState, Simulator
+from sim.idm import IdmParams
 from sim.protocol import metrics, primary
 from sim.rollout import episode_flags
 
@@ -205,8 +206,8 @@ class PPOConfig:
 
     def sim_config(self) -> SimConfig:
         return SimConfig(
-            dynamics=self.dynamics, agents=self.train_agents, idm=self.train_idm.params(), reward=self.reward,
-            end_on_arrival=self.end_on_arrival, end_on_collision=self.end_on_collision,
+            dynamics=self.dynamics, agents=self.train_agents, idm=IdmParams.for_mode(self.train_idm),
+            reward=self.reward, end_on_arrival=self.end_on_arrival, end_on_collision=self.end_on_collision,
             end_on_offroad=self.end_on_offroad,
         )  # fmt: skip
 
@@ -608,11 +609,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         raise InputError(f"--num-envs {cfg.num_envs} must divide among {dist.world} processes")
     envs = cfg.num_envs // dist.world
     reader = ScenarioStore(store)
-    ids = read_subset(control.subset) if control.subset else reader.ids(control.split)
-    missing = sorted(set(ids) - set(reader.ids(control.split)))
-    if missing:
-        raise InputError(f"{control.subset}: {len(missing)} scenario ids are not in split {control.split!r} of "
-                         f"{store} (first: {missing[0]!r})")  # fmt: skip
+    ids = subset_ids(reader.ids(control.split), control.subset, control.split, store)
     init_cfg = read_config(control.init)
     key = fingerprint({"config": cfg.to_dict(), "store": store_hash(store), "ids": ids,
                        "init": init_cfg.get("fingerprint") or str(Path(control.init).resolve())})  # fmt: skip

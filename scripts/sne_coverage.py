@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from pipeline.embed import read_embeddings
+from pipeline.store.embeddings import read_embeddings
 
 _MANIFEST = re.compile(r"^(?P<method>sne|random)-(?P<k>\d+)-s(?P<seed>\d+)\.json$")
 

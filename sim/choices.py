@@ -103,12 +103,7 @@ class IdmMode(StrEnum):
     """The two convention sets by name (`--idm`)."""
 
     WAYMAX = "waymax"  # Waymax's IDMRoutePolicy, step for step (the default)
-    ECD = "ecd"  # ecd's own reading, without Waymax's artefacts
-
-    def params(self):  # -> sim.idm.IdmParams
-        from sim.idm import IdmParams  # torch-free here: the CLI imports these choices
-
-        return IdmParams.waymax() if self is IdmMode.WAYMAX else IdmParams.ecd()
+    ECD = "ecd"  # ecd's own reading, without Waymax's artefacts (sim/idm.py IdmParams.for_mode)
 
 
 class ProgressForm(StrEnum):

@@ -47,6 +47,7 @@ from enum import StrEnum
 
 import torch
 
+from sim.choices import IdmMode
 from sim.dynamics import wrap_angle
 from sim.overlap import box_corners, boxes_overlap, overlapping_objects
 from sim.scenario import DT, _TensorTree
@@ -117,6 +118,11 @@ class IdmParams:
         base = cls(control_set=ControlSet.VALID, gap_model=GapModel.BUMPER, lead_speed=LeadSpeed.PROJECTED,
                    path_following=PathFollowing.ARC, path_end=PathEnd.LEAVE)  # fmt: skip
         return replace(base, **kw)
+
+    @classmethod
+    def for_mode(cls, mode: IdmMode | str) -> IdmParams:
+        """The convention set `--idm` names: Waymax's IDMRoutePolicy or ecd's own reading."""
+        return cls.waymax() if IdmMode(mode) is IdmMode.WAYMAX else cls.ecd()
 
 
 def legacy_params() -> IdmParams:

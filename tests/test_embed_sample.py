@@ -18,7 +18,8 @@ from cli import app
 from model.checkpoint import load_model
 from model.network import compact
 from model.tokens import observe
-from pipeline.embed import family_of, read_embeddings
+from pipeline.embed import family_of
+from pipeline.store.embeddings import read_embeddings
 from pipeline.sample import SneSettings, nearest_unique, sne_sample, tsne_map
 from pipeline.store.loader import ScenarioStore
 from sim.config import SimConfig

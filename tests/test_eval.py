@@ -14,7 +14,7 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.evaluate import estimate
+from pipeline.episodes.tables import estimate
 from pipeline.store.loader import ScenarioStore
 from pipeline.util.stats import class_mean_interval, mean_interval, paired_difference, wilson
 from sim.config import SimConfig

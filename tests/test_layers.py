@@ -1,8 +1,9 @@
 """The package layering, checked on the source: imports run one way, cli → pipeline → model → sim.
 
 - sim/ imports nothing of ecd above it; model/ imports only sim/; pipeline/ imports model/ and sim/.
-- Inside pipeline/, the roles are layered too: util < womd < store < {synth, viz} < the stages
-  (top-level pipeline/*.py) < bench; synth and viz do not import each other.
+- Inside pipeline/, the roles are layered too: util < womd < store < {synth, viz} < {episodes, tokens}
+  < the stages (top-level pipeline/*.py) < {workflows, bench}; rooms of one floor do not import
+  each other, and no stage imports another stage (what two stages share lives in a room below).
 - cli imports pipeline; from model/ and sim/ it may import only classes (enums, error types, used
   as option types or caught), never functions or modules: no simulator or model is built in cli.
 Every import counts, function-local and TYPE_CHECKING ones included.
@@ -18,7 +19,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 LAYER = {"sim": 0, "model": 1, "pipeline": 2, "cli": 3}
-PIPELINE_ROLE = {"util": 0, "womd": 1, "store": 2, "synth": 3, "viz": 3, "stage": 4, "bench": 5}
+PIPELINE_ROLE = {
+    "util": 0, "womd": 1, "store": 2, "synth": 3, "viz": 3, "episodes": 4, "tokens": 4, "stage": 5, "workflows": 6,
+    "bench": 6,
+}  # fmt: skip
 
 
 def _imports(tree: ast.AST) -> list[tuple[str, list[str], int]]:
@@ -38,6 +42,12 @@ def _pipeline_role(module: str) -> str:
     if len(parts) == 1:
         return "stage"  # `from pipeline import evaluate`: names are resolved by the caller
     return parts[1] if parts[1] in PIPELINE_ROLE else "stage"
+
+
+def _stage(module: str) -> str | None:
+    """The stage a module is (pipeline.evaluate -> evaluate; pipeline.evaluate.x -> evaluate), or None."""
+    parts = module.split(".")
+    return parts[1] if len(parts) >= 2 and _pipeline_role(module) == "stage" else None
 
 
 def violations(source: str, module: str) -> list[str]:
@@ -63,14 +73,17 @@ def violations(source: str, module: str) -> list[str]:
         elif here == "pipeline" and top == "pipeline":
             src_role, dst_role = _pipeline_role(module), _pipeline_role(target)
             if target == "pipeline" and names:  # from pipeline import <stage or subpackage>
-                dst_roles = [_pipeline_role(f"pipeline.{n}") for n in names]
+                dsts = [f"pipeline.{n}" for n in names]
             else:
-                dst_roles = [dst_role]
-            for role in dst_roles:
+                dsts = [target]
+            for dst in dsts:
+                role = _pipeline_role(dst)
                 if PIPELINE_ROLE[role] > PIPELINE_ROLE[src_role]:
                     bad.append(f"{where} (pipeline/{src_role} may not import pipeline/{role})")
                 elif PIPELINE_ROLE[role] == PIPELINE_ROLE[src_role] and role != src_role:
                     bad.append(f"{where} (across: pipeline/{src_role} and pipeline/{role})")
+                elif role == "stage" == src_role and _stage(dst) != _stage(module):
+                    bad.append(f"{where} (stage to stage: pipeline/{_stage(module)}.py and pipeline/{_stage(dst)}.py)")
     return bad
 
 
@@ -105,6 +118,12 @@ def test_every_import_runs_down_the_layers():
         ("pipeline.viz.render", "from pipeline.synth.run import synth", "across"),
         ("pipeline.evaluate", "from pipeline.bench.sim import run", "may not import pipeline/bench"),
         ("pipeline.util.atomic", "from pipeline import tokenise", "may not import pipeline/stage"),
+        ("pipeline.train_il", "from pipeline.evaluate import EvalConfig", "stage to stage"),
+        ("pipeline.merge", "from pipeline import evaluate", "stage to stage"),
+        ("pipeline.ingest", "def f():\n    from pipeline.synthesize import run\n", "stage to stage"),
+        ("pipeline.episodes.run", "from pipeline.tokens.shards import load_shards", "across"),
+        ("pipeline.tokens.shards", "from pipeline.evaluate import run", "may not import pipeline/stage"),
+        ("pipeline.workflows.quickstart", "from pipeline.bench.ppo import run", "across"),
     ],
 )
 def test_the_check_catches_each_kind_of_bad_edge(module, source, why):
@@ -116,6 +135,9 @@ def test_the_check_allows_the_intended_edges():
     assert not violations("from sim.choices import Dynamics\nfrom sim.errors import UserError", "cli")
     assert not violations("from pipeline.store.loader import ScenarioStore\nimport torch", "pipeline.evaluate")
     assert not violations("from pipeline.tokenise import TokeniseConfig", "pipeline.bench.model")
+    assert not violations("from pipeline import evaluate, train_il", "pipeline.workflows.quickstart")
+    assert not violations("from pipeline.episodes.run import validate", "pipeline.train_ppo")
+    assert not violations("from pipeline.viz.sweep import plot_sweep", "pipeline.episodes.tables")
     assert not violations("from sim.scenario import Scenario", "model.tokens")
 
 

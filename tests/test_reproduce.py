@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.reproduce import ReproduceConfig, command, plan
+from pipeline.workflows.reproduce import ReproduceConfig, command, plan
 
 runner = CliRunner()
 

@@ -14,8 +14,8 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.embed import read_embeddings
-from pipeline.shards import Shard, resolve_shard
+from pipeline.store.embeddings import read_embeddings
+from pipeline.store.sharding import Shard, resolve_shard
 from pipeline.util.errors import InputError
 
 runner = CliRunner()

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from cli import app
 from model.tokens import observe
 from pipeline.store.loader import ScenarioStore
-from pipeline.tokenise import load_shards
+from pipeline.tokens.shards import load_shards
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.expert import log_actions

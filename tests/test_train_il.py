@@ -17,7 +17,7 @@ from model.checkpoint import load_model, save_checkpoint
 from model.network import EasyChauffeur, compact
 from model.planner import LearnedPlanner
 from model.tokens import TokenLayout
-from pipeline.tokenise import load_shards
+from pipeline.tokens.shards import load_shards
 from pipeline.train_il import ILConfig, lr_at, weighted_l1
 from sim.errors import UserError
 

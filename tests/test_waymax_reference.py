@@ -119,8 +119,8 @@ def test_ecd_idm_at_the_end_of_a_log(scenario):
 
 
 def test_modes_by_name():
-    assert IdmMode("waymax").params() == IdmParams()
-    assert IdmMode("ecd").params().path_end is PathEnd.LEAVE
+    assert IdmParams.for_mode("waymax") == IdmParams()
+    assert IdmParams.for_mode(IdmMode.ECD).path_end is PathEnd.LEAVE
     with pytest.raises(ValueError):
         IdmParams(path_end="stop")  # tangent following always continues past the log
 

@@ -22,7 +22,8 @@ from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
 from pipeline.ingest import ensure_store
 from pipeline.store.loader import ScenarioStore
-from pipeline.tokenise import TokeniseConfig, load_shards
+from pipeline.tokenise import TokeniseConfig
+from pipeline.tokens.shards import load_shards
 from pipeline.tokenise import run as tokenise
 from sim.batching import tile
 from sim.choices import Dynamics

@@ -52,9 +52,9 @@ def run_case(case: Case) -> dict:
     base = store.load(case.split, store.ids(case.split))
     base_rss = _peak_mb("cpu")
     sc = fit_objects(tile(base, case.batch), case.slots).to(case.device)
-    from sim.choices import IdmMode
+    from sim.idm import IdmParams
 
-    cfg = SimConfig(agents=case.agents, idm=IdmMode(case.idm).params(), end_on_arrival=False,
+    cfg = SimConfig(agents=case.agents, idm=IdmParams.for_mode(case.idm), end_on_arrival=False,
                     edge_cache_size=case.edge_cache)  # fmt: skip
     sync = torch.cuda.synchronize if case.device == "cuda" else (lambda: None)
     if case.device == "cuda":

@@ -1,6 +1,6 @@
 """Streaming IL samples from token shards: memory bounded by a shuffle buffer, not by the data set.
 
-The in-memory loader (`pipeline.tokenise.load_shards`) holds every sample (5.3 kB each: WOMD's
+The in-memory loader (`pipeline.tokens.shards.load_shards`) holds every sample (5.3 kB each: WOMD's
 training set would need ~200 GB). `TokenStream` instead reads each rank's shards lazily, one
 Parquet record batch at a time, through a shuffle buffer of `buffer` samples:
 

@@ -111,7 +111,7 @@ def shift_figure(rows: list[dict], path: Path, metric: str) -> None:
 
 def summary_rows(qs) -> tuple[list[dict], list[str]]:
     """One row per (planner, setting) of every quickstart evaluation, with the protocol's metrics."""
-    from pipeline.evaluate import summarize
+    from pipeline.episodes.tables import summarize
     from pipeline.report import load_groups
 
     rows, names = [], []

@@ -217,12 +217,12 @@ class Quickstart:
             evaluate.run(cfg)
 
     def _render(self) -> None:
-        from pipeline.quickstart_report import render_examples
+        from pipeline.workflows.quickstart_report import render_examples
 
         render_examples(self, self.out / "render")
 
     def _report(self) -> None:
-        from pipeline.quickstart_report import write_report
+        from pipeline.workflows.quickstart_report import write_report
 
         write_report(self)
 

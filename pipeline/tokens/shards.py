@@ -1,0 +1,187 @@
+"""IL's token shards: replay a store split's logs and write every valid scenario-step as a row of
+Parquet shards (tokens, mask, expert action), and read them back.
+
+    OUT/plan.json              what is being written (fingerprint of store, ids, layout, dynamics)
+    OUT/part-00000.parquet ... one shard per chunk of scenarios (written atomically)
+    OUT/manifest.json          written last: shards, rows, layout, dynamics, code version
+
+`write_tokens` resumes (finished shards are kept) and refuses other arguments into the same
+directory; `load_shards` reads every row into memory, pipeline/tokens/stream.py streams them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from model.checkpoint import load_layout
+from model.tokens import TOKEN_WIDTH, TokenLayout, observe
+from pipeline.store.loader import ScenarioStore, store_hash
+from pipeline.store.shard_writer import write_shards
+from pipeline.store.subset import subset_ids
+from pipeline.util.atomic import write_json_atomic
+from pipeline.util.errors import InputError
+from pipeline.util.outdir import claim_output_dir
+from pipeline.util.progress import Progress
+from pipeline.util.provenance import code_version, fingerprint
+from sim.choices import Dynamics
+from sim.config import SimConfig
+from sim.env import Simulator
+from sim.expert import log_actions
+
+FORMAT = "ecd-tokens"
+TOKEN_CHUNK = 32  # scenarios per shard (`ecd tokenise --chunk`)
+
+
+def default_token_dir(store: Path, split: str, dynamics: Dynamics, subset: Path | None, ego_token: bool = True) -> Path:
+    tag = f"-{hashlib.sha256(str(Path(subset).resolve()).encode()).hexdigest()[:8]}" if subset else ""
+    return Path(store) / "tokens" / f"{split}-{dynamics}{'' if ego_token else '-noego'}{tag}"
+
+
+@dataclass(frozen=True)
+class TokenShards:
+    """Tokenised samples loaded in memory (M rows)."""
+
+    tokens: torch.Tensor  # (M, N, 7) float32
+    mask: torch.Tensor  # (M, N) bool
+    action: torch.Tensor  # (M, d) float32
+    scenario_id: list[str]
+    t: torch.Tensor  # (M,) int64
+    manifest: dict
+
+
+def _schema(layout: TokenLayout, d: int) -> pa.Schema:
+    n = layout.num_tokens
+    return pa.schema([
+        ("scenario_id", pa.string()), ("t", pa.int16()),
+        ("tokens", pa.list_(pa.float32(), n * TOKEN_WIDTH)), ("mask", pa.list_(pa.bool_(), n)),
+        ("action", pa.list_(pa.float32(), d)),
+    ])  # fmt: skip
+
+
+def tokenise_chunk(reader: ScenarioStore, split: str, ids: list[str], dynamics: Dynamics, layout: TokenLayout, device):
+    """pa.Table of every valid (scenario, t) row of the scenarios `ids`."""
+    sc = reader.load(split, ids, device=device)
+    sim = Simulator(sc, SimConfig(dynamics=Dynamics.DELTA, agents="log", end_on_arrival=False))
+    actions, ok = log_actions(sc.log, dynamics)  # (B, A, T-1, d), (B, A, T-1)
+    b, s = sim.bidx, sim.sdc
+    sdc_actions, sdc_ok = actions[b, s], ok[b, s]  # (B, T-1, d), (B, T-1)
+    state = sim.reset()
+    cols: dict[str, list] = {"scenario_id": [], "t": [], "tokens": [], "mask": [], "action": []}
+    for t in range(sim.config.first_step, sim.config.last_step):
+        tok = observe(sim, state, layout)
+        rows = sdc_ok[:, t].cpu().numpy()
+        cols["scenario_id"] += [sid for sid, keep in zip(sc.scenario_id, rows, strict=True) if keep]
+        cols["t"].append(np.full(int(rows.sum()), t, np.int16))
+        cols["tokens"].append(tok.values.cpu().numpy()[rows].reshape(int(rows.sum()), -1))
+        cols["mask"].append(tok.mask.cpu().numpy()[rows])
+        cols["action"].append(sdc_actions[:, t].cpu().numpy().astype(np.float32)[rows])
+        state, _ = sim.step(state, sim.expert_action(state))
+    schema = _schema(layout, sdc_actions.shape[-1])
+
+    def fixed(arrays: list[np.ndarray], typ: pa.DataType) -> pa.Array:
+        flat = np.concatenate(arrays).reshape(-1)
+        return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=typ.value_type), typ.list_size)
+
+    return pa.table(
+        [
+            pa.array(cols["scenario_id"], pa.string()), pa.array(np.concatenate(cols["t"]), pa.int16()),
+            fixed(cols["tokens"], schema.field("tokens").type), fixed(cols["mask"], schema.field("mask").type),
+            fixed(cols["action"], schema.field("action").type),
+        ],
+        schema=schema,
+    )  # fmt: skip
+
+
+def write_tokens(
+    store: Path,
+    split: str,
+    dynamics: Dynamics,
+    subset: Path | None,
+    out: Path,
+    chunk: int = TOKEN_CHUNK,
+    ego_token: bool = True,
+    device: str = "cpu",
+    progress: Progress | None = None,
+) -> dict:
+    """Write the shards and manifest of `split` (or of the subset manifest's scenarios, in its order)
+    into `out`, resuming finished shards; returns the manifest."""
+    out, dynamics = Path(out), Dynamics.parse(dynamics)
+    reader = ScenarioStore(store)
+    if split not in reader.splits:
+        raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
+    ids = subset_ids(reader.ids(split), subset, split, store)
+    layout = TokenLayout.for_dynamics(dynamics, ego_token=ego_token)
+    chunks = [ids[i : i + chunk] for i in range(0, len(ids), chunk)]
+    plan = {
+        "format": FORMAT, "store": str(Path(store).resolve()), "split": split,
+        "store_manifest_sha256": store_hash(store), "subset": str(Path(subset).resolve()) if subset else None,
+        "dynamics": str(dynamics),
+        "action_names": list(dynamics.action_names),
+        "layout": layout.to_dict(), "chunks": chunks,
+    }  # fmt: skip
+    key = fingerprint(plan)
+    claim_output_dir(out, "plan.json", key, "tokens")
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
+    rows = write_shards(out, chunks, lambda part: tokenise_chunk(reader, split, part, dynamics, layout, device),
+                        progress, f"tokenise {split} ({dynamics})")  # fmt: skip
+    manifest = {
+        **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
+        "shards": [f"part-{k:05d}.parquet" for k in range(len(chunks))], "rows": rows, "total_rows": sum(rows),
+        "code_version": code_version(),
+    }  # fmt: skip
+    write_json_atomic(out / "manifest.json", manifest)
+    return manifest
+
+
+def read_manifest(path: Path) -> dict:
+    man = Path(path) / "manifest.json"
+    if not man.is_file():
+        raise InputError(f"{path}: no tokenised shards (manifest.json missing; run `ecd tokenise`)")
+    data = json.loads(man.read_text())
+    if data.get("format") != FORMAT:
+        raise InputError(f"{man}: not an ecd token manifest")
+    try:
+        data["dynamics"] = Dynamics(data.get("dynamics"))
+    except ValueError:
+        raise InputError(f"{man}: unknown dynamics {data.get('dynamics')!r} (an older ecd's? re-tokenise)") from None
+    data["layout"] = load_layout(data.get("layout", {}), man)
+    return data
+
+
+def load_shards(path: Path, ids: set[str] | None = None) -> TokenShards:
+    """All rows (optionally of the scenarios `ids`) into memory."""
+    manifest = read_manifest(path)
+    n = manifest["layout"].num_tokens
+    tokens, masks, actions, sids, ts = [], [], [], [], []
+    for name in manifest["shards"]:
+        file = Path(path) / name
+        try:
+            table = pq.read_table(file, page_checksum_verification=True)
+        except Exception as exc:  # any Parquet failure: a bad (truncated, foreign) file
+            raise InputError(f"{file}: unreadable token shard ({exc})") from None
+        if ids is not None:
+            keep = np.isin(table.column("scenario_id").to_numpy(zero_copy_only=False), list(ids))
+            table = table.filter(pa.array(keep))
+        tokens.append(_flat(table, "tokens").reshape(-1, n, TOKEN_WIDTH))
+        masks.append(_flat(table, "mask").reshape(-1, n))
+        actions.append(_flat(table, "action").reshape(table.num_rows, -1))
+        sids += table.column("scenario_id").to_pylist()
+        ts.append(table.column("t").to_numpy())
+    cat = lambda parts, dtype: torch.from_numpy(np.concatenate(parts).astype(dtype))  # noqa: E731
+    return TokenShards(
+        cat(tokens, np.float32), cat(masks, bool), cat(actions, np.float32), sids, cat(ts, np.int64), manifest
+    )
+
+
+def _flat(table: pa.Table, column: str) -> np.ndarray:
+    """The values of a fixed-size-list column as one flat numpy array."""
+    return table.column(column).combine_chunks().values.to_numpy(zero_copy_only=False)
