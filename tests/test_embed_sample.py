@@ -19,8 +19,8 @@ from model.checkpoint import load_model
 from model.network import compact
 from model.tokens import observe
 from pipeline.embed import family_of
-from pipeline.store.embeddings import read_embeddings
 from pipeline.sample import SneSettings, nearest_unique, sne_sample, tsne_map
+from pipeline.store.embeddings import read_embeddings
 from pipeline.store.loader import ScenarioStore
 from sim.config import SimConfig
 from sim.env import Simulator

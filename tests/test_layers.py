@@ -71,7 +71,7 @@ def violations(source: str, module: str) -> list[str]:
                 if not isinstance(getattr(mod, name, None), type):
                     bad.append(f"{where}.{name} (cli may import only classes from {top}/; go through pipeline)")
         elif here == "pipeline" and top == "pipeline":
-            src_role, dst_role = _pipeline_role(module), _pipeline_role(target)
+            src_role = _pipeline_role(module)
             if target == "pipeline" and names:  # from pipeline import <stage or subpackage>
                 dsts = [f"pipeline.{n}" for n in names]
             else:

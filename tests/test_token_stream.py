@@ -12,8 +12,8 @@ import torch
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.tokens.stream import READ_ROWS, StreamPlan, TokenStream
 from pipeline.tokens.shards import load_shards, read_manifest
+from pipeline.tokens.stream import READ_ROWS, StreamPlan, TokenStream
 
 runner = CliRunner()
 TINY = ["--preset", "tiny", "--batch-size", "64", "--lr", "1e-3", "--device", "cpu", "--val-limit", "2"]

@@ -23,8 +23,8 @@ from model.tokens import TokenLayout, observe
 from pipeline.ingest import ensure_store
 from pipeline.store.loader import ScenarioStore
 from pipeline.tokenise import TokeniseConfig
-from pipeline.tokens.shards import load_shards
 from pipeline.tokenise import run as tokenise
+from pipeline.tokens.shards import load_shards
 from sim.batching import tile
 from sim.choices import Dynamics
 from sim.config import SimConfig

@@ -23,7 +23,6 @@ def embedding_schema(dims: int) -> pa.Schema:
     ])  # fmt: skip
 
 
-
 def shard_dims(path: Path) -> int:
     return pq.read_schema(path).field("vector").type.list_size
 
@@ -64,5 +63,3 @@ def read_embeddings(path: Path) -> Embeddings:
         raise InputError(f"{path}: scenario {ids[int(np.argmax(bad))]!r}: non-finite latent (field 'vector')")
     return Embeddings(ids, vectors.astype(np.float32), table.column("family").to_pylist(),
                       table.column("intention").to_pylist(), manifest)  # fmt: skip
-
-
