@@ -16,6 +16,9 @@ import typer
 from typer.core import TyperGroup
 from typer.exceptions import TyperException
 
+from model.presets import BetaParam, Preset
+from pipeline.training.il_config import DEFAULT_WEIGHTS, ILConfig, RunControl
+from pipeline.training.ppo_config import PPOConfig, PPOControl, preset_config
 from pipeline.util.choices import (
     Critic,
     DataMode,
@@ -25,7 +28,6 @@ from pipeline.util.choices import (
     LrSchedule,
     Method,
     Mode,
-    Policy,
     RecordFormat,
 )
 from pipeline.util.defaults import (
@@ -41,16 +43,36 @@ from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.womd.tfrecord import Compression
 from sim.choices import Agents, Dynamics, IdmMode, ProgressForm, Protocol, ShiftMode
 from sim.errors import UserError
+from sim.reward import RewardConfig
+
+
+def _policy_alias(args: list[str]) -> list[str]:
+    """`ecd train --policy il|ppo ...` (the one command of earlier versions; il when --policy is absent)
+    as `ecd train il|ppo ...`."""
+    if len(args) < 2 or args[0] != "train" or args[1] in ("il", "ppo") or not args[1].startswith("--"):
+        return args
+    if args[1] == "--help":
+        return args
+    rest, policy = args[1:], "il"
+    for k, arg in enumerate(rest):
+        if arg == "--policy" and k + 1 < len(rest):
+            policy, rest = rest[k + 1], rest[:k] + rest[k + 2 :]
+            break
+        if arg.startswith("--policy="):
+            policy, rest = arg.split("=", 1)[1], rest[:k] + rest[k + 1 :]
+            break
+    return ["train", policy, *rest]
 
 
 class OneLineErrors(TyperGroup):
     """Click's own usage errors (unknown option, bad choice, missing argument) as one line too."""
 
-    def main(self, *args, standalone_mode: bool = True, **kwargs):
+    def main(self, args=None, *rest, standalone_mode: bool = True, **kwargs):
+        args = _policy_alias(list(sys.argv[1:] if args is None else args))
         if not standalone_mode:
-            return super().main(*args, standalone_mode=False, **kwargs)
+            return super().main(args, *rest, standalone_mode=False, **kwargs)
         try:
-            code = super().main(*args, standalone_mode=False, **kwargs)
+            code = super().main(args, *rest, standalone_mode=False, **kwargs)
         except TyperException as exc:  # click.ClickException and its usage errors
             message = " ".join(exc.format_message().replace("Value error, ", "").split())
             if type(exc).__name__ == "NoArgsIsHelpError":  # `ecd` or `ecd bench` alone: the help
@@ -371,177 +393,242 @@ def tokenise(
                f"{len(man['shards'])} shards")  # fmt: skip
 
 
-PPO = "PPO (--policy ppo)"
-IL = "IL (--policy il)"
+train_app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help="Train the planner: `il` (behaviour cloning) or `ppo` (from an IL "
+    "checkpoint); single process or torchrun (DDP)."
+)  # fmt: skip
+app.add_typer(train_app, name="train")
+
+ValOptions = "Closed-loop validation"
+RunOptions = "Run control (not part of the configuration)"
+PpoScale = "Training scale (default: the preset's)"
+Reward = "Reward (SPEC §2)"
 
 
-@app.command()
+def _numbers(values: tuple[float, ...]) -> str:
+    """A tuple default as the comma-separated text its option takes."""
+    return ",".join(f"{v:g}" for v in values)
+
+
+_IL_WEIGHTS = "; ".join(f"{d} {_numbers(w)}" for d, w in DEFAULT_WEIGHTS.items())
+
+
+@train_app.command("il")
 @user_errors
-def train(
-    policy: Annotated[Policy, typer.Option(help="il (behaviour cloning) or ppo (from an IL checkpoint).")] = Policy.IL,
-    dynamics: ModelDynamicsOpt = Dynamics.BICYCLE,
+def train_il(
+    dynamics: ModelDynamicsOpt = ILConfig.dynamics,
     store: StoreOpt = DEFAULT_STORE,
-    split: SplitOpt = "train",
+    split: SplitOpt = RunControl.split,
     subset: SubsetOpt = None,
+    tokens: Annotated[Path | None, typer.Option(help="Tokenised shards (default: made in STORE/tokens).")] = None,
     out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/il"),
-    preset: Annotated[
-        str | None, typer.Option(help="Model size for IL (paper, tiny; default paper); PPO: training scale.")
-    ] = None,
-    lr: Annotated[float | None, typer.Option(help="Adam learning rate (IL 1e-4; PPO 3e-5, the paper 3e-4).")] = None,
-    epochs: Annotated[
-        int | None, typer.Option(min=1, help="IL: passes over the samples (5); PPO: per rollout (1).")
-    ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of initialisation, sample order and action sampling.")] = 0,
-    val_every: Annotated[
-        int | None, typer.Option(min=0, help="Closed-loop validation every n epochs (IL, 1) or iterations (PPO, 10).")
-    ] = None,
-    val_split: Annotated[str, typer.Option(help="Validation split.")] = "val",
-    val_limit: Annotated[int | None, typer.Option(min=1, help="Validate on the first N scenarios only.")] = None,
-    val_agents: AgentsOpt = Agents.LOG,
-    val_idm: IdmOpt = IdmMode.WAYMAX,
-    val_protocol: ProtocolOpt = Protocol.FULL_EPISODE,
-    max_minutes: Annotated[float | None, typer.Option(help="Stop (and save) after this many minutes.")] = None,
-    resume: Annotated[bool, typer.Option(help="Continue the run in --out with the same configuration.")] = False,
-    device: DeviceOpt = Device.AUTO,
-    # IL
-    tokens: Annotated[
-        Path | None, typer.Option(help="Tokenised shards (default: made in STORE/tokens).", rich_help_panel=IL)
-    ] = None,
-    lr_schedule: Annotated[
-        LrSchedule, typer.Option(help="constant (paper) or cosine.", rich_help_panel=IL)
-    ] = LrSchedule.CONSTANT,
-    warmup_steps: Annotated[int, typer.Option(help="Linear learning-rate warm-up steps.", rich_help_panel=IL)] = 0,
+    preset: Annotated[Preset, typer.Option(help="Model size.")] = ILConfig.preset,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = ILConfig.lr,
+    lr_schedule: Annotated[LrSchedule, typer.Option(help="constant (paper) or cosine.")] = ILConfig.lr_schedule,
+    warmup_steps: Annotated[
+        int, typer.Option(min=0, help="Linear learning-rate warm-up steps.")
+    ] = ILConfig.warmup_steps,
+    epochs: Annotated[int, typer.Option(min=1, help="Passes over the samples.")] = ILConfig.epochs,
     batch_size: Annotated[
-        int, typer.Option(help="Samples per step per process (paper: 6 x 500).", rich_help_panel=IL)
-    ] = 3000,
-    weights: Annotated[str | None, typer.Option(help="L1 weights per action dimension.", rich_help_panel=IL)] = None,
-    loss_units: Annotated[LossUnits, typer.Option(help="Weights on normalized or raw actions.", rich_help_panel=IL)] = (
-        LossUnits.NORMALIZED
-    ),
-    stop_after_steps: Annotated[
-        int | None, typer.Option(min=1, help="Stop (and save) after N steps.", rich_help_panel=IL)
+        int, typer.Option(min=1, help="Samples per step per process (paper: 6 x 500).")
+    ] = ILConfig.batch_size,
+    weights: Annotated[
+        str | None, typer.Option(help=f"L1 weights per action dimension (default: {_IL_WEIGHTS}).")
     ] = None,
-    dropout: Annotated[float | None, typer.Option(help="Override the preset's dropout.", rich_help_panel=IL)] = None,
-    ego_token: Annotated[
-        bool, typer.Option(help="delta: tokens with the ego token (SPEC omits it).", rich_help_panel=IL)
-    ] = True,
+    loss_units: Annotated[LossUnits, typer.Option(help="Weights on normalized or raw actions.")] = ILConfig.loss_units,
+    dropout: Annotated[float | None, typer.Option(help="Override the preset's dropout.")] = ILConfig.dropout,
+    ego_token: Annotated[bool, typer.Option(help="delta: tokens with the ego token (SPEC omits it).")] = (
+        ILConfig.ego_token
+    ),
     data: Annotated[
         DataMode,
         typer.Option(
             help="memory: every sample in RAM; stream: shards read lazily, memory bounded by "
-            "--shuffle-buffer (docs/model.md).",
-            rich_help_panel=IL,
+            "--shuffle-buffer (docs/model.md)."
         ),
-    ] = DataMode.MEMORY,
+    ] = ILConfig.data,
     shuffle_buffer: Annotated[
-        int, typer.Option(min=0, help="stream: samples in the shuffle buffer (0: 10 batches).", rich_help_panel=IL)
-    ] = 0,
-    # PPO
-    init: Annotated[Path | None, typer.Option(help="The IL checkpoint PPO starts from.", rich_help_panel=PPO)] = None,
-    value_lr: Annotated[
-        float | None, typer.Option(help="The value's learning rate (1e-3).", rich_help_panel=PPO)
-    ] = None,
-    spread_lr: Annotated[
-        float | None, typer.Option(help="il-mean: the spread's learning rate (1e-3).", rich_help_panel=PPO)
-    ] = None,
+        int, typer.Option(min=0, help="stream: samples in the shuffle buffer (0: 10 batches).")
+    ] = ILConfig.shuffle_buffer,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation and sample order.")] = ILConfig.seed,
+    val_every: Annotated[
+        int, typer.Option(min=0, help="Validation every n epochs (0: never).", rich_help_panel=ValOptions)
+    ] = ILConfig.val_every,
+    val_split: Annotated[str, typer.Option(help="Validation split.", rich_help_panel=ValOptions)] = ILConfig.val_split,
+    val_limit: Annotated[
+        int | None, typer.Option(min=1, help="Only the first N scenarios.", rich_help_panel=ValOptions)
+    ] = ILConfig.val_limit,
+    val_agents: Annotated[Agents, typer.Option(help="log or reactive.", rich_help_panel=ValOptions)] = (
+        ILConfig.val_agents
+    ),
+    val_idm: Annotated[IdmMode, typer.Option(help="Reactive agents' conventions.", rich_help_panel=ValOptions)] = (
+        ILConfig.val_idm
+    ),
+    val_protocol: Annotated[
+        Protocol, typer.Option(help="full-episode or end-at-arrival.", rich_help_panel=ValOptions)
+    ] = ILConfig.val_protocol,
+    max_minutes: Annotated[
+        float | None, typer.Option(help="Stop (and save) after this many minutes.", rich_help_panel=RunOptions)
+    ] = RunControl.max_minutes,
+    stop_after_steps: Annotated[
+        int | None, typer.Option(min=1, help="Stop (and save) after N steps.", rich_help_panel=RunOptions)
+    ] = RunControl.stop_after_steps,
+    resume: Annotated[
+        bool, typer.Option(help="Continue the run in --out (same configuration).", rich_help_panel=RunOptions)
+    ] = RunControl.resume,
+    device: DeviceOpt = Device.AUTO,
+) -> None:
+    """Behaviour cloning: weighted L1 on the expert's actions over tokenised log replays (docs/model.md)."""
+    from pipeline import train_il as stage
+
+    loss_weights = tuple(float_list(weights, "--weights")) if weights else ()
+    cfg = ILConfig(dynamics=dynamics, preset=preset, lr=lr, lr_schedule=lr_schedule, warmup_steps=warmup_steps,
+                   epochs=epochs, batch_size=batch_size, weights=loss_weights, loss_units=loss_units, seed=seed,
+                   val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents,
+                   val_idm=val_idm, val_protocol=val_protocol, ego_token=ego_token, dropout=dropout, data=data,
+                   shuffle_buffer=shuffle_buffer)  # fmt: skip
+    control = RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
+                         stop_after_steps)  # fmt: skip
+    with _Bars() as bars:
+        summary = stage.run(cfg, control, bars)
+    typer.echo(stage.report(out, summary))
+
+
+@train_app.command("ppo")
+@user_errors
+def train_ppo(
+    init: Annotated[Path, typer.Option(help="The IL checkpoint PPO starts from (IL_RUN/checkpoint).")],
+    store: StoreOpt = DEFAULT_STORE,
+    split: SplitOpt = PPOControl.split,
+    subset: Annotated[
+        Path | None, typer.Option(help="The K training scenarios (a subset manifest; default: the whole split).")
+    ] = PPOControl.subset,
+    out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/ppo"),
+    preset: Annotated[
+        Preset, typer.Option(help="Training scale; the init checkpoint's model must be this size.")
+    ] = PPOConfig.preset,
     num_envs: Annotated[
-        int | None, typer.Option(min=1, help="Parallel episodes, all processes (tiny 256).", rich_help_panel=PPO)
+        int | None, typer.Option(min=1, help="Parallel episodes, all processes.", rich_help_panel=PpoScale)
     ] = None,
     rollout_steps: Annotated[
-        int | None, typer.Option(min=1, help="Steps per env per iteration (tiny 20).", rich_help_panel=PPO)
+        int | None, typer.Option(min=1, help="Steps per env per iteration.", rich_help_panel=PpoScale)
     ] = None,
     total_steps: Annotated[
-        int | None, typer.Option(min=1, help="Env-steps in all (tiny 2M, paper 16M).", rich_help_panel=PPO)
+        int | None, typer.Option(min=1, help="Env-steps in all (tiny 2M, paper 16M).", rich_help_panel=PpoScale)
     ] = None,
     minibatch_size: Annotated[
-        int | None, typer.Option(min=1, help="Samples per optimiser step (paper 2500).", rich_help_panel=PPO)
+        int | None, typer.Option(min=1, help="Samples per optimiser step per process.", rich_help_panel=PpoScale)
     ] = None,
-    gamma: Annotated[float, typer.Option(help="Discount.", rich_help_panel=PPO)] = 0.99,
-    gae_lambda: Annotated[float, typer.Option(help="GAE lambda.", rich_help_panel=PPO)] = 0.9,
-    clip: Annotated[float, typer.Option(help="PPO ratio clipping range.", rich_help_panel=PPO)] = 0.2,
-    max_grad_norm: Annotated[float, typer.Option(help="Global gradient-norm clip.", rich_help_panel=PPO)] = 0.5,
-    ent_coef: Annotated[
-        float | None, typer.Option(help="w_ent (0.01; the paper's table: 1).", rich_help_panel=PPO)
-    ] = None,
-    value_coef: Annotated[
-        float | None, typer.Option(help="w_value (0.5; the paper's table: 0.01).", rich_help_panel=PPO)
-    ] = None,
-    norm_adv: Annotated[bool, typer.Option(help="Normalise advantages per minibatch.", rich_help_panel=PPO)] = True,
-    clip_value: Annotated[
-        float | None, typer.Option(help="Value-loss clipping range (off).", rich_help_panel=PPO)
-    ] = None,
+    lr: Annotated[float, typer.Option(help="The policy's Adam learning rate (the paper: 3e-4).")] = PPOConfig.lr,
+    value_lr: Annotated[float, typer.Option(help="The value's learning rate.")] = PPOConfig.value_lr,
+    spread_lr: Annotated[float, typer.Option(help="il-mean: the spread's learning rate.")] = PPOConfig.spread_lr,
+    epochs: Annotated[int, typer.Option(min=1, help="Passes over each rollout.")] = PPOConfig.epochs,
+    gamma: Annotated[float, typer.Option(help="Discount.")] = PPOConfig.gamma,
+    gae_lambda: Annotated[float, typer.Option(help="GAE lambda.")] = PPOConfig.gae_lambda,
+    clip: Annotated[float, typer.Option(help="PPO ratio clipping range.")] = PPOConfig.clip,
+    max_grad_norm: Annotated[float, typer.Option(help="Global gradient-norm clip.")] = PPOConfig.max_grad_norm,
+    ent_coef: Annotated[float, typer.Option(help="w_ent (the paper's table: 1).")] = PPOConfig.ent_coef,
+    value_coef: Annotated[float, typer.Option(help="w_value (the paper's table: 0.01).")] = PPOConfig.value_coef,
+    norm_adv: Annotated[bool, typer.Option(help="Normalise advantages per minibatch.")] = PPOConfig.norm_adv,
+    clip_value: Annotated[float | None, typer.Option(help="Value-loss clipping range (off).")] = PPOConfig.clip_value,
     target_kl: Annotated[
-        float | None, typer.Option(help="Stop an update's epochs above this KL.", rich_help_panel=PPO)
-    ] = None,
-    beta_offset: Annotated[
-        float, typer.Option(help="alpha, beta = softplus + this (1 CaRL, 0 Roach).", rich_help_panel=PPO)
-    ] = 1.0,
-    init_heads: Annotated[
-        HeadInit, typer.Option(help="Policy/value heads: fresh or distilled from IL.", rich_help_panel=PPO)
-    ] = HeadInit.FRESH,
-    distill_steps: Annotated[int, typer.Option(min=0, help="distill: optimiser steps.", rich_help_panel=PPO)] = 300,
-    init_std: Annotated[
-        str, typer.Option(help="Initial spread (a [m/s²], κ [1/m]) of non-alpha-beta policies.", rich_help_panel=PPO)
-    ] = "0.5,0.005",
+        float | None, typer.Option(help="Stop an update's epochs above this KL.")
+    ] = PPOConfig.target_kl,
     beta_param: Annotated[
-        str | None,
-        typer.Option(help="Beta outputs: alpha-beta (paper), mean-concentration, il-mean.", rich_help_panel=PPO),
-    ] = None,
+        BetaParam, typer.Option(help="Beta outputs: alpha-beta (paper), mean-concentration, il-mean.")
+    ] = PPOConfig.beta_param,
+    beta_offset: Annotated[
+        float, typer.Option(help="alpha, beta = softplus + this (1 CaRL, 0 Roach).")
+    ] = PPOConfig.beta_offset,
+    init_heads: Annotated[
+        HeadInit, typer.Option(help="Policy/value heads: fresh or distilled from IL.")
+    ] = PPOConfig.init_heads,
+    distill_steps: Annotated[int, typer.Option(min=0, help="distill: optimiser steps.")] = PPOConfig.distill_steps,
+    init_std: Annotated[
+        str, typer.Option(help="Initial spread (a [m/s²], κ [1/m]) of non-alpha-beta policies.")
+    ] = _numbers(PPOConfig.init_std),
     value_warmup: Annotated[
-        int | None, typer.Option(min=0, help="Iterations training the value only (20).", rich_help_panel=PPO)
-    ] = None,
+        int, typer.Option(min=0, help="Iterations training the value only.")
+    ] = PPOConfig.value_warmup,
     critic: Annotated[
-        Critic, typer.Option(help="The value's encoder: separate copy, shared or detached.", rich_help_panel=PPO)
-    ] = Critic.SEPARATE,
-    train_agents: Annotated[
-        Agents, typer.Option(help="Other objects while training.", rich_help_panel=PPO)
-    ] = Agents.LOG,
-    train_idm: Annotated[
-        IdmMode, typer.Option(help="Reactive training agents' conventions.", rich_help_panel=PPO)
-    ] = IdmMode.WAYMAX,
+        Critic, typer.Option(help="The value's encoder: separate copy, shared or detached.")
+    ] = PPOConfig.critic,
+    train_agents: Annotated[Agents, typer.Option(help="Other objects while training.")] = PPOConfig.train_agents,
+    train_idm: Annotated[IdmMode, typer.Option(help="Reactive training agents' conventions.")] = PPOConfig.train_idm,
     end_on_collision: Annotated[
-        bool, typer.Option(help="A collision ends a training episode.", rich_help_panel=PPO)
-    ] = True,
-    end_on_offroad: Annotated[bool, typer.Option(help="Offroad ends a training episode.", rich_help_panel=PPO)] = True,
-    end_on_arrival: Annotated[bool, typer.Option(help="Arrival ends a training episode.", rich_help_panel=PPO)] = False,
-    reward_weights: Annotated[
-        str, typer.Option(help="w_s, w_o, w_c, w_w (SPEC §2).", rich_help_panel=PPO)
-    ] = "1,-1,-1,-1",
+        bool, typer.Option(help="A collision ends a training episode.")
+    ] = PPOConfig.end_on_collision,
+    end_on_offroad: Annotated[bool, typer.Option(help="Offroad ends a training episode.")] = PPOConfig.end_on_offroad,
+    end_on_arrival: Annotated[bool, typer.Option(help="Arrival ends a training episode.")] = PPOConfig.end_on_arrival,
+    reward_weights: Annotated[str, typer.Option(help="w_s, w_o, w_c, w_w.", rich_help_panel=Reward)] = _numbers(
+        (RewardConfig.w_speed, RewardConfig.w_offroad, RewardConfig.w_collision, RewardConfig.w_wrongway)
+    ),
     speed_scale: Annotated[
-        float, typer.Option(help="R_speed = 1 - min(|dv| / this, 1) [m/s].", rich_help_panel=PPO)
-    ] = 5.0,
+        float, typer.Option(help="R_speed = 1 - min(|dv| / this, 1) [m/s].", rich_help_panel=Reward)
+    ] = RewardConfig.speed_scale,
     progress_weight: Annotated[
-        float,
-        typer.Option(
-            help="w_progress of the arrival-aligned progress term (0: off; sim/config.py).", rich_help_panel=PPO
-        ),
-    ] = 0.0,
+        float, typer.Option(help="w_progress, arrival-aligned progress term (0: off).", rich_help_panel=Reward)
+    ] = RewardConfig.w_progress,
     progress_cap: Annotated[
-        float, typer.Option(min=0.0, max=1.0, help="Progress beyond this earns nothing.", rich_help_panel=PPO)
-    ] = 0.95,
+        float, typer.Option(min=0.0, max=1.0, help="Progress beyond this earns nothing.", rich_help_panel=Reward)
+    ] = RewardConfig.progress_cap,
     progress_form: Annotated[
         ProgressForm,
-        typer.Option(help="linear: capped progress; levels: the AR[95:75] levels passed.", rich_help_panel=PPO),
-    ] = ProgressForm.LINEAR,
+        typer.Option(help="linear: capped progress; levels: the AR[95:75] levels passed.", rich_help_panel=Reward),
+    ] = RewardConfig.progress_form,
     progress_forfeit: Annotated[
-        bool, typer.Option(help="The first offroad or collision forfeits the progress earned.", rich_help_panel=PPO)
-    ] = True,
+        bool, typer.Option(help="The first offroad or collision forfeits the progress.", rich_help_panel=Reward)
+    ] = RewardConfig.progress_forfeit,
+    seed: Annotated[int, typer.Option(help="Seed of initialisation, scenario streams and actions.")] = PPOConfig.seed,
+    val_every: Annotated[
+        int, typer.Option(min=0, help="Validation every n iterations (0: never).", rich_help_panel=ValOptions)
+    ] = PPOConfig.val_every,
+    val_split: Annotated[str, typer.Option(help="Validation split.", rich_help_panel=ValOptions)] = PPOConfig.val_split,
+    val_limit: Annotated[
+        int | None, typer.Option(min=1, help="Only the first N scenarios.", rich_help_panel=ValOptions)
+    ] = PPOConfig.val_limit,
+    val_agents: Annotated[Agents, typer.Option(help="log or reactive.", rich_help_panel=ValOptions)] = (
+        PPOConfig.val_agents
+    ),
+    val_idm: Annotated[IdmMode, typer.Option(help="Reactive agents' conventions.", rich_help_panel=ValOptions)] = (
+        PPOConfig.val_idm
+    ),
+    val_protocol: Annotated[
+        Protocol, typer.Option(help="full-episode or end-at-arrival.", rich_help_panel=ValOptions)
+    ] = PPOConfig.val_protocol,
     checkpoint_every: Annotated[
-        int, typer.Option(min=1, help="Iterations between checkpoints.", rich_help_panel=PPO)
-    ] = 10,
+        int, typer.Option(min=1, help="Iterations between checkpoints.", rich_help_panel=RunOptions)
+    ] = PPOConfig.checkpoint_every,
+    max_minutes: Annotated[
+        float | None, typer.Option(help="Stop (and save) after this many minutes.", rich_help_panel=RunOptions)
+    ] = PPOControl.max_minutes,
     stop_after_iterations: Annotated[
-        int | None, typer.Option(min=1, help="Stop (and save) after N iterations.", rich_help_panel=PPO)
-    ] = None,
+        int | None, typer.Option(min=1, help="Stop (and save) after N iterations.", rich_help_panel=RunOptions)
+    ] = PPOControl.stop_after_iterations,
+    resume: Annotated[
+        bool, typer.Option(help="Continue the run in --out (same configuration).", rich_help_panel=RunOptions)
+    ] = PPOControl.resume,
+    device: DeviceOpt = Device.AUTO,
 ) -> None:
-    """Train the planner: IL (weighted L1 on expert actions) or PPO (Beta policy in the simulator); single
-    process or torchrun (DDP)."""
-    options = dict(locals())
-    options["device"] = resolve_device(device)
-    if policy is Policy.PPO:
-        from pipeline import train_ppo as stage
-    else:
-        from pipeline import train_il as stage
-    cfg, control = stage.from_options(options)
+    """PPO with a Beta policy in the batched simulator, from an IL checkpoint (docs/ppo.md)."""
+    from pipeline import train_ppo as stage
+
+    reward = RewardConfig(*float_list(reward_weights, "--reward-weights", signed=True, count=4),
+                          speed_scale=speed_scale, w_progress=progress_weight, progress_cap=progress_cap,
+                          progress_forfeit=progress_forfeit, progress_form=progress_form)  # fmt: skip
+    cfg = preset_config(preset, num_envs=num_envs, rollout_steps=rollout_steps, total_steps=total_steps,
+                        minibatch_size=minibatch_size, lr=lr, value_lr=value_lr, spread_lr=spread_lr, epochs=epochs,
+                        gamma=gamma, gae_lambda=gae_lambda, clip=clip, max_grad_norm=max_grad_norm, ent_coef=ent_coef,
+                        value_coef=value_coef, norm_adv=norm_adv, clip_value=clip_value, target_kl=target_kl,
+                        beta_offset=beta_offset, beta_param=beta_param, init_heads=init_heads,
+                        distill_steps=distill_steps, init_std=tuple(float_list(init_std, "--init-std")),
+                        value_warmup=value_warmup, critic=critic, train_agents=train_agents, train_idm=train_idm,
+                        end_on_collision=end_on_collision, end_on_offroad=end_on_offroad,
+                        end_on_arrival=end_on_arrival, reward=reward, seed=seed, val_every=val_every,
+                        val_split=val_split, val_limit=val_limit, val_agents=val_agents, val_idm=val_idm,
+                        val_protocol=val_protocol, checkpoint_every=checkpoint_every)  # fmt: skip
+    control = PPOControl(store, out, init, subset, split, resume, resolve_device(device), max_minutes,
+                         stop_after_iterations)  # fmt: skip
     with _Bars() as bars:
         summary = stage.run(cfg, control, bars)
     typer.echo(stage.report(out, summary))

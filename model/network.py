@@ -22,46 +22,19 @@ Presets by name: `paper` (BERT-mini: 4 layers, hidden 256, 4 heads, FFN 1024) an
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 
 import torch
 from torch import nn
 
+from model.presets import BETA_PARAMS, PRESETS, EncoderConfig
 from model.tokens import TOKEN_TYPES, TokenLayout
 from sim.choices import Dynamics
 
 ATTRIBUTE_SCALE = (20.0, 20.0, 5.0, 10.0, math.pi, 10.0)  # x, y [m], w, h [m], yaw [rad], attr (index or m/s)
 # IL head output scale per action dimension (a parameterisation; bounds come from `Dynamics`).
 HEADS = ("il", "policy")  # which head acts in closed loop
-# How the policy head's 2·d outputs (x1, x2) give Beta(α, β) per action dimension (o = beta_offset):
-#   alpha-beta (the paper):     α = softplus(x1) + o, β = softplus(x2) + o
-#   mean-concentration (ecd):   m = sigmoid(x1), κ = exp(x2), α = m·κ + o, β = (1 − m)·κ + o
-#   il-mean (ecd):              m = the IL head's action on [0, 1] (clipped to the bounds), κ = exp(x2),
-#                               α = m·κ + o, β = (1 − m)·κ + o (x1 unused)
-# The second and third move the mean at the same rate whatever the spread: with α-β outputs a
-# sharp Beta (α + β in the thousands, as a steering precision of 0.005 1/m over [-0.3, 0.3] needs)
-# shifts its mean only as fast as the outputs' sums move. The third starts PPO from the IL policy
-# itself: closed-loop driving is that sensitive to the curvature's mean (docs/ppo.md).
-BETA_PARAMS = ("alpha-beta", "mean-concentration", "il-mean")
 ACTION_SCALE = {Dynamics.BICYCLE: (2.0, 0.05), Dynamics.DELTA: (2.0, 0.05, 0.05)}
-
-
-@dataclass(frozen=True)
-class EncoderConfig:
-    layers: int
-    hidden: int
-    heads: int
-    ffn: int
-    dropout: float = 0.1
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-PRESETS = {
-    "paper": EncoderConfig(layers=4, hidden=256, heads=4, ffn=1024),
-    "tiny": EncoderConfig(layers=2, hidden=64, heads=2, ffn=128, dropout=0.0),
-}
 
 
 def compact(values: torch.Tensor, mask: torch.Tensor, layout: TokenLayout) -> tuple[torch.Tensor, torch.Tensor]:

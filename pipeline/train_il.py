@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,16 +36,16 @@ import torch
 from torch import nn
 
 from model.checkpoint import load_model, load_trainer, save_checkpoint
-from model.network import PRESETS, EasyChauffeur, compact
+from model.network import EasyChauffeur, compact
 from pipeline.episodes.run import validate
 from pipeline.store.loader import store_hash
 from pipeline.tokens.shards import default_token_dir, load_shards, read_manifest, write_tokens
 from pipeline.tokens.stream import StreamPlan, TokenStream
+from pipeline.training.il_config import ILConfig, RunControl
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.choices import DataMode, LossUnits, LrSchedule
+from pipeline.util.choices import DataMode
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
-from pipeline.util.parse import float_list
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.training import (
@@ -60,119 +59,7 @@ from pipeline.util.training import (
     truncate_csv,
     weight_digest,
 )
-from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.protocol import primary
-
-DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
-
-
-@dataclass(frozen=True)
-class RunControl:
-    """Where the data and run live and how long this invocation may go: not part of the training
-    configuration's fingerprint (a resumed run may change them)."""
-
-    store: Path
-    out: Path
-    split: str = "train"
-    subset: Path | None = None
-    tokens: Path | None = None  # default STORE/tokens/SPLIT-DYNAMICS (made if missing)
-    resume: bool = False
-    device: str = "cpu"
-    max_minutes: float | None = None  # stop (and save) after this much training time
-    stop_after_steps: int | None = None  # stop (and save) after this many optimiser steps in this invocation
-
-
-@dataclass(frozen=True)
-class ILConfig:
-    dynamics: Dynamics = Dynamics.BICYCLE
-    preset: str = "paper"
-    lr: float = 1e-4
-    lr_schedule: LrSchedule = LrSchedule.CONSTANT
-    warmup_steps: int = 0  # linear warm-up from 0 to lr over this many optimiser steps
-    epochs: int = 5
-    batch_size: int = 3000  # samples per optimiser step per process
-    weights: tuple[float, ...] = ()  # empty: the paper's for the action space
-    loss_units: LossUnits = LossUnits.NORMALIZED
-    seed: int = 0
-    val_every: int = 1  # closed-loop validation every n epochs (0: never)
-    val_split: str = "val"
-    val_limit: int | None = None
-    val_agents: Agents = Agents.LOG
-    val_idm: IdmMode = IdmMode.WAYMAX  # reactive validation agents' conventions
-    val_protocol: Protocol = Protocol.FULL_EPISODE  # validation metrics (sim/protocol.py); RUN/best maximises its AR
-    ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
-    dropout: float | None = None  # override the preset's dropout (None: the preset's)
-    extra: dict = field(default_factory=dict)
-    data: DataMode = DataMode.MEMORY  # memory: all samples in RAM; stream: read lazily (pipeline/tokens/stream.py)
-    shuffle_buffer: int = 0  # stream: samples in the shuffle buffer (0: 10 batches)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
-        object.__setattr__(self, "val_agents", Agents.parse(self.val_agents))
-        object.__setattr__(self, "val_protocol", Protocol.parse(self.val_protocol))
-        if self.dynamics is Dynamics.BICYCLE and not self.ego_token:
-            raise InputError("--no-ego-token is for delta only (the bicycle model always has the ego token)")
-        if self.preset not in PRESETS:
-            raise InputError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
-        if self.weights and len(self.weights) != self.dynamics.action_dim:
-            raise InputError(f"--weights needs {self.dynamics.action_dim} numbers for {self.dynamics}")
-        if self.lr <= 0 or self.epochs < 1 or self.batch_size < 1:
-            raise InputError("--lr must be > 0, --epochs and --batch-size >= 1")
-        for name, kind in (("loss_units", LossUnits), ("lr_schedule", LrSchedule)):
-            try:
-                object.__setattr__(self, name, kind(getattr(self, name)))
-            except ValueError:
-                flag, choices = name.replace("_", "-"), ", ".join(k.value for k in kind)
-                raise InputError(f"unknown --{flag} {getattr(self, name)!r}; expected {choices}") from None
-        if self.warmup_steps < 0:
-            raise InputError("--warmup-steps must be >= 0")
-        try:
-            object.__setattr__(self, "data", DataMode(self.data))
-        except ValueError:
-            raise InputError(f"unknown --data {self.data!r}; expected memory or stream") from None
-        if self.shuffle_buffer < 0 or (self.shuffle_buffer and self.shuffle_buffer < self.batch_size):
-            raise InputError(
-                f"--shuffle-buffer must hold at least one batch ({self.batch_size}), got {self.shuffle_buffer}"
-            )
-
-    @property
-    def buffer_samples(self) -> int:
-        return self.shuffle_buffer or 10 * self.batch_size
-
-    @property
-    def loss_weights(self) -> tuple[float, ...]:
-        return self.weights or DEFAULT_WEIGHTS[self.dynamics]
-
-    @property
-    def raw_loss_weights(self) -> tuple[float, ...]:
-        """The weights per raw action unit: w_d / (half the range of dimension d) if normalised."""
-        if self.loss_units == "raw":
-            return tuple(self.loss_weights)
-        half = [(h - lo) / 2 for lo, h in zip(self.dynamics.action_low, self.dynamics.action_high, strict=True)]
-        return tuple(w / r for w, r in zip(self.loss_weights, half, strict=True))
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["weights"] = list(self.loss_weights)
-        d["raw_weights"] = list(self.raw_loss_weights)
-        if self.data is DataMode.MEMORY:  # absent for in-memory runs: runs made before streaming still resume
-            del d["data"], d["shuffle_buffer"]
-        else:
-            d["data"], d["shuffle_buffer"] = str(self.data), self.buffer_samples
-        return d
-
-
-def from_options(o: dict) -> tuple[ILConfig, RunControl]:
-    """The configuration and run control from `ecd train`'s options (a dict by option name)."""
-    weights = tuple(float_list(o["weights"], "--weights")) if o["weights"] else ()
-    cfg = ILConfig(o["dynamics"], o["preset"] or "paper", o["lr"] or 1e-4, o["lr_schedule"], o["warmup_steps"],
-                   o["epochs"] or 5, o["batch_size"], weights, o["loss_units"], o["seed"],
-                   1 if o["val_every"] is None else o["val_every"], o["val_split"], o["val_limit"], o["val_agents"],
-                   o["val_idm"], o["val_protocol"], o["ego_token"], o["dropout"], data=o.get("data", "memory"),
-                   shuffle_buffer=o.get("shuffle_buffer", 0))  # fmt: skip
-    control = RunControl(o["store"], o["out"], o["split"], o["subset"], o["tokens"], o["resume"], o["device"],
-                         o["max_minutes"], o["stop_after_steps"])  # fmt: skip
-    return cfg, control
 
 
 def lr_at(cfg: ILConfig, step: int, total_steps: int) -> float:

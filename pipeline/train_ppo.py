@@ -54,23 +54,23 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from model.checkpoint import load_model, load_trainer, read_config, save_checkpoint
-from model.network import BETA_PARAMS, EasyChauffeur, compact
+from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
 from pipeline.episodes.run import validate
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.subset import subset_ids
+from pipeline.training.ppo_config import PPOConfig, PPOControl
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.choices import Critic, HeadInit
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
-from pipeline.util.parse import float_list
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.training import (
@@ -85,165 +85,12 @@ from pipeline.util.training import (
     weight_digest,
 )
 from sim.bank import ScenarioBank
-from sim.choices import Agents, Dynamics, IdmMode, Protocol
-from sim.config import RewardConfig, SimConfig
+from sim.choices import Protocol
 from sim.env import SimState, Simulator
-from sim.idm import IdmParams
 from sim.protocol import metrics, primary
 from sim.rollout import episode_flags
 
 UNIT_EPS = 1e-6  # Beta samples are kept inside [eps, 1 - eps] (the density may diverge at 0 and 1)
-
-# Training scale per preset (the model's size comes from the init checkpoint and must match).
-PRESETS = {
-    "tiny": {"num_envs": 256, "rollout_steps": 20, "minibatch_size": 1280, "total_steps": 2_000_000},
-    "paper": {"num_envs": 400, "rollout_steps": 25, "minibatch_size": 2500, "total_steps": 16_000_000},
-}
-
-
-@dataclass(frozen=True)
-class PPOControl:
-    """Data, run directory and how long this invocation may go (not fingerprinted)."""
-
-    store: Path
-    out: Path
-    init: Path  # the IL checkpoint PPO starts from
-    subset: Path | None = None  # the K training scenarios (None: the whole split)
-    split: str = "train"
-    resume: bool = False
-    device: str = "cpu"
-    max_minutes: float | None = None
-    stop_after_iterations: int | None = None
-
-
-@dataclass(frozen=True)
-class PPOConfig:
-    preset: str = "tiny"
-    dynamics: Dynamics = Dynamics.BICYCLE
-    num_envs: int = 256  # environment slots over all processes
-    rollout_steps: int = 20  # steps per slot per iteration
-    total_steps: int = 2_000_000  # env-steps over all processes
-    lr: float = 3e-5  # the policy's (encoder, heads); the paper's 3e-4 moves a precise policy too far (docs/ppo.md)
-    value_lr: float | None = 1e-3  # the value head's and the separate critic's (None: lr)
-    spread_lr: float | None = 1e-3  # il-mean: the policy head's, which only sets the spread κ (None: lr)
-    epochs: int = 1  # passes over each rollout
-    minibatch_size: int = 1280  # samples per optimiser step per process (at most)
-    gamma: float = 0.99
-    gae_lambda: float = 0.9
-    clip: float = 0.2
-    max_grad_norm: float = 0.5
-    ent_coef: float = 0.01  # the paper's table: w_ent, w_value = 1, 0.01 (SPEC §5); w_ent = 1 drives the Beta
-    value_coef: float = 0.5  # to uniform (docs/ppo.md). w_value only weighs a critic that shares the encoder
-    norm_adv: bool = True  # advantages normalised per minibatch
-    clip_value: float | None = None  # value-loss clipping range (None: unclipped)
-    target_kl: float | None = None  # stop an update once a minibatch's approx-KL exceeds 1.5x this (SB3)
-    beta_offset: float = 1.0  # α, β = softplus(·) + beta_offset (1: CaRL; 0: plain softplus)
-    beta_param: str = "il-mean"  # or alpha-beta (the paper), mean-concentration (model/network.py BETA_PARAMS)
-    init_heads: HeadInit = HeadInit.FRESH
-    distill_steps: int = 300  # init_heads=distill: optimiser steps fitting the policy head to the IL head
-    init_std: tuple[float, ...] = (0.5, 0.005)  # mean-concentration, il-mean: the spread κ starts with (a, κ)
-    value_warmup: int = 20  # iterations that train the value only (the policy waits for useful advantages)
-    critic: Critic = Critic.SEPARATE  # the value's encoder: shared with the policy, detached from it, or its own copy
-    train_agents: Agents = Agents.LOG
-    train_idm: IdmMode = IdmMode.WAYMAX
-    end_on_collision: bool = True
-    end_on_offroad: bool = True
-    end_on_arrival: bool = False
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    seed: int = 0
-    val_every: int = 10  # iterations between closed-loop validations (0: never)
-    val_split: str = "val"
-    val_limit: int | None = None
-    val_agents: Agents = Agents.LOG
-    val_idm: IdmMode = IdmMode.WAYMAX
-    val_protocol: Protocol = Protocol.FULL_EPISODE
-    checkpoint_every: int = 10  # iterations between checkpoints (and always at the end)
-
-    def __post_init__(self) -> None:
-        for name, parse in (("dynamics", Dynamics.parse), ("train_agents", Agents.parse),
-                            ("val_agents", Agents.parse), ("val_protocol", Protocol.parse)):  # fmt: skip
-            object.__setattr__(self, name, parse(getattr(self, name)))
-        for name, kind in (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode), ("critic", Critic)):
-            try:
-                object.__setattr__(self, name, kind(getattr(self, name)))
-            except ValueError:
-                choices = ", ".join(k.value for k in kind)
-                raise InputError(
-                    f"unknown --{name.replace('_', '-')} {getattr(self, name)!r}; expected {choices}"
-                ) from None
-        if self.preset not in PRESETS:
-            raise InputError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
-        if self.dynamics is not Dynamics.BICYCLE:
-            raise InputError("PPO acts in the bicycle action space (SPEC §4); use --dynamics bicycle")
-        checks = (
-            (self.num_envs >= 1, "--num-envs must be >= 1"),
-            (self.rollout_steps >= 1, "--rollout-steps must be >= 1"),
-            (self.total_steps >= 1, "--total-steps must be >= 1"),
-            (
-                self.lr > 0 and min(self.value_lr or 1, self.spread_lr or 1) > 0,
-                "--lr, --value-lr, --spread-lr must be > 0",
-            ),
-            (self.epochs >= 1 and self.minibatch_size >= 1, "--epochs and --minibatch-size must be >= 1"),
-            (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "--gamma and --gae-lambda must be in [0, 1]"),
-            (self.clip > 0 and self.max_grad_norm > 0, "--clip and --max-grad-norm must be > 0"),
-            (self.beta_offset >= 0, "--beta-offset must be >= 0"),
-            (min(self.init_std, default=0) > 0 and self.distill_steps >= 0, "--init-std, --distill-steps must be > 0"),
-            (len(self.init_std) == self.dynamics.action_dim, "--init-std needs one number per action dimension"),
-            (
-                self.beta_param != "il-mean" or self.init_heads is HeadInit.FRESH,
-                "--beta-param il-mean is the IL head's own mean: there is nothing to distill (--init-heads fresh)",
-            ),
-            (self.beta_param in BETA_PARAMS, f"--beta-param must be one of {', '.join(BETA_PARAMS)}"),
-            (self.val_every >= 0 and self.checkpoint_every >= 1, "--val-every >= 0, --checkpoint-every >= 1"),
-        )
-        for ok, message in checks:
-            if not ok:
-                raise InputError(message)
-
-    @property
-    def iterations(self) -> int:
-        return math.ceil(self.total_steps / (self.num_envs * self.rollout_steps))
-
-    def sim_config(self) -> SimConfig:
-        return SimConfig(
-            dynamics=self.dynamics, agents=self.train_agents, idm=IdmParams.for_mode(self.train_idm),
-            reward=self.reward, end_on_arrival=self.end_on_arrival, end_on_collision=self.end_on_collision,
-            end_on_offroad=self.end_on_offroad,
-        )  # fmt: skip
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-
-def preset_config(preset: str, **overrides) -> PPOConfig:
-    """PPOConfig from a preset's training scale, with the given (non-None) values on top."""
-    if preset not in PRESETS:
-        raise InputError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
-    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    return PPOConfig(preset=preset, **values)
-
-
-def from_options(o: dict) -> tuple[PPOConfig, PPOControl]:
-    """The configuration and run control from `ecd train`'s options (a dict by option name)."""
-    if o["init"] is None:
-        raise InputError("--policy ppo needs --init IL_RUN/checkpoint")
-    w = float_list(o["reward_weights"], "--reward-weights", signed=True)
-    if len(w) != 4:
-        raise InputError(f"--reward-weights needs 4 numbers (w_s, w_o, w_c, w_w), got {len(w)}")
-    names = ("dynamics", "num_envs", "rollout_steps", "total_steps", "lr", "value_lr", "spread_lr", "epochs",
-             "minibatch_size",
-             "gamma", "gae_lambda", "clip", "max_grad_norm", "ent_coef", "value_coef", "norm_adv", "clip_value",
-             "target_kl", "beta_offset", "beta_param", "init_heads", "distill_steps", "value_warmup", "critic",
-             "train_agents", "train_idm", "end_on_collision", "end_on_offroad", "end_on_arrival", "seed", "val_every",
-             "val_split", "val_limit", "val_agents", "val_idm", "val_protocol", "checkpoint_every")  # fmt: skip
-    cfg = preset_config(o["preset"] or "tiny", **{k: o[k] for k in names},
-                        init_std=tuple(float_list(o["init_std"], "--init-std")),
-                        reward=RewardConfig(*w, speed_scale=o["speed_scale"], w_progress=o["progress_weight"],
-                                            progress_cap=o["progress_cap"], progress_forfeit=o["progress_forfeit"],
-                                            progress_form=o["progress_form"]))  # fmt: skip
-    control = PPOControl(o["store"], o["out"], o["init"], o["subset"], o["split"], o["resume"], o["device"],
-                         o["max_minutes"], o["stop_after_iterations"])  # fmt: skip
-    return cfg, control
 
 
 # --------------------------------------------------------------------------- scenario stream

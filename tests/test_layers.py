@@ -1,7 +1,7 @@
 """The package layering, checked on the source: imports run one way, cli → pipeline → model → sim.
 
 - sim/ imports nothing of ecd above it; model/ imports only sim/; pipeline/ imports model/ and sim/.
-- Inside pipeline/, the roles are layered too: util < womd < store < {synth, viz} < {episodes, tokens}
+- Inside pipeline/, the roles are layered too: util < womd < store < {synth, viz} < {episodes, tokens, training}
   < the stages (top-level pipeline/*.py) < {workflows, bench}; rooms of one floor do not import
   each other, and no stage imports another stage (what two stages share lives in a room below).
 - cli imports pipeline; from model/ and sim/ it may import only classes (enums, error types, used
@@ -20,7 +20,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 LAYER = {"sim": 0, "model": 1, "pipeline": 2, "cli": 3}
 PIPELINE_ROLE = {
-    "util": 0, "womd": 1, "store": 2, "synth": 3, "viz": 3, "episodes": 4, "tokens": 4, "stage": 5, "workflows": 6,
+    "util": 0, "womd": 1, "store": 2, "synth": 3, "viz": 3, "episodes": 4, "tokens": 4, "training": 4, "stage": 5, "workflows": 6,
     "bench": 6,
 }  # fmt: skip
 

@@ -22,7 +22,6 @@ from model.network import BETA_PARAMS, EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
 from pipeline.store.loader import ScenarioStore
 from pipeline.train_ppo import (
-    PPOConfig,
     ScenarioStream,
     TrainingEnvs,
     distill_heads,
@@ -30,6 +29,7 @@ from pipeline.train_ppo import (
     load_init,
     terminal_end,
 )  # fmt: skip
+from pipeline.training.ppo_config import PPOConfig
 from sim.bank import ScenarioBank
 from sim.batching import select
 from sim.env import Simulator

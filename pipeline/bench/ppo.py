@@ -49,8 +49,8 @@ def run_case(case: Case) -> dict:
     from pipeline.bench.sim import Case as SimCase
     from pipeline.bench.sim import _peak_mb
     from pipeline.bench.sim import run_case as sim_case
-    from pipeline.train_ppo import PRESETS, PPOControl, preset_config
     from pipeline.train_ppo import run as train
+    from pipeline.training.ppo_config import PRESETS, PPOControl, preset_config
 
     with tempfile.TemporaryDirectory() as tmp:
         init = Path(case.init) if case.init else Path(tmp) / "init"
@@ -81,7 +81,7 @@ def slot_bytes(store: str, split: str, slots: int, preset: str) -> dict:
     """Bytes at `slots` object slots: per bank scenario, and per env its simulator rows, state, rollout buffer."""
     from model.tokens import TokenLayout
     from pipeline.store.loader import ScenarioStore
-    from pipeline.train_ppo import PRESETS
+    from pipeline.training.ppo_config import PRESETS
     from sim.bank import ScenarioBank, _leaves
     from sim.batching import fit_objects
     from sim.config import SimConfig

@@ -22,11 +22,6 @@ class Method(StrEnum):
     SNE = "sne"  # SNE-Sampling: t-SNE + k-means over encoder latents (pipeline/sample.py)
 
 
-class Policy(StrEnum):
-    IL = "il"  # behaviour cloning (pipeline/train_il.py)
-    PPO = "ppo"  # PPO with a Beta policy in the simulator (pipeline/train_ppo.py)
-
-
 class HeadInit(StrEnum):
     """How PPO's policy and value heads start (the encoder always comes from the IL checkpoint)."""
 
@@ -62,3 +57,18 @@ class RecordFormat(StrEnum):
 
     TF_EXAMPLE = "tf_example"  # tf.train.Example, WOMD's tf_example/ files
     SCENARIO = "scenario"  # Scenario proto, WOMD's scenario/ files
+
+
+class ReportMode(StrEnum):
+    """What `ecd report` tabulates (pipeline/report.py; the paired tables: pipeline/episodes/paired.py)."""
+
+    COMPARE = "compare"  # every run against a baseline, paired per setting (agents + shift)
+    ROBUSTNESS = "robustness"  # the primary metric lost to Ego-Shifting per planner, against a baseline's loss
+    SNE_VS_RANDOM = "sne-vs-random"  # SNE-sampled against random subsets, paired per (K, agents, seed)
+
+
+class Trainer(StrEnum):
+    """Which trainer's runs `ecd report --mode sne-vs-random` pairs (run folders eval-TRAINER-...)."""
+
+    PPO = "ppo"
+    IL = "il"

@@ -25,8 +25,8 @@ def int_list(text: str, name: str) -> list[int]:
     return values
 
 
-def float_list(text: str, name: str, signed: bool = False) -> list[float]:
-    """Comma-separated finite numbers (non-negative unless signed)."""
+def float_list(text: str, name: str, signed: bool = False, count: int | None = None) -> list[float]:
+    """Comma-separated finite numbers (non-negative unless signed; exactly `count` of them when given)."""
     try:
         values = [float(v) for v in split_list(text)]
     except ValueError:
@@ -34,6 +34,8 @@ def float_list(text: str, name: str, signed: bool = False) -> list[float]:
     if not values or any((v < 0 and not signed) or not math.isfinite(v) for v in values):
         kind = "finite" if signed else "non-negative"
         raise InputError(f"{name}: expected comma-separated {kind} numbers, got {text!r}")
+    if count is not None and len(values) != count:
+        raise InputError(f"{name}: expected {count} numbers, got {len(values)} ({text!r})")
     return values
 
 

@@ -155,13 +155,14 @@ class Quickstart:
 
     def _il(self, dynamics: Dynamics) -> None:
         from pipeline import train_il
+        from pipeline.training.il_config import ILConfig, RunControl
 
         name = "il-bicycle" if dynamics is Dynamics.BICYCLE else "il-waypoints"
         out = self.run_dir(name)
         epochs = self.scale.il_epochs
-        cfg = train_il.ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
+        cfg = ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
                                 seed=self.scale.seed, val_every=max(1, epochs // 5))  # fmt: skip
-        control = train_il.RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
+        control = RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
                                       device=self.cfg.device)  # fmt: skip
         train_il.run(cfg, control)
 
@@ -181,13 +182,14 @@ class Quickstart:
 
     def _ppo(self) -> None:
         from pipeline import train_ppo
+        from pipeline.training.ppo_config import PPOControl, preset_config
 
         out = self.run_dir("ppo")
         iterations = self.scale.ppo_steps // (self.scale.ppo_envs * 20)
-        cfg = train_ppo.preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=self.scale.ppo_steps,
+        cfg = preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=self.scale.ppo_steps,
                                       seed=self.scale.seed, val_every=max(1, iterations // 8),
                                       checkpoint_every=max(1, iterations // 8))  # fmt: skip
-        control = train_ppo.PPOControl(self.store, out, self.run_dir("il-bicycle") / "checkpoint", self.subset,
+        control = PPOControl(self.store, out, self.run_dir("il-bicycle") / "checkpoint", self.subset,
                                        resume=(out / "config.json").is_file(), device=self.cfg.device)  # fmt: skip
         train_ppo.run(cfg, control)
 

@@ -1,0 +1,50 @@
+"""Model sizes and the Beta policy's parameterisations by name: what configurations and the CLI
+name without building a network (no torch here)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from enum import StrEnum
+
+
+# How the policy head's 2·d outputs (x1, x2) give Beta(α, β) per action dimension (o = beta_offset):
+#   alpha-beta (the paper):     α = softplus(x1) + o, β = softplus(x2) + o
+#   mean-concentration (ecd):   m = sigmoid(x1), κ = exp(x2), α = m·κ + o, β = (1 − m)·κ + o
+#   il-mean (ecd):              m = the IL head's action on [0, 1] (clipped to the bounds), κ = exp(x2),
+#                               α = m·κ + o, β = (1 − m)·κ + o (x1 unused)
+# The second and third move the mean at the same rate whatever the spread: with α-β outputs a
+# sharp Beta (α + β in the thousands, as a steering precision of 0.005 1/m over [-0.3, 0.3] needs)
+# shifts its mean only as fast as the outputs' sums move. The third starts PPO from the IL policy
+# itself: closed-loop driving is that sensitive to the curvature's mean (docs/ppo.md).
+class BetaParam(StrEnum):
+    ALPHA_BETA = "alpha-beta"
+    MEAN_CONCENTRATION = "mean-concentration"
+    IL_MEAN = "il-mean"
+
+
+BETA_PARAMS = tuple(p.value for p in BetaParam)
+
+
+class Preset(StrEnum):
+    """Model sizes by name (`--preset`)."""
+
+    PAPER = "paper"  # BERT-mini (SPEC §4)
+    TINY = "tiny"  # for CPUs and tests
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    layers: int
+    hidden: int
+    heads: int
+    ffn: int
+    dropout: float = 0.1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {
+    Preset.PAPER: EncoderConfig(layers=4, hidden=256, heads=4, ffn=1024),
+    Preset.TINY: EncoderConfig(layers=2, hidden=64, heads=2, ffn=128, dropout=0.0),
+}

@@ -1,0 +1,150 @@
+"""PPO's configuration (`ecd train ppo`): what is trained and how (`PPOConfig`, fingerprinted;
+training scale per preset in `PRESETS`), and where and for how long (`PPOControl`, not). Every
+default lives here; no torch is imported, so the CLI shows these defaults without loading the
+trainer. docs/ppo.md gives the reasons for the defaults."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from model.presets import BETA_PARAMS, BetaParam, Preset
+from pipeline.util.choices import Critic, HeadInit
+from pipeline.util.errors import InputError
+from sim.choices import Agents, Dynamics, IdmMode, Protocol
+from sim.reward import RewardConfig
+
+# Training scale per preset (the model's size comes from the init checkpoint and must match).
+PRESETS = {
+    "tiny": {"num_envs": 256, "rollout_steps": 20, "minibatch_size": 1280, "total_steps": 2_000_000},
+    "paper": {"num_envs": 400, "rollout_steps": 25, "minibatch_size": 2500, "total_steps": 16_000_000},
+}
+
+
+@dataclass(frozen=True)
+class PPOControl:
+    """Data, run directory and how long this invocation may go (not fingerprinted)."""
+
+    store: Path
+    out: Path
+    init: Path  # the IL checkpoint PPO starts from
+    subset: Path | None = None  # the K training scenarios (None: the whole split)
+    split: str = "train"
+    resume: bool = False
+    device: str = "cpu"
+    max_minutes: float | None = None
+    stop_after_iterations: int | None = None
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    preset: Preset = Preset.TINY
+    dynamics: Dynamics = Dynamics.BICYCLE
+    num_envs: int = PRESETS["tiny"]["num_envs"]  # environment slots over all processes
+    rollout_steps: int = PRESETS["tiny"]["rollout_steps"]  # steps per slot per iteration
+    total_steps: int = PRESETS["tiny"]["total_steps"]  # env-steps over all processes
+    lr: float = 3e-5  # the policy's (encoder, heads); the paper's 3e-4 moves a precise policy too far (docs/ppo.md)
+    value_lr: float | None = 1e-3  # the value head's and the separate critic's (None: lr)
+    spread_lr: float | None = 1e-3  # il-mean: the policy head's, which only sets the spread κ (None: lr)
+    epochs: int = 1  # passes over each rollout
+    minibatch_size: int = PRESETS["tiny"]["minibatch_size"]  # samples per optimiser step per process (at most)
+    gamma: float = 0.99
+    gae_lambda: float = 0.9
+    clip: float = 0.2
+    max_grad_norm: float = 0.5
+    ent_coef: float = 0.01  # the paper's table: w_ent, w_value = 1, 0.01 (SPEC §5); w_ent = 1 drives the Beta
+    value_coef: float = 0.5  # to uniform (docs/ppo.md). w_value only weighs a critic that shares the encoder
+    norm_adv: bool = True  # advantages normalised per minibatch
+    clip_value: float | None = None  # value-loss clipping range (None: unclipped)
+    target_kl: float | None = None  # stop an update once a minibatch's approx-KL exceeds 1.5x this (SB3)
+    beta_offset: float = 1.0  # α, β = softplus(·) + beta_offset (1: CaRL; 0: plain softplus)
+    beta_param: BetaParam = BetaParam.IL_MEAN  # or alpha-beta (the paper), mean-concentration (model/presets.py)
+    init_heads: HeadInit = HeadInit.FRESH
+    distill_steps: int = 300  # init_heads=distill: optimiser steps fitting the policy head to the IL head
+    init_std: tuple[float, ...] = (0.5, 0.005)  # mean-concentration, il-mean: the spread κ starts with (a, κ)
+    value_warmup: int = 20  # iterations that train the value only (the policy waits for useful advantages)
+    critic: Critic = Critic.SEPARATE  # the value's encoder: shared with the policy, detached from it, or its own copy
+    train_agents: Agents = Agents.LOG
+    train_idm: IdmMode = IdmMode.WAYMAX
+    end_on_collision: bool = True
+    end_on_offroad: bool = True
+    end_on_arrival: bool = False
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    seed: int = 0
+    val_every: int = 10  # iterations between closed-loop validations (0: never)
+    val_split: str = "val"
+    val_limit: int | None = None
+    val_agents: Agents = Agents.LOG
+    val_idm: IdmMode = IdmMode.WAYMAX
+    val_protocol: Protocol = Protocol.FULL_EPISODE
+    checkpoint_every: int = 10  # iterations between checkpoints (and always at the end)
+
+    def __post_init__(self) -> None:
+        for name, parse in (("dynamics", Dynamics.parse), ("train_agents", Agents.parse),
+                            ("val_agents", Agents.parse), ("val_protocol", Protocol.parse)):  # fmt: skip
+            object.__setattr__(self, name, parse(getattr(self, name)))
+        for name, kind in (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode), ("critic", Critic)):
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                choices = ", ".join(k.value for k in kind)
+                raise InputError(
+                    f"unknown --{name.replace('_', '-')} {getattr(self, name)!r}; expected {choices}"
+                ) from None
+        if self.preset not in PRESETS:
+            raise InputError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
+        if self.dynamics is not Dynamics.BICYCLE:
+            raise InputError("PPO acts in the bicycle action space (SPEC §4); use --dynamics bicycle")
+        checks = (
+            (self.num_envs >= 1, "--num-envs must be >= 1"),
+            (self.rollout_steps >= 1, "--rollout-steps must be >= 1"),
+            (self.total_steps >= 1, "--total-steps must be >= 1"),
+            (
+                self.lr > 0 and min(self.value_lr or 1, self.spread_lr or 1) > 0,
+                "--lr, --value-lr, --spread-lr must be > 0",
+            ),
+            (self.epochs >= 1 and self.minibatch_size >= 1, "--epochs and --minibatch-size must be >= 1"),
+            (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "--gamma and --gae-lambda must be in [0, 1]"),
+            (self.clip > 0 and self.max_grad_norm > 0, "--clip and --max-grad-norm must be > 0"),
+            (self.beta_offset >= 0, "--beta-offset must be >= 0"),
+            (min(self.init_std, default=0) > 0 and self.distill_steps >= 0, "--init-std, --distill-steps must be > 0"),
+            (len(self.init_std) == self.dynamics.action_dim, "--init-std needs one number per action dimension"),
+            (
+                self.beta_param != "il-mean" or self.init_heads is HeadInit.FRESH,
+                "--beta-param il-mean is the IL head's own mean: there is nothing to distill (--init-heads fresh)",
+            ),
+            (self.beta_param in BETA_PARAMS, f"--beta-param must be one of {', '.join(BETA_PARAMS)}"),
+            (self.val_every >= 0 and self.checkpoint_every >= 1, "--val-every >= 0, --checkpoint-every >= 1"),
+        )
+        for ok, message in checks:
+            if not ok:
+                raise InputError(message)
+        object.__setattr__(self, "preset", Preset(self.preset))
+        object.__setattr__(self, "beta_param", BetaParam(self.beta_param))
+
+    @property
+    def iterations(self) -> int:
+        return math.ceil(self.total_steps / (self.num_envs * self.rollout_steps))
+
+    def sim_config(self):  # -> sim.config.SimConfig
+        """The training episodes' simulator configuration (imports the simulator: torch)."""
+        from sim.config import SimConfig
+        from sim.idm import IdmParams
+
+        return SimConfig(
+            dynamics=self.dynamics, agents=self.train_agents, idm=IdmParams.for_mode(self.train_idm),
+            reward=self.reward, end_on_arrival=self.end_on_arrival, end_on_collision=self.end_on_collision,
+            end_on_offroad=self.end_on_offroad,
+        )  # fmt: skip
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def preset_config(preset: str, **overrides) -> PPOConfig:
+    """PPOConfig from a preset's training scale, with the given (non-None) values on top."""
+    if preset not in PRESETS:
+        raise InputError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    return PPOConfig(preset=preset, **values)

@@ -1,0 +1,40 @@
+"""The training reward's weights and forms (no torch here: configurations and the CLI name them).
+The reward itself is computed in sim/env.py."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from sim.choices import ProgressForm
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """R = w_speed·R_speed + w_offroad·R_offroad + w_collision·R_collision + w_wrongway·R_wrongway.
+
+    R_speed = 1 − min(|v_log(t) − v(t)| / speed_scale, 1) ∈ [0, 1] (ecd's bounded form of the
+    paper's l1 speed difference: 1 when matching the logged speed, 0 beyond speed_scale m/s off;
+    0 where the log is invalid). The other terms are 0/1 per step.
+
+    Optional, not in the paper (w_progress = 0 turns it off): + w_progress·R_progress, a progress term
+    aligned with the full-episode arrival metric. With P(t) the maximum over the steps so far of the
+    full-episode progress, R_progress = f(P(t)) − f(P(t−1)) ≥ 0 until the first offroad or collision;
+    at that step, with progress_forfeit, R_progress = −f(P(t−1)) (the progress earned is forfeited,
+    as the arrival metric does), and 0 afterwards. An episode's progress return is therefore
+    f(P_max) − f(P(t₀)) without a failure and −f(P(t₀)) with one. progress_form `linear`:
+    f(p) = min(p, progress_cap); `levels`: f(p) = the fraction of AR[95:75]'s levels
+    τ ∈ {0.75, …, 0.95} with p > τ, so the return is the episode's AR[95:75] score (sparse).
+    """
+
+    w_speed: float = 1.0
+    w_offroad: float = -1.0
+    w_collision: float = -1.0
+    w_wrongway: float = -1.0
+    speed_scale: float = 5.0  # m/s
+    w_progress: float = 0.0
+    progress_cap: float = 0.95  # the arrival metric's top threshold: no reward for progress beyond it
+    progress_forfeit: bool = True
+    progress_form: ProgressForm = ProgressForm.LINEAR
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "progress_form", ProgressForm.parse(self.progress_form))
