@@ -29,6 +29,8 @@ from pipeline.util.choices import (
     Method,
     Mode,
     RecordFormat,
+    ReportMode,
+    Trainer,
 )
 from pipeline.util.defaults import (
     DEFAULT_COUNTS,
@@ -358,17 +360,33 @@ def eval_command(
     typer.echo(stage.report(rows, cfg.out_dir))
 
 
+RunsArg = Annotated[
+    list[Path],
+    typer.Argument(help="`ecd eval` output directories (robustness: RUN or RUN#PLANNER in (unshifted, shifted) pairs; "
+                   "sne-vs-random: one folder of runs)."),
+]  # fmt: skip
+ReportModeOpt = Annotated[
+    ReportMode,
+    typer.Option(help="compare (paired differences to a baseline), robustness (AR lost to Ego-Shifting, the first "
+                 "pair the baseline) or sne-vs-random (paired per K, agents and seed)."),
+]  # fmt: skip
+TrainerOpt = Annotated[Trainer, typer.Option(help="sne-vs-random: whose runs (eval-TRAINER-{sne,random}-...).")]
+
+
 @app.command()
 @user_errors
 def report(
-    runs: Annotated[list[Path], typer.Argument(help="`ecd eval` output directories.")],
-    baseline: Annotated[str | None, typer.Option(help="Planner (name or name-dynamics) compared with.")] = None,
-    out: Annotated[Path | None, typer.Option(help="Also write the table to OUT.md and OUT.csv.")] = None,
+    runs: RunsArg,
+    mode: ReportModeOpt = ReportMode.COMPARE,
+    baseline: Annotated[str | None, typer.Option(help="compare: planner (name or name-dynamics) to pair with.")] = None,
+    trainer: TrainerOpt = Trainer.PPO,
+    out: Annotated[Path | None, typer.Option(help="Also write OUT.md (and OUT.csv where the table has rows).")] = None,
 ) -> None:
-    """Merge evaluation runs into one table with paired differences to a baseline."""
+    """Merge evaluation runs into one table with paired differences: to a baseline, of the losses to Ego-Shifting,
+    or of SNE-sampled against random subsets (docs/evaluation.md)."""
     from pipeline import report as stage
 
-    typer.echo(stage.run(stage.ReportConfig(tuple(runs), baseline, out)))
+    typer.echo(stage.run(stage.ReportConfig(tuple(runs), mode, trainer, baseline, out)))
 
 
 @app.command()

@@ -21,11 +21,20 @@ this check, included) and are refused, in one line naming both directories and b
 when any two differ (unknown against a known capacity included). Re-running the same `ecd eval`
 into an older run's directory records it (every finished run is kept); a store without the
 record must be re-ingested.
+
+Two more paired tables (`--mode`, pipeline/episodes/paired.py), under the same capacity and protocol
+checks: `robustness`, each planner's loss of the primary metric from an unshifted to a shifted run
+(the arguments RUN or RUN#PLANNER in (unshifted, shifted) pairs, the first pair the baseline), and
+`sne-vs-random`, SNE-sampled against random subsets paired per (K, agents, seed) and over seeds (the
+one argument a directory of eval-{trainer}-{sne,random}-{K}-s{seed}-{agents} runs). `--out F` writes
+F.md, and F.csv where the table has rows.
 """
 
 from __future__ import annotations
 
 import json
+from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,8 +43,20 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
+from pipeline.episodes.paired import (
+    PlannerEpisodes,
+    SubsetKey,
+    one_protocol,
+    planner_episodes,
+    robustness_markdown,
+    robustness_rows,
+    subset_markdown,
+    subset_rows,
+    subset_run,
+)
 from pipeline.episodes.tables import estimate_fields, interval_note, summarize, table_protocol
 from pipeline.util.atomic import atomic_path
+from pipeline.util.choices import ReportMode, Trainer
 from pipeline.util.errors import InputError
 from pipeline.util.stats import paired_difference
 from sim.choices import Protocol
@@ -122,21 +143,41 @@ class Group:
         return f"{self.planner}-{self.dynamics}"
 
 
+def episodes_path(run_dir: Path) -> Path:
+    """run_dir/episodes.parquet, checked to exist (InputError: not an `ecd eval` output directory)."""
+    path = Path(run_dir) / "episodes.parquet"
+    if not path.is_file():
+        raise InputError(f"{run_dir}: not an ecd eval output directory (no episodes.parquet)")
+    return path
+
+
+def read_episodes(path: Path) -> pa.Table:
+    """The episodes table at `path` (InputError when it cannot be read)."""
+    try:
+        return pq.read_table(path)
+    except Exception as exc:
+        raise InputError(f"{path}: unreadable episodes table ({exc})") from None
+
+
+def check_one_capacity(run_dirs: Sequence[Path]) -> None:
+    """Refuse runs on stores of different roadgraph capacity: each is checked against the first."""
+    first: tuple[str, Capacity] | None = None
+    for d in run_dirs:
+        capacity = run_capacity(Path(d))
+        first = first or (str(d), capacity)
+        check_capacities(*first, str(d), capacity)
+
+
 def load_groups(run_dirs: list[Path]) -> list[Group]:
     groups: list[Group] = []
     first: tuple[str, Capacity] | None = None
     for d in run_dirs:
-        path = Path(d) / "episodes.parquet"
-        if not path.is_file():
-            raise InputError(f"{d}: not an ecd eval output directory (no episodes.parquet)")
+        path = episodes_path(d)
         capacity = run_capacity(Path(d))
         if first is None:
             first = (str(d), capacity)
         check_capacities(*first, str(d), capacity)
-        try:
-            table = pq.read_table(path)
-        except Exception as exc:
-            raise InputError(f"{path}: unreadable episodes table ({exc})") from None
+        table = read_episodes(path)
         keys = ("planner", "dynamics", "agents", "setting")
         protocol = table_protocol(table, path)
         if groups and protocol is not groups[0].protocol:
@@ -250,28 +291,107 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(rows: list[dict], out: Path) -> tuple[Path, Path]:
+def write_tables(out: Path, text: str, rows: list[dict]) -> list[Path]:
+    """OUT.md (the markdown `text`) and, when there are rows, OUT.csv (the rows), each written atomically;
+    returns the paths written."""
     md, csv = Path(out).with_suffix(".md"), Path(out).with_suffix(".csv")
     md.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(md) as tmp:
-        tmp.write_text(markdown(rows))
+        tmp.write_text(text)
+    if not rows:
+        return [md]
     with atomic_path(csv) as tmp:
         pacsv.write_csv(pa.Table.from_pylist(rows), tmp)
-    return md, csv
+    return [md, csv]
+
+
+def run_and_planner(spec: Path) -> tuple[Path, str | None]:
+    """The run directory and the planner (None: the run's only one) of RUN or RUN#PLANNER; an existing
+    directory is a RUN, '#' and all."""
+    if spec.is_dir():
+        return spec, None
+    run_dir, hash_, planner = str(spec).partition("#")
+    if hash_ and not planner:
+        raise InputError(f"{spec}: no planner after '#' (RUN#PLANNER)")
+    return Path(run_dir), planner or None
+
+
+def robustness_report(specs: Sequence[Path]) -> tuple[str, list[dict]]:
+    """The robustness table (markdown) and its rows, of RUN or RUN#PLANNER arguments in (unshifted, shifted)
+    pairs, the first pair the baseline (pipeline/episodes/paired.py)."""
+    if not specs or len(specs) % 2:
+        raise InputError(
+            f"--mode robustness takes runs in (unshifted, shifted) pairs, the first pair the baseline; got "
+            f"{len(specs)} run{'s' if len(specs) != 1 else ''}"
+        )
+    located = [run_and_planner(Path(spec)) for spec in specs]
+    paths = [episodes_path(run_dir) for run_dir, _ in located]
+    check_one_capacity([run_dir for run_dir, _ in located])
+    runs = [planner_episodes(read_episodes(path), str(spec), planner)
+            for spec, path, (_, planner) in zip(specs, paths, located, strict=True)]  # fmt: skip
+    rows = robustness_rows(list(zip(runs[::2], runs[1::2], strict=True)))
+    return robustness_markdown(rows), rows
+
+
+def find_subset_runs(directory: Path, trainer: Trainer) -> dict[SubsetKey, dict[str, Path]]:
+    """(K, agents, seed) -> method -> run directory of `trainer`'s runs in `directory` named
+    eval-TRAINER-METHOD-K-sSEED-AGENTS with an episodes table (InputError when there is none)."""
+    if not Path(directory).is_dir():
+        raise InputError(f"{directory}: not a directory (--mode sne-vs-random takes one directory of runs)")
+    found: dict[SubsetKey, dict[str, Path]] = defaultdict(dict)
+    for run_dir in sorted(Path(directory).iterdir()):
+        named = subset_run(run_dir.name, str(trainer))
+        if named is not None and (run_dir / "episodes.parquet").is_file():
+            key, method = named
+            found[key][method] = run_dir
+    if not found:
+        raise InputError(
+            f"{directory}: no `ecd eval` runs named eval-{trainer}-{{sne,random}}-K-sSEED-{{log,reactive}} "
+            "(with episodes.parquet)"
+        )
+    return dict(found)
+
+
+def subset_report(runs: Sequence[Path], trainer: Trainer) -> tuple[str, list[dict]]:
+    """The SNE-against-random table (markdown) and its rows of `trainer`'s runs in the one directory `runs`."""
+    if len(runs) != 1:
+        raise InputError(f"--mode sne-vs-random takes one directory of runs, got {len(runs)}")
+    found = find_subset_runs(runs[0], trainer)
+    check_one_capacity([run_dir for methods in found.values() for run_dir in methods.values()])
+    episodes: dict[SubsetKey, dict[str, PlannerEpisodes]] = {
+        key: {m: planner_episodes(read_episodes(episodes_path(d)), str(d), None) for m, d in methods.items()}
+        for key, methods in found.items()
+    }
+    protocol = one_protocol([run for methods in episodes.values() for run in methods.values()])
+    rows = subset_rows(episodes)
+    return subset_markdown(str(trainer), protocol, rows), rows
+
+
+def _compare_report(runs: Sequence[Path], baseline: str | None) -> tuple[str, list[dict]]:
+    """The comparison table (markdown) and its rows."""
+    rows = compare(load_groups(list(runs)), baseline)
+    return markdown(rows), rows
 
 
 @dataclass(frozen=True)
 class ReportConfig:
-    runs: tuple[Path, ...]  # `ecd eval` output directories
-    baseline: str | None = None  # planner (name or name-dynamics) compared with the others; default: the first
+    runs: tuple[Path, ...]  # `ecd eval` output directories (robustness: RUN or RUN#PLANNER; sne-vs-random: one folder)
+    mode: ReportMode  # which table (module docstring)
+    trainer: Trainer  # sne-vs-random: whose runs (eval-TRAINER-...)
+    baseline: str | None = None  # compare: planner (name or name-dynamics) compared with the others; default: first
     out: Path | None = None  # also write OUT.md and OUT.csv
 
 
 def run(cfg: ReportConfig) -> str:
-    """The comparison table (markdown), written to cfg.out too when given."""
-    rows = compare(load_groups(list(cfg.runs)), cfg.baseline)
-    text = markdown(rows)
+    """The table of cfg.mode (markdown), written to cfg.out too when given."""
+    if cfg.mode is not ReportMode.COMPARE and cfg.baseline is not None:
+        raise InputError(f"--baseline applies to --mode compare; under {cfg.mode} the first run (pair) is the baseline")
+    if cfg.mode is ReportMode.ROBUSTNESS:
+        text, rows = robustness_report(cfg.runs)
+    elif cfg.mode is ReportMode.SNE_VS_RANDOM:
+        text, rows = subset_report(cfg.runs, cfg.trainer)
+    else:
+        text, rows = _compare_report(cfg.runs, cfg.baseline)
     if cfg.out is not None:
-        md, csv = write_report(rows, cfg.out)
-        text += f"wrote {md} and {csv}\n"
+        text += "wrote " + " and ".join(str(p) for p in write_tables(cfg.out, text, rows)) + "\n"
     return text.rstrip("\n")

@@ -7,11 +7,13 @@ RUNS/eval-frac-K (2,500-3,000 steps) and RUNS/eval-frac-long-K (10,000 steps; th
 point is the main run, RUNS/eval-il-waypoints-log). K = scenarios in the subset, x = K / TOTAL;
 shaded: 95 % intervals. Prints the points as a markdown table. The runs' protocol decides the
 metrics (full-episode: AR[95:75], AR90, OR, CR, PR; end-at-arrival runs, RUNS/...-arrival: AR, OR,
-CR, PR); pass `arrival` as a fourth argument to plot those.
+CR, PR); pass `arrival` as a fourth argument to plot those. Reads each run's summary.json (the
+values) and summary.csv (whose columns M, M_low, M_high give the metrics in the protocol's order).
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import sys
 from pathlib import Path
@@ -19,29 +21,35 @@ from pathlib import Path
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from sim.protocol import metrics
-
 
 def _summary(run: Path) -> dict:
     return json.loads((run / "summary.json").read_text())["runs"][0]
 
 
-def _series(runs: Path, prefix: str, total: int, full: Path | None, tail: str) -> list[tuple[int, dict]]:
-    # RUNS/PREFIX-K[TAIL] with K all digits ("eval-frac-*" also matches "eval-frac-long-K")
+def _metric_names(run: Path) -> list[str]:
+    """The run's metrics in the order `ecd eval` writes them: the summary.csv columns M with M_low and M_high."""
+    with (run / "summary.csv").open(newline="") as f:
+        header = next(csv.reader(f))
+    return [c for c in header if f"{c}_low" in header and f"{c}_high" in header]
+
+
+def _series(runs: Path, prefix: str, total: int, full: Path | None, tail: str) -> list[tuple[int, Path]]:
+    """(K, run directory) of RUNS/PREFIX-K[TAIL], K all digits ("eval-frac-*" also matches "eval-frac-long-K"),
+    with `full` as the point K = TOTAL where there is none, sorted by K."""
     suffix = {d: d.name[len(prefix) + 1 : len(d.name) - len(tail)] for d in runs.glob(f"{prefix}-*{tail}")}
-    points = {int(k): _summary(d) for d, k in suffix.items() if k.isdigit()}
+    points = {int(k): d for d, k in suffix.items() if k.isdigit()}
     if full is not None and full.is_dir() and total not in points:
-        points[total] = _summary(full)
+        points[total] = full
     return sorted(points.items())
 
 
 def main(runs: Path, total: int, out: Path, tail: str = "") -> None:
-    series = {
+    folders = {
         "2,500-3,000 optimiser steps": _series(runs, "eval-frac", total, None, tail),
         "10,000 optimiser steps": _series(runs, "eval-frac-long", total, runs / f"eval-il-waypoints-log{tail}", tail),
     }
-    first = next(r for points in series.values() for _, r in points)
-    names = [m.name for m in metrics(first.get("protocol", "end-at-arrival"))]
+    names = _metric_names(next(d for points in folders.values() for _, d in points))
+    series = {label: [(k, _summary(d)) for k, d in points] for label, points in folders.items()}
     arrival = names[0]
     fig = Figure(figsize=(10, 3.6), constrained_layout=True)
     FigureCanvasAgg(fig)

@@ -54,8 +54,9 @@ report)  # the tables of docs/results.md (both protocols), the robustness compar
   done
   il=il-bicycle:il-bicycle  # the IL runs hold several planners: name IL-bicycle's
   for tail in "" -arrival; do
-    .venv/bin/python scripts/ppo_robustness.py "$R/eval-il-bicycle-reactive$tail#$il" "$R/shift-heavy$tail#$il" \
-        $(for s in $SEEDS; do echo $P/eval-ppo-s$s-reactive$tail $P/shift-ppo-s$s-heavy$tail; done) > $P/robustness$tail.md
+    # shellcheck disable=SC2046
+    $ECD report --mode robustness "$R/eval-il-bicycle-reactive$tail#$il" "$R/shift-heavy$tail#$il" \
+        $(for s in $SEEDS; do echo $P/eval-ppo-s$s-reactive$tail $P/shift-ppo-s$s-heavy$tail; done) --out $P/robustness$tail
   done
   .venv/bin/python scripts/plot_ppo.py $P/ppo-s* --out docs/img/ppo_curves.png ;;
 why)  # why PPO does not beat IL here (docs/results.md): the deterministic policies on their own K = 400 training

@@ -13,6 +13,9 @@ method with:
   family and manoeuvre shares (0 = the same make-up), in percentage points;
 - rarest: how many of the pool's rarest manoeuvre the subset holds, against the count proportional
   to its share.
+
+Reads the `ecd embed` output directly (docs/sampling.md): manifest.json lists the Parquet shards,
+whose columns are scenario_id, vector (fixed-size float32 list), family and intention.
 """
 
 from __future__ import annotations
@@ -21,14 +24,36 @@ import argparse
 import json
 import re
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.store.embeddings import read_embeddings
-
 _MANIFEST = re.compile(r"^(?P<method>sne|random)-(?P<k>\d+)-s(?P<seed>\d+)\.json$")
+
+
+@dataclass(frozen=True)
+class Embeddings:
+    ids: list[str]
+    vectors: np.ndarray  # (N, dims) float32
+    family: list[str | None]
+    intention: list[str]
+
+
+def read_embeddings(path: Path) -> Embeddings:
+    """Every scenario's latent, family and intention class from an `ecd embed` directory's shards."""
+    manifest = path / "manifest.json"
+    if not manifest.is_file():
+        raise SystemExit(f"{path}: no embeddings (manifest.json missing; run `ecd embed`)")
+    table = pa.concat_tables([pq.read_table(path / name) for name in json.loads(manifest.read_text())["shards"]])
+    vectors = table.column("vector").combine_chunks().values.to_numpy().reshape(table.num_rows, -1)
+    ids = table.column("scenario_id").to_pylist()
+    if not np.isfinite(vectors).all():
+        raise SystemExit(f"{path}: non-finite latents")
+    return Embeddings(ids, vectors.astype(np.float32), table.column("family").to_pylist(),
+                      table.column("intention").to_pylist())  # fmt: skip
 
 
 def nearest_gap(points: np.ndarray, chosen: np.ndarray, chunk: int = 2048) -> np.ndarray:

@@ -69,7 +69,7 @@ report)  # every run against IL-bicycle (both settings), then SNE against random
     $ECD report $R/eval-il-bicycle-$a $(ls -d $P/eval-*-$a 2>/dev/null) --baseline il-bicycle:il-bicycle \
         --out $P/report-$a
   done
-  for t in ppo il; do .venv/bin/python scripts/sne_table.py $P --trainer $t > $P/sne-vs-random-$t.md; done
+  for t in ppo il; do $ECD report --mode sne-vs-random $P --trainer $t --out $P/sne-vs-random-$t; done
   for m in axis yaw both; do  # the shift step's runs: AR lost to each shift, PPO against IL-bicycle, paired
     [ -f $P/shift-il-bicycle-$m/summary.json ] || continue
     args="$R/eval-il-bicycle-reactive $P/shift-il-bicycle-$m"
@@ -77,6 +77,6 @@ report)  # every run against IL-bicycle (both settings), then SNE against random
       [ -f $P/shift-$r-$m/summary.json ] && args="$args $e $P/shift-$r-$m"
     done
     # shellcheck disable=SC2086
-    .venv/bin/python scripts/ppo_robustness.py $args > $P/robustness-$m.md
+    $ECD report --mode robustness $args --out $P/robustness-$m
   done ;;
 esac; done
