@@ -801,17 +801,12 @@ def reproduce(
 ) -> None:
     """The paper's experiments as one resumable plan: IL, the data-fraction ablation, PPO on SNE and random
     subsets, evaluations, the Ego-Shifting sweep, reports."""
-    import shutil
-    import sys
-
     from pipeline.workflows import reproduce as stage
 
     cfg = stage.ReproduceConfig(store, out, preset, gpus, resolve_device(device), limit, seed,
                                 tuple(int_list(ks, "--ks")), tuple(float_list(fractions, "--fractions")))  # fmt: skip
     if dry_run:
-        steps, notes = stage.plan(cfg)
-        ecd = shutil.which("ecd") or str(Path(sys.executable).with_name("ecd"))
-        typer.echo(stage.describe(steps, notes, cfg, ecd))
+        typer.echo(stage.describe(cfg))
         return
     outcome = stage.execute(cfg, lambda line: typer.echo(line, err=True))
     typer.echo(f"{cfg.out}: {len(outcome.ran)} steps run, {len(outcome.skipped)} skipped")

@@ -15,7 +15,7 @@ mkdir -p $R
 # the training recipe (tiny preset, batch 128, lr 5e-4 with cosine decay); a finished run is skipped
 train() {  # train OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
   local out=$1 d=$2 epochs=$3 val=$4; shift 4
-  [ -f $R/$out/summary.json ] || $ECD train --policy il --dynamics $d --store $S --preset tiny --batch-size 128 \
+  [ -f $R/$out/summary.json ] || $ECD train il --dynamics $d --store $S --preset tiny --batch-size 128 \
       --lr 5e-4 --lr-schedule cosine --epochs $epochs --val-every $val --out $R/$out --device cpu "$@"
 }
 # one evaluation under both protocols

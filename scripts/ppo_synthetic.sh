@@ -20,7 +20,7 @@ train() {  # train OUT SEED [extra train options...]
   local out=$1 seed=$2; shift 2
   [ -f $P/$out/summary.json ] && grep -q '"stopped_early": false' $P/$out/summary.json && return 0
   local resume=; [ -f $P/$out/config.json ] && resume=--resume  # (none saved yet: starts over)
-  $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$out \
+  $ECD train ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$out \
       --seed $seed --total-steps 2000000 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu \
       ${STOP:+--stop-after-iterations $STOP} $resume "$@"
 }
@@ -70,7 +70,7 @@ why)  # why PPO does not beat IL here (docs/results.md): the deterministic polic
     [ -f $P/$pilot/summary.json ] && grep -q '"stopped_early": false' $P/$pilot/summary.json && continue
     resume=; [ -f $P/$pilot/config.json ] && resume=--resume  # (none saved yet: starts over)
     # shellcheck disable=SC2086
-    $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$pilot \
+    $ECD train ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$pilot \
         --seed 0 --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts
   done <<'LIST'
 w-prog50 --progress-weight 50
@@ -89,7 +89,7 @@ ablation)  # each option the paper leaves open, one at a time against ecd's defa
     [ -f $P/$ab/summary.json ] && grep -q '"stopped_early": false' $P/$ab/summary.json && continue
     resume=; [ -f $P/$ab/config.json ] && resume=--resume  # (none saved yet: starts over)
     # shellcheck disable=SC2086
-    $ECD train --policy ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$ab \
+    $ECD train ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$ab \
         --total-steps 307200 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts
   done <<'LIST'
 paper --beta-param alpha-beta --critic shared --lr 3e-4 --value-lr 3e-4 --ent-coef 1 --value-coef 0.01 --value-warmup 0

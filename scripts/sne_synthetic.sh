@@ -35,7 +35,7 @@ ppo)  # PPO-bicycle from IL-bicycle on each subset, ecd's defaults, the same bud
     out=$P/ppo-$m-$k-s$s
     [ -f $out/summary.json ] && grep -q '"stopped_early": false' $out/summary.json && continue
     resume=; [ -f $out/config.json ] && resume=--resume  # (none saved yet: starts over)
-    $ECD train --policy ppo --store $S --subset $P/$m-$k-s$s.json --init $R/il-bicycle/checkpoint --out $out \
+    $ECD train ppo --store $S --subset $P/$m-$k-s$s.json --init $R/il-bicycle/checkpoint --out $out \
         --seed $s --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume
   done; done; done ;;
 il)  # the cheaper question: IL-bicycle trained on each subset alone, the IL issue's recipe (tiny, batch 128,
@@ -45,7 +45,7 @@ il)  # the cheaper question: IL-bicycle trained on each subset alone, the IL iss
     out=$P/il-$m-$k-s$s
     [ -f $out/summary.json ] && grep -q '"stopped_early": false' $out/summary.json && continue
     resume=; [ -f $out/checkpoint/trainer.pt ] && resume=--resume
-    $ECD train --policy il --dynamics bicycle --store $S --subset $P/$m-$k-s$s.json --seed $s --out $out \
+    $ECD train il --dynamics bicycle --store $S --subset $P/$m-$k-s$s.json --seed $s --out $out \
         --preset tiny --batch-size 128 --lr 5e-4 --lr-schedule cosine --epochs $((IL_STEPS * 16 / 10 / k)) --val-every 0 \
         --max-minutes $MAX_MINUTES --device cpu $resume
   done; done; done ;;

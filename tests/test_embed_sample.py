@@ -151,7 +151,6 @@ def test_sample_sne_writes_manifest_map_picture_and_spread(procedural_store, il_
     _ok(
         [
             "train",
-            "--policy",
             "il",
             "--store",
             str(procedural_store),

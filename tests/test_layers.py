@@ -20,8 +20,8 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 LAYER = {"sim": 0, "model": 1, "pipeline": 2, "cli": 3}
 PIPELINE_ROLE = {
-    "util": 0, "womd": 1, "store": 2, "synth": 3, "viz": 3, "episodes": 4, "tokens": 4, "training": 4, "stage": 5, "workflows": 6,
-    "bench": 6,
+    "util": 0, "womd": 1, "store": 2, "synth": 3, "viz": 3, "episodes": 4, "tokens": 4, "training": 4, "stage": 5,
+    "workflows": 6, "bench": 6,
 }  # fmt: skip
 
 

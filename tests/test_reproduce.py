@@ -30,7 +30,8 @@ def test_plan_covers_the_papers_experiments_and_caps_k(procedural_store, tmp_pat
     ]  # fmt: skip
     assert any("K = 100 > 12" in n for n in notes)
     by = {s.name: s for s in steps}
-    assert "--subset" in by["frac-0.5"].argv and by["subset-frac-0.5"].argv[4] == "6"  # half of 12
+    assert "--subset" in by["frac-0.5"].argv and by["subset-frac-0.5"].configs[0].k == 6  # half of 12
+    assert by["frac-0.5"].argv[:2] == ("train", "il") and by["ppo-sne-4"].argv[:2] == ("train", "ppo")
     assert by["subset-sne-4"].argv[-2:] == ("--embeddings", str(tmp_path / "r" / "emb-train"))
     ev = by["eval-reactive"].argv
     planners = ev[ev.index("--planner") + 1].split(",")
@@ -76,3 +77,44 @@ def test_a_limited_run_completes_and_a_rerun_skips_everything(procedural_store, 
     assert summary["stopped_early"] is False
     res = runner.invoke(app, args)
     assert res.exit_code == 0 and f"0 steps run, {len(steps)} skipped" in res.output
+
+
+class _Captured(Exception):
+    """Raised by a stubbed stage: the CLI built these configuration objects from a step's argv."""
+
+    def __init__(self, *configs) -> None:
+        super().__init__()
+        self.configs = configs
+
+
+@pytest.mark.parametrize("limit", [None, 8])
+def test_every_step_command_builds_the_steps_own_configs(procedural_store, tmp_path, monkeypatch, limit):
+    """The plan is made of stage configurations; each step's command line, parsed by the real CLI,
+    must give back exactly those objects (so no option is lost or mistyped on the way)."""
+    from pipeline import embed, evaluate, report, sample, train_il, train_ppo
+
+    def stub(*args, **kwargs):
+        raise _Captured(*[a for a in args if hasattr(a, "__dataclass_fields__")])
+
+    for stage in (embed, evaluate, report, sample, train_il, train_ppo):
+        monkeypatch.setattr(stage, "run", stub)
+    cfg = ReproduceConfig(procedural_store, tmp_path / "r", preset="tiny", ks=(4,), fractions=(0.5,), limit=limit)
+    steps, _ = plan(cfg)
+    assert len(steps) >= 13
+    for step in steps:
+        res = runner.invoke(app, list(step.argv))
+        assert isinstance(res.exception, _Captured), (step.name, res.output)
+        assert res.exception.configs == step.configs, step.name
+
+
+def test_the_cost_model_takes_the_nearest_measured_rate_and_knows_what_it_never_measured():
+    from pipeline.workflows import costs
+
+    at_64 = costs.ppo_seconds("tiny", "cpu", 37_000, envs=64)
+    assert at_64 == pytest.approx(costs.PPO_OVERHEAD_S + 100.0)  # 370 env-steps/s at 64 envs
+    assert costs.ppo_seconds("tiny", "cpu", 57_000, envs=1000) == pytest.approx(costs.PPO_OVERHEAD_S + 100.0)
+    assert costs.il_seconds("tiny", "cpu", 53, epochs=5, processes=2) == pytest.approx(
+        costs.IL_OVERHEAD_S + 53 * 80 * 5 / (1_060 * 2)
+    )
+    assert costs.il_seconds("paper", "cuda", 100, epochs=1) is None and costs.fmt_duration(None) == "no measured rate"
+    assert costs.fmt_duration(3 * 86400) == "3.0 days" and costs.fmt_duration(90) == "90 s"

@@ -181,9 +181,9 @@ def test_bad_input(synth_store, tokens, tmp_path):
     for args, msg in (
         (["--dynamics", "delta", "--tokens", str(tokens)], "carry bicycle actions"),
         (["--no-ego-token"], "delta only"),
-        (["--policy", "ppo"], "needs --init"),
+        (["--policy", "ppo"], "No such option: --batch-size"),  # the alias of `ecd train ppo`: IL's options refused
         (["--dynamics", "waypoints"], "Invalid value"),
-        (["--preset", "huge"], "unknown preset"),
+        (["--preset", "huge"], "Invalid value for '--preset'"),
         (["--weights", "1,2,3"], "needs 2 numbers"),
         (["--tokens", str(tmp_path / "none"), "--subset", str(tmp_path / "missing.json")], "not found"),
     ):

@@ -146,7 +146,7 @@ def run_size(cfg: BenchScaleConfig, size: int, files: list[Path]) -> list[dict]:
                        lambda: {"rows": json.loads((tokens / "manifest.json").read_text())["total_rows"],
                                 "token_bytes": _bytes(tokens)}, tokens))  # fmt: skip
     rows.append(_stage(cfg, size, "il-epoch-stream", [
-        "train", "--policy", "il", "--store", str(store), "--split", "train", "--tokens", str(tokens), "--out",
+        "train", "il", "--store", str(store), "--split", "train", "--tokens", str(tokens), "--out",
         str(run), "--preset", cfg.preset, "--epochs", "1", "--batch-size", str(cfg.batch_size), "--data", "stream",
         "--val-every", "0", "--device", "cpu"],
         lambda: {"steps": json.loads((run / "summary.json").read_text())["steps"]}, run))  # fmt: skip

@@ -6,11 +6,11 @@ one resumes through the stage's own resume):
 
     data          ecd synth: WOMD-format TFRecords (the embedded default data's generator)
     store         ecd ingest: both splits into OUT/store
-    il-bicycle    ecd train --policy il --dynamics bicycle, `tiny`
-    il-waypoints  ecd train --policy il --dynamics delta (the paper's waypoints), `tiny`
+    il-bicycle    ecd train il --dynamics bicycle, `tiny`
+    il-waypoints  ecd train il --dynamics delta (the paper's waypoints), `tiny`
     embed         ecd embed: il-bicycle's latents of the training split
     sample        ecd sample --method sne --k K
-    ppo           ecd train --policy ppo from il-bicycle on the K scenarios
+    ppo           ecd train ppo from il-bicycle on the K scenarios
     eval          ecd eval: expert, IDM, both IL planners and PPO with log replay and reactive
                   agents; the learned planners again under the LIGHT and HEAVY Ego-Shift
     render        one success and one failure of the PPO planner (reactive agents)
@@ -32,6 +32,7 @@ from pathlib import Path
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.errors import InputError
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.workflows import costs
 from sim.choices import Agents, Dynamics, ShiftMode
 
 REFERENCE_MINUTES = 20.0  # the budget the sizes below are calibrated for (2-core CPU, docs/quickstart.md)
@@ -91,15 +92,16 @@ class Stage:
 
 
 def _estimates(s: QuickScale) -> dict[str, float]:
-    """Seconds per stage on the reference 2-core CPU: rates measured by a whole `make run` on a
-    fresh clone (2026-12-17, docs/quickstart.md); IL includes its closed-loop validations."""
-    il_steps = s.il_epochs * s.train * 80 / 128
+    """Seconds per stage on the reference 2-core CPU (pipeline/workflows/costs.py, the model `ecd
+    reproduce` uses too): the quickstart's sizes at its rates, measured by a whole `make run`."""
+    il = costs.il_seconds("tiny", "cpu", s.train, s.il_epochs)  # either action space
     evaluations = s.val * (5 * 2 + 3 * 2)  # 5 planners x 2 agent settings + 3 learned x 2 shifts
-    il = 10 + il_steps / 8.3  # either action space
     return {
-        "data": (s.train + s.val) / 8.9, "store": (s.train + s.val) / 40.0, "il-bicycle": il,
-        "il-waypoints": il, "embed": 1 + s.train / 500.0, "sample": 10.0,
-        "ppo": 20 + s.ppo_steps / 370.0, "eval": evaluations / 18.5, "render": 5.0, "report": 1.0,
+        "data": costs.synth_seconds(s.train + s.val), "store": costs.ingest_seconds(s.train + s.val),
+        "il-bicycle": il, "il-waypoints": il, "embed": costs.embed_seconds("tiny", "cpu", s.train),
+        "sample": costs.sample_seconds("sne", s.train),
+        "ppo": costs.ppo_seconds("tiny", "cpu", s.ppo_steps, s.ppo_envs),
+        "eval": costs.eval_seconds("tiny", "cpu", evaluations), "render": 5.0, "report": 1.0,
     }  # fmt: skip
 
 

@@ -11,10 +11,13 @@ The plan (for a store with N training scenarios):
     sweep                          the Ego-Shifting grid (reactive agents) for IL and the largest SNE PPO
     report                         one comparison table per agent setting
 
-Each step is one `ecd` command (training under `torchrun` with --gpus > 1), run in a subprocess
+Each step is built as the configuration objects its stage runs on (the same classes the quickstart
+hands to the stages in process: ILConfig, PPOConfig, EmbedConfig, SampleConfig, EvalConfig,
+ReportConfig) and run as the `ecd` command that builds exactly those objects
+(pipeline/workflows/commands.py; training under `torchrun` with --gpus > 1), in a subprocess
 with its output in OUT/logs/STEP.log; a step whose result exists is skipped, a training step
 interrupted earlier resumes (`--resume`). `--dry-run` prints the plan with each step's estimated
-compute from the rates measured in docs/benchmarks.md; `--limit L` shrinks every step (L
+compute from the cost model the quickstart uses too (pipeline/workflows/costs.py); `--limit L` shrinks every step (L
 training scenarios, L validation scenarios, one epoch, short PPO, the sweep grid's four corners)
 for a trial of the whole plan.
 """
@@ -22,24 +25,28 @@ for a trial of the whole plan.
 from __future__ import annotations
 
 import shlex
-import shutil
 import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pipeline.embed import EmbedConfig
+from pipeline.evaluate import EvalConfig
+from pipeline.report import ReportConfig
+from pipeline.sample import SampleConfig
+from pipeline.store.loader import ScenarioStore
+from pipeline.training.il_config import ILConfig, RunControl
+from pipeline.training.ppo_config import PPOControl, preset_config
 from pipeline.util.atomic import write_json_atomic
+from pipeline.util.choices import Method, ReportMode, Trainer
 from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
 from pipeline.util.errors import InputError
+from pipeline.workflows import costs
+from pipeline.workflows.commands import ecd_executable, options
+from sim.choices import Agents, Dynamics
 
-SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps) per training scenario
-# Rates of the reference machine (docs/benchmarks.md): (preset, device) -> per second
-IL_SAMPLES_PER_S = {("tiny", "cpu"): 1_700, ("paper", "cpu"): 40}
-PPO_STEPS_PER_S = {("tiny", "cpu"): 550, ("paper", "cpu"): 19}  # paper: the --limit trial (64 envs), docs/quickstart.md
-EVAL_EPISODES_PER_S = {"cpu": 10}
-EMBED_PER_S = {("tiny", "cpu"): 470, ("paper", "cpu"): 190}  # ecd bench sample
-PPO_TOTAL_STEPS = {"tiny": 2_000_000, "paper": 16_000_000}  # the presets' budgets (model/network.py PRESETS)
+TRIAL_PPO_ENVS, TRIAL_PPO_ITERATIONS = 64, 4  # --limit: PPO of 4 iterations of 64 envs
+SNE_POOL = 20_000  # `ecd sample --method sne`'s default pool: min(N, 20,000)
 
 
 @dataclass(frozen=True)
@@ -50,6 +57,7 @@ class Step:
     estimate_s: float | None  # None: no measured rate for this preset and device
     distributed: bool = False  # a training step (torchrun when --gpus > 1)
     resume_marker: Path | None = None  # exists when an interrupted run can be resumed
+    configs: tuple = ()  # the configuration objects the command builds (in the order of its options)
 
 
 @dataclass(frozen=True)
@@ -76,97 +84,75 @@ class ReproduceConfig:
             raise InputError(f"--fractions must lie in (0, 1), got {bad[0]}")
 
 
-def _split_size(store: Path, split: str) -> int:
-    from pipeline.store.loader import ScenarioStore
+class _Planner:
+    """The steps of one plan, each built from its stage's configuration objects."""
 
-    return len(ScenarioStore(store).ids(split))
+    def __init__(self, cfg: ReproduceConfig, n_train: int, n_val: int) -> None:
+        self.cfg, self.o = cfg, cfg.out
+        self.trial = cfg.limit is not None
+        self.n = min(n_train, cfg.limit) if self.trial else n_train
+        self.n_train = n_train
+        self.n_eval = min(n_val, cfg.limit) if self.trial else n_val
+        self.val_limit = self.n_eval if self.trial else None  # a trial validates on its own scenarios only
+
+    def sample(self, name: str, method: Method, k: int, subset: Path, embeddings: Path | None = None) -> Step:
+        c = self.cfg
+        sc = SampleConfig(c.store, subset, method, k, seed=c.seed, embeddings=embeddings)
+        argv = ("sample", *options(sc, SampleConfig(c.store, subset), ("method", "k", "seed", "store", "out")))
+        pool = min(self.n_train, SNE_POOL)
+        return Step(name, argv, subset, costs.sample_seconds(method, pool), configs=(sc,))
+
+    def il(self, name: str, dynamics: Dynamics, subset: Path | None, scenarios: int) -> Step:
+        c, run = self.cfg, self.o / name
+        il = ILConfig(dynamics=dynamics, preset=c.preset, epochs=1 if self.trial else ILConfig.epochs, seed=c.seed,
+                      val_limit=self.val_limit)  # fmt: skip
+        control = RunControl(c.store, run, subset=subset, device=c.device)
+        argv = ("train", "il", *options(il, ILConfig(), ("dynamics", "preset", "seed")),
+                *options(control, RunControl(c.store, run), ("store", "out", "device")))  # fmt: skip
+        est = costs.il_seconds(c.preset, c.device, scenarios, il.epochs, c.gpus)
+        return Step(name, argv, run / "summary.json", est, True, run / "checkpoint" / "trainer.pt", (il, control))
+
+    def embed(self, name: str, checkpoint: Path, out: Path) -> Step:
+        c = self.cfg
+        e = EmbedConfig(c.store, checkpoint, out, "train", device=c.device)
+        always = ("checkpoint", "store", "out", "split", "device")
+        argv = ("embed", *options(e, EmbedConfig(c.store, checkpoint, out), always))
+        est = costs.embed_seconds(c.preset, c.device, self.n_train)
+        return Step(name, argv, out / "manifest.json", est, configs=(e,))
+
+    def ppo(self, name: str, init: Path, subset: Path) -> Step:
+        c, run = self.cfg, self.o / name
+        trial = {"num_envs": TRIAL_PPO_ENVS, "val_limit": self.val_limit} if self.trial else {}
+        base = preset_config(c.preset)
+        total = TRIAL_PPO_ITERATIONS * TRIAL_PPO_ENVS * base.rollout_steps if self.trial else base.total_steps
+        ppo = preset_config(c.preset, total_steps=total, seed=c.seed, **trial)
+        control = PPOControl(c.store, run, init, subset, device=c.device)
+        argv = ("train", "ppo", *options(ppo, base, ("preset", "total_steps", "seed")),
+                *options(control, PPOControl(c.store, run, init), ("store", "out", "init", "device")))  # fmt: skip
+        est = costs.ppo_seconds(c.preset, c.device, ppo.total_steps, ppo.num_envs, c.gpus)
+        return Step(name, argv, run / "summary.json", est, True, run / "config.json", (ppo, control))
+
+    def eval(self, name: str, planners: list[str], agents: Agents, sweep: bool = False) -> Step:
+        c, out = self.cfg, self.o / name
+        xy, yaw = DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
+        if sweep and self.trial:  # the paper's grid (5 max yaws x 6 max xy); a trial takes only its corners
+            xy, yaw = (min(xy), max(xy)), (min(yaw), max(yaw))
+        e = EvalConfig(c.store, out, "val", tuple(planners), agents=agents, sweep=sweep, sweep_xy=xy, sweep_yaw=yaw,
+                       limit=c.limit, device=c.device)  # fmt: skip
+        always = ("store", "out", "split", "planners", "agents", "device")
+        argv = ("eval", *options(e, EvalConfig(c.store, out), always))
+        episodes = self.n_eval * len(planners) * (len(xy) * len(yaw) if sweep else 1)
+        return Step(name, argv, out / "summary.json", costs.eval_seconds(c.preset, c.device, episodes), configs=(e,))
+
+    def report(self, name: str, runs: tuple[Path, ...], baseline: str, out: Path) -> Step:
+        r = ReportConfig(runs, ReportMode.COMPARE, Trainer.PPO, baseline=baseline, out=out)
+        base = ReportConfig(runs, ReportMode.COMPARE, Trainer.PPO)  # the CLI's defaults
+        argv = ("report", *map(str, runs), *options(r, base, ("baseline", "out")))
+        return Step(name, argv, out.with_suffix(".md"), 1.0, configs=(r,))
 
 
-def _rate(table: dict, key) -> float | None:
-    return table.get(key)
-
-
-def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
-    """The steps in order, and notes on what the plan changed (K beyond the data, the limit)."""
-    cfg.validate()
-    n_train, n_val = _split_size(cfg.store, "train"), _split_size(cfg.store, "val")
-    notes: list[str] = []
-    o, dev, p = cfg.out, cfg.device, cfg.preset
-    store = ("--store", str(cfg.store), "--device", dev)
-    il_rate = _rate(IL_SAMPLES_PER_S, (p, dev))
-    ppo_rate = _rate(PPO_STEPS_PER_S, (p, dev))
-    eval_rate = _rate(EVAL_EPISODES_PER_S, dev)
-    scale = cfg.gpus
-
-    def sample_step(name: str, method: str, k: int, subset: Path, est: float, emb: Path | None = None) -> Step:
-        argv = ("sample", "--method", method, "--k", str(k), "--seed", str(cfg.seed), "--store", str(cfg.store),
-                "--out", str(subset))  # fmt: skip
-        return Step(name, argv + (("--embeddings", str(emb)) if method == "sne" else ()), subset, est)
-
-    steps: list[Step] = []
-    train_subset: tuple[str, ...] = ()
-    n = n_train
-    if cfg.limit is not None:
-        n = min(n_train, cfg.limit)
-        subset = o / "subsets" / f"limit-{n}.json"
-        steps.append(sample_step(f"subset-limit-{n}", "random", n, subset, 1.0))
-        train_subset = ("--subset", str(subset))
-        notes.append(
-            f"--limit {cfg.limit}: {n} training and {min(n_val, cfg.limit)} validation scenarios, one IL "
-            "epoch, PPO of 4 iterations, the sweep grid's corners"
-        )
-    # a trial: one IL epoch, validated on the trial's validation scenarios only
-    epochs = ("--epochs", "1", "--val-limit", str(min(n_val, cfg.limit))) if cfg.limit is not None else ()
-    il_epochs = 1 if cfg.limit is not None else 5
-
-    def il_step(name: str, dynamics: str, extra: tuple[str, ...], scenarios: int) -> Step:
-        run = o / name
-        samples = scenarios * SAMPLES_PER_SCENARIO * il_epochs
-        est = samples / (il_rate * scale) if il_rate else None
-        argv = (
-            "train",
-            "--policy",
-            "il",
-            "--dynamics",
-            dynamics,
-            "--preset",
-            p,
-            "--seed",
-            str(cfg.seed),
-            *store,
-            *extra,
-            *epochs,
-            "--out",
-            str(run),
-        )
-        return Step(name, argv, run / "summary.json", est, True, run / "checkpoint" / "trainer.pt")
-
-    steps.append(il_step("il-bicycle", "bicycle", train_subset, n))
-    steps.append(il_step("il-waypoints", "delta", train_subset, n))
-    for f in cfg.fractions:
-        k = max(1, round(f * n))
-        subset = o / "subsets" / f"frac-{f:g}.json"
-        steps.append(sample_step(f"subset-frac-{f:g}", "random", k, subset, 1.0))
-        steps.append(il_step(f"frac-{f:g}", "delta", ("--subset", str(subset)), k))
-    emb = o / "emb-train"
-    embed_rate = _rate(EMBED_PER_S, (p, dev))
-    steps.append(
-        Step(
-            "embed",
-            (
-                "embed",
-                "--checkpoint",
-                str(o / "il-bicycle" / "checkpoint"),
-                *store,
-                "--split",
-                "train",
-                "--out",
-                str(emb),
-            ),
-            emb / "manifest.json",
-            n_train / embed_rate if embed_rate else None,
-        )
-    )
+def _ks(cfg: ReproduceConfig, n: int, notes: list[str]) -> list[int]:
+    """The plan's K values: each capped at the training scenarios, duplicates dropped."""
     ks = []
     for k in cfg.ks:
         k_eff = min(k, n)
@@ -174,131 +160,51 @@ def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
             notes.append(f"K = {k} > {n} training scenarios: K = {k_eff}")
         if k_eff not in ks:
             ks.append(k_eff)
-    total = PPO_TOTAL_STEPS.get(p, PPO_TOTAL_STEPS["tiny"])
-    ppo_extra: tuple[str, ...] = ()
-    if cfg.limit is not None:
-        total = 4 * 64 * 20
-        ppo_extra = ("--num-envs", "64", "--val-limit", str(min(n_val, cfg.limit)))
+    return ks
+
+
+def plan(cfg: ReproduceConfig) -> tuple[list[Step], list[str]]:
+    """The steps in order, and notes on what the plan changed (K beyond the data, the limit)."""
+    cfg.validate()
+    reader = ScenarioStore(cfg.store)
+    p = _Planner(cfg, len(reader.ids("train")), len(reader.ids("val")))
+    o, notes, steps = cfg.out, [], []
+    train_subset = None
+    if p.trial:
+        train_subset = o / "subsets" / f"limit-{p.n}.json"
+        steps.append(p.sample(f"subset-limit-{p.n}", Method.RANDOM, p.n, train_subset))
+        notes.append(f"--limit {cfg.limit}: {p.n} training and {p.n_eval} validation scenarios, one IL epoch, PPO of "
+                     f"{TRIAL_PPO_ITERATIONS} iterations, the sweep grid's corners")  # fmt: skip
+    steps.append(p.il("il-bicycle", Dynamics.BICYCLE, train_subset, p.n))
+    steps.append(p.il("il-waypoints", Dynamics.DELTA, train_subset, p.n))
+    for f in cfg.fractions:  # the data-fraction ablation
+        k = max(1, round(f * p.n))
+        subset = o / "subsets" / f"frac-{f:g}.json"
+        steps.append(p.sample(f"subset-frac-{f:g}", Method.RANDOM, k, subset))
+        steps.append(p.il(f"frac-{f:g}", Dynamics.DELTA, subset, k))
+    emb, init = o / "emb-train", o / "il-bicycle" / "checkpoint"
+    steps.append(p.embed("embed", init, emb))
+    ks = _ks(cfg, p.n, notes)
     ppo_runs = []
     for k in ks:
-        for method in ("sne", "random"):
+        for method in (Method.SNE, Method.RANDOM):
             subset = o / "subsets" / f"{method}-{k}.json"
-            steps.append(sample_step(f"subset-{method}-{k}", method, k, subset, 30.0 + k / 20, emb))
-            run = o / f"ppo-{method}-{k}"
-            ppo_runs.append(run)
-            est = total / (ppo_rate * scale) if ppo_rate else None
-            steps.append(
-                Step(
-                    f"ppo-{method}-{k}",
-                    (
-                        "train",
-                        "--policy",
-                        "ppo",
-                        "--preset",
-                        p,
-                        "--init",
-                        str(o / "il-bicycle" / "checkpoint"),
-                        "--subset",
-                        str(subset),
-                        "--total-steps",
-                        str(total),
-                        "--seed",
-                        str(cfg.seed),
-                        *store,
-                        *ppo_extra,
-                        "--out",
-                        str(run),
-                    ),
-                    run / "summary.json",
-                    est,
-                    True,
-                    run / "config.json",
-                )
-            )
-    planners = [
-        "idm",
-        *(str(o / r / "checkpoint") for r in ("il-bicycle", "il-waypoints")),
-        *(str(r / "checkpoint") for r in ppo_runs),
-    ]
-    n_eval = min(n_val, cfg.limit) if cfg.limit is not None else n_val
-    lim = ("--limit", str(cfg.limit)) if cfg.limit is not None else ()
-    for agents in ("log", "reactive"):
-        run = o / f"eval-{agents}"
-        est = n_eval * len(planners) / eval_rate if eval_rate else None
-        steps.append(
-            Step(
-                f"eval-{agents}",
-                (
-                    "eval",
-                    *store,
-                    "--split",
-                    "val",
-                    "--planner",
-                    ",".join(planners),
-                    "--agents",
-                    agents,
-                    *lim,
-                    "--out",
-                    str(run),
-                ),
-                run / "summary.json",
-                est,
-            )
-        )
-    sweep_planners = [planners[1], planners[2], str(o / f"ppo-sne-{ks[-1]}" / "checkpoint")]
-    sweep = o / "sweep"
-    # the paper's grid (5 max yaws x 6 max xy: 30 settings); a trial takes only its corners
-    xy, yaw = DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
-    grid: tuple[str, ...] = ()
-    if cfg.limit is not None:
-        xy, yaw = (min(xy), max(xy)), (min(yaw), max(yaw))
-        grid = ("--sweep-xy", ",".join(f"{v:g}" for v in xy), "--sweep-yaw", ",".join(f"{v:g}" for v in yaw))
-    settings = len(xy) * len(yaw)
-    est = n_eval * len(sweep_planners) * settings / eval_rate if eval_rate else None
-    steps.append(
-        Step(
-            "sweep",
-            (
-                "eval",
-                *store,
-                "--split",
-                "val",
-                "--planner",
-                ",".join(sweep_planners),
-                "--agents",
-                "reactive",
-                "--sweep",
-                *grid,
-                *lim,
-                "--out",
-                str(sweep),
-            ),
-            sweep / "summary.json",
-            est,
-        )
-    )
-    report = o / "report-reactive"
-    steps.append(
-        Step(
-            "report",
-            (
-                "report",
-                str(o / "eval-log"),
-                str(o / "eval-reactive"),
-                "--baseline",
-                "il-bicycle:il-bicycle",
-                "--out",
-                str(report),
-            ),
-            report.with_suffix(".md"),
-            1.0,
-        )
-    )
+            steps.append(p.sample(f"subset-{method}-{k}", method, k, subset, emb if method is Method.SNE else None))
+            steps.append(p.ppo(f"ppo-{method}-{k}", init, subset))
+            ppo_runs.append(o / f"ppo-{method}-{k}")
+    ils = [str(o / r / "checkpoint") for r in ("il-bicycle", "il-waypoints")]
+    planners = ["idm", *ils, *(str(r / "checkpoint") for r in ppo_runs)]
+    for agents in (Agents.LOG, Agents.REACTIVE):
+        steps.append(p.eval(f"eval-{agents}", planners, agents))
+    steps.append(p.eval("sweep", [*ils, str(o / f"ppo-sne-{ks[-1]}" / "checkpoint")], Agents.REACTIVE, sweep=True))
+    steps.append(p.report("report", (o / "eval-log", o / "eval-reactive"), "il-bicycle:il-bicycle",
+                          o / "report-reactive"))  # fmt: skip
     return steps, notes
 
 
-def command(step: Step, cfg: ReproduceConfig, ecd: str) -> list[str]:
+def command(step: Step, cfg: ReproduceConfig, ecd: str | None = None) -> list[str]:
     """The full command line of a step (torchrun for training on several GPUs; --resume when due)."""
+    ecd = ecd or ecd_executable()
     argv = list(step.argv)
     if step.resume_marker is not None and step.resume_marker.exists():
         argv.append("--resume")
@@ -307,19 +213,10 @@ def command(step: Step, cfg: ReproduceConfig, ecd: str) -> list[str]:
     return [ecd, *argv]
 
 
-def _fmt(seconds: float | None) -> str:
-    if seconds is None:
-        return "no measured rate"
-    if seconds < 120:
-        return f"{seconds:.0f} s"
-    if seconds < 7200:
-        return f"{seconds / 60:.0f} min"
-    if seconds < 2 * 86400:
-        return f"{seconds / 3600:.1f} h"
-    return f"{seconds / 86400:.1f} days"
-
-
-def describe(steps: list[Step], notes: list[str], cfg: ReproduceConfig, ecd: str) -> str:
+def describe(cfg: ReproduceConfig) -> str:
+    """The plan as a table: each step's state, estimated compute and command line."""
+    steps, notes = plan(cfg)
+    ecd = ecd_executable()
     lines = [
         f"ecd reproduce: {len(steps)} steps into {cfg.out} (preset {cfg.preset}, device {cfg.device}, "
         f"{cfg.gpus} GPU{'s' if cfg.gpus > 1 else ''})",
@@ -330,14 +227,15 @@ def describe(steps: list[Step], notes: list[str], cfg: ReproduceConfig, ecd: str
     ]
     for s in steps:
         state = "done" if s.done.exists() else ("resumes" if s.resume_marker and s.resume_marker.exists() else "to run")
-        lines.append(f"| {s.name} | {state} | {_fmt(s.estimate_s)} | `{shlex.join(command(s, cfg, ecd))}` |")
+        estimate = costs.fmt_duration(s.estimate_s)
+        lines.append(f"| {s.name} | {state} | {estimate} | `{shlex.join(command(s, cfg, ecd))}` |")
     known = [s.estimate_s for s in steps if not s.done.exists() and s.estimate_s is not None]
     unknown = sum(1 for s in steps if not s.done.exists() and s.estimate_s is None)
     lines += [
         "",
-        f"estimated compute left: {_fmt(sum(known))}"
+        f"estimated compute left: {costs.fmt_duration(sum(known))}"
         + (f" (+ {unknown} steps without a measured rate for {cfg.preset} on {cfg.device})" if unknown else "")
-        + "; rates measured on the reference machine (docs/benchmarks.md, docs/quickstart.md)",
+        + "; rates measured on the reference machine (pipeline/workflows/costs.py)",
     ]
     return "\n".join(lines)
 
@@ -350,7 +248,7 @@ class Outcome:
 
 def execute(cfg: ReproduceConfig, say=print) -> Outcome:
     steps, notes = plan(cfg)
-    ecd = shutil.which("ecd") or str(Path(sys.executable).with_name("ecd"))
+    ecd = ecd_executable()
     cfg.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(
         cfg.out / "plan.json",

@@ -1,0 +1,93 @@
+"""The cost model of `ecd quickstart` and `ecd reproduce`: seconds per stage on the reference
+machine (2-core Xeon, torch 2.13.0+cpu), from rates measured end to end.
+
+Sources: `make run` on a fresh clone (2026-12-17, docs/quickstart.md: synth, ingest, IL tiny with
+its validations, embed, SNE-Sampling, PPO tiny at 64 envs, reactive and log-replay evaluation) and
+docs/benchmarks.md (PPO tiny at 256 envs, `paper` IL and PPO, SNE maps of 10 K and 100 K points,
+embedding rates). A rate a (preset, device) was never measured at is None: the estimate is unknown.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps t = 10..89) per training scenario
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Per-second rates of one model size on one device."""
+
+    il_samples: float  # IL training samples, closed-loop validations included
+    ppo_env_steps: dict[int, float]  # PPO env-steps end to end, by the number of envs they were measured at
+    embed_scenarios: float  # `ecd embed` scenarios
+    eval_episodes: float  # closed-loop episodes of a learned planner of this size, log replay and reactive alike
+
+
+RATES = {
+    ("tiny", "cpu"): Rates(il_samples=1_060.0, ppo_env_steps={64: 370.0, 256: 570.0}, embed_scenarios=500.0,
+                           eval_episodes=18.5),
+    ("paper", "cpu"): Rates(il_samples=40.0, ppo_env_steps={64: 19.0}, embed_scenarios=190.0, eval_episodes=10.0),
+}  # fmt: skip
+SYNTH_SCENARIOS_PER_S = 8.9  # `ecd synth` (SUMO and the encoder of WOMD records)
+INGEST_SCENARIOS_PER_S = 40.0
+IL_OVERHEAD_S, PPO_OVERHEAD_S = 10.0, 20.0  # start-up, tokenising a small split, the first validation
+# SNE-Sampling: t-SNE and k-means, linear in the pool (10 K points 30 s, 100 K 182 s; 320 points 10 s)
+SNE_BASE_S, SNE_PER_POINT_S = 10.0, 0.0017
+
+
+def _rates(preset: str, device: str) -> Rates | None:
+    return RATES.get((str(preset), str(device)))
+
+
+def il_seconds(preset: str, device: str, scenarios: int, epochs: int, processes: int = 1) -> float | None:
+    """Training `epochs` passes over `scenarios` scenarios' samples."""
+    r = _rates(preset, device)
+    if r is None:
+        return None
+    return IL_OVERHEAD_S + scenarios * SAMPLES_PER_SCENARIO * epochs / (r.il_samples * processes)
+
+
+def ppo_seconds(preset: str, device: str, env_steps: int, envs: int, processes: int = 1) -> float | None:
+    """PPO for `env_steps` env-steps at `envs` envs (the rate measured at the nearest env count)."""
+    r = _rates(preset, device)
+    if r is None:
+        return None
+    nearest = min(r.ppo_env_steps, key=lambda n: abs(n - envs))
+    return PPO_OVERHEAD_S + env_steps / (r.ppo_env_steps[nearest] * processes)
+
+
+def eval_seconds(preset: str, device: str, episodes: int) -> float | None:
+    r = _rates(preset, device)
+    return None if r is None else episodes / r.eval_episodes
+
+
+def embed_seconds(preset: str, device: str, scenarios: int) -> float | None:
+    r = _rates(preset, device)
+    return None if r is None else 1.0 + scenarios / r.embed_scenarios
+
+
+def sample_seconds(method: str, pool: int) -> float:
+    """A random subset is instant; SNE-Sampling maps the pool."""
+    return 1.0 if str(method) == "random" else SNE_BASE_S + SNE_PER_POINT_S * pool
+
+
+def synth_seconds(scenarios: int) -> float:
+    return scenarios / SYNTH_SCENARIOS_PER_S
+
+
+def ingest_seconds(scenarios: int) -> float:
+    return scenarios / INGEST_SCENARIOS_PER_S
+
+
+def fmt_duration(seconds: float | None) -> str:
+    """Seconds as a person reads them: 40 s, 27 min, 3.1 h, 2.5 days."""
+    if seconds is None:
+        return "no measured rate"
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 2 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
