@@ -152,3 +152,16 @@ def test_cli_commands_are_thin():
         assert lines <= 25, f"cli.{fn.name}: {lines} lines"
         built = {n.func.id for n in ast.walk(fn) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
         assert not built & {"Simulator", "EasyChauffeur", "ScenarioStore"}, fn.name
+
+
+def test_pyproject_lists_every_package():
+    """A package missing from [tool.setuptools] packages would be left out of a non-editable install."""
+    import tomllib
+
+    listed = set(tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {
+        ".".join(p.parent.relative_to(REPO).parts)
+        for top in ("sim", "model", "pipeline")
+        for p in (REPO / top).rglob("__init__.py")
+    }
+    assert found == listed, (sorted(found - listed), sorted(listed - found))
