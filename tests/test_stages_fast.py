@@ -175,3 +175,19 @@ def test_eval_subset_keeps_only_the_manifests_scenarios(procedural_store, tmp_pa
                               "--out", str(tmp_path / "ev2")])  # fmt: skip
     assert res.exit_code == 2 and "1 scenario ids are not in split 'val'" in res.output, res.output
     assert not (tmp_path / "ev2").exists()
+
+
+def test_train_il_and_train_ppo_each_list_only_their_own_options():
+    """`ecd train il --help` and `ecd train ppo --help`: each trainer's options, the other's absent, and the
+    defaults shown are the configs' own (pipeline/training/)."""
+    from pipeline.training.il_config import ILConfig
+    from pipeline.training.ppo_config import PPOConfig
+
+    il = runner.invoke(app, ["train", "il", "--help"], env={"COLUMNS": "250"}).output
+    ppo = runner.invoke(app, ["train", "ppo", "--help"], env={"COLUMNS": "250"}).output
+    for name in ("--tokens", "--batch-size", "--lr-schedule", "--data", "--ego-token"):
+        assert name in il and name not in ppo, name
+    for name in ("--init", "--num-envs", "--clip", "--reward-weights", "--beta-param", "--train-agents"):
+        assert name in ppo and name not in il, name
+    assert f"[default: {ILConfig.lr}]" in il and f"[default: {PPOConfig.lr}]" in ppo
+    assert f"[default: {PPOConfig.value_warmup}]" in ppo and "[default: 1,-1,-1,-1]" in ppo
