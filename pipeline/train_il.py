@@ -31,7 +31,6 @@ import math
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -42,7 +41,7 @@ from pipeline.store.loader import store_hash
 from pipeline.tokens.shards import default_token_dir, load_shards, read_manifest, write_tokens
 from pipeline.tokens.stream import StreamPlan, TokenStream
 from pipeline.training.il_config import ILConfig, RunControl
-from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.atomic import write_json_atomic
 from pipeline.util.choices import DataMode
 from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
@@ -52,13 +51,13 @@ from pipeline.util.training import (
     append_csv,
     arrival_key,
     best_validation,
+    finish_run,
     init_distributed,
-    read_rows,
     rng_states,
     set_rng_states,
     truncate_csv,
-    weight_digest,
 )
+from pipeline.viz.training_curves import plot_il_curves
 from sim.protocol import primary
 
 
@@ -77,39 +76,6 @@ def weighted_l1(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor)
     """(loss, per-dimension mean |error| (d,)): mean over the batch of Σ_d w_d·|pred_d − target_d|."""
     err = (pred - target).abs()
     return (err * weights).sum(-1).mean(), err.mean(0).detach()
-
-
-def _plot(run: Path) -> None:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    losses, val = read_rows(run / "losses.csv"), read_rows(run / "validation.csv")
-    fig = Figure(figsize=(10, 3.4), constrained_layout=True)
-    FigureCanvasAgg(fig)
-    a, b = fig.subplots(1, 2)
-    if losses:
-        x, y = np.array([int(r["samples"]) for r in losses]), np.array([float(r["loss"]) for r in losses])
-        a.plot(x, y, lw=0.5, color="#1f77b4", alpha=0.35, label="per step")
-        k = max(1, min(len(y) // 20, 200))  # moving mean over k steps
-        if k > 1:
-            a.plot(x[k - 1 :], np.convolve(y, np.ones(k) / k, mode="valid"), lw=1.5, color="#1f77b4",
-                   label=f"mean of {k} steps")  # fmt: skip
-        a.legend(fontsize=8)
-    a.set_xlabel("training samples")
-    a.set_ylabel("weighted L1 loss")
-    a.set_yscale("log")
-    a.grid(alpha=0.3)
-    if val:
-        x = [int(r["samples"]) for r in val]
-        arrival = arrival_key(val[0])
-        for m, c in ((arrival, "#2ca02c"), ("OR", "#d62728"), ("CR", "#9467bd")):
-            b.plot(x, [float(r[m]) for r in val], marker="o", ms=3, color=c, label=m)
-        b.legend(fontsize=8)
-    b.set_xlabel("training samples")
-    b.set_ylabel("closed-loop validation [%]")
-    b.grid(alpha=0.3)
-    with atomic_path(run / "curves.png") as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
 
 
 def _epoch_batches(data, plan: StreamPlan | None, cfg: ILConfig, dist, epoch: int, first: int, tokens_dir: Path,
@@ -260,24 +226,13 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
             best = primary(cfg.val_protocol).name
             if val is not None and val[best] > best_validation(out, best):  # the best validation AR so far
                 save_checkpoint(out / "best", model, layout, {**info, "validation": val})
-            _plot(out)
+            plot_il_curves(out)
         dist.barrier()
         if stopped:
             break
-    digest = weight_digest(model)
-    (out / "ranks").mkdir(parents=True, exist_ok=True)
-    write_json_atomic(
-        out / "ranks" / f"rank-{dist.rank}.json", {"rank": dist.rank, "world": dist.world, "sha256": digest}
-    )
     seconds = round(time.perf_counter() - start, 2)
-    summary = {"epochs": done_epochs, "steps": step, "samples": samples, "seconds": seconds,
-               "stopped_early": stopped, "weights_sha256": digest}  # fmt: skip
-    if dist.main:
-        if rows := read_rows(out / "validation.csv"):
-            summary["validation"] = rows[-1]
-        write_json_atomic(out / "summary.json", summary)
-    dist.barrier()
-    return summary
+    summary = {"epochs": done_epochs, "steps": step, "samples": samples, "seconds": seconds, "stopped_early": stopped}
+    return finish_run(out, dist, model, summary)
 
 
 def report(out: Path, summary: dict) -> str:

@@ -18,34 +18,16 @@ simulator and the tokeniser never read them again, and at WOMD sizes they are mo
 
 from __future__ import annotations
 
-from dataclasses import fields, is_dataclass, replace
+from dataclasses import fields, replace
 
 import torch
 
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.scenario import Scenario
+from sim.tree import tree_leaves, tree_map
 
 _NOT_PER_SCENARIO = ("config", "batch", "slots", "bidx")  # Simulator attributes without a scenario axis
-
-
-def _walk(value, fn):
-    """Apply fn to every tensor of a (nested) dataclass tree or tensor; other values pass through."""
-    if isinstance(value, torch.Tensor):
-        return fn(value)
-    if is_dataclass(value) and not isinstance(value, type):
-        changes = {f.name: _walk(getattr(value, f.name), fn) for f in fields(value)}
-        return replace(value, **{k: v for k, v in changes.items() if k != "scenario_id"})
-    return value
-
-
-def _leaves(value) -> list[torch.Tensor]:
-    """The tensors of a (nested) dataclass tree or tensor, in field order."""
-    if isinstance(value, torch.Tensor):
-        return [value]
-    if is_dataclass(value) and not isinstance(value, type):
-        return [t for f in fields(value) for t in _leaves(getattr(value, f.name))]
-    return []
 
 
 def _strip_roadgraph(sc: Scenario) -> Scenario:
@@ -65,7 +47,8 @@ class ScenarioBank:
         for name, value in vars(self.source).items():
             if name in _NOT_PER_SCENARIO:
                 continue
-            _walk(value, lambda t, n=name: self._check(n, t))
+            for t in tree_leaves(value):
+                self._check(name, t)
 
     def _check(self, name: str, t: torch.Tensor) -> torch.Tensor:
         if t.dim() == 0 or t.shape[0] != self.size:
@@ -78,7 +61,7 @@ class ScenarioBank:
         sim = Simulator.__new__(Simulator)
         for name, value in vars(self.source).items():
             if name not in _NOT_PER_SCENARIO:
-                value = _walk(value, lambda t: t.index_select(0, index))
+                value = tree_map(lambda t: t.index_select(0, index), value)
             setattr(sim, name, value)
         n = index.numel()
         sim.batch, sim.bidx = n, torch.arange(n, device=index.device)
@@ -95,7 +78,7 @@ class ScenarioBank:
         for name in vars(self.source):
             if name in _NOT_PER_SCENARIO:
                 continue
-            for src, dst in zip(_leaves(getattr(sub, name)), _leaves(getattr(sim, name)), strict=True):
+            for src, dst in zip(tree_leaves(getattr(sub, name)), tree_leaves(getattr(sim, name)), strict=True):
                 dst.index_copy_(0, slots, src)
         ids = list(sim.scenario.scenario_id)
         for s, sid in zip(slots.tolist(), sub.scenario.scenario_id, strict=True):
@@ -106,5 +89,5 @@ class ScenarioBank:
     def bytes_per_scenario(self) -> int:
         """Bytes of one scenario's rows in the simulator's per-scenario tensors."""
         total = sum(t.element_size() * t.numel() for name, v in vars(self.source).items()
-                    if name not in _NOT_PER_SCENARIO for t in _leaves(v))  # fmt: skip
+                    if name not in _NOT_PER_SCENARIO for t in tree_leaves(v))  # fmt: skip
         return total // max(self.size, 1)

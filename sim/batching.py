@@ -6,22 +6,12 @@ with a set number of object slots). Padding adds invalid slots (valid = False, i
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 
 import torch
 
-from sim.scenario import ObjectMeta, Scenario, Trajectory, _TensorTree
-
-
-def _map(tree, fn):
-    changes = {}
-    for f in fields(tree):
-        v = getattr(tree, f.name)
-        if isinstance(v, _TensorTree):
-            changes[f.name] = _map(v, fn)
-        elif isinstance(v, torch.Tensor):
-            changes[f.name] = fn(v)
-    return replace(tree, **changes)
+from sim.scenario import ObjectMeta, Scenario, Trajectory
+from sim.tree import tree_map
 
 
 def select(sc: Scenario, index: torch.Tensor, suffix: bool = False) -> Scenario:
@@ -30,7 +20,7 @@ def select(sc: Scenario, index: torch.Tensor, suffix: bool = False) -> Scenario:
     ids = [sc.scenario_id[i] for i in index.tolist()]
     if suffix:
         ids = [f"{sid}#{k}" for k, sid in enumerate(ids)]
-    out = _map(replace(sc, scenario_id=()), lambda t: t.index_select(0, idx) if t.dim() > 0 else t)
+    out = tree_map(lambda t: t.index_select(0, idx) if t.dim() > 0 else t, replace(sc, scenario_id=()))
     return replace(out, scenario_id=tuple(ids))
 
 
@@ -58,8 +48,8 @@ def fit_objects(sc: Scenario, slots: int) -> Scenario:
         idx = order.view(*order.shape, *([1] * (t.dim() - 2))).expand(-1, -1, *t.shape[2:])
         return torch.gather(t, 1, idx)
 
-    log = _map(sc.log, take)
-    objects = _map(replace(sc.objects, sdc_index=torch.zeros_like(sdc)), lambda t: take(t) if t.dim() > 1 else t)
+    log = tree_map(take, sc.log)
+    objects = tree_map(lambda t: take(t) if t.dim() > 1 else t, replace(sc.objects, sdc_index=torch.zeros_like(sdc)))
     return replace(sc, log=log, objects=objects)
 
 
@@ -75,7 +65,7 @@ def pad_objects(sc: Scenario, slots: int) -> Scenario:
         shape[1] = extra
         return torch.cat([t, torch.full(shape, fill, dtype=t.dtype, device=t.device)], dim=1)
 
-    log = _map(sc.log, pad)
+    log = tree_map(pad, sc.log)
     assert isinstance(log, Trajectory)
     o = sc.objects
     objects = ObjectMeta(

@@ -16,7 +16,7 @@ action, i.e. at t = 11..90 (the initial state is the log, or a validated Ego-Shi
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -46,6 +46,7 @@ from sim.progress import build_route, log_progress, progress_ratio, project
 from sim.protocol import ARRIVAL_THRESHOLDS
 from sim.scenario import DT, Scenario, _TensorTree
 from sim.shift import apply_shift, candidate_shifts
+from sim.tree import tree_map
 
 NO_STEP = -1  # "never" in step-index fields
 
@@ -103,15 +104,7 @@ class StepOutput(_TensorTree):
 
 def tree_where(mask: torch.Tensor, a, b):
     """Field-wise torch.where(mask, a, b) for two trees whose tensors lead with (B, ...)."""
-    changes = {}
-    for f in fields(a):
-        va, vb = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(va, _TensorTree):
-            changes[f.name] = tree_where(mask, va, vb)
-        else:
-            m = mask.view(-1, *([1] * (va.dim() - 1)))
-            changes[f.name] = torch.where(m, va, vb)
-    return replace(a, **changes)
+    return tree_map(lambda va, vb: torch.where(mask.view(-1, *([1] * (va.dim() - 1))), va, vb), a, b)
 
 
 class Simulator:

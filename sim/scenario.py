@@ -7,10 +7,12 @@ boolean mask; padded entries hold zeros. Units: metres, seconds, radians, m/s.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from enum import IntEnum
 
 import torch
+
+from sim.tree import tree_map
 
 # The WOMD step layout, declared once: 91 steps at 10 Hz, t = 10 is the current step, and closed-loop
 # episodes control t = 11..90.
@@ -63,15 +65,10 @@ ROAD_EDGE_TYPES = (RoadType.ROAD_EDGE_BOUNDARY, RoadType.ROAD_EDGE_MEDIAN)
 
 
 class _TensorTree:
-    """`to(device)` for a frozen dataclass whose fields are tensors or nested trees."""
+    """`to(device)` for a frozen dataclass whose fields are tensors or nested trees (sim/tree.py)."""
 
     def to(self, device: torch.device | str, non_blocking: bool = False):
-        changes = {}
-        for f in fields(self):  # type: ignore[arg-type]
-            value = getattr(self, f.name)
-            if isinstance(value, torch.Tensor | _TensorTree):
-                changes[f.name] = value.to(device, non_blocking=non_blocking)
-        return replace(self, **changes)  # type: ignore[type-var]
+        return tree_map(lambda t: t.to(device, non_blocking=non_blocking), self)
 
 
 @dataclass(frozen=True)

@@ -21,15 +21,10 @@ from model.checkpoint import load_model, save_checkpoint
 from model.network import BETA_PARAMS, EasyChauffeur, compact
 from model.tokens import TokenLayout, observe
 from pipeline.store.loader import ScenarioStore
-from pipeline.train_ppo import (
-    ScenarioStream,
-    TrainingEnvs,
-    distill_heads,
-    gae,
-    load_init,
-    terminal_end,
-)  # fmt: skip
 from pipeline.training.ppo_config import PPOConfig
+from pipeline.training.ppo_envs import ScenarioStream, TrainingEnvs, terminal_end
+from pipeline.training.ppo_loss import gae
+from pipeline.training.ppo_policy import distill_heads, load_init
 from sim.bank import ScenarioBank
 from sim.batching import select
 from sim.env import Simulator

@@ -81,21 +81,23 @@ def slot_bytes(store: str, split: str, slots: int, preset: str) -> dict:
     """Bytes at `slots` object slots: per bank scenario, and per env its simulator rows, state, rollout buffer."""
     from model.tokens import TokenLayout
     from pipeline.store.loader import ScenarioStore
+    from pipeline.training.memory import rollout_buffer_bytes
     from pipeline.training.ppo_config import PRESETS
-    from sim.bank import ScenarioBank, _leaves
+    from sim.bank import ScenarioBank
     from sim.batching import fit_objects
     from sim.config import SimConfig
+    from sim.tree import tree_leaves
 
     reader = ScenarioStore(store)
     bank = ScenarioBank(fit_objects(reader.load(split, reader.ids(split)[:8]), slots), SimConfig())
     state = bank.simulator(torch.zeros(1, dtype=torch.long)).reset()
     tokens = TokenLayout.for_dynamics("bicycle").num_tokens
-    buffer = PRESETS[preset]["rollout_steps"] * (tokens * 8 * 4 + 64)  # as pipeline/train_ppo.py _memory_check
+    buffer = rollout_buffer_bytes(PRESETS[preset]["rollout_steps"], tokens)  # as pipeline/training/memory.py counts it
     rows = bank.bytes_per_scenario()  # a slot holds one scenario's rows, as the bank does per scenario
     return {
         "slots": slots,
         "rows": rows,
-        "state": sum(t.element_size() * t.numel() for t in _leaves(state)),
+        "state": sum(t.element_size() * t.numel() for t in tree_leaves(state)),
         "buffer": buffer,
     }
 

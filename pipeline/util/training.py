@@ -1,5 +1,6 @@
 """What both trainers (IL, PPO) share: the process group, weight digests, CSV logs, RNG states,
-RUN/best's metric and which arrival metric a validation row carries."""
+RUN/best's metric, which arrival metric a validation row carries, and the run's ending
+(`finish_run`: RUN/ranks/rank-K.json and RUN/summary.json)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from pipeline.util.atomic import atomic_path
+from pipeline.util.atomic import atomic_path, write_json_atomic
 from sim.choices import Protocol
 from sim.protocol import primary
 
@@ -61,6 +62,24 @@ def weight_digest(model: nn.Module) -> str:
         h.update(k.encode())
         h.update(v.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
+
+
+def finish_run(out: Path, dist: Dist, module: nn.Module, summary: dict) -> dict:
+    """End a training run on every rank: its weight digest into RUN/ranks/rank-K.json (identical
+    across ranks), then on rank 0 RUN/summary.json: `summary` with the digest (weights_sha256) and
+    the last validation row. Returns that summary (without the validation row off rank 0)."""
+    digest = weight_digest(module)
+    (out / "ranks").mkdir(parents=True, exist_ok=True)
+    write_json_atomic(
+        out / "ranks" / f"rank-{dist.rank}.json", {"rank": dist.rank, "world": dist.world, "sha256": digest}
+    )
+    summary = {**summary, "weights_sha256": digest}
+    if dist.main:
+        if rows := read_rows(out / "validation.csv"):
+            summary["validation"] = rows[-1]
+        write_json_atomic(out / "summary.json", summary)
+    dist.barrier()
+    return summary
 
 
 def append_csv(path: Path, rows: list[dict]) -> None:

@@ -1,0 +1,134 @@
+"""PPO's network: the IL checkpoint's EasyChauffeur as a Beta policy (`load_init`: dropout off, the
+Beta head acting, il-mean's spread initialised), the value beside it (`ActorCritic`: a shared,
+detached or separate critic encoder), the optional distillation of a fresh policy head onto the
+IL head (`distill_heads`) and Adam's parameter groups (the policy's mean at lr, the critic at
+value_lr, il-mean's spread at spread_lr). Beta samples stay inside [UNIT_EPS, 1 − UNIT_EPS].
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from model.checkpoint import load_model, read_config
+from model.network import EasyChauffeur, compact
+from model.tokens import TokenLayout, observe
+from pipeline.training.ppo_config import PPOConfig
+from pipeline.util.choices import Critic
+from pipeline.util.errors import InputError
+from sim.bank import ScenarioBank
+
+UNIT_EPS = 1e-6  # Beta samples are kept inside [eps, 1 - eps] (the density may diverge at 0 and 1)
+
+
+def load_init(cfg: PPOConfig, init: Path, device) -> tuple[EasyChauffeur, TokenLayout, dict]:
+    """The IL checkpoint's model, as a PPO model (dropout off, the Beta policy acting)."""
+    config = read_config(init)
+    if config["dynamics"] is not cfg.dynamics:
+        raise InputError(f"{init}: the init checkpoint acts with {config['dynamics']} dynamics; PPO needs bicycle "
+                         "(train IL with --dynamics bicycle)")  # fmt: skip
+    if config["preset"] != cfg.preset:
+        raise InputError(f"{init}: the init checkpoint is a {config['preset']!r} model; --preset {cfg.preset} "
+                         f"expects a {cfg.preset!r} one")  # fmt: skip
+    il, layout, _ = load_model(init, device)
+    if not layout.ego:
+        raise InputError(f"{init}: tokens without the ego token; the bicycle policy needs its speed")
+    model = EasyChauffeur(cfg.preset, cfg.dynamics, 0.0, cfg.beta_offset, "policy", cfg.beta_param).to(device)
+    model.load_state_dict(il.state_dict())
+    if cfg.beta_param != "alpha-beta":
+        model.init_spread(cfg.init_std)
+    return model, layout, config
+
+
+class ActorCritic(nn.Module):
+    """The model's encoder + Beta policy, and the value, as one module (so DDP sees one forward).
+
+    critic: `shared` (the value head on the policy's latent: the value loss trains the encoder too,
+    SB3's default), `detached` (on the policy's latent without gradient into the encoder) or
+    `separate` (the value head on its own encoder, a copy of the IL encoder: cleanrl's separate
+    networks; the policy's encoder then only learns from the policy loss)."""
+
+    def __init__(self, model: EasyChauffeur, critic: Critic = Critic.SEPARATE) -> None:
+        super().__init__()
+        self.model, self.critic = model, Critic(critic)
+        self.critic_encoder = copy.deepcopy(model.encoder) if self.critic is Critic.SEPARATE else None
+
+    def forward(self, values, mask, unit=None):
+        """(unit action (B, d), log-prob (B,), entropy (B,), value (B,)); samples when unit is None."""
+        latent = self.model.encoder(values, mask)
+        dist = self.model.policy(latent)
+        if unit is None:
+            unit = dist.sample().clamp(UNIT_EPS, 1.0 - UNIT_EPS)
+        if self.critic is Critic.SEPARATE:
+            value_in = self.critic_encoder(values, mask)
+        else:
+            value_in = latent.detach() if self.critic is Critic.DETACHED else latent
+        return unit, dist.log_prob(unit).sum(-1), dist.entropy().sum(-1), self.model.value(value_in)
+
+    def critic_state(self) -> dict:
+        """What the checkpoint's model.pt does not hold (the separate critic's encoder)."""
+        return {} if self.critic_encoder is None else self.critic_encoder.state_dict()
+
+
+def param_groups(policy: ActorCritic, cfg: PPOConfig) -> list[dict]:
+    """Adam groups: the policy's mean (encoder, IL head or policy head) at lr; the critic at
+    value_lr; with il-mean the policy head, which then only sets the spread, at spread_lr."""
+    model = policy.model
+    critic = list(model.value_head.parameters())
+    if policy.critic_encoder is not None:
+        critic += list(policy.critic_encoder.parameters())
+    spread = list(model.policy_head.parameters()) if cfg.beta_param == "il-mean" else []
+    taken = {id(p) for p in critic + spread}
+    mean = [p for p in policy.parameters() if p.requires_grad and id(p) not in taken]
+    groups = [{"params": mean, "lr": cfg.lr}, {"params": critic, "lr": cfg.value_lr or cfg.lr}]
+    if spread:
+        groups.append({"params": spread, "lr": cfg.spread_lr or cfg.lr})
+    return groups
+
+
+@torch.no_grad()
+def distill_heads(model: EasyChauffeur, bank: ScenarioBank, layout: TokenLayout, cfg: PPOConfig, device) -> dict:
+    """Fit the policy head to the IL head (encoder frozen): the Beta mean to the IL action
+    (weighted L1 on normalised actions, IL's weights), log(α + β) to the log of the concentration
+    whose standard deviation at the mean 0.5 is init_std (κ = 0.25 / std_unit² − 1).
+    States: one deterministic IL episode of every bank scenario (at most num_envs of them)."""
+    n = min(bank.size, cfg.num_envs)
+    sim = bank.simulator(torch.arange(n))
+    state = sim.reset()
+    latents, targets = [], []
+    for _ in range(sim.config.last_step - sim.config.first_step):
+        if bool(state.done.all()):
+            break
+        tok = observe(sim, state, layout)
+        values, mask = compact(tok.values, tok.mask, layout)
+        latent = model.encoder(values, mask)
+        action = model.il_head(latent) * model.action_scale
+        keep = ~state.done
+        latents.append(latent[keep])
+        targets.append(model.to_unit(action.clamp(model.low, model.high))[keep])
+        state, _ = sim.step(state, action)
+    lat, tgt = torch.cat(latents), torch.cat(targets).clamp(UNIT_EPS, 1 - UNIT_EPS)
+    weights = torch.tensor((1.0, 5.0), device=device) * 2.0  # IL's (1, 5) on [-1, 1] = 2x on [0, 1]
+    std_unit = torch.tensor(cfg.init_std, device=device) / (model.high - model.low)
+    log_conc = torch.log(0.25 / std_unit**2 - 1.0)  # (d,)
+    opt = torch.optim.Adam(model.policy_head.parameters(), lr=1e-3)
+    g = torch.Generator(device=lat.device).manual_seed(cfg.seed)
+    loss_value = float("nan")
+    with torch.enable_grad():
+        for _ in range(cfg.distill_steps):
+            idx = torch.randint(lat.shape[0], (min(1024, lat.shape[0]),), generator=g, device=lat.device)
+            dist = model.policy(lat[idx])
+            conc = dist.concentration1 + dist.concentration0
+            fit = ((dist.mean - tgt[idx]).abs() * weights).sum(-1).mean()
+            spread = ((conc.log() - log_conc) ** 2).mean()
+            loss = fit + spread
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            loss_value = float(loss.detach())
+    dist = model.policy(lat)
+    err = ((model.to_action(dist.mean) - model.to_action(tgt)).abs()).mean(0).tolist()
+    return {"samples": int(lat.shape[0]), "loss": round(loss_value, 6), "mean_abs_error": [round(e, 6) for e in err]}
