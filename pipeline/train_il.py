@@ -1,4 +1,4 @@
-"""`ecd train --policy il`: behaviour cloning of the EasyChauffeur planner on tokenised shards.
+"""`ecd train il`: behaviour cloning of the EasyChauffeur planner on tokenised shards.
 
 Loss (SPEC §5): weighted L1 between predicted and expert actions, w = (1, 5) for bicycle (a, κ)
 and (1, 50, 50) for waypoints (Δx, Δy, Δyaw); Adam, lr 1e-4, no decay, 5 epochs, 3,000 samples
@@ -49,10 +49,10 @@ from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.training import (
     append_csv,
-    arrival_key,
     best_validation,
     finish_run,
     init_distributed,
+    report_line,
     rng_states,
     set_rng_states,
     truncate_csv,
@@ -236,8 +236,4 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
 
 
 def report(out: Path, summary: dict) -> str:
-    val = summary.get("validation")
-    arrival = arrival_key(val) if val else "AR"
-    tail = (f"; validation {arrival} {float(val[arrival]):.1f} %, OR {float(val['OR']):.1f} %, "
-            f"CR {float(val['CR']):.1f} %" if val else "")  # fmt: skip
-    return f"{out}: {summary['steps']} steps, {summary['samples']} samples in {summary['seconds']:.0f} s{tail}"
+    return report_line(out, f"{summary['steps']} steps, {summary['samples']} samples", summary)

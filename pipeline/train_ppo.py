@@ -89,10 +89,10 @@ from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.tensorboard import Board
 from pipeline.util.training import (
     append_csv,
-    arrival_key,
     best_validation,
     finish_run,
     init_distributed,
+    report_line,
     rng_states,
     set_rng_states,
     truncate_csv,
@@ -341,11 +341,4 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
 
 
 def report(out: Path, summary: dict) -> str:
-    val = summary.get("validation")
-    tail = ""
-    if val:
-        arrival = arrival_key(val)
-        tail = (f"; validation {arrival} {float(val[arrival]):.1f} %, OR {float(val['OR']):.1f} %, "
-                f"CR {float(val['CR']):.1f} %")  # fmt: skip
-    steps = f"{summary['iterations']} iterations, {summary['env_steps']} env-steps"
-    return f"{out}: {steps} in {summary['seconds']:.0f} s{tail}"
+    return report_line(out, f"{summary['iterations']} iterations, {summary['env_steps']} env-steps", summary)

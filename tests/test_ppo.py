@@ -252,7 +252,7 @@ def test_resume_continues_bit_for_bit(procedural_store, il_checkpoint, tmp_path)
 @pytest.mark.slow  # seconds: left out of the quick tier
 def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, tmp_path):
     subset = tmp_path / "subset.json"
-    subset.write_text(json.dumps({"ids": ["proc-0", "nope-1"]}))
+    subset.write_text(json.dumps({"ids": [ScenarioStore(procedural_store).ids("train")[0], "nope-1"]}))
     delta = tmp_path / "delta"
     save_checkpoint(delta, EasyChauffeur("tiny", "delta"), TokenLayout.for_dynamics("delta"), {"policy": "il"})
     paper = tmp_path / "paper"
@@ -270,7 +270,7 @@ def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, 
         (il_checkpoint, ["--num-envs", "1000000000"], "GiB"),
         (il_checkpoint, ["--beta-param", "gauss"], "--beta-param"),
         (il_checkpoint, ["--beta-param", "il-mean", "--init-heads", "distill"], "nothing to distill"),
-        (il_checkpoint, ["--reward-weights", "1,-1"], "needs 4 numbers"),
+        (il_checkpoint, ["--reward-weights", "1,-1"], "expected 4 numbers"),
         (il_checkpoint, ["--progress-cap", "2"], "--progress-cap"),
         (nan, [], "iteration 0: non-finite value loss"),
     )
@@ -279,8 +279,8 @@ def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, 
         res = runner.invoke(app, _ppo_args(procedural_store, init, out, *extra))
         assert res.exit_code == 2 and needle in res.output and "Traceback" not in res.output, (extra, res.output)
         assert len(res.output.strip().splitlines()) == 1, res.output
-    res = runner.invoke(app, ["train", "--policy", "ppo", "--store", str(procedural_store), "--out", str(tmp_path)])
-    assert res.exit_code == 2 and "needs --init" in res.output
+    res = runner.invoke(app, ["train", "ppo", "--store", str(procedural_store), "--out", str(tmp_path)])
+    assert res.exit_code == 2 and "Missing option '--init'" in res.output
 
 
 @pytest.mark.slow

@@ -30,7 +30,7 @@ class HeadInit(StrEnum):
 
 
 class Critic(StrEnum):
-    """Where PPO's value head reads its input (pipeline/train_ppo.py ActorCritic)."""
+    """Where PPO's value head reads its input (pipeline/training/ppo_policy.py ActorCritic)."""
 
     SEPARATE = "separate"  # its own copy of the IL encoder (ecd's default)
     SHARED = "shared"  # the policy's latent, trained by both losses (SB3's default; the paper's w_value weighs it)

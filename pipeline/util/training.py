@@ -135,3 +135,14 @@ def read_rows(path: Path) -> list[dict]:
 def arrival_key(row: dict) -> str:
     """The arrival metric a validation row carries: AR[95:75] (full-episode) or AR (end-at-arrival)."""
     return next(m.name for m in (primary(p) for p in Protocol) if m.name in row)
+
+
+def report_line(out: Path, done: str, summary: dict) -> str:
+    """The line a trainer prints at the end: what was done, the seconds, the last validation's AR, OR, CR."""
+    val = summary.get("validation")
+    tail = ""
+    if val:
+        arrival = arrival_key(val)
+        tail = (f"; validation {arrival} {float(val[arrival]):.1f} %, OR {float(val['OR']):.1f} %, "
+                f"CR {float(val['CR']):.1f} %")  # fmt: skip
+    return f"{out}: {done} in {summary['seconds']:.0f} s{tail}"

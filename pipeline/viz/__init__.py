@@ -1,1 +1,1 @@
-"""Pictures: scenarios, rollout frames and animations, the Ego-Shifting sweep figure."""
+"""Pictures: scenarios, rollout frames and animations, the Ego-Shifting sweep figure, training curves."""
