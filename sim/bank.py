@@ -18,7 +18,7 @@ simulator and the tokeniser never read them again, and at WOMD sizes they are mo
 
 from __future__ import annotations
 
-from dataclasses import fields, replace
+from dataclasses import replace
 
 import torch
 
@@ -32,7 +32,7 @@ _NOT_PER_SCENARIO = ("config", "batch", "slots", "bidx")  # Simulator attributes
 
 def _strip_roadgraph(sc: Scenario) -> Scenario:
     rg = sc.roadgraph
-    empty = replace(rg, **{f.name: getattr(rg, f.name)[:, :0] for f in fields(rg)})
+    empty = tree_map(lambda t: t[:, :0], rg)
     return replace(sc, roadgraph=empty)
 
 

@@ -26,7 +26,7 @@ def default_store(tmp_path_factory) -> Path:
     data = work / "data" / "default"
     store = work / "store"
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr("pipeline.synthesize.DEFAULT_COUNTS", {"train": 16, "val": 8})
+        mp.setattr("pipeline.synth.default_data.DEFAULT_COUNTS", {"train": 16, "val": 8})
         res = runner.invoke(app, ["ingest", "--out", str(store), "--default-data", str(data)])
     assert res.exit_code == 0, res.output
     assert (data / "train.tfrecord").is_file() and (data / "val.tfrecord").is_file()
