@@ -423,6 +423,20 @@ PpoScale = "Training scale (default: the preset's)"
 Reward = "Reward (SPEC §2)"
 
 
+# Options both trainers take (each default from its own trainer's config)
+ValSplitOpt = Annotated[str, typer.Option(help="Validation split.", rich_help_panel=ValOptions)]
+ValLimitOpt = Annotated[int | None, typer.Option(min=1, help="Only the first N scenarios.", rich_help_panel=ValOptions)]
+ValAgentsOpt = Annotated[Agents, typer.Option(help="log or reactive.", rich_help_panel=ValOptions)]
+ValIdmOpt = Annotated[IdmMode, typer.Option(help="Reactive agents' conventions.", rich_help_panel=ValOptions)]
+ValProtocolOpt = Annotated[Protocol, typer.Option(help="full-episode or end-at-arrival.", rich_help_panel=ValOptions)]
+MaxMinutesOpt = Annotated[
+    float | None, typer.Option(help="Stop (and save) after this many minutes.", rich_help_panel=RunOptions)
+]
+ResumeOpt = Annotated[
+    bool, typer.Option(help="Continue the run in --out (same configuration).", rich_help_panel=RunOptions)
+]
+
+
 def _numbers(values: tuple[float, ...]) -> str:
     """A tuple default as the comma-separated text its option takes."""
     return ",".join(f"{v:g}" for v in values)
@@ -472,28 +486,16 @@ def train_il(
     val_every: Annotated[
         int, typer.Option(min=0, help="Validation every n epochs (0: never).", rich_help_panel=ValOptions)
     ] = ILConfig.val_every,
-    val_split: Annotated[str, typer.Option(help="Validation split.", rich_help_panel=ValOptions)] = ILConfig.val_split,
-    val_limit: Annotated[
-        int | None, typer.Option(min=1, help="Only the first N scenarios.", rich_help_panel=ValOptions)
-    ] = ILConfig.val_limit,
-    val_agents: Annotated[Agents, typer.Option(help="log or reactive.", rich_help_panel=ValOptions)] = (
-        ILConfig.val_agents
-    ),
-    val_idm: Annotated[IdmMode, typer.Option(help="Reactive agents' conventions.", rich_help_panel=ValOptions)] = (
-        ILConfig.val_idm
-    ),
-    val_protocol: Annotated[
-        Protocol, typer.Option(help="full-episode or end-at-arrival.", rich_help_panel=ValOptions)
-    ] = ILConfig.val_protocol,
-    max_minutes: Annotated[
-        float | None, typer.Option(help="Stop (and save) after this many minutes.", rich_help_panel=RunOptions)
-    ] = RunControl.max_minutes,
+    val_split: ValSplitOpt = ILConfig.val_split,
+    val_limit: ValLimitOpt = ILConfig.val_limit,
+    val_agents: ValAgentsOpt = ILConfig.val_agents,
+    val_idm: ValIdmOpt = ILConfig.val_idm,
+    val_protocol: ValProtocolOpt = ILConfig.val_protocol,
+    max_minutes: MaxMinutesOpt = RunControl.max_minutes,
     stop_after_steps: Annotated[
         int | None, typer.Option(min=1, help="Stop (and save) after N steps.", rich_help_panel=RunOptions)
     ] = RunControl.stop_after_steps,
-    resume: Annotated[
-        bool, typer.Option(help="Continue the run in --out (same configuration).", rich_help_panel=RunOptions)
-    ] = RunControl.resume,
+    resume: ResumeOpt = RunControl.resume,
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Behaviour cloning: weighted L1 on the expert's actions over tokenised log replays (docs/model.md)."""
@@ -601,31 +603,19 @@ def train_ppo(
     val_every: Annotated[
         int, typer.Option(min=0, help="Validation every n iterations (0: never).", rich_help_panel=ValOptions)
     ] = PPOConfig.val_every,
-    val_split: Annotated[str, typer.Option(help="Validation split.", rich_help_panel=ValOptions)] = PPOConfig.val_split,
-    val_limit: Annotated[
-        int | None, typer.Option(min=1, help="Only the first N scenarios.", rich_help_panel=ValOptions)
-    ] = PPOConfig.val_limit,
-    val_agents: Annotated[Agents, typer.Option(help="log or reactive.", rich_help_panel=ValOptions)] = (
-        PPOConfig.val_agents
-    ),
-    val_idm: Annotated[IdmMode, typer.Option(help="Reactive agents' conventions.", rich_help_panel=ValOptions)] = (
-        PPOConfig.val_idm
-    ),
-    val_protocol: Annotated[
-        Protocol, typer.Option(help="full-episode or end-at-arrival.", rich_help_panel=ValOptions)
-    ] = PPOConfig.val_protocol,
+    val_split: ValSplitOpt = PPOConfig.val_split,
+    val_limit: ValLimitOpt = PPOConfig.val_limit,
+    val_agents: ValAgentsOpt = PPOConfig.val_agents,
+    val_idm: ValIdmOpt = PPOConfig.val_idm,
+    val_protocol: ValProtocolOpt = PPOConfig.val_protocol,
     checkpoint_every: Annotated[
         int, typer.Option(min=1, help="Iterations between checkpoints.", rich_help_panel=RunOptions)
     ] = PPOConfig.checkpoint_every,
-    max_minutes: Annotated[
-        float | None, typer.Option(help="Stop (and save) after this many minutes.", rich_help_panel=RunOptions)
-    ] = PPOControl.max_minutes,
+    max_minutes: MaxMinutesOpt = PPOControl.max_minutes,
     stop_after_iterations: Annotated[
         int | None, typer.Option(min=1, help="Stop (and save) after N iterations.", rich_help_panel=RunOptions)
     ] = PPOControl.stop_after_iterations,
-    resume: Annotated[
-        bool, typer.Option(help="Continue the run in --out (same configuration).", rich_help_panel=RunOptions)
-    ] = PPOControl.resume,
+    resume: ResumeOpt = PPOControl.resume,
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """PPO with a Beta policy in the batched simulator, from an IL checkpoint (docs/ppo.md)."""
