@@ -170,7 +170,9 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
         span = range(mine.start * cfg.chunk, min(mine.stop * cfg.chunk, len(ids)))
         plan["shard"] = cfg.shard.record(span, len(ids), key, batch=cfg.batch, device=cfg.device)
         key = fingerprint(plan)
-    claim_output_dir(out, "plan.json", key, "embeddings")
+    claim_output_dir(
+        out, "plan.json", key, "embeddings", complete="manifest.json", finish=lambda old: _embed_command(old, out)
+    )
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
     embed_part = lambda part: embed_chunk(reader, split, part, model, layout, cfg.batch, cfg.device)  # noqa: E731
@@ -182,6 +184,20 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
     }  # fmt: skip
     write_json_atomic(out / "manifest.json", manifest)
     return manifest
+
+
+def _embed_command(plan: dict, out: Path) -> str:
+    """The `ecd embed` command that resumes the folder whose plan.json is `plan`."""
+    words = ["ecd embed", f"--checkpoint {plan.get('checkpoint')}", f"--store {plan.get('store')}",
+             f"--split {plan.get('split')}"]  # fmt: skip
+    if plan.get("subset"):
+        words.append(f"--subset {plan['subset']}")
+    if plan.get("chunks"):
+        words.append(f"--chunk {len(plan['chunks'][0])}")
+    if plan.get("shard"):  # out is the shard's folder OUT/shard-IIIII-of-NNNNN
+        words.append(f"--shard-index {plan['shard'].get('index')} --num-shards {plan['shard'].get('count')}")
+        out = out.parent
+    return " ".join([*words, f"--out {out}"])
 
 
 def report_line(cfg: EmbedConfig, manifest: dict) -> str:

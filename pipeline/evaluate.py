@@ -53,7 +53,7 @@ from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
 from pipeline.util.errors import InputError
-from pipeline.util.outdir import claim_output_dir
+from pipeline.util.outdir import claim_output_dir, release_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from sim.choices import Agents, Dynamics, IdmMode, Protocol, ShiftMode
@@ -151,6 +151,7 @@ def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
         return evaluate(cfg.plan(), out, cfg.device, progress, cfg.shard)
     except BaseException:
         if not existed and out.is_dir() and not any(out.glob("runs/*/summary.json")):
+            release_output_dir(out)
             shutil.rmtree(out, ignore_errors=True)
         raise
 
@@ -185,7 +186,7 @@ def evaluate(
         ids, sharded = ids[span.start : span.stop], {"shard": record}
         key = fingerprint({"run": key, "shard": record})
     out = Path(out)
-    claim_output_dir(out, "config.json", key, "an evaluation")
+    claim_output_dir(out, "config.json", key, "an evaluation", complete="timing.json", finish=_finish_eval)
     out.mkdir(parents=True, exist_ok=True)
     # store_dataset (what the split was made from, its roadgraph capacity: `ecd report` compares it) is a function
     # of the manifest, already fingerprinted: recorded, never fingerprinted, so earlier eval folders still resume.
@@ -227,6 +228,13 @@ def evaluate(
         tables.append(table)
     write_evaluation(out, rows, tables, plan.protocol, plan.sweep, timings)
     return rows
+
+
+def _finish_eval(config: dict) -> str:
+    """How to finish an evaluation folder that stopped half way: its own command, whose arguments config.json keeps."""
+    planners = ",".join(p["name"] for p in config.get("planners", []))
+    head = f"ecd eval --store {config.get('store')} --split {config.get('split')} --planner {planners}"
+    return f"{head} ... (the rest of the arguments config.json records)"
 
 
 def store_dataset(reader: ScenarioStore, split: str) -> dict | None:

@@ -33,6 +33,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline.util import lock
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.choices import Method
 from pipeline.util.errors import InputError
@@ -166,7 +167,17 @@ def sne_sample(vectors: np.ndarray, k: int, pool: int, seed: int, s: SneSettings
 
 
 def run(cfg: SampleConfig) -> dict:
-    """Write the subset manifest (and for sne its picture, table and map); returns the manifest."""
+    """Write the subset manifest (and for sne its picture, table and map); returns the manifest.
+    The writer lock .F.lock beside F keeps a second `ecd sample --out F` out while this one writes."""
+    guard = Path(cfg.out).with_name(f".{Path(cfg.out).name}.lock")
+    lock.acquire(guard, f"{cfg.out} (a subset manifest)", "wait for it to finish, or choose another --out")
+    try:
+        return _run(cfg)
+    finally:
+        lock.release(guard)
+
+
+def _run(cfg: SampleConfig) -> dict:
     from pipeline.store.loader import ScenarioStore, store_hash  # here: the SNE functions need no torch
 
     store = Path(cfg.store)

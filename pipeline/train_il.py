@@ -118,7 +118,7 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
                          f"{'' if cfg.ego_token else 'no-'}ego-token")  # fmt: skip
     key = fingerprint({"config": cfg.to_dict(), "tokens": manifest["fingerprint"], "store": store_hash(store)})
     cfg_path = out / "config.json"
-    claim_output_dir(out, "config.json", key, "a training run", resume=resume)
+    claim_output_dir(out, "config.json", key, "a training run", resume=resume, take_lock=dist.main)
     dist.barrier()
 
     plan: StreamPlan | None = None

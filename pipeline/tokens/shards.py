@@ -128,7 +128,9 @@ def write_tokens(
         "layout": layout.to_dict(), "chunks": chunks,
     }  # fmt: skip
     key = fingerprint(plan)
-    claim_output_dir(out, "plan.json", key, "tokens")
+    claim_output_dir(
+        out, "plan.json", key, "tokens", complete="manifest.json", finish=lambda old: _tokenise_command(old, out)
+    )
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
     rows = write_shards(out, chunks, lambda part: tokenise_chunk(reader, split, part, dynamics, layout, device),
@@ -140,6 +142,19 @@ def write_tokens(
     }  # fmt: skip
     write_json_atomic(out / "manifest.json", manifest)
     return manifest
+
+
+def _tokenise_command(plan: dict, out: Path) -> str:
+    """The `ecd tokenise` command that resumes the folder whose plan.json is `plan`."""
+    words = ["ecd tokenise", f"--store {plan.get('store')}", f"--split {plan.get('split')}",
+             f"--dynamics {plan.get('dynamics')}"]  # fmt: skip
+    if plan.get("subset"):
+        words.append(f"--subset {plan['subset']}")
+    if not (plan.get("layout") or {}).get("ego", True):
+        words.append("--no-ego-token")
+    if plan.get("chunks"):
+        words.append(f"--chunk {len(plan['chunks'][0])}")
+    return " ".join([*words, f"--out {out}"])
 
 
 def read_manifest(path: Path) -> dict:
