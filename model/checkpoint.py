@@ -4,8 +4,11 @@
     CKPT/model.pt      the state dict (torch.save; loaded with weights_only=True)
     CKPT/trainer.pt    optimiser, step, epoch and RNG states (for --resume; weights_only too)
 
-A checkpoint is written into a temporary sibling directory and renamed into place, so a reader
-never sees a half-written one. `model/planner.py` plugs a checkpoint into the evaluator.
+A checkpoint is written into a temporary sibling directory (`.CKPT.*`) and renamed into place, so
+a reader never sees a half-written one; a writer killed part-way leaves that sibling behind and,
+killed between its two renames, the previous checkpoint set aside as `.CKPT.old` with no CKPT:
+`recover_checkpoint` (the trainers' --resume) puts it back and clears the rest. `model/planner.py`
+plugs a checkpoint into the evaluator.
 
 Checkpoints written before the `Dynamics` vocabulary name the action space "waypoints"; they are
 read as `delta` (the same action space).
@@ -61,6 +64,25 @@ def save_checkpoint(path: Path, model: EasyChauffeur, layout: TokenLayout, info:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return path
+
+
+def recover_checkpoint(path: Path) -> bool:
+    """Undo what a `save_checkpoint` killed part-way left beside CKPT (only for the folder's one
+    writer, the run holding its lock): with CKPT gone, the previous checkpoint set aside as
+    `.CKPT.old` goes back into place; every other `.CKPT.*` (temporary directories, an old one
+    not yet removed) is deleted. Returns whether a checkpoint was put back."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return False
+    old = path.with_name(f".{path.name}.old")
+    restored = False
+    if not path.exists() and is_checkpoint(old):
+        os.replace(old, path)
+        restored = True
+    for p in path.parent.iterdir():
+        if p.name.startswith(f".{path.name}.") and p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+    return restored
 
 
 def is_checkpoint(path: str | Path) -> bool:

@@ -56,7 +56,9 @@ Rank 0 writes:
 
 `--resume` continues RUN/checkpoint bit for bit: weights, optimiser, every RNG stream (torch's, the
 scenario stream's) and the in-flight episodes (each slot's scenario and simulator state) are in
-its trainer state.
+its trainer state. So does a run killed anywhere, a checkpoint half written included (the last
+good one is put back in place, `recover_checkpoint`; the logs are cut back to its iteration):
+tests/test_ppo_resume.py.
 """
 
 from __future__ import annotations
@@ -69,7 +71,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from model.checkpoint import load_model, load_trainer, read_config, save_checkpoint
+from model.checkpoint import load_model, load_trainer, read_config, recover_checkpoint, save_checkpoint
 from model.network import compact
 from model.tokens import TOKEN_WIDTH
 from pipeline.episodes.run import validate
@@ -129,6 +131,10 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     key = fingerprint({"config": cfg.to_dict(), "store": store_hash(store), "ids": ids,
                        "init": init_cfg.get("fingerprint") or str(Path(control.init).resolve())})  # fmt: skip
     claim_output_dir(out, "config.json", key, "a training run", resume=control.resume)
+    if control.resume and dist.main:  # a run killed while saving: its last good checkpoint back in place
+        for name in ("checkpoint", "best"):
+            recover_checkpoint(out / name)
+    dist.barrier()
     if control.resume and not (out / "checkpoint" / "trainer.pt").is_file():
         # Interrupted before its first checkpoint: nothing to continue, so the same run starts over
         # (its logs held only rows of the lost iterations).
@@ -324,12 +330,14 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                 board.log(vrow, env_steps, "validation")
             info = {"policy": "ppo", "iteration": iteration, "env_steps": env_steps, "run": str(out),
                     "fingerprint": key}  # fmt: skip
+            # RUN/best before RUN/checkpoint: a run killed between the two redoes this iteration on
+            # --resume (the same validation, the same RUN/best), never skips its RUN/best
+            if val is not None and val[best_metric] > best_validation(out, best_metric):
+                save_checkpoint(out / "best", model, layout, {**info, "validation": val})
             if save:
                 trainer = {"optimizer": opt.state_dict(), "iteration": iteration, "env_steps": env_steps,
                            "ranks": ranks, "critic": policy.critic_state()}  # fmt: skip
                 save_checkpoint(out / "checkpoint", model, layout, info, trainer)
-            if val is not None and val[best_metric] > best_validation(out, best_metric):
-                save_checkpoint(out / "best", model, layout, {**info, "validation": val})
             if save:
                 plot_ppo_curves(out)
         dist.barrier()
