@@ -4,7 +4,10 @@
 - grid: one PNG with a panel per group of scenario ids (default: the first scenario of each
   synthetic network family)
 - episodes: re-simulate chosen episodes of an `ecd eval` output and animate them (GIF) or draw
-  4 frames (PNG); re-simulation is deterministic and checked against the run's flags.
+  4 frames (PNG); re-simulation is deterministic and checked against the run's flags. The store
+  and checkpoints the eval recorded are found from any working directory and after the folders
+  were moved together (`locate`): a recorded path that is not there (relative to the cwd of the
+  eval) is looked for relative to the eval folder's own location.
 """
 
 from __future__ import annotations
@@ -12,13 +15,15 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from model.checkpoint import is_checkpoint, read_config
 from pipeline.episodes.settings import Setting, make_setting, resolve_planner
-from pipeline.store.loader import ScenarioStore
+from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.util.choices import Format, Mode
 from pipeline.util.errors import InputError
 from pipeline.viz.render import png_name, render_grid_png, render_store
@@ -26,7 +31,9 @@ from pipeline.viz.rollout_frames import render_rollout
 from sim.choices import Protocol
 from sim.config import SimConfig
 from sim.env import Simulator
+from sim.errors import UserError
 from sim.idm import IdmParams, legacy_params
+from sim.planners import REFERENCE_PLANNERS
 from sim.rollout import rollout
 from sim.scenario import CURRENT_STEP
 from sim.shift import ShiftConfig
@@ -82,6 +89,49 @@ def render_grid(store: Path, split: str, out: Path, ids: list[str] | None, group
     return render_grid_png(panels, out, t=t, view=view)
 
 
+def locate(recorded: str | Path, near: Path, fits: Callable[[Path], bool], exists: Callable[[Path], bool]) -> Path:
+    """Where the folder an eval recorded as `recorded` (absolute, or relative to the cwd of the
+    eval) is now: itself when it `fits`; else, for each folder from `near` (the eval folder) up,
+    nearest first, that folder joined with the recorded path's trailing parts, longest first (so
+    runs/quickstart/store of an eval in runs/quickstart/eval/log is found as ../../store of it,
+    wherever the tree is and whatever the cwd). The first that `fits` (the very folder the eval
+    used: its manifest's hash, its run name), else the first that `exists` (the right kind of
+    folder), else `recorded` itself (whose reader then names it)."""
+    path = Path(recorded)
+    parts = path.parts[1:] if path.is_absolute() else path.parts
+    near = Path(near).resolve()
+    candidates = [path] + [base.joinpath(*parts[k:]) for base in (near, *near.parents) for k in range(len(parts))]
+    seen = [c for c in candidates if c.exists()]
+    return next((c for c in seen if fits(c)), next((c for c in seen if exists(c)), path))
+
+
+def _store_of(config: dict, run_dir: Path) -> Path:
+    recorded = config.get("store_manifest_sha256")
+
+    def fits(p: Path) -> bool:
+        return (p / "manifest.json").is_file() and (recorded is None or store_hash(p) == recorded)
+
+    return locate(config["store"], run_dir, fits, lambda p: (p / "manifest.json").is_file())
+
+
+def _planner_of(spec: str, label: str, run_dir: Path) -> str:
+    """The planner spec of a run's episodes with its checkpoint located (reference planners as they are)."""
+    if spec in REFERENCE_PLANNERS:
+        return spec
+
+    def fits(p: Path) -> bool:  # the checkpoint whose planner name (LearnedPlanner.load) the episodes carry
+        if not is_checkpoint(p):
+            return False
+        try:
+            config = read_config(p)
+        except UserError:
+            return False
+        run = p.parent.name if p.name == "checkpoint" else p.name
+        return f"{config.get('policy', 'il')}-{config['dynamics']}:{run}" == label
+
+    return str(locate(spec, run_dir, fits, is_checkpoint))
+
+
 def render_episodes(
     run_dir: Path,
     out_dir: Path,
@@ -115,7 +165,8 @@ def render_episodes(
     if failed:
         rows = [r for r in rows if r["collision"] or r["offroad"]]
     rows = rows[:limit] if limit is not None else rows
-    reader = ScenarioStore(config["store"])
+    reader = ScenarioStore(_store_of(config, run_dir))
+    specs = {p.get("label"): p["name"] for p in config.get("planners", [])}  # rows older than planner_spec
     idm = IdmParams(**config["idm"]) if "idm" in config else legacy_params()  # older runs: ecd's old IDM
     protocol = Protocol.parse(config.get("protocol", Protocol.END_AT_ARRIVAL))  # older runs ended at arrival
     extra = {
@@ -142,7 +193,8 @@ def render_episodes(
                 mode=setting.shift.mode, max_xy=setting.shift.max_xy, max_yaw=setting.shift.max_yaw, seed=first["seed"],
                 sigma_fraction=s["sigma_fraction"], max_retries=s["max_retries"],
             ))  # fmt: skip
-        planner = resolve_planner(first.get("planner_spec", planner_name), dynamics)
+        spec = first.get("planner_spec") or specs.get(planner_name, planner_name)
+        planner = resolve_planner(_planner_of(spec, planner_name, run_dir), dynamics)
         sc = reader.load(config["split"], [m["scenario_id"] for m in members], device=device)
         sim_cfg = SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift, idm=idm,
                             end_on_arrival=protocol.end_on_arrival)  # fmt: skip

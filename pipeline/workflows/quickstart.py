@@ -17,8 +17,15 @@ one resumes through the stage's own resume):
     report        OUT/report.md and the self-contained OUT/report.html
 
 Sizes follow the time budget (`scale_for_budget`): scenarios, K and env-steps in proportion to
-it. OUT/quickstart.json records the resolved configuration; a finished stage writes
-OUT/stages/<stage>.json (its seconds) last, so it is skipped on the next run.
+it. OUT/quickstart.json records the resolved configuration and the paths the stages are given;
+a finished stage writes OUT/stages/<stage>.json (its seconds) last, so it is skipped on the next run.
+
+The stages are given absolute paths (the store, the checkpoints, the subset, the folders), so
+what they record (an eval's store and planners, PPO's init and subset) names the same folders
+from any working directory: `ecd render episodes OUT/eval/...` and `ecd report` work from
+anywhere, and find the folders again after OUT was moved (pipeline/render.py `locate`). Folders
+made before quickstart.json recorded "paths" keep the paths relative to their cwd that their
+stages' fingerprints hold, so they still resume.
 """
 
 from __future__ import annotations
@@ -105,6 +112,15 @@ def _estimates(s: QuickScale) -> dict[str, float]:
     }  # fmt: skip
 
 
+def _relative_paths(out: Path) -> bool:
+    """OUT was made before quickstart.json recorded "paths": its stages were given paths relative
+    to the cwd (their fingerprints hold them), so they are given the same ones again."""
+    try:
+        return "paths" not in json.loads((out / "quickstart.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
+
+
 def _fmt_s(seconds: float) -> str:
     m, s = divmod(round(seconds), 60)
     return f"{m}m{s:02d}s" if m else f"{s}s"
@@ -116,6 +132,8 @@ class Quickstart:
     def __init__(self, cfg: QuickstartConfig, say: Callable[[str], None] = print) -> None:
         self.cfg, self.scale, self.say = cfg, cfg.scale, say
         self.out = Path(cfg.out)
+        if not _relative_paths(self.out):
+            self.out = self.out.resolve()
         self.store = self.out / "store"
         self.data = self.out / "data"
 
@@ -230,6 +248,11 @@ class Quickstart:
 
         write_report(self)
 
+    def paths(self) -> dict:
+        """What quickstart.json records of the paths the stages are given (not fingerprinted)."""
+        return {"out": str(self.out), "data": str(self.data), "store": str(self.store), "subset": str(self.subset),
+                "checkpoints": {k: v for k, v in self.planners().items() if k not in ("expert", "idm")}}  # fmt: skip
+
     # ------------------------------------------------------------------ execution
     def claim(self) -> None:
         """Record the resolved configuration; refuse a folder made with another one."""
@@ -245,7 +268,7 @@ class Quickstart:
         if self.out.exists() and any(self.out.iterdir()):
             raise InputError(f"{self.out}: exists and does not hold an ecd quickstart; choose another --out")
         self.out.mkdir(parents=True, exist_ok=True)
-        extra = {"fingerprint": key, "device": self.cfg.device, "code_version": code_version()}
+        extra = {"fingerprint": key, "device": self.cfg.device, "code_version": code_version(), "paths": self.paths()}
         write_json_atomic(path, record | extra)
 
     def done(self, stage: str) -> dict | None:
