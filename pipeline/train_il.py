@@ -34,7 +34,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from model.checkpoint import load_model, load_trainer, save_checkpoint
+from model.checkpoint import load_model, load_trainer, recover_checkpoint, save_checkpoint
 from model.network import EasyChauffeur, compact
 from pipeline.episodes.run import validate
 from pipeline.store.loader import store_hash
@@ -119,6 +119,9 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
     key = fingerprint({"config": cfg.to_dict(), "tokens": manifest["fingerprint"], "store": store_hash(store)})
     cfg_path = out / "config.json"
     claim_output_dir(out, "config.json", key, "a training run", resume=resume, take_lock=dist.main)
+    if resume and dist.main:  # a run killed while saving: its last good checkpoint back in place
+        for name in ("checkpoint", "best"):
+            recover_checkpoint(out / name)
     dist.barrier()
 
     plan: StreamPlan | None = None
@@ -222,10 +225,11 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
                        "step": step, "samples": samples, "rng": rng_states(dist.device)}  # fmt: skip
             info = {"policy": "il", "epoch": done_epochs, "step": step, "samples": samples, "run": str(out),
                     "fingerprint": key}  # fmt: skip
-            save_checkpoint(out / "checkpoint", model, layout, info, trainer)
             best = primary(cfg.val_protocol).name
             if val is not None and val[best] > best_validation(out, best):  # the best validation AR so far
                 save_checkpoint(out / "best", model, layout, {**info, "validation": val})
+            # last: a run killed before it redoes this epoch's end, best included (tests/test_ppo_resume.py's rule)
+            save_checkpoint(out / "checkpoint", model, layout, info, trainer)
             plot_il_curves(out)
         dist.barrier()
         if stopped:
