@@ -2,11 +2,14 @@
 one `pipeline.<stage>.run(config)`; it holds no logic of its own.
 
 User errors (bad data, bad options, missing stores: `sim.errors.UserError`) print one line
-`error: ...` and exit 2.
+`error: ...` and exit 2; so do OS write errors (full disk, quota, read-only file system,
+permissions, too many open files). Ctrl-C prints one line `interrupted: ...` and exits 130. In
+every case the finished parts are kept and the same command resumes (docs/store.md, Faults).
 """
 
 from __future__ import annotations
 
+import errno
 import functools
 import sys
 from pathlib import Path
@@ -14,11 +17,17 @@ from typing import Annotated
 
 import typer
 from typer.core import TyperGroup
+
+try:  # the running command's context: click's, which typer depends on or (since 0.2x) vendors
+    from click import get_current_context
+except ImportError:
+    from typer._click.globals import get_current_context
 from typer.exceptions import TyperException
 
 from model.presets import BetaParam, Preset
 from pipeline.training.il_config import DEFAULT_WEIGHTS, ILConfig, RunControl
 from pipeline.training.ppo_config import PPOConfig, PPOControl, preset_config
+from pipeline.util.atomic import WriteError, describe_write_error, write_errno
 from pipeline.util.choices import (
     Critic,
     DataMode,
@@ -82,6 +91,11 @@ class OneLineErrors(TyperGroup):
             else:
                 typer.echo(f"error: {message} (see --help)", err=True)
             sys.exit(getattr(exc, "exit_code", 2))
+        except KeyboardInterrupt:  # outside a command (user_errors reports those)
+            code = 130
+        if code == 130 and not _INTERRUPTED:  # typer turns a Ctrl-C it catches into a silent 130
+            typer.echo("interrupted: ecd stopped", err=True)
+        _INTERRUPTED.clear()
         sys.exit(code if isinstance(code, int) else 0)
 
 
@@ -108,16 +122,76 @@ IdsOpt = Annotated[str | None, typer.Option(help="Comma-separated scenario ids."
 LimitOpt = Annotated[int | None, typer.Option(min=0, help="At most this many.")]
 
 
+# What a stopped command keeps and how it goes on: (kept, re-run), by command path; default: None's.
+_RESUME = {
+    None: ("finished parts are kept", "re-run the same command to resume"),
+    "train il": ("the last checkpoint is kept", "re-run the same command with --resume to continue"),
+    "train ppo": ("the last checkpoint is kept", "re-run the same command with --resume to continue"),
+    "synth": ("nothing is kept", "re-run the same command to make the data again"),
+}
+_INTERRUPTED: list[str] = []  # the commands that reported a Ctrl-C (OneLineErrors.main then stays quiet)
+
+
+def _command_path(fn) -> str:
+    """`ingest`, `train il`, `bench ingest`: the running command's path without the program name."""
+    ctx = get_current_context(silent=True)
+    names = []
+    while ctx is not None and ctx.parent is not None:
+        names.append(ctx.info_name or "")
+        ctx = ctx.parent
+    return " ".join(reversed(names)) or fn.__name__
+
+
+def _torch_write_failure(exc: BaseException) -> bool:
+    """torch.save's C++ writer fails on a full disk with a RuntimeError, not an OSError."""
+    text = str(exc)
+    return type(exc) is RuntimeError and ("PytorchStreamWriter" in text or "inline_container" in text)
+
+
+def _write_failure_line(exc: BaseException, command: str, out: object) -> str | None:
+    """The one line of an OS write error (or torch.save's) that no stage turned into a UserError."""
+    kept, rerun = _RESUME.get(command, _RESUME[None])
+    resume, stage = f"{rerun} ({kept})", f"ecd {command}"
+    under = f"a file under {out}" if out else None
+    if _torch_write_failure(exc):
+        reason = str(exc).splitlines()[0][:160]
+        return (f"{stage}: cannot write {under or 'a checkpoint'}: PyTorch's writer failed ({reason}), most likely "
+                f"no space left on device or over quota; free space, then {resume}")  # fmt: skip
+    code = write_errno(exc)
+    if code is None:
+        return None
+    verb = "write" if code in (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG) else "open"
+    return describe_write_error(getattr(exc, "filename", None) or under, code, stage=stage, resume=resume, verb=verb)
+
+
 def user_errors(fn):
-    """Turn a UserError into `error: <one line>` on stderr and exit code 2."""
+    """Turn a UserError into `error: <one line>` on stderr and exit code 2; so too an OS write error
+    (full disk, quota, read-only, permissions, open files) and torch.save's failure on a full disk.
+    Ctrl-C: `interrupted: <command> stopped; ...` on stderr and exit code 130."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        command = _command_path(fn)
         try:
             return fn(*args, **kwargs)
+        except WriteError as exc:
+            kept, rerun = _RESUME.get(command, _RESUME[None])
+            typer.echo(f"error: {exc.describe(f'ecd {command}', f'{rerun} ({kept})')}", err=True)
+            raise typer.Exit(2) from None
         except UserError as exc:
             typer.echo(f"error: {exc.one_line()}", err=True)
             raise typer.Exit(2) from None
+        except (OSError, RuntimeError) as exc:  # the last resort for writes outside pipeline.util.atomic
+            line = _write_failure_line(exc, command, kwargs.get("out"))
+            if line is None:
+                raise
+            typer.echo(f"error: {line}", err=True)
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            kept, rerun = _RESUME.get(command, _RESUME[None])
+            _INTERRUPTED.append(command)
+            typer.echo(f"interrupted: ecd {command} stopped; {kept}: {rerun}", err=True)
+            raise typer.Exit(130) from None
 
     return wrapper
 

@@ -16,14 +16,12 @@ Multi-machine ingest is a job array: job i of n takes the input files with index
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 from collections.abc import Callable
 from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
 import pyarrow as pa
@@ -31,9 +29,10 @@ import pyarrow.parquet as pq
 
 from pipeline.store.schema import SCHEMA, SCHEMA_VERSION, rows_to_table, scenario_row
 from pipeline.store.segments import SegmentConfig
-from pipeline.util.atomic import atomic_path, remove_stale_temps, write_json_atomic
+from pipeline.util.atomic import WriteError, atomic_path, remove_stale_temps, write_json_atomic
 from pipeline.util.errors import InputError, RecordLocation
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.workers import worker_context, worker_init
 from pipeline.womd.capacity import SCENARIO_DEFAULT_CAPACITY, WOMD_CAPACITIES, check_capacity, fit_roadgraph
 from pipeline.womd.features import WomdScenario, decode_scenario, fallback_scenario_id
 from pipeline.womd.scenario_proto import decode_scenario_proto, is_scenario_proto
@@ -279,19 +278,6 @@ def _shard_record(path: Path) -> dict:
     }
 
 
-def _die_with_parent() -> None:
-    """Worker initialiser: on Linux, the kernel sends SIGTERM to a worker whose parent died (a killed
-    `ecd ingest` leaves no workers behind writing into the store)."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import signal
-
-        pr_set_pdeathsig = 1
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
-        if os.getppid() == 1:  # the parent died before the call
-            os._exit(1)
-
-
 def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None] | None = None) -> IngestResult:
     """Ingest this job's share of cfg.sources. `progress(done_records, total_records)` is optional.
 
@@ -338,7 +324,7 @@ def _run(cfg: IngestConfig, workers: int, progress: Callable[[int, int], None] |
         remove_stale_temps(out_dir, prefix=f"part-{file_index:05d}-")
 
     pool = (
-        ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_die_with_parent)
+        ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=worker_init)
         if workers > 1
         else None
     )
@@ -380,6 +366,8 @@ def _run(cfg: IngestConfig, workers: int, progress: Callable[[int, int], None] |
             f"{cfg.out}: an ingest worker process died (killed, or out of memory?) while writing split "
             f"'{cfg.split}'; the finished shards are kept: re-run the same command to resume"
         ) from None
+    except WriteError as exc:  # a full disk (or quota, read-only...): say how much the rest needs
+        raise exc.needing(_space_needed(out_dir, units)) from None
     finally:
         if pool:
             pool.shutdown(wait=True, cancel_futures=True)
@@ -402,6 +390,16 @@ def _run(cfg: IngestConfig, workers: int, progress: Callable[[int, int], None] |
         finalized=manifest is not None,
         manifest=manifest,
     )
+
+
+def _space_needed(out_dir: Path, units: list[Unit]) -> str | None:
+    """The space the shards still to write need at the mean size of the finished ones, as "about
+    N MiB more needed for M shards" (None before any shard is finished)."""
+    sizes = [p.stat().st_size for u in units if (p := out_dir / u.shard_name).is_file()]
+    left = len(units) - len(sizes)
+    if not sizes or not left:
+        return None
+    return f"about {left * sum(sizes) / len(sizes) / 2**20:.1f} MiB more needed for {left} shards"
 
 
 def dataset_info(shards: list[dict], roadgraph_points: int | None) -> dict:

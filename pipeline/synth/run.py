@@ -15,7 +15,6 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +28,7 @@ from pipeline.synth.traffic import SimulationConfig, simulate
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.errors import InputError
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.workers import worker_context, worker_init
 from pipeline.womd.features import encode_scenario
 from pipeline.womd.tfrecord import TFRecordWriter
 from sim.intention import INTENTIONS
@@ -222,7 +222,11 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
     if synth_is_current(cfg):
         return json.loads(summary_path.read_text())  # already made with the same config: nothing to do
     shutil.rmtree(cfg.out / ".runs", ignore_errors=True)  # scratch of an interrupted earlier call
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) if workers > 1 else None
+    pool = (
+        ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=worker_init)
+        if workers > 1
+        else None
+    )
     try:
         # Submit the first waves of both splits before reading any result, so that no worker idles
         # at the boundary between splits (a single worker evaluates lazily and stops when full).
