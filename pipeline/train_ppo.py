@@ -130,7 +130,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     init_cfg = read_config(control.init)
     key = fingerprint({"config": cfg.to_dict(), "store": store_hash(store), "ids": ids,
                        "init": init_cfg.get("fingerprint") or str(Path(control.init).resolve())})  # fmt: skip
-    claim_output_dir(out, "config.json", key, "a training run", resume=control.resume)
+    claim_output_dir(out, "config.json", key, "a training run", resume=control.resume, take_lock=dist.main)
     if control.resume and dist.main:  # a run killed while saving: its last good checkpoint back in place
         for name in ("checkpoint", "best"):
             recover_checkpoint(out / name)

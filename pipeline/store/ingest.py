@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 
 from pipeline.store.schema import SCHEMA, SCHEMA_VERSION, rows_to_table, scenario_row
 from pipeline.store.segments import SegmentConfig
+from pipeline.util import lock
 from pipeline.util.atomic import WriteError, atomic_path, remove_stale_temps, write_json_atomic
 from pipeline.util.errors import InputError, RecordLocation
 from pipeline.util.provenance import code_version, fingerprint
@@ -127,6 +128,23 @@ def _job_name(index: int, count: int) -> str:
     return f"job-{index:04d}-of-{count:04d}"
 
 
+def _locks_dir(store: Path) -> Path:
+    """STORE/_locks/: the writer locks (pipeline/util/lock.py), outside every folder a restart removes."""
+    return Path(store) / "_locks"
+
+
+def _job_lock(store: Path, split: str, index: int, count: int) -> Path:
+    """The lock of one ingest job of a split: jobs of one array write side by side, one process per job."""
+    return _locks_dir(store) / f"split={split}.{_job_name(index, count)}.lock"
+
+
+def _other_writers(store: Path, mine: Path) -> list[str]:
+    """The live holders of the store's other ingest locks (other jobs or splits being written now)."""
+    folder = _locks_dir(store)
+    held = [(p, lock.holder_of(p)) for p in sorted(folder.glob("split=*.lock"))] if folder.is_dir() else []
+    return [f"{p.name.removesuffix('.lock')} ({h.describe()})" for p, h in held if h is not None and p != mine]
+
+
 def read_manifest(store: Path) -> dict | None:
     path = Path(store) / MANIFEST
     if not path.is_file():
@@ -168,9 +186,17 @@ def _check_or_write_plan(cfg: IngestConfig, plan: dict) -> None:
         # An unfinished ingest of this split with other inputs or options (e.g. it failed on a bad
         # record and is re-run with --skip-bad or a fixed file): start this split over. Finished
         # splits are in the manifest and never touched.
+        # This job's lock is ours, so the earlier writer of this job is gone; other jobs of the split may not be.
         diff = next((k for k in ("all_inputs", "inputs", "config") if (old or {}).get(k) != plan.get(k)), "plan")
-        print(f"{cfg.out}: an unfinished ingest of split '{cfg.split}' used different {diff}: starting the split over",
-              file=sys.stderr)  # fmt: skip
+        mine = _job_lock(cfg.out, cfg.split, cfg.shard_index, cfg.num_shards)
+        busy = [w for w in _other_writers(cfg.out, mine) if w.startswith(f"split={cfg.split}.")]
+        if busy:
+            raise InputError(f"{cfg.out}: split '{cfg.split}' is being written by {busy[0]} with another plan; "
+                             "wait for it to finish, or ingest into another --out (nothing was changed)")  # fmt: skip
+        dropped = len(list(split_dir(cfg.out, cfg.split).glob("part-*.parquet")))
+        print(f"{cfg.out}: an unfinished ingest of split '{cfg.split}' (its writer is gone) used different {diff}: "
+              f"starting the split over, dropping its {dropped} finished shards (to keep them instead, stop now and "
+              "re-run that earlier command: it resumes)", file=sys.stderr)  # fmt: skip
         shutil.rmtree(_state_dir(cfg.out, cfg.split), ignore_errors=True)
         shutil.rmtree(split_dir(cfg.out, cfg.split), ignore_errors=True)
     write_json_atomic(path, plan)
@@ -285,27 +311,38 @@ def run(cfg: IngestConfig, workers: int = 1, progress: Callable[[int, int], None
     folders are removed; a store folder it created too); one that fails later keeps its finished
     shards for the resume."""
     store_existed = Path(cfg.out).exists()
+    if cfg.out.exists() and not cfg.out.is_dir():
+        raise InputError(f"{cfg.out}: --out names a file, not a store directory (nothing was changed)")
+    mine = _job_lock(cfg.out, cfg.split, cfg.shard_index, cfg.num_shards)
+    lock_existed = mine.exists()
+    job = f"split '{cfg.split}' of {cfg.out}" + (
+        "" if cfg.num_shards == 1 else f" (job {cfg.shard_index} of {cfg.num_shards})"
+    )
+    lock.acquire(mine, job, "wait for it to finish (the same command then finds the split done), or ingest into "
+                 "another --out; nothing was changed")  # fmt: skip
     try:
         return _run(cfg, workers, progress)
     except BaseException:
         shards = split_dir(cfg.out, cfg.split)
         in_manifest = cfg.split in ((read_manifest(cfg.out) or {}).get("splits", {}) if Path(cfg.out).is_dir() else {})
         if not in_manifest and not (shards.is_dir() and any(shards.glob("part-*.parquet"))):
-            if not store_existed:
+            if not store_existed and not _other_writers(cfg.out, mine):
+                lock.release(mine)
                 shutil.rmtree(cfg.out, ignore_errors=True)
             elif Path(cfg.out).is_dir():  # only this job's plan; the others of a job array keep theirs
                 state = _state_dir(cfg.out, cfg.split)
                 (state / f"{_job_name(cfg.shard_index, cfg.num_shards)}.plan.json").unlink(missing_ok=True)
-                for folder in (state, shards, state.parent, shards.parent):
+                lock.release(mine, remove=not lock_existed)
+                for folder in (state, shards, state.parent, shards.parent, mine.parent):
                     if folder.is_dir() and not any(folder.iterdir()):
                         folder.rmdir()
         raise
+    finally:
+        lock.release(mine)
 
 
 def _run(cfg: IngestConfig, workers: int, progress: Callable[[int, int], None] | None) -> IngestResult:
     cfg.validate()
-    if cfg.out.exists() and not cfg.out.is_dir():
-        raise InputError(f"{cfg.out}: --out names a file, not a store directory (nothing was changed)")
     files = expand_sources(list(cfg.sources))
     for path in files:  # before anything is written: an empty or unreadable input changes nothing
         try:
@@ -422,7 +459,17 @@ def dataset_info(shards: list[dict], roadgraph_points: int | None) -> dict:
 
 
 def _finalize(cfg: IngestConfig) -> dict | None:
-    """When every job of the array has finished: check ids, write rejects and the manifest."""
+    """When every job of the array has finished: check ids, write rejects and the manifest (under the
+    store's manifest lock: jobs and splits finishing at once each add their entry, none is lost)."""
+    path = _locks_dir(cfg.out) / "manifest.lock"
+    lock.acquire(path, f"the manifest of {cfg.out}", "", wait=True)
+    try:
+        return _finalize_locked(cfg)
+    finally:
+        lock.release(path)
+
+
+def _finalize_locked(cfg: IngestConfig) -> dict | None:
     state = _state_dir(cfg.out, cfg.split)
     jobs = []
     for i in range(cfg.num_shards):
