@@ -123,6 +123,14 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
         for name in ("checkpoint", "best"):
             recover_checkpoint(out / name)
     dist.barrier()
+    if resume and not (out / "checkpoint" / "trainer.pt").is_file():
+        # Stopped before its first checkpoint (killed, a full disk): nothing to continue, so the same run
+        # starts over (its logs held only rows of the lost steps), as PPO's does.
+        resume = False
+        if dist.main:
+            for name in ("losses.csv", "validation.csv"):
+                (out / name).unlink(missing_ok=True)
+    dist.barrier()
 
     plan: StreamPlan | None = None
     data = None

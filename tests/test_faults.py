@@ -244,6 +244,10 @@ def test_torch_saves_failure_on_a_full_disk_is_one_line(procedural_store, tokens
         f"error: ecd train il: cannot write a file under {out}: PyTorch's writer failed",
         "no space left on device",
     )
+    monkeypatch.undo()  # stopped before its first checkpoint: --resume starts the same run over
+    res = runner.invoke(app, [*_train_args(procedural_store, tokens, out), "--resume"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "summary.json").read_text())["epochs"] == 2
 
 
 # ------------------------------------------------------------------------- the pieces
