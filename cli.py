@@ -50,6 +50,7 @@ from pipeline.util.defaults import (
     DEFAULT_SWEEP_YAW,
 )  # fmt: skip
 from pipeline.util.device import Device, resolve_device
+from pipeline.util.lock import release_all
 from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.womd.tfrecord import Compression
 from sim.choices import Agents, Dynamics, IdmMode, ProgressForm, Protocol, ShiftMode
@@ -192,6 +193,8 @@ def user_errors(fn):
             _INTERRUPTED.append(command)
             typer.echo(f"interrupted: ecd {command} stopped; {kept}: {rerun}", err=True)
             raise typer.Exit(130) from None
+        finally:
+            release_all()  # the command's writer locks: it has stopped writing
 
     return wrapper
 

@@ -17,6 +17,7 @@ from cli import app
 from pipeline.store.embeddings import read_embeddings
 from pipeline.store.sharding import Shard, resolve_shard
 from pipeline.util.errors import InputError
+from pipeline.util.outdir import LOCK_NAME
 
 runner = CliRunner()
 TIMING_KEYS = {"seconds", "episodes_per_s"}  # the only fields a merge cannot reproduce (documented)
@@ -37,7 +38,8 @@ def _one_line_error(args, message):
 
 
 def _files(root):
-    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
+    """The output's files (its writer lock, pipeline/util/outdir.py LOCK_NAME, is not part of it)."""
+    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file() and p.name != LOCK_NAME)
 
 
 def _json(path):

@@ -116,6 +116,12 @@ def release(path: Path, remove: bool = False) -> None:
     os.close(fd)
 
 
+def release_all() -> None:
+    """Let go of every lock this process holds (a command has finished, however it finished)."""
+    for key in list(_HELD):
+        release(Path(key))
+
+
 def holder_of(path: Path) -> Holder | None:
     """Who holds the lock `path` now (None: nobody, or no lock file); takes no lock (a probe)."""
     path = Path(path)

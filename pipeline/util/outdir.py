@@ -9,7 +9,7 @@ a marker file inside the folder before anything else. A later run into the same 
   incomplete, with the command that finishes it.
 
 The writing process holds the folder's writer lock (OUT/.ecd-writer.lock, pipeline/util/lock.py)
-from the claim until it ends: a second writer is refused at once, naming the holder; a lock left
+from the claim until its command ends: a second writer is refused at once, naming the holder; a lock left
 by a killed process is taken over (the resume path).
 """
 
