@@ -61,9 +61,7 @@ from sim.reward import RewardConfig
 def _policy_alias(args: list[str]) -> list[str]:
     """`ecd train --policy il|ppo ...` (the one command of earlier versions; il when --policy is absent)
     as `ecd train il|ppo ...`."""
-    if len(args) < 2 or args[0] != "train" or args[1] in ("il", "ppo") or not args[1].startswith("--"):
-        return args
-    if args[1] == "--help":
+    if len(args) < 2 or args[0] != "train" or args[1] in ("il", "ppo", "--help") or not args[1].startswith("--"):
         return args
     rest, policy = args[1:], "il"
     for k, arg in enumerate(rest):
@@ -133,6 +131,11 @@ _RESUME = {
 _INTERRUPTED: list[str] = []  # the commands that reported a Ctrl-C (OneLineErrors.main then stays quiet)
 
 
+def _how_to_go_on(command: str) -> tuple[str, str]:
+    """(what a stopped `ecd COMMAND` keeps, how to go on)."""
+    return _RESUME.get(command, _RESUME[None])
+
+
 def _command_path(fn) -> str:
     """`ingest`, `train il`, `bench ingest`: the running command's path without the program name."""
     ctx = get_current_context(silent=True)
@@ -151,7 +154,7 @@ def _torch_write_failure(exc: BaseException) -> bool:
 
 def _write_failure_line(exc: BaseException, command: str, out: object) -> str | None:
     """The one line of an OS write error (or torch.save's) that no stage turned into a UserError."""
-    kept, rerun = _RESUME.get(command, _RESUME[None])
+    kept, rerun = _how_to_go_on(command)
     resume, stage = f"{rerun} ({kept})", f"ecd {command}"
     under = f"a file under {out}" if out else None
     if _torch_write_failure(exc):
@@ -176,7 +179,7 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except WriteError as exc:
-            kept, rerun = _RESUME.get(command, _RESUME[None])
+            kept, rerun = _how_to_go_on(command)
             typer.echo(f"error: {exc.describe(f'ecd {command}', f'{rerun} ({kept})')}", err=True)
             raise typer.Exit(2) from None
         except UserError as exc:
@@ -189,7 +192,7 @@ def user_errors(fn):
             typer.echo(f"error: {line}", err=True)
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
-            kept, rerun = _RESUME.get(command, _RESUME[None])
+            kept, rerun = _how_to_go_on(command)
             _INTERRUPTED.append(command)
             typer.echo(f"interrupted: ecd {command} stopped; {kept}: {rerun}", err=True)
             raise typer.Exit(130) from None

@@ -19,6 +19,13 @@ from sim.env import SimState, Simulator
 from sim.errors import UserError
 
 
+def checkpoint_planner_name(path: Path, config: dict) -> str:
+    """How episodes name the planner of checkpoint `path` (its config.json as read by read_config):
+    POLICY-DYNAMICS:RUN, RUN being the run folder of RUN/checkpoint (or the folder itself)."""
+    run = path.parent.name if path.name == "checkpoint" else path.name
+    return f"{config.get('policy', 'il')}-{config['dynamics']}:{run}"
+
+
 class LearnedPlanner:
     """Tokenise the state, run the model's acting head (IL head, or the PPO policy's Beta mean)."""
 
@@ -30,8 +37,7 @@ class LearnedPlanner:
     def load(cls, path: Path, dynamics: Dynamics | str | None = None, device: str | torch.device = "cpu"):
         model, layout, config = load_model(Path(path), device)
         path = Path(path)
-        run = path.parent.name if path.name == "checkpoint" else path.name  # RUN/checkpoint -> RUN
-        planner = cls(model, layout, f"{config.get('policy', 'il')}-{model.dynamics}:{run}")
+        planner = cls(model, layout, checkpoint_planner_name(path, config))
         if dynamics is not None and Dynamics.parse(dynamics) is not planner.dynamics:
             raise UserError(f"{path}: checkpoint acts with {planner.dynamics} dynamics, not {dynamics}; "
                             "leave --dynamics out")  # fmt: skip

@@ -22,6 +22,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from model.checkpoint import is_checkpoint, read_config
+from model.planner import checkpoint_planner_name
 from pipeline.episodes.settings import Setting, make_setting, resolve_planner
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.util.choices import Format, Mode
@@ -126,8 +127,7 @@ def _planner_of(spec: str, label: str, run_dir: Path) -> str:
             config = read_config(p)
         except UserError:
             return False
-        run = p.parent.name if p.name == "checkpoint" else p.name
-        return f"{config.get('policy', 'il')}-{config['dynamics']}:{run}" == label
+        return checkpoint_planner_name(p, config) == label
 
     return str(locate(spec, run_dir, fits, is_checkpoint))
 

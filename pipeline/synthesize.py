@@ -18,8 +18,7 @@ import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from pipeline.synth.run import SPLIT_CODES, SUMMARY, SynthConfig, summary_table, synth
-from pipeline.synth.run import _fingerprint as synth_fingerprint
+from pipeline.synth.run import SPLIT_CODES, SUMMARY, SynthConfig, summary_table, synth, synth_fingerprint
 from pipeline.synth.sumo import sumo_binary
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.errors import InputError

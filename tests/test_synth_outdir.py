@@ -34,7 +34,7 @@ def _fake_synth(cfg: SynthConfig, workers: int = 1, progress=None) -> dict:
     split = {"runs": 1, "per_family": {"grid": 1}, "manoeuvres": {}, "dropped_overlap": 0, "dropped_offroad": 0,
              "drop_rate": 0.0}  # fmt: skip
     splits = {"train": {**split, "scenarios": cfg.train}, "val": {**split, "scenarios": cfg.val}}
-    summary = {"fingerprint": synth_run._fingerprint(cfg), "config": cfg.to_dict(), "splits": splits}
+    summary = {"fingerprint": synth_run.synth_fingerprint(cfg), "config": cfg.to_dict(), "splits": splits}
     (cfg.out / "summary.json").write_text(json.dumps(summary))
     return summary
 

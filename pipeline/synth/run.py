@@ -191,7 +191,7 @@ def _collect(split: str, count: int, cfg: SynthConfig, pool, progress, first: tu
         results = pool.map(simulate_run, jobs) if pool else map(simulate_run, jobs)
 
 
-def _fingerprint(cfg: SynthConfig) -> str:
+def synth_fingerprint(cfg: SynthConfig) -> str:
     return fingerprint({"config": cfg.to_dict(), "code": code_version().get("package"), "format": SYNTH_FORMAT})
 
 
@@ -201,7 +201,7 @@ def synth_is_current(cfg: SynthConfig) -> bool:
     if not path.is_file() or not all((cfg.out / f"{s}.tfrecord").is_file() for s in SPLIT_CODES):
         return False
     try:
-        return json.loads(path.read_text()).get("fingerprint") == _fingerprint(cfg)
+        return json.loads(path.read_text()).get("fingerprint") == synth_fingerprint(cfg)
     except (OSError, ValueError):
         return False
 
@@ -218,7 +218,7 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
     except OSError as exc:
         raise InputError(f"{cfg.out}: output directory is not writable ({exc.strerror})") from None
     summary_path = cfg.out / SUMMARY
-    key = _fingerprint(cfg)
+    key = synth_fingerprint(cfg)
     if synth_is_current(cfg):
         return json.loads(summary_path.read_text())  # already made with the same config: nothing to do
     shutil.rmtree(cfg.out / ".runs", ignore_errors=True)  # scratch of an interrupted earlier call
