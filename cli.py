@@ -651,8 +651,11 @@ def train_ppo(
         int, typer.Option(min=0, help="Iterations training the value only.")
     ] = PPOConfig.value_warmup,
     critic: Annotated[
-        Critic, typer.Option(help="The value's encoder: separate copy, shared or detached.")
+        Critic, typer.Option(help="The value's encoder: a separate copy, shared, detached, or a small one of its own.")
     ] = PPOConfig.critic,
+    token_buckets: Annotated[
+        int, typer.Option(min=1, help="Encode each batch in this many runs of similar token counts (speed).")
+    ] = PPOConfig.token_buckets,
     train_agents: Annotated[Agents, typer.Option(help="Other objects while training.")] = PPOConfig.train_agents,
     train_idm: Annotated[IdmMode, typer.Option(help="Reactive training agents' conventions.")] = PPOConfig.train_idm,
     end_on_collision: Annotated[
@@ -710,7 +713,8 @@ def train_ppo(
                         value_coef=value_coef, norm_adv=norm_adv, clip_value=clip_value, target_kl=target_kl,
                         beta_offset=beta_offset, beta_param=beta_param, init_heads=init_heads,
                         distill_steps=distill_steps, init_std=tuple(float_list(init_std, "--init-std")),
-                        value_warmup=value_warmup, critic=critic, train_agents=train_agents, train_idm=train_idm,
+                        value_warmup=value_warmup, critic=critic, token_buckets=token_buckets,
+                        train_agents=train_agents, train_idm=train_idm,
                         end_on_collision=end_on_collision, end_on_offroad=end_on_offroad,
                         end_on_arrival=end_on_arrival, reward=reward, seed=seed, val_every=val_every,
                         val_split=val_split, val_limit=val_limit, val_agents=val_agents, val_idm=val_idm,
@@ -971,18 +975,29 @@ def bench_ppo(
     store: StoreOpt = DEFAULT_STORE,
     split: SplitOpt = "train",
     envs: Annotated[str, typer.Option(help="Comma-separated env counts N.")] = "64,256,1024",
-    preset: Annotated[str, typer.Option(help="PPO preset (tiny, paper).")] = "tiny",
+    preset: Annotated[str, typer.Option(help="Comma-separated PPO presets (tiny, fast, paper).")] = "tiny,fast",
     agents: AgentsOpt = Agents.LOG,
     iterations: Annotated[int, typer.Option(min=2, help="Iterations per N (the first is a warm-up).")] = 4,
     init: Annotated[Path | None, typer.Option(help="IL checkpoint (default: an untrained model).")] = None,
     slots: Annotated[str, typer.Option(help="Object-slot counts of the memory table.")] = "32,64,128,256",
+    critic: Annotated[Critic | None, typer.Option(help="The value's encoder (default: each preset's).")] = None,
+    epochs: Annotated[int | None, typer.Option(min=1, help="Passes over each rollout (default: the preset's).")] = None,
+    minibatch_size: Annotated[
+        int | None, typer.Option(min=1, help="Samples per optimiser step (default: the preset's).")
+    ] = None,
     device: DeviceOpt = Device.AUTO,
 ) -> None:
-    """PPO env-steps/s end to end (rollout + update) next to the simulator alone, per env count."""
+    """PPO env-steps/s end to end (rollout + update) next to the simulator alone, per preset and env count."""
     from pipeline.bench import ppo as stage
+    from pipeline.training.ppo_config import PRESETS
 
-    cfg = stage.BenchPPOConfig(store, split, tuple(int_list(envs, "--envs")), preset, str(agents),
-                               resolve_device(device), iterations, init, tuple(int_list(slots, "--slots")))  # fmt: skip
+    presets = tuple(split_list(preset))
+    bad = [p for p in presets if p not in PRESETS]
+    if bad or not presets:
+        raise UserError(f"--preset: unknown preset {bad[0] if bad else ''!r}; expected {', '.join(PRESETS)}")
+    cfg = stage.BenchPPOConfig(store, split, tuple(int_list(envs, "--envs")), presets, str(agents),
+                               resolve_device(device), iterations, init, tuple(int_list(slots, "--slots")),
+                               str(critic) if critic else None, epochs, minibatch_size)  # fmt: skip
     typer.echo(stage.run(cfg))
 
 

@@ -16,7 +16,9 @@
   `head` says which head acts in closed loop: `il` (the IL head) or `policy` (the Beta mean).
 
 Presets by name: `paper` (BERT-mini: 4 layers, hidden 256, 4 heads, FFN 1024) and `tiny`
-(2 layers, hidden 64, 2 heads, FFN 128) for CPU runs.
+(2 layers, hidden 64, 2 heads, FFN 128) for CPU runs; `fast` swaps the transformer for the
+late-fusion encoder (`LateFusionEncoder`: per-token MLP, max-pool per token type, fusion MLP)
+over the same tokens, with the same heads, for PPO at scale on CPUs (docs/model.md).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from dataclasses import replace
 import torch
 from torch import nn
 
-from model.presets import BETA_PARAMS, PRESETS, EncoderConfig
+from model.presets import BETA_PARAMS, PRESETS, EncoderConfig, LateFusionConfig
 from model.tokens import TOKEN_TYPES, TokenLayout
 from sim.choices import Dynamics
 
@@ -82,6 +84,60 @@ class SceneEncoder(nn.Module):
         return self.encoder(x, src_key_padding_mask=pad)[:, 0]
 
 
+class LateFusionEncoder(nn.Module):
+    """Scene latent without attention (GPUDrive/PufferDrive's late fusion): each token's 6
+    attributes through a two-layer MLP whose first layer is its type's own, a max over the valid
+    tokens of each type (zeros for a type without any), and the T pooled vectors through an MLP to
+    the latent, layer-normalised as the transformer's output is.
+
+    A token slot holds one type in every sample (the layout fixes it; `compact` keeps whole slots),
+    so the tokens are taken a run of same-type slots at a time: each run's own first layer, and the
+    max over a contiguous slice. The per-token features are ReLU outputs (≥ 0), so a padding slot
+    set to 0 never wins a max over real tokens, and a type without tokens pools to 0."""
+
+    def __init__(self, cfg: LateFusionConfig) -> None:
+        super().__init__()
+        th = cfg.token_hidden
+        self.embed = nn.ModuleList(nn.Linear(6, th) for _ in TOKEN_TYPES)
+        self.second = nn.Linear(th, th)
+        self.fuse = _mlp([len(TOKEN_TYPES) * th, cfg.hidden, cfg.hidden])
+        self.norm = nn.LayerNorm(cfg.hidden)
+        self.drop = nn.Dropout(cfg.dropout)
+        self.register_buffer("scale", torch.tensor(ATTRIBUTE_SCALE), persistent=False)
+
+    def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Scene latent (B, hidden) of tokens values (B, N, 7), mask (B, N)."""
+        b, t = mask.shape[0], len(TOKEN_TYPES)
+        kind = values[..., 0]
+        slot_type = torch.where(mask, kind, -1.0).amax(dim=0) if b else kind.new_full(kind.shape[1:], -1.0)  # (N,)
+        lowest = torch.where(mask, kind, float("inf")).amin(dim=0) if b else slot_type
+        mixed = ((slot_type >= 0) & (lowest != slot_type)).any()
+        runs, counts = torch.unique_consecutive(slot_type, return_counts=True)
+        facts = torch.cat([runs, counts.to(runs.dtype), mixed[None].to(runs.dtype)]).tolist()  # one host sync
+        if facts[-1]:
+            raise ValueError("token slots of mixed types across the batch; the late-fusion encoder needs one layout")
+        attrs = values[..., 1:] / self.scale  # (B, N, 6)
+        th = self.second.out_features
+        pooled: list[torch.Tensor | None] = [None] * t
+        start = 0
+        for k, c in zip(facts[: len(runs)], facts[len(runs) : 2 * len(runs)], strict=True):
+            sl, start = slice(start, start + int(c)), start + int(c)
+            if k < 0:  # slots empty in every sample
+                continue
+            x = torch.relu(self.embed[int(k)](attrs[:, sl]))  # (B, run, TH)
+            x = torch.relu(self.second(self.drop(x))) * mask[:, sl, None]
+            # max, not amax, under autograd: its backward is a scatter by index (amax's compares every entry)
+            top = x.max(dim=1).values if torch.is_grad_enabled() else x.amax(dim=1)  # (B, TH)
+            pooled[int(k)] = top if pooled[int(k)] is None else torch.maximum(pooled[int(k)], top)
+        fused = torch.cat([p if p is not None else attrs.new_zeros(b, th) for p in pooled], dim=-1)  # (B, T·TH)
+        return self.norm(self.fuse(self.drop(fused)))
+
+
+def make_encoder(cfg: EncoderConfig | LateFusionConfig) -> nn.Module:
+    """The encoder a preset names."""
+    return LateFusionEncoder(cfg) if isinstance(cfg, LateFusionConfig) else SceneEncoder(cfg)
+
+
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
@@ -113,7 +169,7 @@ class EasyChauffeur(nn.Module):
         d = dynamics.action_dim
         self.preset, self.dynamics, self.dropout = preset, dynamics, cfg.dropout
         self.beta_offset, self.head, self.beta_param = float(beta_offset), head, beta_param
-        self.encoder = SceneEncoder(cfg)
+        self.encoder = make_encoder(cfg)
         self.il_head = _mlp([cfg.hidden, 256, d])
         self.policy_head = _mlp([cfg.hidden, 64, 64, 2 * d])
         self.value_head = _mlp([cfg.hidden, 64, 64, 1])

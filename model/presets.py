@@ -30,6 +30,7 @@ class Preset(StrEnum):
 
     PAPER = "paper"  # BERT-mini (SPEC §4)
     TINY = "tiny"  # for CPUs and tests
+    FAST = "fast"  # a late-fusion MLP encoder (no attention) for PPO at scale on CPUs
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,22 @@ class EncoderConfig:
         return asdict(self)
 
 
-PRESETS = {
+@dataclass(frozen=True)
+class LateFusionConfig:
+    """The late-fusion encoder (GPUDrive/PufferDrive's): every token through a small MLP whose first
+    layer is its type's own, max-pooled per token type, the pooled vectors fused by an MLP into
+    the latent. No attention: its cost grows linearly with the tokens."""
+
+    hidden: int  # the latent's size (the heads' input), as in EncoderConfig
+    token_hidden: int  # the per-token MLP's width
+    dropout: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[Preset, EncoderConfig | LateFusionConfig] = {
     Preset.PAPER: EncoderConfig(layers=4, hidden=256, heads=4, ffn=1024),
     Preset.TINY: EncoderConfig(layers=2, hidden=64, heads=2, ffn=128, dropout=0.0),
+    Preset.FAST: LateFusionConfig(hidden=64, token_hidden=64),
 }

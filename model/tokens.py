@@ -33,6 +33,7 @@ import torch
 
 from sim.dynamics import wrap_angle
 from sim.scenario import RectSegments, _TensorTree
+from sim.tree import tree_map
 
 TOKEN_TYPES = {"route": 0, "road": 1, "agent": 2, "ego": 3}
 TOKEN_WIDTH = 7  # type, x, y, w, h, yaw, attr
@@ -178,19 +179,25 @@ def _fit(order: torch.Tensor, keep: torch.Tensor, k: int) -> tuple[torch.Tensor,
     return order, ok
 
 
-def observe(sim, state, layout: TokenLayout) -> Tokens:
-    """Online observation of the simulator state (sim.env.Simulator, sim.env.SimState)."""
+def observe(sim, state, layout: TokenLayout, rows: torch.Tensor | None = None) -> Tokens:
+    """Online observation of the simulator state (sim.env.Simulator, sim.env.SimState); with
+    `rows` (M,) only those scenarios' (M, ...) tokens: the same rows `observe(...)` gives, at the
+    cost of M scenarios (each row is tokenised on its own)."""
     b, s = sim.bidx, sim.sdc
-    ego_pose = torch.stack([state.xyz[b, s, 0], state.xyz[b, s, 1], state.yaw[b, s]], dim=-1)
-    ego_size = torch.stack([sim.length[b, s], sim.width[b, s]], dim=-1)
-    speed = torch.linalg.vector_norm(state.vel, dim=-1)  # (B, A)
-    obj_pose = torch.cat([state.xyz[..., :2], state.yaw[..., None]], dim=-1)
-    obj_size = torch.stack([sim.length, sim.width], dim=-1)
-    sc = sim.scenario
-    return tokenise(
-        layout, ego_pose, ego_size, speed[b, s], sc.route, sc.road_edges, obj_pose, obj_size, speed,
-        state.valid & ~sim.sdc_onehot,
-    )  # fmt: skip
+    xyz, yaw, vel, valid = state.xyz, state.yaw, state.vel, state.valid & ~sim.sdc_onehot
+    length, width, sc = sim.length, sim.width, sim.scenario
+    route, edges = sc.route, sc.road_edges
+    if rows is not None:
+        pick = lambda t: t.index_select(0, rows)  # noqa: E731
+        b, s = torch.arange(rows.numel(), device=rows.device), pick(s)
+        xyz, yaw, vel, valid, length, width = map(pick, (xyz, yaw, vel, valid, length, width))
+        route, edges = tree_map(pick, route), tree_map(pick, edges)
+    ego_pose = torch.stack([xyz[b, s, 0], xyz[b, s, 1], yaw[b, s]], dim=-1)
+    ego_size = torch.stack([length[b, s], width[b, s]], dim=-1)
+    speed = torch.linalg.vector_norm(vel, dim=-1)  # (B, A)
+    obj_pose = torch.cat([xyz[..., :2], yaw[..., None]], dim=-1)
+    obj_size = torch.stack([length, width], dim=-1)
+    return tokenise(layout, ego_pose, ego_size, speed[b, s], route, edges, obj_pose, obj_size, speed, valid)
 
 
 def layout_matches(a: dict, b: dict) -> bool:

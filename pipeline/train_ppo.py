@@ -72,7 +72,6 @@ import torch
 from torch import nn
 
 from model.checkpoint import load_model, load_trainer, read_config, recover_checkpoint, save_checkpoint
-from model.network import compact
 from model.tokens import TOKEN_WIDTH
 from pipeline.episodes.run import validate
 from pipeline.store.loader import ScenarioStore, store_hash
@@ -152,7 +151,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     bank = ScenarioBank(reader.load(control.split, ids, device=device), cfg.sim_config())
     memory = check_env_memory(bank, envs, cfg, layout, device)
     distill = distill_heads(model, bank, layout, cfg, device) if cfg.init_heads is HeadInit.DISTILL else None
-    policy = ActorCritic(model, cfg.critic).to(device)
+    policy = ActorCritic(model, layout, cfg.critic, cfg.token_buckets).to(device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.Adam(param_groups(policy, cfg), eps=1e-5)
@@ -221,11 +220,11 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
             for k in range(t_steps):
                 values, mask = env.observe()
                 buf_values[k], buf_mask[k] = values, mask
-                unit, logp, _, value = policy(*compact(values, mask, layout))
+                unit, logp, _, value = policy(values, mask)
                 step = env.step(model.to_action(unit))
                 reward = step.reward
                 if step.final_tokens is not None:  # bootstrap the time limit (and arrival) with V(final state)
-                    _, _, _, v_final = policy(*compact(*step.final_tokens, layout))
+                    _, _, _, v_final = policy(*step.final_tokens)
                     reward = reward.index_add(0, torch.nonzero(step.truncated, as_tuple=True)[0], cfg.gamma * v_final)
                 if step.finished is not None:
                     finished.append(step.finished)
@@ -235,7 +234,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                 raise InputError(f"{out}: iteration {iteration}: non-finite reward; {_last_good(out)}")
 
             # ---------------------------------------------------------------- GAE
-            _, _, _, next_value = policy(*compact(*env.observe(), layout))
+            _, _, _, next_value = policy(*env.observe())
             adv, returns = gae(buf_reward, buf_value, buf_done, next_value, cfg.gamma, cfg.gae_lambda)
         t_rollout = time.perf_counter() - t0
 
@@ -253,7 +252,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         for _epoch in range(cfg.epochs):
             perm = torch.randperm(b, device=device)
             for mb in perm.chunk(n_mb):
-                _, new_logp, entropy, new_value = net(*compact(f_values[mb], f_mask[mb], layout), f_unit[mb])
+                _, new_logp, entropy, new_value = net(f_values[mb], f_mask[mb], f_unit[mb])
                 loss = ppo_loss(new_logp, f_logp[mb], f_adv[mb], new_value, f_val[mb], f_ret[mb], entropy,
                                 clip=cfg.clip, clip_value=cfg.clip_value, norm_adv=cfg.norm_adv,
                                 ent_coef=cfg.ent_coef, value_coef=cfg.value_coef, policy_on=policy_on)  # fmt: skip

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The IL experiments of docs/results.md on the synthetic benchmark (data/bench-store: 1,600 train,
 # 200 val scenarios from `ecd synth --out data/bench --train 1600 --val 200 --seed 1`), CPU only.
-# Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [ablation] [fractions] [fractions-long] [shift] [report]
+# Sections can be run alone: bash scripts/il_synthetic.sh [refs] [il] [il-fast] [ablation] [fractions] [fractions-long] [shift] [report]
 # Every evaluation is written twice: OUT under the full-episode protocol (the default, the published
 # numbers' protocol) and OUT-arrival under end-at-arrival (the paper's text), docs/evaluation.md.
 set -euo pipefail
@@ -13,9 +13,9 @@ mkdir -p $R
 [ -f $S/manifest.json ] || { $ECD synth --out data/bench --train 1600 --val 200 --seed 1
   $ECD ingest data/bench/train.tfrecord --out $S --split train; $ECD ingest data/bench/val.tfrecord --out $S --split val; }
 # the training recipe (tiny preset, batch 128, lr 5e-4 with cosine decay); a finished run is skipped
-train() {  # train OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
+train() {  # train OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]  (PRESET=fast for the fast preset)
   local out=$1 d=$2 epochs=$3 val=$4; shift 4
-  [ -f $R/$out/summary.json ] || $ECD train il --dynamics $d --store $S --preset tiny --batch-size 128 \
+  [ -f $R/$out/summary.json ] || $ECD train il --dynamics $d --store $S --preset ${PRESET:-tiny} --batch-size 128 \
       --lr 5e-4 --lr-schedule cosine --epochs $epochs --val-every $val --out $R/$out --device cpu "$@"
 }
 # one evaluation under both protocols
@@ -40,6 +40,13 @@ refs)  # reference planners
 il)  # both action spaces, the default loss (the paper's weights on normalised actions), 10 epochs (~16 CPU min each)
   il il-bicycle bicycle 10 1
   il il-waypoints delta 10 1 ;;  # delta: the paper's waypoint action space
+il-fast)  # the same two runs with the fast preset (late-fusion encoder, model/network.py), the same recipe,
+  # all 10 epochs (no 20-minute cap: the rows compare the models, not the minutes); --resume continues a stopped one
+  for spec in "il-bicycle-fast bicycle" "il-waypoints-fast delta"; do
+    set -- $spec
+    [ -f $R/$1/summary.json ] || PRESET=fast train $1 $2 10 1 ${RESUME:+--resume}
+    for a in log reactive; do ev eval-$1-$a --planner $R/$1/checkpoint --agents $a; done
+  done ;;
 ablation)  # the paper's weights on raw actions
   il il-bicycle-raw bicycle 10 1 --loss-units raw
   il il-waypoints-raw delta 10 1 --loss-units raw ;;
@@ -68,7 +75,7 @@ report)  # the tables of docs/results.md, under both protocols, from the runs ma
   for tail in "" -arrival; do
     runs=$(for a in log reactive; do
       have $R/ref-$a$tail $R/eval-il-bicycle-$a$tail $R/eval-il-waypoints-$a$tail $R/eval-il-bicycle-raw-$a$tail \
-          $R/eval-il-waypoints-raw-$a$tail
+          $R/eval-il-waypoints-raw-$a$tail $R/eval-il-bicycle-fast-$a$tail $R/eval-il-waypoints-fast-$a$tail
     done)
     [ -n "$runs" ] && $ECD report $runs --baseline constant-velocity --out $R/report-il$tail
     runs=$(have $R/ref-reactive$tail $R/eval-il-bicycle-reactive$tail $R/eval-il-waypoints-reactive$tail \

@@ -8,8 +8,11 @@ scenarios, then
   bank's row index[i] (a gather, no re-derivation);
 - `assign(sim, slots, index)` loads bank rows `index` (M,) into slots `slots` (M,) of such a
   simulator in place, so a slot whose episode ended gets its next scenario at a cost that grows
-  with M, not with N or K. It returns the M-slot simulator it copied from: reset that and put its
-  state into the slots (or `sim.reset(state, mask)`, which resets all N).
+  with M, not with N or K;
+- `initial_state(index)` (M,) is those scenarios' reset state, to put into the slots: a
+  scenario's reset is a function of the scenario and the configuration alone (the Ego-Shift draw
+  is keyed by scenario and seed), so each is computed once, the first time it is asked for, and
+  gathered after (K states of about 23 KB each at 128 object slots).
 
 Slots share the bank's padding (object slots A, road-edge points, route segments), so they mix
 freely. The bank drops the raw roadgraph samples after deriving the road edges from them: the
@@ -23,7 +26,7 @@ from dataclasses import replace
 import torch
 
 from sim.config import SimConfig
-from sim.env import Simulator
+from sim.env import SimState, Simulator
 from sim.scenario import Scenario
 from sim.tree import tree_leaves, tree_map
 
@@ -44,6 +47,8 @@ class ScenarioBank:
         self.source.scenario = _strip_roadgraph(self.source.scenario)
         self.size = scenario.batch_size
         self.ids = tuple(scenario.scenario_id)
+        self._initial: SimState | None = None  # (K, ...) reset states, rows valid where _have
+        self._have = torch.zeros(self.size, dtype=torch.bool, device=self.source.bidx.device)
         for name, value in vars(self.source).items():
             if name in _NOT_PER_SCENARIO:
                 continue
@@ -68,23 +73,35 @@ class ScenarioBank:
         sim.scenario = replace(sim.scenario, scenario_id=tuple(self.ids[i] for i in index.tolist()))
         return sim
 
-    def assign(self, sim: Simulator, slots: torch.Tensor, index: torch.Tensor) -> Simulator:
-        """Slots `slots` (M,) of `sim` (made by `simulator`) now hold bank scenarios `index` (M,).
-        Returns the M-slot simulator of those scenarios the rows were copied from (to reset them)."""
-        sub = self.simulator(index)
+    def assign(self, sim: Simulator, slots: torch.Tensor, index: torch.Tensor) -> None:
+        """Slots `slots` (M,) of `sim` (made by `simulator`) now hold bank scenarios `index` (M,)
+        (their state: `initial_state(index)`)."""
         if slots.numel() == 0:
-            return sub
-        slots = slots.to(self.source.bidx.device)
-        for name in vars(self.source):
+            return
+        device = self.source.bidx.device
+        slots, index = slots.to(device), index.to(device)
+        for name, value in vars(self.source).items():
             if name in _NOT_PER_SCENARIO:
                 continue
-            for src, dst in zip(tree_leaves(getattr(sub, name)), tree_leaves(getattr(sim, name)), strict=True):
-                dst.index_copy_(0, slots, src)
+            for src, dst in zip(tree_leaves(value), tree_leaves(getattr(sim, name)), strict=True):
+                dst.index_copy_(0, slots, src.index_select(0, index))
         ids = list(sim.scenario.scenario_id)
-        for s, sid in zip(slots.tolist(), sub.scenario.scenario_id, strict=True):
-            ids[s] = sid
+        for s, i in zip(slots.tolist(), index.tolist(), strict=True):
+            ids[s] = self.ids[i]
         sim.scenario = replace(sim.scenario, scenario_id=tuple(ids))
-        return sub
+
+    def initial_state(self, index: torch.Tensor) -> SimState:
+        """The reset state (M, ...) of bank scenarios `index` (M,), as `simulator(index).reset()`
+        gives it: computed once per scenario, then gathered."""
+        index = index.to(self.source.bidx.device)
+        missing = torch.unique(index[~self._have[index]])
+        if missing.numel():
+            fresh = self.simulator(missing).reset()
+            if self._initial is None:
+                self._initial = tree_map(lambda t: t.new_zeros((self.size, *t.shape[1:])), fresh)
+            self._initial = tree_map(lambda all_, new: all_.index_copy_(0, missing, new), self._initial, fresh)
+            self._have[missing] = True
+        return tree_map(lambda t: t.index_select(0, index), self._initial)
 
     def bytes_per_scenario(self) -> int:
         """Bytes of one scenario's rows in the simulator's per-scenario tensors."""

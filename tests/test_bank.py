@@ -14,6 +14,7 @@ from sim.batching import select
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
+from sim.shift import ShiftConfig
 
 
 def _assert_same(a, b, path="state"):
@@ -82,3 +83,13 @@ def test_the_bank_keeps_no_raw_roadgraph(scenarios):
     bank = ScenarioBank(scenarios, SimConfig())
     assert bank.source.scenario.roadgraph.xyz.shape[1] == 0
     assert bank.source.road_edges.xyz.shape[1] > 0  # derived before the roadgraph was dropped
+
+
+@pytest.mark.parametrize("shift", [ShiftConfig(), ShiftConfig("both", 2.0, 0.2, seed=3)])
+def test_initial_states_are_the_resets_computed_once(scenarios, shift):
+    """`initial_state` equals a fresh reset of the same scenarios (Ego-Shift draws included), in
+    any order, with repeats, whether the scenario's state was computed before or not."""
+    cfg = SimConfig(agents="reactive", end_on_arrival=False, shift=shift)
+    bank = ScenarioBank(scenarios, cfg)
+    for index in (torch.tensor([4, 1, 4]), torch.tensor([1, 0, 7, 4, 1]), torch.arange(bank.size).flip(0)):
+        _assert_same(bank.initial_state(index), Simulator(select(scenarios, index), cfg).reset())

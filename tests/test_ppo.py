@@ -301,18 +301,24 @@ def test_two_gloo_processes_end_with_identical_weights(procedural_store, il_chec
 
 
 @pytest.mark.slow
-def test_bench_ppo_prints_a_row_per_env_count(procedural_store):
+def test_bench_ppo_prints_a_row_per_preset_and_env_count(procedural_store):
     args = ["bench", "ppo", "--store", str(procedural_store), "--envs", "4,8", "--iterations", "2", "--device", "cpu"]
-    res = _ok([*args, "--slots", "16,32,64"])
+    res = _ok([*args, "--slots", "16,32,64", "--preset", "tiny,fast", "--epochs", "2", "--critic", "small"])
     mem = {int(line.split("|")[1]): [float(c.replace(",", "")) for c in line.split("|")[2:-1]]
            for line in res.output.splitlines() if line.startswith(("| 16 |", "| 32 |", "| 64 |"))}  # fmt: skip
     (r16, s16, b16, _), (r32, s32, _, _), (r64, s64, b64, _) = mem[16], mem[32], mem[64]
     assert r16 < r32 < r64 and s16 <= s32 <= s64 and s16 < s64 and b16 == b64  # the buffer does not grow with A
     assert r64 - r32 == pytest.approx(2 * (r32 - r16), abs=2)  # linear in the slots (KB, rounded)
-    rows = [line for line in res.output.splitlines() if line.startswith("| 4 |") or line.startswith("| 8 |")]
-    assert len(rows) == 2, res.output
-    cells = [c.strip() for c in rows[1].split("|")[1:-1]]
-    assert all(float(c.replace(",", "")) > 0 for c in cells[1:5]), rows  # four positive rates
+    rows = [[c.strip() for c in line.split("|")[1:-1]] for line in res.output.splitlines()
+            if line.startswith(("| tiny |", "| fast |"))]  # fmt: skip
+    assert [(r[0], r[3]) for r in rows] == [("tiny", "4"), ("tiny", "8"), ("fast", "4"), ("fast", "8")], res.output
+    for r in rows:
+        assert r[1] == "small" and r[2].startswith("2 x 1 (")  # 32 samples or fewer: one minibatch per epoch
+        rates = [float(c.replace(",", "")) for c in r[4:8]]
+        assert all(x > 0 for x in rates), r  # four positive rates
+        rounding = 0.5 / rates[3] + 0.5 / rates[0]  # the rates are printed to whole steps/s
+        assert float(r[8]) == pytest.approx(rates[3] / rates[0], rel=rounding, abs=0.006)  # end to end / sim
+        assert float(r[9].removesuffix(" h")) == pytest.approx(16e6 / rates[3] / 3600, rel=rounding + 0.01)
 
 
 @pytest.mark.slow

@@ -103,6 +103,9 @@ def test_tokens_match_the_loop_reference_along_a_rollout(synth_store, dynamics):
             assert torch.equal(tok.mask, torch.tensor(want_mask))
             assert np.allclose(tok.values.numpy(), want, atol=1e-4)
             assert tok.mask[:, layout.slices()["road"]].sum() > 0 and tok.mask[:, layout.slices()["agent"]].sum() > 0
+            rows = torch.tensor([sim.batch - 1, 0, sim.batch - 1])  # some rows alone, in any order, repeated
+            some = observe(sim, state, layout, rows)
+            assert torch.equal(some.values, tok.values[rows]) and torch.equal(some.mask, tok.mask[rows])
         state, _ = sim.step(state, torch.tensor([[0.3, 0.02]]).expand(sim.batch, 2))
 
 

@@ -3,10 +3,12 @@
 Each N runs in a fresh subprocess (peak memory belongs to it alone). In it:
 - `ecd bench sim`'s measurement at the same N (log replay, the closed-loop expert, 128 object
   slots, every SDC metric), for the ratio of what the policy and the update cost;
-- a PPO run of the preset (tiny: 20 steps per env per iteration, minibatches of 1,280; the
-  model from --init, or an untrained one of the preset's size) on the store's split as the bank,
+- a PPO run of each preset (tiny, fast: 20 steps per env per iteration, minibatches of 1,280;
+  the critic, epochs and minibatch size of the preset's training recipe unless given; the model
+  from --init, or an untrained one of the preset's size) on the store's split as the bank,
   `iterations` iterations without validation; the first is a warm-up and is not counted. The
-  rates are the run's own iterations.csv columns (rollout, update, end to end).
+  rates are the run's own iterations.csv columns (rollout, update, end to end), and the wall
+  time of 16 M env-steps (the paper's budget for K = 400) at the end-to-end rate.
 Peak memory: max RSS of the PPO run above the process before it (CPU; the simulator alone is
 measured after it) or torch's peak allocation (CUDA); the growth per added env is the slope
 between consecutive N.
@@ -40,6 +42,9 @@ class Case:
     device: str
     iterations: int
     init: str | None = None
+    critic: str | None = None  # None: the preset's
+    epochs: int | None = None
+    minibatch_size: int | None = None
 
 
 def run_case(case: Case) -> dict:
@@ -60,7 +65,8 @@ def run_case(case: Case) -> dict:
             save_checkpoint(init, model, TokenLayout.for_dynamics("bicycle"), {"policy": "il"})
         total = case.iterations * case.envs * PRESETS[case.preset]["rollout_steps"]
         cfg = preset_config(case.preset, num_envs=case.envs, val_every=0, train_agents=case.agents,
-                            checkpoint_every=10**6, total_steps=total)  # fmt: skip
+                            checkpoint_every=10**6, total_steps=total, critic=case.critic, epochs=case.epochs,
+                            minibatch_size=case.minibatch_size)  # fmt: skip
         base = _peak_mb("cpu")
         if case.device == "cuda":
             torch.cuda.reset_peak_memory_stats()
@@ -74,6 +80,7 @@ def run_case(case: Case) -> dict:
     return {**asdict(case), "sim_steps_per_s": sim["scenario_steps_per_s"], "rollout_steps_per_s": mean("sps_rollout"),
             "update_steps_per_s": mean("sps_update"), "steps_per_s": mean("sps"),
             "rollout_steps": cfg.rollout_steps, "minibatch": cfg.minibatch_size, "peak_mb": peak,
+            "critic": str(cfg.critic), "epochs": cfg.epochs, "updates": float(rows[-1]["updates"]),
             "threads": torch.get_num_threads()}  # fmt: skip
 
 
@@ -107,50 +114,59 @@ class BenchPPOConfig:
     store: Path
     split: str = "train"  # the bank (its scenarios cycle through the slots)
     envs: tuple[int, ...] = (64, 256, 1024)
-    preset: str = "tiny"
+    presets: tuple[str, ...] = ("tiny", "fast")
     agents: str = "log"
     device: str = "cpu"
     iterations: int = 4  # per N, the first a warm-up
     init: Path | None = None  # an IL checkpoint (default: an untrained model of the preset's size)
     slots: tuple[int, ...] = (32, 64, 128, 256)  # object slots of the memory-per-env table
+    critic: str | None = None  # the value's encoder (None: each preset's default)
+    epochs: int | None = None  # passes over each rollout (None: the preset's)
+    minibatch_size: int | None = None  # None: the preset's
+
+
+PAPER_BUDGET = 16_000_000  # env-steps the paper trains PPO for at K = 400
 
 
 def run(cfg: BenchPPOConfig) -> str:
     """The benchmark's Markdown table."""
     ensure_store(cfg.store)
     init = str(cfg.init) if cfg.init else None
-    cases = [Case(str(cfg.store), cfg.split, n, cfg.preset, cfg.agents, cfg.device, cfg.iterations, init)
-             for n in cfg.envs]  # fmt: skip
+    cases = [Case(str(cfg.store), cfg.split, n, p, cfg.agents, cfg.device, cfg.iterations, init, cfg.critic,
+                  cfg.epochs, cfg.minibatch_size) for p in cfg.presets for n in cfg.envs]  # fmt: skip
     rows = [in_subprocess("pipeline.bench.ppo", case) for case in cases]
     cpu = platform.processor() or platform.machine()
     r0 = rows[0]
     lines = [
-        f"ecd bench ppo: {cfg.store} split={cfg.split}, preset {cfg.preset} ({r0['rollout_steps']} steps per env per "
-        f"iteration, minibatches of {r0['minibatch']}), {cfg.agents} agents, device={cfg.device} ({cpu}, "
-        f"{r0['threads']} torch threads); {cfg.iterations - 1} timed iterations per N",
+        f"ecd bench ppo: {cfg.store} split={cfg.split}, {cfg.agents} agents, {r0['rollout_steps']} steps per env per "
+        f"iteration, device={cfg.device} ({cpu}, {r0['threads']} torch threads); {cfg.iterations - 1} timed "
+        "iterations per row",
         "",
-        "| N envs | sim alone steps/s | PPO rollout steps/s | PPO update steps/s | PPO end to end steps/s "
-        "| end to end / sim | peak MB | MB per added env |",
-        "|---|---|---|---|---|---|---|---|",
+        "| preset | critic | epochs x minibatches (of at most) | N envs | sim alone steps/s | PPO rollout steps/s "
+        "| PPO update steps/s | PPO end to end steps/s | end to end / sim | 16 M env-steps | peak MB "
+        "| MB per added env |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for i, r in enumerate(rows):
-        prev = rows[i - 1] if i else None
+        prev = rows[i - 1] if i and rows[i - 1]["preset"] == r["preset"] else None
         slope = f"{(r['peak_mb'] - prev['peak_mb']) / (r['envs'] - prev['envs']):.2f}" if prev else ""
+        per_epoch = round(r["updates"] / r["epochs"])
         lines.append(
-            f"| {r['envs']} | {r['sim_steps_per_s']:,.0f} | {r['rollout_steps_per_s']:,.0f} | "
-            f"{r['update_steps_per_s']:,.0f} | {r['steps_per_s']:,.0f} | {r['steps_per_s'] / r['sim_steps_per_s']:.2f} "
-            f"| {r['peak_mb']:,.0f} | {slope} |"
+            f"| {r['preset']} | {r['critic']} | {r['epochs']} x {per_epoch} ({r['minibatch']:,}) | {r['envs']} "
+            f"| {r['sim_steps_per_s']:,.0f} | {r['rollout_steps_per_s']:,.0f} | {r['update_steps_per_s']:,.0f} "
+            f"| {r['steps_per_s']:,.0f} | {r['steps_per_s'] / r['sim_steps_per_s']:.2f} "
+            f"| {PAPER_BUDGET / r['steps_per_s'] / 3600:.2f} h | {r['peak_mb']:,.0f} | {slope} |"
         )
     lines += [
         "",
-        "Memory by object slots A (exact tensor bytes): per scenario of the bank (K of them), and per env "
-        "(its slot's scenario rows, its state, its rollout buffer):",
+        f"Memory by object slots A (exact tensor bytes, {cfg.presets[0]}'s rollout): per scenario of the bank (K of "
+        "them), and per env (its slot's scenario rows, its state, its rollout buffer):",
         "",
         "| object slots A | scenario rows KB (bank and env) | env: state KB | env: rollout buffer KB | MB per env |",
         "|---|---|---|---|---|",
     ]
     for a in cfg.slots:
-        b = slot_bytes(str(cfg.store), cfg.split, a, cfg.preset)
+        b = slot_bytes(str(cfg.store), cfg.split, a, cfg.presets[0])
         per_env = b["rows"] + b["state"] + b["buffer"]
         lines.append(f"| {a} | {b['rows'] / 1024:,.0f} | {b['state'] / 1024:,.0f} | "
                      f"{b['buffer'] / 1024:,.0f} | {per_env / 2**20:.2f} |")  # fmt: skip

@@ -18,6 +18,7 @@ from sim.reward import RewardConfig
 # Training scale per preset (the model's size comes from the init checkpoint and must match).
 PRESETS = {
     "tiny": {"num_envs": 256, "rollout_steps": 20, "minibatch_size": 1280, "total_steps": 2_000_000},
+    "fast": {"num_envs": 256, "rollout_steps": 20, "minibatch_size": 1280, "total_steps": 16_000_000},
     "paper": {"num_envs": 400, "rollout_steps": 25, "minibatch_size": 2500, "total_steps": 16_000_000},
 }
 
@@ -65,6 +66,7 @@ class PPOConfig:
     init_std: tuple[float, ...] = (0.5, 0.005)  # mean-concentration, il-mean: the spread κ starts with (a, κ)
     value_warmup: int = 20  # iterations that train the value only (the policy waits for useful advantages)
     critic: Critic = Critic.SEPARATE  # the value's encoder: shared with the policy, detached from it, or its own copy
+    token_buckets: int = 4  # the encoders take a batch in this many runs of similar token counts (ActorCritic.encode)
     train_agents: Agents = Agents.LOG
     train_idm: IdmMode = IdmMode.WAYMAX
     end_on_collision: bool = True
@@ -116,6 +118,7 @@ class PPOConfig:
             ),
             (self.beta_param in BETA_PARAMS, f"--beta-param must be one of {', '.join(BETA_PARAMS)}"),
             (self.val_every >= 0 and self.checkpoint_every >= 1, "--val-every >= 0, --checkpoint-every >= 1"),
+            (self.token_buckets >= 1, "--token-buckets must be >= 1"),
         )
         for ok, message in checks:
             if not ok:

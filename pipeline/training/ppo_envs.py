@@ -1,6 +1,7 @@
 """PPO's environments: N slots of a `ScenarioBank` (sim/bank.py) stepping in one batched
 `Simulator`. A slot whose episode ends draws its next scenario from a seeded stream of shuffled
-passes over the K bank scenarios and restarts alone (a gather and reset of those slots only);
+passes over the K bank scenarios and restarts alone (a gather of those slots' rows and of their
+scenarios' reset states, each computed once: `ScenarioBank.initial_state`);
 the step reports which ends were MDP terminals (a collision or offroad that ends training
 episodes) and which were truncations to bootstrap (t = 90, arrival), with the truncated slots'
 final observations. The slots' scenarios, simulator state and stream position are a state dict,
@@ -65,8 +66,10 @@ class EnvStep:
     finished: dict[str, torch.Tensor] | None  # episode_flags of the ended slots (M,)
 
 
-def _observe(sim: Simulator, state: SimState, layout: TokenLayout) -> tuple[torch.Tensor, torch.Tensor]:
-    tok = observe(sim, state, layout)
+def _observe(
+    sim: Simulator, state: SimState, layout: TokenLayout, rows: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    tok = observe(sim, state, layout, rows)
     return tok.values, tok.mask
 
 
@@ -95,11 +98,11 @@ class TrainingEnvs:
             slots = torch.nonzero(ended, as_tuple=True)[0]
             finished = {k: v[slots] for k, v in episode_flags(state).items()}
             trunc = torch.nonzero(truncated, as_tuple=True)[0]
-            if trunc.numel():
-                values, mask = _observe(self.sim, state, self.layout)
-                final_tokens = (values[trunc], mask[trunc])
+            if trunc.numel():  # tokens of those slots alone
+                final_tokens = _observe(self.sim, state, self.layout, trunc)
             nxt = self.stream.next(slots.numel()).to(slots.device)
-            fresh = self.bank.assign(self.sim, slots, nxt).reset()
+            self.bank.assign(self.sim, slots, nxt)
+            fresh = self.bank.initial_state(nxt)
             self.slot_scenario = self.slot_scenario.index_copy(0, slots, nxt)
             state = tree_map(lambda old, new: old.index_copy(0, slots, new), state, fresh)
         self.state = state

@@ -8,13 +8,15 @@ value_lr, il-mean's spread at spread_lr). Beta samples stay inside [UNIT_EPS, 1 
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from model.checkpoint import load_model, read_config
-from model.network import EasyChauffeur, compact
+from model.network import EasyChauffeur, LateFusionEncoder, compact
+from model.presets import PRESETS, Preset
 from model.tokens import TokenLayout, observe
 from pipeline.training.ppo_config import PPOConfig
 from pipeline.util.choices import Critic
@@ -47,23 +49,58 @@ class ActorCritic(nn.Module):
     """The model's encoder + Beta policy, and the value, as one module (so DDP sees one forward).
 
     critic: `shared` (the value head on the policy's latent: the value loss trains the encoder too,
-    SB3's default), `detached` (on the policy's latent without gradient into the encoder) or
+    SB3's default), `detached` (on the policy's latent without gradient into the encoder),
     `separate` (the value head on its own encoder, a copy of the IL encoder: cleanrl's separate
-    networks; the policy's encoder then only learns from the policy loss)."""
+    networks; the policy's encoder then only learns from the policy loss) or `small` (its own
+    late-fusion encoder, `fast`'s, freshly initialised: a separate critic at a fraction of a
+    transformer's cost)."""
 
-    def __init__(self, model: EasyChauffeur, critic: Critic = Critic.SEPARATE) -> None:
+    def __init__(self, model: EasyChauffeur, layout: TokenLayout, critic: Critic = Critic.SEPARATE,
+                 token_buckets: int = 1) -> None:  # fmt: skip
         super().__init__()
-        self.model, self.critic = model, Critic(critic)
-        self.critic_encoder = copy.deepcopy(model.encoder) if self.critic is Critic.SEPARATE else None
+        self.model, self.layout, self.critic = model, layout, Critic(critic)
+        self.token_buckets = max(int(token_buckets), 1)
+        self.critic_encoder: nn.Module | None = None
+        if self.critic is Critic.SEPARATE:
+            self.critic_encoder = copy.deepcopy(model.encoder)
+        elif self.critic is Critic.SMALL:
+            hidden = model.value_head[0].in_features
+            small = replace(PRESETS[Preset.FAST], hidden=hidden)
+            self.critic_encoder = LateFusionEncoder(small).to(next(model.parameters()).device)
+
+    def encode(self, values: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(policy latent (B, H), critic latent (B, H) or None) of tokens in the layout's slots.
+
+        The samples are sorted by their token count and cut into `token_buckets` runs, each
+        compacted on its own (model/network.py `compact`), so a sample with few tokens is not
+        padded to the batch's largest: the same latents (up to summation order) for half the
+        token slots or fewer; the encoders see each run in turn."""
+        b = values.shape[0]
+        runs = min(self.token_buckets, max(b, 1))
+        if runs == 1:
+            v, m = compact(values, mask, self.layout)
+            return self.model.encoder(v, m), None if self.critic_encoder is None else self.critic_encoder(v, m)
+        order = torch.argsort(mask.sum(dim=1), stable=True)  # (B,) fewest tokens first
+        latents, critic = [], []
+        for idx in order.chunk(runs):
+            v, m = compact(values[idx], mask[idx], self.layout)
+            latents.append(self.model.encoder(v, m))
+            if self.critic_encoder is not None:
+                critic.append(self.critic_encoder(v, m))
+        back = torch.empty_like(order)
+        back[order] = torch.arange(b, device=order.device)  # the inverse permutation
+        latent = torch.cat(latents).index_select(0, back)
+        return latent, torch.cat(critic).index_select(0, back) if critic else None
 
     def forward(self, values, mask, unit=None):
-        """(unit action (B, d), log-prob (B,), entropy (B,), value (B,)); samples when unit is None."""
-        latent = self.model.encoder(values, mask)
+        """(unit action (B, d), log-prob (B,), entropy (B,), value (B,)) of tokens (B, N, 7), (B, N)
+        in the layout's slots; samples the action when unit is None."""
+        latent, critic_latent = self.encode(values, mask)
         dist = self.model.policy(latent)
         if unit is None:
             unit = dist.sample().clamp(UNIT_EPS, 1.0 - UNIT_EPS)
-        if self.critic is Critic.SEPARATE:
-            value_in = self.critic_encoder(values, mask)
+        if critic_latent is not None:
+            value_in = critic_latent
         else:
             value_in = latent.detach() if self.critic is Critic.DETACHED else latent
         return unit, dist.log_prob(unit).sum(-1), dist.entropy().sum(-1), self.model.value(value_in)

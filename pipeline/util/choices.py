@@ -35,6 +35,7 @@ class Critic(StrEnum):
     SEPARATE = "separate"  # its own copy of the IL encoder (ecd's default)
     SHARED = "shared"  # the policy's latent, trained by both losses (SB3's default; the paper's w_value weighs it)
     DETACHED = "detached"  # the policy's latent without gradient
+    SMALL = "small"  # its own late-fusion encoder (the fast preset's), freshly initialised: cheap beside a transformer
 
 
 class LossUnits(StrEnum):

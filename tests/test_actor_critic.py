@@ -1,0 +1,48 @@
+"""PPO's ActorCritic (pipeline/training/ppo_policy.py): the critics it builds, and its encoding in
+runs of similar token counts (`token_buckets`), which must give what one compacted batch gives."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tokenkit import LAYOUT, random_tokens
+
+from model.network import EasyChauffeur, LateFusionEncoder
+from pipeline.training.ppo_policy import ActorCritic
+from pipeline.util.choices import Critic
+
+
+@pytest.mark.parametrize("preset", ["tiny", "fast"])
+def test_small_critic_is_a_fresh_late_fusion_encoder_of_the_model_latent_size(preset):
+    torch.manual_seed(3)
+    model = EasyChauffeur(preset, "bicycle", head="policy", beta_param="il-mean")
+    policy = ActorCritic(model, LAYOUT, Critic.SMALL)
+    assert isinstance(policy.critic_encoder, LateFusionEncoder)
+    values, mask = random_tokens(4)
+    unit, logp, entropy, value = policy(values, mask)
+    assert unit.shape == (4, 2) and logp.shape == entropy.shape == value.shape == (4,)
+    value.sum().backward()
+    assert all(p.grad is None for p in model.encoder.parameters())  # the value never reaches the policy's encoder
+    assert all(p.grad is not None for p in policy.critic_encoder.parameters())
+
+
+@pytest.mark.parametrize("preset", ["tiny", "fast"])
+@pytest.mark.parametrize("critic", [Critic.SEPARATE, Critic.DETACHED, Critic.SMALL])
+def test_token_buckets_change_nothing_but_the_padding(preset, critic):
+    """Log-probs, entropies and values of given actions, and their gradients, are those of one
+    compacted batch, whatever the number of runs (more runs than samples included)."""
+    torch.manual_seed(4)
+    values, mask = random_tokens(11, seed=5)
+    unit = torch.rand(11, 2).clamp(0.01, 0.99)
+    outs, grads = [], []
+    for buckets in (1, 3, 4, 20):
+        torch.manual_seed(6)
+        model = EasyChauffeur(preset, "bicycle", dropout=0.0, head="policy", beta_param="il-mean")
+        policy = ActorCritic(model, LAYOUT, critic, token_buckets=buckets)
+        _, logp, entropy, value = policy(values, mask, unit)
+        (logp.sum() + value.sum()).backward()
+        outs.append(torch.stack([logp, entropy, value]))
+        grads.append(torch.cat([p.grad.flatten() for p in policy.parameters() if p.grad is not None]))
+    for out, grad in zip(outs[1:], grads[1:], strict=True):
+        assert torch.allclose(out, outs[0], atol=1e-5)
+        assert torch.allclose(grad, grads[0], atol=1e-5, rtol=1e-4)
