@@ -89,10 +89,24 @@ def _to_frame(x, y, yaw, ex, ey, eyaw):
     return c * dx + s * dy, -s * dx + c * dy, wrap_angle(yaw - eyaw[:, None])
 
 
+_SLOT_BITS = 24  # slots per row the exact top-k key leaves room for (16.7 M)
+
+
 def _nearest(dist: torch.Tensor, keep: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(index (B, k), valid (B, k)): up to k kept entries by increasing distance, ties by slot."""
-    order = torch.sort(dist.masked_fill(~keep, float("inf")), dim=1, stable=True).indices
-    return _fit(order, keep, k)
+    """(index (B, k), valid (B, k)): up to k kept entries by increasing distance, ties by slot.
+
+    The order of a stable sort. When k is well below the row length, a top-k on one int64 key
+    per entry gives it for less: a float32 distance ≥ 0 (or inf, or NaN) read as int32 bits keeps
+    its order, shifted up with the slot index below it, so every key is unique and the k smallest
+    keys are the stable sort's first k."""
+    dist = dist.masked_fill(~keep, float("inf"))
+    n = dist.shape[1]
+    if dist.dtype != torch.float32 or 2 * k > n or n >= 1 << _SLOT_BITS:
+        return _fit(torch.sort(dist, dim=1, stable=True).indices, keep, k)
+    slot = torch.arange(n, device=dist.device)
+    key = (dist.view(torch.int32).to(torch.int64) << _SLOT_BITS) | slot  # hypot ≥ +0: the bits are non-negative
+    order = torch.topk(key, k, dim=1, largest=False, sorted=True).values & ((1 << _SLOT_BITS) - 1)
+    return order, torch.gather(keep, 1, order)
 
 
 def _pack(kind: str, parts: list[torch.Tensor], valid: torch.Tensor) -> torch.Tensor:

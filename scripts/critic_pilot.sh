@@ -8,7 +8,7 @@
 #   fast: separate, detached (its own encoder is already a late-fusion one: small would be a
 #         fresh copy of the same shape)
 # What it compares: the policy's validation AR against its start, the critic's explained
-# variance, the rates (docs/ppo.md). Resumable: RESUME=1 continues stopped runs.
+# variance, the rates (docs/ppo.md). A stopped run resumes when the script runs again.
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=${STORE:-data/store}
@@ -22,9 +22,10 @@ il() {  # il OUT PRESET
 ppo() {  # ppo PRESET INIT CRITIC SEED
   local out=$R/ppo-$1-$3-s$4
   [ "$1" = tiny ] && out=$R/ppo-$3-s$4  # the first runs' names
+  local resume=; [ -f $out/config.json ] && resume=--resume  # a stopped run continues
   [ -f $out/summary.json ] || $ECD train ppo --init $R/$2/checkpoint --store $S --preset $1 --critic $3 \
       --seed $4 --num-envs 256 --rollout-steps 20 --total-steps 204800 --value-warmup 20 --val-every 10 \
-      --out $out --device cpu --max-minutes ${MAX_MINUTES:-30} ${RESUME:+--resume}
+      --out $out --device cpu $resume
 }
 il il tiny
 for seed in 0 1; do for critic in separate detached small; do ppo tiny il $critic $seed; done; done

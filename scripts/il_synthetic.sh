@@ -41,10 +41,11 @@ il)  # both action spaces, the default loss (the paper's weights on normalised a
   il il-bicycle bicycle 10 1
   il il-waypoints delta 10 1 ;;  # delta: the paper's waypoint action space
 il-fast)  # the same two runs with the fast preset (late-fusion encoder, model/network.py), the same recipe,
-  # all 10 epochs (no 20-minute cap: the rows compare the models, not the minutes); --resume continues a stopped one
+  # all 10 epochs (no 20-minute cap: the rows compare the models, not the minutes); a stopped run resumes
   for spec in "il-bicycle-fast bicycle" "il-waypoints-fast delta"; do
     set -- $spec
-    [ -f $R/$1/summary.json ] || PRESET=fast train $1 $2 10 1 ${RESUME:+--resume}
+    resume=; [ -f $R/$1/config.json ] && resume=--resume  # a stopped run continues
+    [ -f $R/$1/summary.json ] || PRESET=fast train $1 $2 10 1 $resume
     for a in log reactive; do ev eval-$1-$a --planner $R/$1/checkpoint --agents $a; done
   done ;;
 ablation)  # the paper's weights on raw actions

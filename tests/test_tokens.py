@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.tokens import TOKEN_TYPES, TokenLayout, observe, tokenise
+from model.tokens import TOKEN_TYPES, TokenLayout, _fit, _nearest, observe, tokenise
 from pipeline.store.loader import ScenarioStore
 from sim.config import SimConfig
 from sim.env import Simulator
@@ -137,3 +137,19 @@ def test_hand_scene():
     assert m[6:8].tolist() == [True, False]
     assert v[6].tolist() == pytest.approx([2, 10.0, 0.0, 4.0, 4.0, 0.0, 3.0], abs=1e-5)
     assert (v[~m] == 0).all()
+
+
+def test_nearest_by_top_k_is_the_stable_sort():
+    """`_nearest` (top-k on one int64 key when k is small) gives the first k of a stable sort, on
+    rows with many ties, inf and NaN distances, and k below, near and above the row length."""
+    torch.manual_seed(0)
+    for trial in range(150):
+        b, n, k = 5, int(torch.randint(1, 400, ())), int(torch.randint(1, 80, ()))
+        dist = torch.randint(0, 5, (b, n)).float() * float(torch.rand(())) * 10  # many ties
+        dist[torch.rand(b, n) < 0.05] = float("inf")
+        if trial % 5 == 0:
+            dist[0, :3] = float("nan")
+        keep = torch.rand(b, n) < 0.7
+        want = _fit(torch.sort(dist.masked_fill(~keep, float("inf")), dim=1, stable=True).indices, keep, k)
+        got = _nearest(dist, keep, k)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), (trial, n, k)
