@@ -6,8 +6,8 @@ The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5); `run` reads in t
    invocation may go), with the presets' training scales (pipeline/training/ppo_config.py).
 1. Start from an IL checkpoint: its encoder and token layout, and (`beta_param` il-mean, the
    default) its IL head as the Beta policy's mean, so PPO starts where IL is; or a fresh (or
-   distilled, `init_heads`) policy head (alpha-beta: the paper). The value has its own copy of
-   the encoder (`critic`). Dropout is off throughout (a PPO ratio needs the same network at
+   distilled, `init_heads`) policy head (alpha-beta: the paper). The value has an encoder of its
+   own, a small late-fusion one by default (`critic`). Dropout is off throughout (a PPO ratio needs the same network at
    rollout and update). `load_init`, `ActorCritic`, `distill_heads`, `param_groups`:
    pipeline/training/ppo_policy.py. docs/ppo.md gives the reasons for every default.
 2. The K training scenarios of the subset manifest become a `ScenarioBank` (sim/bank.py). N
@@ -16,8 +16,9 @@ The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5); `run` reads in t
    (`TrainingEnvs`, pipeline/training/ppo_envs.py; the memory the slots need is checked first,
    pipeline/training/memory.py).
 3. Rollout: `rollout_steps` steps of every slot. Per step: tokens of the N states, the encoder
-   passes, Beta(α, β) per action dimension on [0, 1] (model/network.py BETA_PARAMS), a sample
-   mapped to the action bounds, a simulator step, the reward of SPEC §2 (sim/reward.py).
+   passes (in runs of similar token counts, `token_buckets`), Beta(α, β) per action dimension
+   on [0, 1] (model/network.py BETA_PARAMS), a sample mapped to the action bounds, a simulator
+   step, the reward of SPEC §2 (sim/reward.py).
    An episode ends at t = 90 (a time limit: truncation), at the first collision or offroad when
    `end_on_collision`/`end_on_offroad` (terminal), or at arrival when `end_on_arrival` (treated
    as a truncation: arriving is not an MDP terminal, the world goes on). A truncated episode's

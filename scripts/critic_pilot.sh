@@ -5,8 +5,7 @@
 # validated every 10 iterations on the 80 validation scenarios (log replay, full episode).
 #   tiny: separate (a copy of the IL encoder), detached (the value head on the policy's latent, no
 #         gradient into it), small (a fresh late-fusion encoder of its own)
-#   fast: separate, detached (its own encoder is already a late-fusion one: small would be a
-#         fresh copy of the same shape)
+#   fast: separate (a copy of the IL late-fusion encoder), small (a fresh one of the same shape)
 # What it compares: the policy's validation AR against its start, the critic's explained
 # variance, the rates (docs/ppo.md). A stopped run resumes when the script runs again.
 set -euo pipefail
@@ -27,7 +26,9 @@ ppo() {  # ppo PRESET INIT CRITIC SEED
       --seed $4 --num-envs 256 --rollout-steps 20 --total-steps 204800 --value-warmup 20 --val-every 10 \
       --out $out --device cpu $resume
 }
-il il tiny
-for seed in 0 1; do for critic in separate detached small; do ppo tiny il $critic $seed; done; done
-il il-fast fast
-for seed in 0 1; do for critic in separate detached; do ppo fast il-fast $critic $seed; done; done
+# PRESETS="fast" runs one preset; SEEDS="0" one seed
+for preset in ${PRESETS:-tiny fast}; do
+  if [ $preset = tiny ]; then init=il critics="separate detached small"; else init=il-fast critics="separate small"; fi
+  il $init $preset
+  for seed in ${SEEDS:-0 1}; do for critic in $critics; do ppo $preset $init $critic $seed; done; done
+done

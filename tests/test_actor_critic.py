@@ -8,6 +8,7 @@ import torch
 from tokenkit import LAYOUT, random_tokens
 
 from model.network import EasyChauffeur, LateFusionEncoder
+from pipeline.training import ppo_policy
 from pipeline.training.ppo_policy import ActorCritic
 from pipeline.util.choices import Critic
 
@@ -28,12 +29,13 @@ def test_small_critic_is_a_fresh_late_fusion_encoder_of_the_model_latent_size(pr
 
 @pytest.mark.parametrize("preset", ["tiny", "fast"])
 @pytest.mark.parametrize("critic", [Critic.SEPARATE, Critic.DETACHED, Critic.SMALL])
-def test_token_buckets_change_nothing_but_the_padding(preset, critic):
+def test_token_buckets_change_nothing_but_the_padding(preset, critic, monkeypatch):
     """Log-probs, entropies and values of given actions, and their gradients, are those of one
     compacted batch, whatever the number of runs (more runs than samples included)."""
     torch.manual_seed(4)
     values, mask = random_tokens(11, seed=5)
     unit = torch.rand(11, 2).clamp(0.01, 0.99)
+    monkeypatch.setattr(ppo_policy, "MIN_RUN", 2)  # runs of 2 samples and more: 5 runs of 11 at most
     outs, grads = [], []
     for buckets in (1, 3, 4, 20):
         torch.manual_seed(6)

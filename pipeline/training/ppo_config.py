@@ -65,7 +65,8 @@ class PPOConfig:
     distill_steps: int = 300  # init_heads=distill: optimiser steps fitting the policy head to the IL head
     init_std: tuple[float, ...] = (0.5, 0.005)  # mean-concentration, il-mean: the spread κ starts with (a, κ)
     value_warmup: int = 20  # iterations that train the value only (the policy waits for useful advantages)
-    critic: Critic = Critic.SEPARATE  # the value's encoder: shared with the policy, detached from it, or its own copy
+    critic: Critic = Critic.SMALL  # the value's encoder: its own small one (the pilot's choice, docs/ppo.md), a copy of
+    # the policy's (separate), the policy's latent with (shared) or without (detached) gradient
     token_buckets: int = 4  # the encoders take a batch in this many runs of similar token counts (ActorCritic.encode)
     train_agents: Agents = Agents.LOG
     train_idm: IdmMode = IdmMode.WAYMAX

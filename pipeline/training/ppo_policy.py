@@ -1,8 +1,9 @@
 """PPO's network: the IL checkpoint's EasyChauffeur as a Beta policy (`load_init`: dropout off, the
-Beta head acting, il-mean's spread initialised), the value beside it (`ActorCritic`: a shared,
-detached or separate critic encoder), the optional distillation of a fresh policy head onto the
-IL head (`distill_heads`) and Adam's parameter groups (the policy's mean at lr, the critic at
-value_lr, il-mean's spread at spread_lr). Beta samples stay inside [UNIT_EPS, 1 − UNIT_EPS].
+Beta head acting, il-mean's spread initialised), the value beside it (`ActorCritic`: a small
+critic encoder of its own, a copy of the policy's, or the policy's latent shared or detached),
+the optional distillation of a fresh policy head onto the IL head (`distill_heads`) and Adam's
+parameter groups (the policy's mean at lr, the critic at value_lr, il-mean's spread at
+spread_lr). Beta samples stay inside [UNIT_EPS, 1 − UNIT_EPS].
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pipeline.util.choices import Critic
 from pipeline.util.errors import InputError
 from sim.bank import ScenarioBank
 
+MIN_RUN = 128  # samples per run of ActorCritic.encode at least (a rollout of 256 envs: 2 runs; a minibatch of 1,280: 4)
 UNIT_EPS = 1e-6  # Beta samples are kept inside [eps, 1 - eps] (the density may diverge at 0 and 1)
 
 
@@ -55,7 +57,7 @@ class ActorCritic(nn.Module):
     late-fusion encoder, `fast`'s, freshly initialised: a separate critic at a fraction of a
     transformer's cost)."""
 
-    def __init__(self, model: EasyChauffeur, layout: TokenLayout, critic: Critic = Critic.SEPARATE,
+    def __init__(self, model: EasyChauffeur, layout: TokenLayout, critic: Critic = Critic.SMALL,
                  token_buckets: int = 1) -> None:  # fmt: skip
         super().__init__()
         self.model, self.layout, self.critic = model, layout, Critic(critic)
@@ -71,12 +73,13 @@ class ActorCritic(nn.Module):
     def encode(self, values: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(policy latent (B, H), critic latent (B, H) or None) of tokens in the layout's slots.
 
-        The samples are sorted by their token count and cut into `token_buckets` runs, each
-        compacted on its own (model/network.py `compact`), so a sample with few tokens is not
-        padded to the batch's largest: the same latents (up to summation order) for half the
+        The samples are sorted by their token count and cut into `token_buckets` runs (of at
+        least MIN_RUN samples: a smaller run costs more in per-call overhead than its padding),
+        each compacted on its own (model/network.py `compact`), so a sample with few tokens is
+        not padded to the batch's largest: the same latents (up to summation order) for half the
         token slots or fewer; the encoders see each run in turn."""
         b = values.shape[0]
-        runs = min(self.token_buckets, max(b, 1))
+        runs = min(self.token_buckets, max(b // MIN_RUN, 1))
         if runs == 1:
             v, m = compact(values, mask, self.layout)
             return self.model.encoder(v, m), None if self.critic_encoder is None else self.critic_encoder(v, m)

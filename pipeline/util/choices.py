@@ -32,10 +32,10 @@ class HeadInit(StrEnum):
 class Critic(StrEnum):
     """Where PPO's value head reads its input (pipeline/training/ppo_policy.py ActorCritic)."""
 
-    SEPARATE = "separate"  # its own copy of the IL encoder (ecd's default)
+    SEPARATE = "separate"  # its own copy of the IL encoder (ecd's default before issue 27)
     SHARED = "shared"  # the policy's latent, trained by both losses (SB3's default; the paper's w_value weighs it)
     DETACHED = "detached"  # the policy's latent without gradient
-    SMALL = "small"  # its own late-fusion encoder (the fast preset's), freshly initialised: cheap beside a transformer
+    SMALL = "small"  # its own late-fusion encoder (the fast preset's), freshly initialised: ecd's default
 
 
 class LossUnits(StrEnum):
