@@ -1,7 +1,10 @@
-"""`ecd quickstart`: sizes from the budget, and a whole run at the smallest scale that is interrupted,
-resumed, finished, re-run (all skipped) and refused with another budget."""
+"""`ecd quickstart`: sizes from the budget, and a whole run at the smallest scale (its calibration
+measured once) that is interrupted, resumed, finished, re-run (all skipped, nothing measured again)
+and refused with another budget. The plan's sizing: tests/test_calibrate.py."""
 
 from __future__ import annotations
+
+import json
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -77,8 +80,13 @@ def test_quickstart_end_to_end_resumes_and_skips(tmp_path, monkeypatch):
         assert row in md, row
     assert "Smoke scale, not a benchmark" in md
 
+    record = json.loads((out / "quickstart.json").read_text())
+    assert record["calibration"]["il_samples"] > 0 and record["plan"]["total_s"] > 0  # measured once, recorded
+    assert sum(line.startswith("calibration: measuring") for line in lines) == 0  # the resume did not measure
+    assert lines[0].startswith("calibration: as recorded in quickstart.json")
     res = runner.invoke(app, ["quickstart", "--out", str(out), "--budget-minutes", "0.5", "--device", "cpu"])
     assert res.exit_code == 0, res.output
     assert res.output.count("skipped") == 10 and "report:" in res.output
+    assert "calibration: as recorded" in res.output and "plan for 0.5 minutes: 40 training" in res.output
     res = runner.invoke(app, ["quickstart", "--out", str(out), "--budget-minutes", "2", "--device", "cpu"])
     assert res.exit_code == 2 and "another budget" in res.output

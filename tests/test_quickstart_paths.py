@@ -16,6 +16,8 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.render import locate
 from pipeline.workflows import quickstart as qs_module
+from pipeline.workflows.calibrate import Calibration
+from pipeline.workflows.costs import CALIBRATION_REFERENCE
 from pipeline.workflows.quickstart import Quickstart, QuickstartConfig
 from sim.choices import Agents, ShiftMode
 
@@ -54,7 +56,8 @@ def test_a_quickstart_eval_renders_from_another_cwd_and_after_a_move(
     work.mkdir()
     elsewhere.mkdir()
     monkeypatch.chdir(work)
-    qs = Quickstart(QuickstartConfig(Path("runs/quickstart"), budget_minutes=0.5), lambda line: None)
+    qs = Quickstart(QuickstartConfig(Path("runs/quickstart"), budget_minutes=0.5), lambda line: None,
+                    measure=lambda: Calibration("cpu", **CALIBRATION_REFERENCE, ppo_envs=64, seconds=15.0))  # fmt: skip
     assert qs.out == work / "runs" / "quickstart" and qs.store.is_absolute() and qs.subset.is_absolute()
     qs.claim()
     record = json.loads((qs.out / "quickstart.json").read_text())

@@ -5,11 +5,20 @@ Sources: `make run` on a fresh clone (2026-12-17, docs/quickstart.md: synth, ing
 its validations, embed, SNE-Sampling, PPO tiny at 64 envs, reactive and log-replay evaluation) and
 docs/benchmarks.md (PPO tiny at 256 envs, `paper` IL and PPO, SNE maps of 10 K and 100 K points,
 embedding rates). A rate a (preset, device) was never measured at is None: the estimate is unknown.
+
+Another machine: `Speed`, this machine's speed per kind of work relative to the reference machine,
+from the quickstart's calibration (pipeline/workflows/calibrate.py): the rates it measures here
+divided by what the same measurement gave on the reference machine (`CALIBRATION_REFERENCE`). A
+stage's estimate here is its reference estimate divided by its kind's speed (`ecd quickstart`;
+`ecd reproduce` estimates for the reference machine). RATES and CALIBRATION_REFERENCE are measured
+on the same machine with the same code: re-measure both together.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps t = 10..89) per training scenario
 
@@ -29,11 +38,40 @@ RATES = {
                            eval_episodes=18.5),
     ("paper", "cpu"): Rates(il_samples=40.0, ppo_env_steps={64: 19.0}, embed_scenarios=190.0, eval_episodes=10.0),
 }  # fmt: skip
-SYNTH_SCENARIOS_PER_S = 8.9  # `ecd synth` (SUMO and the encoder of WOMD records)
+# `ecd synth` (SUMO and the encoder of WOMD records) costs by the simulated seconds of its runs (a network's
+# warm-up and its windows, pipeline/synth/run.py), not by the scenarios they are cut into: make run's 400
+# scenarios (12 runs, 1,901 simulated s) took 45 s on 2 workers
+SYNTH_WALL_S_PER_RUN_S = 45.0 * 2 / 1901.2  # one worker's seconds per simulated second
 INGEST_SCENARIOS_PER_S = 40.0
 IL_OVERHEAD_S, PPO_OVERHEAD_S = 10.0, 20.0  # start-up, tokenising a small split, the first validation
 # SNE-Sampling: t-SNE and k-means, linear in the pool (10 K points 30 s, 100 K 182 s; 320 points 10 s)
 SNE_BASE_S, SNE_PER_POINT_S = 10.0, 0.0017
+
+
+# What pipeline/workflows/calibrate.py measures on the reference machine, per second: the median of
+# calibrations with nothing else running (the CPU idle before and after), with the code RATES were
+# measured with (2026-12-18). Re-measure: `calibrate("cpu", 64).rates()` on an idle machine, several times.
+CALIBRATION_REFERENCE = {"ingest_scenarios": 97.0, "il_samples": 2_310.0, "ppo_env_steps": 715.0, "eval_episodes": 9.5}
+
+
+@dataclass(frozen=True)
+class Speed:
+    """A machine's speed relative to the reference machine, per kind of work (measured / reference
+    rate of the calibration; 2 = twice as fast). All 1: the reference machine."""
+
+    host: float = 1.0  # CPU work outside the model: ecd synth (SUMO), ingest, SNE-Sampling, the report
+    il: float = 1.0  # the model's training steps and forward passes: IL (its validations too), embedding
+    ppo: float = 1.0  # PPO end to end (rollout and update)
+    eval: float = 1.0  # closed-loop episodes of a learned planner: evaluation, rendering
+
+    @classmethod
+    def measured(cls, rates: dict[str, float], reference: dict[str, float] | None = None) -> Speed:
+        """From a calibration's rates (ingest_scenarios, il_samples, ppo_env_steps, eval_episodes).
+        Synth has no measurement of its own (one SUMO network takes tens of seconds): it takes the
+        host's, ingest's."""
+        ref = reference or CALIBRATION_REFERENCE
+        f = {k: float(rates[k]) / float(ref[k]) for k in ref}
+        return cls(host=f["ingest_scenarios"], il=f["il_samples"], ppo=f["ppo_env_steps"], eval=f["eval_episodes"])
 
 
 def _rates(preset: str, device: str) -> Rates | None:
@@ -72,8 +110,17 @@ def sample_seconds(method: str, pool: int) -> float:
     return 1.0 if str(method) == "random" else SNE_BASE_S + SNE_PER_POINT_S * pool
 
 
-def synth_seconds(scenarios: int) -> float:
-    return scenarios / SYNTH_SCENARIOS_PER_S
+def synth_seconds(train: int, val: int, workers: int = 2) -> float:
+    """`ecd synth` of both splits: the runs a drop-free split needs (at least one per worker), each
+    its warm-up and windows long."""
+    from pipeline.synth.run import SynthConfig, duration_s
+
+    cfg = SynthConfig(out=Path("."), train=train, val=val)
+    simulated = 0.0
+    for count in (train, val):
+        w = cfg.split_windows(count)
+        simulated += max(math.ceil(count / (w.windows_per_run * w.sdcs_per_window)), workers) * duration_s(w)
+    return simulated * SYNTH_WALL_S_PER_RUN_S / workers
 
 
 def ingest_seconds(scenarios: int) -> float:

@@ -16,9 +16,16 @@ one resumes through the stage's own resume):
     render        one success and one failure of the PPO planner (reactive agents)
     report        OUT/report.md and the self-contained OUT/report.html
 
-Sizes follow the time budget (`scale_for_budget`): scenarios, K and env-steps in proportion to
-it. OUT/quickstart.json records the resolved configuration and the paths the stages are given;
-a finished stage writes OUT/stages/<stage>.json (its seconds) last, so it is skipped on the next run.
+Sizes follow the time budget as measured on this machine (`plan_for_budget`): a calibration
+(pipeline/workflows/calibrate.py, ~15 s) measures the rates of ingest, IL steps, PPO iterations and
+closed-loop episodes here; they scale the reference cost model (pipeline/workflows/costs.py) per
+kind of work, and the sizes (scenarios, K and env-steps in proportion, `scale_at`) are the largest
+whose estimate, calibration included, fits PLAN_FRACTION of the budget. A PPO faster than the
+machine's IL speed predicts spends its saving on env-steps. The plan is printed with its per-stage
+estimates before any stage runs. OUT/quickstart.json records the budget, the measured rates, the
+plan and the paths the stages are given; a re-run reuses them (nothing is measured again, the plan
+does not change). A finished stage writes OUT/stages/<stage>.json (its seconds) last, so it is
+skipped on the next run. Long stages print a progress line every PROGRESS_EVERY_S seconds.
 
 The stages are given absolute paths (the store, the checkpoints, the subset, the folders), so
 what they record (an eval's store and planners, PPO's init and subset) names the same folders
@@ -38,11 +45,16 @@ from pathlib import Path
 
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.errors import InputError
+from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.workflows import costs
+from pipeline.workflows.calibrate import Calibration, calibrate
 from sim.choices import Agents, Dynamics, ShiftMode
 
-REFERENCE_MINUTES = 20.0  # the budget the sizes below are calibrated for (2-core CPU, docs/quickstart.md)
+REFERENCE_MINUTES = 20.0  # the budget QuickScale's sizes were set for (reference 2-core CPU, docs/quickstart.md)
+PLAN_FRACTION = 0.9  # of the budget that the plan's estimate may fill (the rest: a margin for a busy machine)
+PROGRESS_EVERY_S = 15.0  # a long stage's progress line at most this often: with callbacks < 15 s apart, one every 30 s
+ROLLOUT_STEPS = 20  # PPO steps per env per iteration (tiny's)
 SHIFTS = {"light": (1.0, 4.0), "heavy": (5.0, 20.0)}  # the paper's Ego-Shift settings: max xy [m], max yaw [deg]
 
 
@@ -59,24 +71,100 @@ class QuickScale:
     seed: int = 0
 
 
-def scale_for_budget(minutes: float) -> QuickScale:
-    """The sizes for a time budget: every size (scenarios, K, env-steps) in proportion to it, with
-    floors that keep each stage meaningful (a scenario run per network family, a t-SNE pool).
-    Below the reference budget IL's epochs shrink too (to at least 2), because the floor on the
-    scenarios would otherwise leave IL most of a small budget."""
-    if minutes <= 0:
-        raise InputError(f"--budget-minutes must be > 0, got {minutes:g}")
+def scale_at(f: float, ppo_boost: float = 1.0) -> QuickScale:
+    """QuickScale's sizes times f: every size (scenarios, K, env-steps) in proportion, with floors
+    that keep each stage meaningful (a scenario run per network family, a t-SNE pool, two PPO
+    iterations). Below f = 1 IL's epochs shrink too (to at least 2), because the floor on the
+    scenarios would otherwise leave IL most of a small budget. ppo_boost multiplies the env-steps
+    alone (a PPO faster than the rest of the machine: `plan_for_budget`)."""
     base = QuickScale()
-    f = minutes / REFERENCE_MINUTES
-    per_iteration = base.ppo_envs * 20
+    per_iteration = base.ppo_envs * ROLLOUT_STEPS
     return replace(
         base,
         train=max(40, round(base.train * f)),
         il_epochs=min(base.il_epochs, max(2, round(base.il_epochs * f))),
         val=max(10, round(base.val * f)),
         k=max(8, round(base.k * f)),
-        ppo_steps=max(2, round(base.ppo_steps * f / per_iteration)) * per_iteration,
+        ppo_steps=max(2, round(base.ppo_steps * f * ppo_boost / per_iteration)) * per_iteration,
     )
+
+
+def _check_budget(minutes: float) -> None:
+    if not minutes > 0:
+        raise InputError(f"--budget-minutes must be > 0, got {minutes:g}")
+
+
+def scale_for_budget(minutes: float) -> QuickScale:
+    """The sizes for a budget on the reference machine as the sizes were first set: in proportion
+    to it (f = minutes / 20). What a quickstart.json without a calibration (made before there was
+    one) was run with."""
+    _check_budget(minutes)
+    return scale_at(minutes / REFERENCE_MINUTES)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The sizes of a quickstart and their estimates on this machine."""
+
+    budget_minutes: float
+    scale: QuickScale
+    estimates: dict[str, float]  # seconds per stage on this machine
+    speed: costs.Speed  # this machine against the reference one, per kind of work
+    calibration_s: float = 0.0  # spent before the first stage
+    f: float | None = None  # the proportion of QuickScale solved for (None: sizes recorded or given)
+    ppo_boost: float = 1.0
+
+    @property
+    def total_s(self) -> float:
+        return self.calibration_s + sum(self.estimates.values())
+
+    def to_dict(self) -> dict:
+        return {"fraction": PLAN_FRACTION, "f": self.f, "ppo_boost": self.ppo_boost, "speed": asdict(self.speed),
+                "estimates": {k: round(v, 1) for k, v in self.estimates.items()},
+                "total_s": round(self.total_s, 1)}  # fmt: skip
+
+    def lines(self) -> list[str]:
+        """The plan as printed before the first stage."""
+        s, iterations = self.scale, self.scale.ppo_steps // (self.scale.ppo_envs * ROLLOUT_STEPS)
+        sp = self.speed
+        out = [f"plan for {self.budget_minutes:g} minutes: {s.train} training and {s.val} validation scenarios, "
+               f"IL {s.il_epochs} epochs per action space, K = {s.k}, PPO {s.ppo_steps:,} env-steps ({iterations} "
+               f"iterations of {s.ppo_envs} envs x {ROLLOUT_STEPS} steps)",
+               f"  speed against the reference machine: host {sp.host:.2f}, IL {sp.il:.2f}, PPO {sp.ppo:.2f}, "
+               f"eval {sp.eval:.2f}" + (f"; PPO env-steps x{self.ppo_boost:.2f} (PPO faster than IL predicts)"
+                                        if self.ppo_boost > 1 else "")]  # fmt: skip
+        out += [f"  {name:<13} {_fmt_s(sec):>7}" for name, sec in self.estimates.items()]
+        out.append(f"  {'estimate':<13} {_fmt_s(self.total_s):>7} (calibration {_fmt_s(self.calibration_s)} included) "
+                   f"of a {_fmt_s(self.budget_minutes * 60)} budget")  # fmt: skip
+        if self.total_s > self.budget_minutes * 60:
+            out.append(f"note: the smallest sizes need about {_fmt_s(self.total_s)} here, more than the budget")
+        return out
+
+
+def plan_for_budget(minutes: float, calibration: Calibration | None) -> Plan:
+    """The largest sizes `scale_at(f)` whose estimate on the calibrated machine, the calibration's
+    own seconds included, fits PLAN_FRACTION of the budget (the floors when none fits). A function
+    of (budget, measured rates) alone. PPO's env-steps are boosted by its speed over IL's (at least
+    1): a PPO faster than the machine's model speed predicts spends its saving on env-steps, not on
+    every stage; a slower one shrinks every size alike. None: the reference machine, no calibration."""
+    _check_budget(minutes)
+    speed = costs.Speed.measured(calibration.rates()) if calibration else costs.Speed()
+    spent = calibration.seconds if calibration else 0.0
+    boost = max(1.0, speed.ppo / speed.il)
+    target = PLAN_FRACTION * minutes * 60 - spent
+
+    def total(f: float) -> float:
+        return sum(_estimates(scale_at(f, boost), speed).values())
+
+    lo, hi = 0.0, 1.0
+    if total(lo) <= target:
+        while total(hi) <= target and hi < 1e4:
+            lo, hi = hi, 2 * hi
+        for _ in range(60):  # the estimate only grows with f: bisect to the largest f that fits
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if total(mid) <= target else (lo, mid)
+    scale = scale_at(lo, boost)
+    return Plan(minutes, scale, _estimates(scale, speed), speed, spent, round(lo, 6), round(boost, 4))
 
 
 @dataclass(frozen=True)
@@ -86,10 +174,6 @@ class QuickstartConfig:
     device: str = "cpu"
     workers: int = 2  # ecd synth and ingest processes
 
-    @property
-    def scale(self) -> QuickScale:
-        return scale_for_budget(self.budget_minutes)
-
 
 @dataclass(frozen=True)
 class Stage:
@@ -98,17 +182,21 @@ class Stage:
     run: Callable[[], None]
 
 
-def _estimates(s: QuickScale) -> dict[str, float]:
-    """Seconds per stage on the reference 2-core CPU (pipeline/workflows/costs.py, the model `ecd
-    reproduce` uses too): the quickstart's sizes at its rates, measured by a whole `make run`."""
-    il = costs.il_seconds("tiny", "cpu", s.train, s.il_epochs)  # either action space
+def _estimates(s: QuickScale, speed: costs.Speed | None = None) -> dict[str, float]:
+    """Seconds per stage: the reference 2-core CPU's (pipeline/workflows/costs.py, the model `ecd
+    reproduce` uses too: the quickstart's sizes at its rates, measured by a whole `make run`), each
+    divided by this machine's speed at its kind of work (all 1: the reference machine)."""
+    sp = speed or costs.Speed()
+    il = costs.il_seconds("tiny", "cpu", s.train, s.il_epochs) / sp.il  # either action space
     evaluations = s.val * (5 * 2 + 3 * 2)  # 5 planners x 2 agent settings + 3 learned x 2 shifts
+    n = s.train + s.val
     return {
-        "data": costs.synth_seconds(s.train + s.val), "store": costs.ingest_seconds(s.train + s.val),
-        "il-bicycle": il, "il-waypoints": il, "embed": costs.embed_seconds("tiny", "cpu", s.train),
-        "sample": costs.sample_seconds("sne", s.train),
-        "ppo": costs.ppo_seconds("tiny", "cpu", s.ppo_steps, s.ppo_envs),
-        "eval": costs.eval_seconds("tiny", "cpu", evaluations), "render": 5.0, "report": 1.0,
+        "data": costs.synth_seconds(s.train, s.val) / sp.host, "store": costs.ingest_seconds(n) / sp.host,
+        "il-bicycle": il, "il-waypoints": il, "embed": costs.embed_seconds("tiny", "cpu", s.train) / sp.il,
+        "sample": costs.sample_seconds("sne", s.train) / sp.host,
+        "ppo": costs.ppo_seconds("tiny", "cpu", s.ppo_steps, s.ppo_envs) / sp.ppo,
+        "eval": costs.eval_seconds("tiny", "cpu", evaluations) / sp.eval, "render": 5.0 / sp.eval,
+        "report": 1.0 / sp.host,
     }  # fmt: skip
 
 
@@ -126,16 +214,81 @@ def _fmt_s(seconds: float) -> str:
     return f"{m}m{s:02d}s" if m else f"{s}s"
 
 
+class _Ticker:
+    """A running stage's progress callback: a line at most every PROGRESS_EVERY_S seconds (the
+    stages call it per optimiser step, PPO iteration, episode batch, scenario)."""
+
+    def __init__(self, say: Callable[[str], None], stage: str) -> None:
+        self.say, self.stage = say, stage
+        self.start = self.last = time.perf_counter()
+
+    def __call__(self, label: str, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if now - self.last < PROGRESS_EVERY_S:
+            return
+        self.last = now
+        share = f" ({100 * done / total:.0f} %)" if total else ""
+        self.say(f"    {self.stage}: {label}: {done:,}/{total:,}{share}, {_fmt_s(now - self.start)} in")
+
+
 class Quickstart:
     """The stages of one quickstart directory and their execution."""
 
-    def __init__(self, cfg: QuickstartConfig, say: Callable[[str], None] = print) -> None:
-        self.cfg, self.scale, self.say = cfg, cfg.scale, say
+    def __init__(self, cfg: QuickstartConfig, say: Callable[[str], None] = print,
+                 measure: Callable[[], Calibration] | None = None) -> None:  # fmt: skip
+        """measure: the calibration (default: `calibrate` on cfg's device); run only for a folder
+        without a quickstart.json."""
+        self.cfg, self.say = cfg, say
+        self.measure = measure or (lambda: calibrate(cfg.device, QuickScale().ppo_envs))
         self.out = Path(cfg.out)
         if not _relative_paths(self.out):
             self.out = self.out.resolve()
         self.store = self.out / "store"
         self.data = self.out / "data"
+        self.calibration: Calibration | None = None
+        self._plan: Plan | None = None
+        self.tick: Progress | None = None  # the running stage's progress lines (None: silent)
+
+    # ------------------------------------------------------------------ the plan
+    @property
+    def plan(self) -> Plan:
+        """quickstart.json's plan, or (a new folder) one made from a calibration measured now."""
+        if self._plan is None:
+            self._plan = self._resolve_plan()
+        return self._plan
+
+    @property
+    def scale(self) -> QuickScale:
+        return self.plan.scale
+
+    def _resolve_plan(self) -> Plan:
+        budget = self.cfg.budget_minutes
+        _check_budget(budget)
+        path = self.out / "quickstart.json"
+        if path.is_file():
+            old = json.loads(path.read_text())
+            if old.get("budget_minutes") != budget:
+                raise InputError(f"{self.out}: holds a quickstart with another budget or scale "
+                                 f"({old.get('budget_minutes')} minutes); choose another --out")  # fmt: skip
+            try:
+                scale = QuickScale(**old["scale"])
+            except (KeyError, TypeError):
+                raise InputError(f"{path}: unreadable sizes ({old.get('scale')}); choose another --out") from None
+            if "calibration" not in old:  # made before the calibration: the reference machine's sizes
+                return Plan(budget, scale, _estimates(scale), costs.Speed())
+            self.calibration = cal = Calibration.from_dict(old["calibration"])
+            self.say(f"calibration: as recorded in quickstart.json ({_fmt_s(cal.seconds)}): {cal.describe()}")
+            speed = costs.Speed.measured(cal.rates())
+            recorded = old.get("plan") or {}
+            return Plan(budget, scale, _estimates(scale, speed), speed, cal.seconds, recorded.get("f"),
+                        recorded.get("ppo_boost", 1.0))  # fmt: skip
+        if self.out.exists() and any(self.out.iterdir()):
+            raise InputError(f"{self.out}: exists and does not hold an ecd quickstart; choose another --out")
+        self.say(f"calibration: measuring this machine ({self.cfg.device}): ingest, IL steps, PPO iterations, "
+                 "closed-loop episodes")  # fmt: skip
+        self.calibration = cal = self.measure()
+        self.say(f"calibration: {_fmt_s(cal.seconds)}: {cal.describe()}")
+        return plan_for_budget(budget, cal)
 
     # ------------------------------------------------------------------ paths
     def run_dir(self, name: str) -> Path:
@@ -150,7 +303,7 @@ class Quickstart:
 
     # ------------------------------------------------------------------ stages
     def stages(self) -> list[Stage]:
-        est = _estimates(self.scale)
+        est = self.plan.estimates
         steps = [
             ("data", self._data), ("store", self._store), ("il-bicycle", lambda: self._il(Dynamics.BICYCLE)),
             ("il-waypoints", lambda: self._il(Dynamics.DELTA)), ("embed", self._embed), ("sample", self._sample),
@@ -163,15 +316,16 @@ class Quickstart:
 
         cfg = SynthConfig(out=self.data, train=self.scale.train, val=self.scale.val, seed=self.scale.seed)
         if not synth_is_current(cfg):
-            synth(cfg, workers=self.cfg.workers)
+            synth(cfg, workers=self.cfg.workers, progress=self.tick)
 
     def _store(self) -> None:
         from pipeline.store.ingest import IngestConfig
         from pipeline.store.ingest import run as ingest
 
         for split in ("train", "val"):
+            tick = (lambda done, total, _s=split: self.tick(f"ingest {_s}", done, total)) if self.tick else None
             ingest(IngestConfig(sources=(str(self.data / f"{split}.tfrecord"),), out=self.store, split=split),
-                   workers=self.cfg.workers)  # fmt: skip
+                   workers=self.cfg.workers, progress=tick)  # fmt: skip
 
     def _il(self, dynamics: Dynamics) -> None:
         from pipeline import train_il
@@ -184,13 +338,13 @@ class Quickstart:
                                 seed=self.scale.seed, val_every=max(1, epochs // 5))  # fmt: skip
         control = RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
                                       device=self.cfg.device)  # fmt: skip
-        train_il.run(cfg, control)
+        train_il.run(cfg, control, self.tick)
 
     def _embed(self) -> None:
         from pipeline import embed
 
         embed.run(embed.EmbedConfig(self.store, self.run_dir("il-bicycle") / "checkpoint", self.run_dir("embed"),
-                                    "train", device=self.cfg.device))  # fmt: skip
+                                    "train", device=self.cfg.device), self.tick)  # fmt: skip
 
     def _sample(self) -> None:
         from pipeline import sample
@@ -205,13 +359,13 @@ class Quickstart:
         from pipeline.training.ppo_config import PPOControl, preset_config
 
         out = self.run_dir("ppo")
-        iterations = self.scale.ppo_steps // (self.scale.ppo_envs * 20)
+        iterations = self.scale.ppo_steps // (self.scale.ppo_envs * ROLLOUT_STEPS)
         cfg = preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=self.scale.ppo_steps,
                                       seed=self.scale.seed, val_every=max(1, iterations // 8),
                                       checkpoint_every=max(1, iterations // 8))  # fmt: skip
         control = PPOControl(self.store, out, self.run_dir("il-bicycle") / "checkpoint", self.subset,
                                        resume=(out / "config.json").is_file(), device=self.cfg.device)  # fmt: skip
-        train_ppo.run(cfg, control)
+        train_ppo.run(cfg, control, self.tick)
 
     def planners(self) -> dict[str, str]:
         """Name in the report -> what `ecd eval --planner` takes."""
@@ -236,7 +390,7 @@ class Quickstart:
             cfg = evaluate.EvalConfig(self.store, self.eval_dir(folder), "val", tuple(planners[n] for n in names),
                                       agents=agents, shift=shift, max_xy=xy or 1.0, max_yaw_deg=yaw or 4.0,
                                       device=self.cfg.device)  # fmt: skip
-            evaluate.run(cfg)
+            evaluate.run(cfg, self.tick)
 
     def _render(self) -> None:
         from pipeline.workflows.quickstart_report import render_examples
@@ -255,8 +409,10 @@ class Quickstart:
 
     # ------------------------------------------------------------------ execution
     def claim(self) -> None:
-        """Record the resolved configuration; refuse a folder made with another one."""
-        record = {"budget_minutes": self.cfg.budget_minutes, "scale": asdict(self.scale)}
+        """Record the resolved configuration (the plan and the rates it was made from); refuse a
+        folder made with another one."""
+        plan = self.plan  # a new folder: calibrated now, refused if it holds anything else
+        record = {"budget_minutes": self.cfg.budget_minutes, "scale": asdict(plan.scale)}
         key = fingerprint(record)
         path = self.out / "quickstart.json"
         if path.is_file():
@@ -265,10 +421,10 @@ class Quickstart:
                 raise InputError(f"{self.out}: holds a quickstart with another budget or scale "
                                  f"({old.get('budget_minutes')} minutes); choose another --out")  # fmt: skip
             return
-        if self.out.exists() and any(self.out.iterdir()):
-            raise InputError(f"{self.out}: exists and does not hold an ecd quickstart; choose another --out")
         self.out.mkdir(parents=True, exist_ok=True)
         extra = {"fingerprint": key, "device": self.cfg.device, "code_version": code_version(), "paths": self.paths()}
+        if self.calibration is not None:
+            extra |= {"calibration": self.calibration.to_dict(), "plan": plan.to_dict()}
         write_json_atomic(path, record | extra)
 
     def done(self, stage: str) -> dict | None:
@@ -276,9 +432,11 @@ class Quickstart:
         return json.loads(path.read_text()) if path.is_file() else None
 
     def run(self) -> Path:
+        t0 = time.perf_counter()  # the calibration counts against the budget too
         self.claim()
+        for line in self.plan.lines():
+            self.say(line)
         stages = self.stages()
-        t0 = time.perf_counter()
         ratio = 1.0  # measured / estimated seconds of the stages run so far
         measured = estimated = 0.0
         for i, stage in enumerate(stages, 1):
@@ -289,11 +447,16 @@ class Quickstart:
             left = ratio * sum(s.estimate_s for s in stages[i - 1 :])
             self.say(f"{head}: running (elapsed {_fmt_s(time.perf_counter() - t0)}, about {_fmt_s(left)} left)")
             start = time.perf_counter()
-            stage.run()
+            self.tick = _Ticker(self.say, stage.name)
+            try:
+                stage.run()
+            finally:
+                self.tick = None
             seconds = time.perf_counter() - start
             write_json_atomic(self.out / "stages" / f"{stage.name}.json", {"seconds": round(seconds, 2)})
             measured, estimated = measured + seconds, estimated + stage.estimate_s
             ratio = measured / estimated if estimated else 1.0
             self.say(f"{head}: done in {_fmt_s(seconds)}")
-        self.say(f"quickstart finished in {_fmt_s(time.perf_counter() - t0)}")
+        self.say(f"quickstart finished in {_fmt_s(time.perf_counter() - t0)} (estimate {_fmt_s(self.plan.total_s)}, "
+                 f"budget {_fmt_s(self.cfg.budget_minutes * 60)})")  # fmt: skip
         return self.out / "report.html"

@@ -200,21 +200,22 @@ def write_report(qs) -> tuple[Path, Path]:
     fig_dir.mkdir(parents=True, exist_ok=True)
     shift_png = fig_dir / "ego_shifting.png"
     shift_figure(rows, shift_png, primary)
-    order = [st.name for st in qs.stages()]
+    planned = {st.name: st.estimate_s for st in qs.stages()}
     times = {p.stem: json.loads(p.read_text())["seconds"] for p in (out / "stages").glob("*.json")}
-    stages = {name: times[name] for name in order if name in times}  # in pipeline order
+    stages = {name: times[name] for name in planned if name in times}  # in pipeline order
     used = sum(stages.values())
-    s = qs.scale
+    s, plan = qs.scale, qs.plan
     blocks = [
         Block("h1", "ecd quickstart: EasyChauffeur end to end on generated data"),
         Block(
             "p",
             f"Smoke scale, not a benchmark: {s.train} training and {s.val} validation scenarios from ecd "
             f"synth, IL with the tiny preset for {s.il_epochs} epochs, PPO for {s.ppo_steps:,} env-steps on "
-            f"K = {s.k} SNE-sampled scenarios. Budget {qs.cfg.budget_minutes:g} minutes, used "
-            f"{used / 60:.1f} minutes of stage time (device {qs.cfg.device}). The benchmark recipes "
-            "(scripts/il_synthetic.sh, scripts/ppo_synthetic.sh, scripts/sne_synthetic.sh; docs/results.md) "
-            "make the real numbers.",
+            f"K = {s.k} SNE-sampled scenarios. Budget {qs.cfg.budget_minutes:g} minutes, planned "
+            f"{plan.total_s / 60:.1f} from the rates measured on this machine first, used "
+            f"{(used + plan.calibration_s) / 60:.1f} for the calibration and the stages (device {qs.cfg.device}). "
+            "The benchmark recipes (scripts/il_synthetic.sh, scripts/ppo_synthetic.sh, scripts/sne_synthetic.sh; "
+            "docs/results.md) make the real numbers.",
         ),
         Block("h2", "Closed-loop results (all validation scenarios, full-episode protocol)"),
         main_table(rows, names),
@@ -247,9 +248,12 @@ def write_report(qs) -> tuple[Path, Path]:
         else:
             blocks.append(Block("p", f"No {kind} among the PPO planner's episodes."))
     blocks.append(Block("h2", "Stage times"))
-    blocks.append(Block("p", "Seconds of each stage's last run (a resumed stage counts only its last part); "
-                             "the report itself is written after this table."))  # fmt: skip
-    rows = (("stage", "seconds"), *((k, f"{v:.0f}") for k, v in stages.items()), ("all stages", f"{used:.0f}"))
+    blocks.append(Block("p", "Seconds of each stage's last run (a resumed stage counts only its last part) and "
+                             "the plan's estimate of it from the calibration's rates; the report itself is written "
+                             "after this table."))  # fmt: skip
+    rows = (("stage", "seconds", "estimate"), ("calibration", f"{plan.calibration_s:.0f}", "–"),
+            *((k, f"{v:.0f}", f"{planned[k]:.0f}") for k, v in stages.items()),
+            ("all", f"{used + plan.calibration_s:.0f}", f"{plan.total_s:.0f}"))  # fmt: skip
     blocks.append(Block("table", rows=rows))
     md, page = out / "report.md", out / "report.html"
     with atomic_path(md) as tmp:

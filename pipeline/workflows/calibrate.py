@@ -1,0 +1,281 @@
+"""The quickstart's calibration: this machine's speed at each kind of work the pipeline does,
+measured in its first seconds, so that `ecd quickstart` can size its stages for its budget here
+(pipeline/workflows/quickstart.py) rather than on the reference machine the cost model was
+measured on (pipeline/workflows/costs.py).
+
+The work is fixed, so that the same measurement on the reference machine gives the reference
+rates (`costs.CALIBRATION_REFERENCE`) and measured / reference is this machine's speed per kind:
+
+    ingest   `ecd ingest` (in process) of CAL_TRAIN + CAL_VAL scenarios                    host CPU
+    il       optimiser steps of `ecd train il` (tiny, bicycle, batch 128) on their tokens  model
+    ppo      PPO iterations of `ecd train ppo` (tiny, the quickstart's envs) end to end    PPO
+    eval     closed-loop episodes of the IL model with reactive agents (validation)       simulator
+
+Each runs the stage's own code (train_il.run, train_ppo.run from an IL checkpoint of the
+preset's size, the trainers' validation): the rates come from the median interval between the
+trainers' progress calls (between validation runs) after a first, untimed step. The scenarios are
+procedural (a curved multi-lane road with vehicles in their lanes, made in milliseconds; SUMO,
+which makes the real data, needs tens of seconds for one network), of the real data's size: 128
+object slots, ~20 vehicles, ~10,000 roadgraph points. Everything is written under a temporary
+folder and removed (the trainers' writer locks on it are let go when the command ends, as every
+stage's are).
+"""
+
+from __future__ import annotations
+
+import math
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.util.errors import InputError
+
+CAL_TRAIN, CAL_VAL = 16, 8  # procedural scenarios (16 x 80 IL samples: 10 batches of 128, all in the first epoch)
+IL_STEPS = 8  # optimiser steps; the first is not timed
+PPO_ITERATIONS = 4  # the first is not timed
+EVAL_REPEATS = 3  # closed-loop runs of the CAL_VAL validation scenarios after a warm-up
+# On a busy machine a measurement stops after this many seconds (of its timed part), with what it has:
+# the calibration stays short there too, and a single slow step is still a measurement
+MAX_S = {"il": 8.0, "ppo": 12.0, "eval": 6.0}
+IL_BATCH = 128  # the quickstart's
+ROLLOUT_STEPS = 10  # steps per env per iteration (tiny: 20; the rate per env-step is the same, in half the time)
+
+
+class CalibrationError(InputError):
+    """A calibration step failed: one line naming the step."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Rates measured on this machine and device by `calibrate` (what quickstart.json records)."""
+
+    device: str
+    ingest_scenarios: float  # scenarios/s of `ecd ingest`
+    il_samples: float  # IL training samples/s (optimiser steps of batch 128)
+    ppo_env_steps: float  # PPO env-steps/s end to end (rollout + update)
+    eval_episodes: float  # closed-loop episodes/s (reactive agents, full episodes)
+    ppo_envs: int  # the env count PPO was measured at
+    seconds: float  # the calibration's own wall time (it counts against the budget)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Calibration:
+        try:
+            c = cls(**{k: d[k] for k in cls.__dataclass_fields__})
+        except (KeyError, TypeError) as exc:
+            raise InputError(f"quickstart.json: unreadable calibration record ({exc})") from None
+        c.check()
+        return c
+
+    def rates(self) -> dict[str, float]:
+        return {"ingest_scenarios": self.ingest_scenarios, "il_samples": self.il_samples,
+                "ppo_env_steps": self.ppo_env_steps, "eval_episodes": self.eval_episodes}  # fmt: skip
+
+    def check(self) -> None:
+        for name, value in self.rates().items():
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise CalibrationError(f"calibration: measured {name} rate {value!r} is not a positive number")
+
+    def describe(self) -> str:
+        return (f"ingest {self.ingest_scenarios:.1f} scenarios/s, IL {self.il_samples:,.0f} samples/s, PPO "
+                f"{self.ppo_env_steps:,.0f} env-steps/s at {self.ppo_envs} envs, eval {self.eval_episodes:.1f} "
+                f"episodes/s ({self.device})")  # fmt: skip
+
+
+def _sig(x: float) -> float:
+    """Four significant digits: what is recorded is what is planned with, on the first run and on a resume."""
+    return float(f"{x:.4g}")
+
+
+# --------------------------------------------------------------------------- procedural scenarios
+def _arc(s: np.ndarray, offset: float, curvature: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points at arc length s along a lane offset laterally (left +) from a circular centre line."""
+    heading = curvature * s
+    if abs(curvature) < 1e-9:
+        cx, cy = s, np.zeros_like(s)
+    else:
+        cx, cy = np.sin(heading) / curvature, (1 - np.cos(heading)) / curvature
+    return cx - offset * np.sin(heading), cy + offset * np.cos(heading), heading
+
+
+def make_scenario(seed: int, scenario_id: str):
+    """One deterministic WOMD scenario: lanes (type 2), lane markings (6) and road edges (15) along
+    an arc, ~20 vehicles keeping their lane at a shared speed profile, 16 m apart."""
+    from pipeline.womd.features import TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario
+    from sim.scenario import DT, NUM_STEPS
+
+    slots, lights, lane_w, length = 128, 16, 3.6, 700.0
+    rng = np.random.default_rng(seed)
+    lanes = int(rng.integers(3, 5))
+    curvature = float(rng.uniform(-1 / 300, 1 / 300))
+    s_road = np.arange(0.0, length + 1e-6, 0.5)
+    half = lanes * lane_w / 2
+    lines = [(-half + (k + 0.5) * lane_w, 2, False) for k in range(lanes)]
+    lines += [(-half + k * lane_w, 6, False) for k in range(1, lanes)] + [(-half, 15, False), (half, 15, True)]
+    xyz, dirs, ids, types = [], [], [], []
+    for pid, (offset, kind, reverse) in enumerate(lines):  # the left edge runs backward: drivable on its left
+        x, y, _ = _arc(s_road[::-1] if reverse else s_road, offset, curvature)
+        p = np.stack([x, y, np.zeros_like(x)], axis=-1)
+        d = np.diff(p, axis=0)
+        d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
+        xyz.append(p), dirs.append(np.concatenate([d, np.zeros((1, 3))]))
+        ids.append(np.full(len(p), pid)), types.append(np.full(len(p), kind))
+    n = int(rng.integers(14, 27))
+    tracks = {f: np.full((slots, NUM_STEPS), -1.0, np.float32) for f in TRACK_FLOAT_FIELDS}
+    valid = np.zeros((slots, NUM_STEPS), bool)
+    lane_of = np.arange(n) % lanes
+    s0 = 20.0 + 16.0 * (np.arange(n) // lanes) + rng.uniform(0, 3, n)
+    speed = np.maximum(rng.uniform(5.0, 12.0) + rng.uniform(-0.3, 0.3) * np.arange(NUM_STEPS) * DT, 0.5)
+    travelled = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * DT)])
+    for i in range(n):
+        x, y, heading = _arc(s0[i] + travelled, -half + (lane_of[i] + 0.5) * lane_w, curvature)
+        tracks["x"][i], tracks["y"][i], tracks["z"][i] = x, y, 0.0
+        tracks["bbox_yaw"][i] = tracks["vel_yaw"][i] = heading
+        tracks["velocity_x"][i], tracks["velocity_y"][i] = speed * np.cos(heading), speed * np.sin(heading)
+        tracks["speed"][i] = speed
+        tracks["length"][i], tracks["width"][i], tracks["height"][i] = 4.5, 2.0, 1.6
+        valid[i] = True
+    sdc = int(rng.integers(0, n))
+    object_id = np.full(slots, -1.0, np.float32)
+    object_id[:n] = np.arange(n) + 100
+    object_type = np.full(slots, -1.0, np.float32)
+    object_type[:n] = 1.0
+    is_sdc = np.zeros(slots, np.int64)
+    is_sdc[sdc] = 1
+    tl = {f: np.full((NUM_STEPS, lights), -1, np.int64) for f in TL_INT_FIELDS}
+    tl.update({f: np.full((NUM_STEPS, lights), -1.0, np.float32) for f in TL_FLOAT_FIELDS})
+    tl["valid"][:] = 0
+    rg_xyz = np.concatenate(xyz).astype(np.float32)
+    return WomdScenario(
+        scenario_id=scenario_id, object_id=object_id, object_type=object_type, is_sdc=is_sdc,
+        tracks_to_predict=is_sdc.copy(), objects_of_interest=np.zeros(slots, np.int64), difficulty_level=None,
+        tracks=tracks, valid=valid,
+        timestamp_micros=np.where(valid, (np.arange(NUM_STEPS) * 100_000)[None], -1).astype(np.int64),
+        rg_xyz=rg_xyz, rg_dir=np.concatenate(dirs).astype(np.float32), rg_id=np.concatenate(ids).astype(np.int64),
+        rg_type=np.concatenate(types).astype(np.int64), rg_valid=np.ones(len(rg_xyz), bool), tl=tl,
+        tl_timestamp_micros=(np.arange(NUM_STEPS) * 100_000).astype(np.int64),
+    )  # fmt: skip
+
+
+def write_scenarios(path: Path, count: int, seed: int, prefix: str) -> Path:
+    from pipeline.womd.features import encode_scenario
+    from pipeline.womd.tfrecord import Compression, TFRecordWriter
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with TFRecordWriter(path, Compression.NONE) as w:
+        for k in range(count):
+            w.write(encode_scenario(make_scenario(seed * 100_003 + k, f"{prefix}-{k:05d}")))
+    return path
+
+
+# --------------------------------------------------------------------------- the measurements
+class _Clock:
+    """A trainer's progress callback that records when each step (iteration) ended."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.times: list[float] = []
+
+    def __call__(self, label: str, done: int, total: int) -> None:
+        self.times.append(time.perf_counter())
+
+    def per_step(self, what: str) -> float:
+        """Seconds per step after the first (untimed) one: the median, which one step slowed by
+        another process does not move (a machine busy throughout is measured busy). A single step
+        (a machine so busy that its time ran out): that step with the start-up before it."""
+        if not self.times:
+            raise CalibrationError(f"calibration: {what} reported no step")
+        if len(self.times) == 1:
+            return self.times[0] - self.start
+        return float(np.median(np.diff(self.times)))
+
+
+def _ingest(root: Path) -> tuple[Path, float]:
+    from pipeline.store.ingest import IngestConfig
+    from pipeline.store.ingest import run as ingest
+
+    sources = {"train": write_scenarios(root / "data" / "train.tfrecord", CAL_TRAIN, 1, "cal-train"),
+               "val": write_scenarios(root / "data" / "val.tfrecord", CAL_VAL, 2, "cal-val")}  # fmt: skip
+    store = root / "store"
+    start = time.perf_counter()
+    for split, path in sources.items():
+        ingest(IngestConfig(sources=(str(path),), out=store, split=split), workers=1)  # a pool's start-up: seconds
+    return store, (CAL_TRAIN + CAL_VAL) / (time.perf_counter() - start)
+
+
+def _il(store: Path, root: Path, device: str) -> tuple[Path, float]:
+    from pipeline import train_il
+    from pipeline.tokens.shards import default_token_dir, write_tokens
+    from pipeline.training.il_config import ILConfig, RunControl
+    from sim.choices import Dynamics
+
+    write_tokens(store, "train", Dynamics.BICYCLE, None, default_token_dir(store, "train", Dynamics.BICYCLE, None))
+    cfg = ILConfig(Dynamics.BICYCLE, "tiny", lr=5e-4, epochs=1, batch_size=IL_BATCH, val_every=0)
+    clock = _Clock()
+    out = root / "il"
+    control = RunControl(store, out, device=device, max_minutes=MAX_S["il"] / 60, stop_after_steps=IL_STEPS)
+    train_il.run(cfg, control, clock)
+    return out / "checkpoint", IL_BATCH / clock.per_step("IL training")
+
+
+def _ppo(store: Path, init: Path, root: Path, device: str, envs: int) -> float:
+    from pipeline import train_ppo
+    from pipeline.training.ppo_config import PPOControl, preset_config
+
+    # every iteration trains the policy too (no value-only warm-up), as most of the quickstart's do
+    cfg = preset_config("tiny", num_envs=envs, total_steps=PPO_ITERATIONS * envs * ROLLOUT_STEPS,
+                        rollout_steps=ROLLOUT_STEPS, val_every=0, checkpoint_every=10**6, value_warmup=0)  # fmt: skip
+    clock = _Clock()
+    train_ppo.run(cfg, PPOControl(store, root / "ppo", init, device=device, max_minutes=MAX_S["ppo"] / 60), clock)
+    return envs * ROLLOUT_STEPS / clock.per_step("PPO")
+
+
+def _eval(store: Path, checkpoint: Path, device: str) -> float:
+    from model.checkpoint import load_model
+    from pipeline.episodes.run import validate
+    from sim.choices import Agents, IdmMode, Protocol
+
+    model, layout, _ = load_model(checkpoint, device)
+    model.to(device).eval()
+    clock = _Clock()
+    for run in range(1 + EVAL_REPEATS):  # a warm-up on two scenarios first
+        if run > 1 and clock.times[-1] - clock.times[0] > MAX_S["eval"]:
+            break
+        validate(model, layout, store, "val", 2 if run == 0 else None, Agents.REACTIVE, IdmMode.WAYMAX,
+                 Protocol.FULL_EPISODE, device, "il")  # fmt: skip
+        clock("", 0, 0)
+    return CAL_VAL / clock.per_step("closed-loop episodes")
+
+
+def _measure(name: str, fn: Callable):
+    """Run one measurement; anything but Ctrl-C becomes one line naming it."""
+    try:
+        return fn()
+    except CalibrationError:
+        raise
+    except InputError as exc:
+        raise CalibrationError(f"calibration ({name}) failed: {exc.one_line()}") from None
+    except Exception as exc:  # a bug or a broken install: still one line, with its type
+        first = (str(exc).strip().splitlines() or [""])[0][:200]
+        raise CalibrationError(f"calibration ({name}) failed: {type(exc).__name__}: {first}") from None
+
+
+def calibrate(device: str, ppo_envs: int, scratch: Path | None = None) -> Calibration:
+    """Measure this machine's rates (about 15 s on the reference 2-core CPU)."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="ecd-calibrate-", dir=scratch) as tmp:
+        root = Path(tmp)
+        store, ingest_rate = _measure("ingest", lambda: _ingest(root))
+        checkpoint, il_rate = _measure("IL steps", lambda: _il(store, root, device))
+        ppo_rate = _measure("PPO iterations", lambda: _ppo(store, checkpoint, root, device, ppo_envs))
+        eval_rate = _measure("closed-loop episodes", lambda: _eval(store, checkpoint, device))
+    cal = Calibration(device, _sig(ingest_rate), _sig(il_rate), _sig(ppo_rate), _sig(eval_rate), ppo_envs,
+                      round(time.perf_counter() - t0, 1))  # fmt: skip
+    cal.check()
+    return cal
