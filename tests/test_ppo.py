@@ -216,7 +216,7 @@ def test_a_ppo_run_writes_its_logs_and_plugs_into_the_evaluator(procedural_store
     assert [int(r["iteration"]) for r in val] == [0, 2, 4]  # 0: the initial policy
     config = json.loads((out / "config.json").read_text())
     assert config["policy"] == "ppo" and config["init"] == str(il_checkpoint) and config["code_version"]
-    assert config["config"]["critic"] == "separate" and config["config"]["beta_param"] == PPOConfig().beta_param
+    assert config["config"]["critic"] == "small" and config["config"]["beta_param"] == PPOConfig().beta_param
     model, _, ck = load_model(out / "checkpoint")
     assert ck["policy"] == "ppo" and ck["head"] == "policy" and model.head == "policy"
     il, _, _ = load_model(il_checkpoint)
