@@ -345,8 +345,10 @@ class Simulator:
             v = torch.linalg.vector_norm(state.vel, dim=-1)
             v_idm = torch.clamp(v + idm_acceleration(v, v_lead, gap, has, p) * DT, min=0.0)
             bi, ai = torch.nonzero(ctrl, as_tuple=True)  # (N,) the controlled objects only
+            rows = bi * ctrl.shape[1] + ai
+            logged = lambda t: t.flatten(0, 1).index_select(0, rows)  # noqa: E731  (N, T, ...): whole rows, fast
             nxy, nyaw, nvel = tangent_follow(cur_xy[bi, ai], state.yaw[bi, ai], state.vel[bi, ai], v_idm[bi, ai],
-                                             log.xyz[bi, ai, :, :2], log.yaw[bi, ai], log.valid[bi, ai],
+                                             logged(log.xyz)[..., :2], logged(log.yaw), logged(log.valid),
                                              self.log_last[bi, ai])  # fmt: skip
             pxy, pyaw, pvel = cur_xy.clone(), state.yaw.clone(), state.vel.clone()
             pxy[bi, ai], pyaw[bi, ai], pvel[bi, ai] = nxy, nyaw, nvel

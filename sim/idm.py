@@ -372,52 +372,139 @@ def _find_leads_boxes(
 
     Boxes of the follower's size at k = 0, 1, ..., L m ahead along its yaw; the first k whose box
     overlaps another valid object gives gap = k (0.1 m for k = 0); v_lead is that object's scalar
-    speed (the slowest among several hit by that box). Candidate pairs pass a bounding
-    circle test first (necessary for any of the boxes to overlap).
+    speed (the slowest among several hit by that box).
+
+    The answer is that of a per-box bounding-circle test and separating-axis test on every
+    (follower, object, k) (`_box_hits`, Waymax's reading), found without running them on most:
+    1. broad phase, on the (B, followers, objects) grid: one batched matmul projects every
+       object on each follower's axes; an object can only meet one of the boxes if it lies in the
+       corridor they sweep, widened by the object's bounding radius and a margin;
+    2. on those pairs, the four separating-axis slacks of all L + 1 boxes in closed form (in the
+       follower's frame, the boxes differ only by their offset k along its heading): slack > eps
+       on every axis is a sure hit, slack < -eps on some axis a sure miss, where eps bounds the
+       rounding of the corner-based test (a safe over-estimate from the coordinates' magnitude
+       and the boxes' sizes, so both tests agree outside that band);
+    3. the corner-based test itself (`_box_hits`) only on the boxes in between (within eps of
+       touching) that could still decide a follower's first box: at or below the smallest sure
+       hit among its candidates.
     """
     b, a = valid.shape
     points = math.floor(lookahead) + 1
+    dtype, dev = xy.dtype, xy.device
+    unit = torch.finfo(dtype).eps
     cos, sin = torch.cos(yaw), torch.sin(yaw)
     radius = 0.5 * torch.hypot(length, width)
-    d = torch.linalg.vector_norm(xy[:, :, None] - xy[:, None, :], dim=-1)
-    pair = follower[:, :, None] & valid[:, None, :] & ~torch.eye(a, dtype=torch.bool, device=xy.device)[None]
-    pair &= d <= lookahead + radius[:, :, None] + radius[:, None, :]
-    bi, fi, li = torch.nonzero(pair, as_tuple=True)
-    k = torch.arange(points, dtype=xy.dtype, device=xy.device)  # (K,)
-    cx = xy[bi, fi, 0][:, None] + k * cos[bi, fi][:, None]  # (P, K) box centres
-    cy = xy[bi, fi, 1][:, None] + k * sin[bi, fi][:, None]
-    # Bounding circles per box (necessary for overlap); the separating-axis test runs on the rest.
-    near = (
-        torch.hypot(cx - xy[bi, li, 0][:, None], cy - xy[bi, li, 1][:, None])
-        <= (radius[bi, fi] + radius[bi, li])[:, None]
-    )
-    pi, ki = torch.nonzero(near, as_tuple=True)
-    f = lambda t: t[bi[pi], fi[pi]]  # noqa: E731
-    look = box_corners(cx[pi, ki], cy[pi, ki], f(yaw), f(length), f(width))  # (Q, 4, 2)
-    j = li[pi]
-    other = box_corners(xy[bi[pi], j, 0], xy[bi[pi], j, 1], yaw[bi[pi], j], length[bi[pi], j], width[bi[pi], j])
-    hit = torch.zeros_like(near)
-    hit[pi, ki] = boxes_overlap(look, other)  # (P, K)
-    first = torch.where(hit.any(1), torch.argmax(hit.to(torch.int8), dim=1), torch.full_like(li, points))
-    flat = bi * a + fi
-    nearest = torch.full((b * a,), points, dtype=torch.long, device=xy.device)
-    nearest = nearest.scatter_reduce(0, flat, first, reduce="amin")  # first overlapping box per follower
+    x, y = xy[..., 0], xy[..., 1]
+    # Followers compacted to the front (the objects stay in their compacted slots).
+    nf = max(int(follower.sum(1).max()) if b else 0, 1)
+    fslot = torch.argsort((~follower).to(torch.int8), dim=1, stable=True)[:, :nf]  # (B, F) slot of each follower
+    is_f = torch.gather(follower, 1, fslot)
+    # Error scale per scenario: coordinates' magnitude, the span of two boxes, the shortest side.
+    seen = valid | follower
+    zero, inf = torch.zeros_like(x), torch.full_like(x, math.inf)
+    mag = torch.where(seen, torch.maximum(x.abs(), y.abs()), zero).amax(1)  # (B,)
+    diag = torch.where(seen, 2.0 * radius, zero).amax(1)
+    side = torch.where(seen, torch.minimum(length, width), inf).amin(1)
+    eps_b = _slack_eps(mag + lookahead + 2.0 * diag, lookahead + 2.0 * diag, side, unit)  # (B,) >= any pair's eps
+    margin = (1.01 * eps_b + 16.0 * unit * (mag + lookahead + diag + 1.0))[:, None]  # + the matmul's rounding
+    # 1. Broad phase: the corridor of the boxes, u along the follower's heading, n across it.
+    feat = torch.stack([x, y, cos, sin, 0.5 * length, 0.5 * width, radius, torch.maximum(x.abs(), y.abs())], -1)
+    fx, fy, fc, fsn, fl, fw = torch.gather(feat, 1, fslot[..., None].expand(-1, -1, feat.shape[-1])).unbind(-1)[:6]
+    kmid = 0.5 * (points - 1)
+    nan = torch.full_like(fx, math.nan)  # rows of padding followers (and, below, invalid objects) never pass
+    axes = torch.cat([torch.stack([fc, fsn, torch.where(is_f, -(fc * fx + fsn * fy + kmid), nan)], -1),
+                      torch.stack([-fsn, fc, torch.where(is_f, fsn * fx - fc * fy, nan)], -1)], 1)  # fmt: skip
+    obj = torch.where(valid[..., None], torch.cat([xy, torch.ones_like(x)[..., None]], -1), math.nan)  # (B, A, 3)
+    dist = torch.bmm(axes, obj.transpose(1, 2)).abs_().sub_(torch.cat([kmid + fl, fw], 1)[..., None])  # (B, 2F, A)
+    inside = torch.maximum(dist[:, :nf], dist[:, nf:]) < (radius + margin)[:, None, :]  # (B, F, A)
+    at = torch.nonzero(inside.view(-1))[:, 0]  # (cheaper than the (B, F, A) index triples)
+    bi, fi, li = at // (nf * a), at // a % nf, at % a
+    fo = fslot[bi, fi]  # the follower's slot
+    keep = torch.nonzero((fo != li) & is_f[bi, fi] & valid[bi, li])[:, 0]
+    bi, fi, li, fo = bi[keep], fi[keep], li[keep], fo[keep]
+    # 2. Closed-form slacks of the boxes (K, P), in the follower's frame.
+    x0, y0, c, s, al, aw, r0, m0 = feat[bi, fo].t().contiguous()
+    x1, y1, cj, sj, jl, jw, r1, m1 = feat[bi, li].t().contiguous()
+    rx, ry = x1 - x0, y1 - y0
+    cd, sd = c * cj + s * sj, c * sj - s * cj  # cos, sin of the object's yaw relative to the follower's
+    acd, asd = cd.abs(), sd.abs()
+    k = torch.arange(points, dtype=dtype, device=dev)[:, None]
+    slack = torch.minimum(
+        torch.minimum(
+            (al + jl * acd + jw * asd) - (rx * c + ry * s - k).abs(),  # follower's heading
+            (jl + al * acd + aw * asd) - (rx * cj + ry * sj - k * cd).abs(),  # object's heading
+        ),
+        torch.minimum(
+            (jw + al * asd + aw * acd) - (ry * cj - rx * sj + k * sd).abs(),  # object's side
+            aw + jl * asd + jw * acd - (ry * c - rx * s).abs(),  # follower's side (the same for every box)
+        ),
+    )  # (K, P)
+    pdiag = 2.0 * (r0 + r1)
+    side = torch.minimum(torch.minimum(al, aw), torch.minimum(jl, jw)) * 2.0
+    eps = _slack_eps(torch.maximum(m0, m1) + lookahead + pdiag, lookahead + pdiag, side, unit)
+    # First sure hit and first possible hit per pair (points: none), as points - max((slack > t) * (points - k)).
+    rev = torch.arange(points, 0, -1, dtype=torch.int16 if points < 2**15 else torch.long, device=dev)[:, None]
+    sure = points - ((slack > eps) * rev).amax(0).long()  # (P,)
+    poss = slack > -eps  # (K, P): not a sure miss
+    ff = bi * nf + fi
+    bound = torch.full((b * nf,), points, dtype=torch.long, device=dev).scatter_reduce(0, ff, sure, reduce="amin")
+    # The corner test decides the boxes that are neither sure hits nor sure misses, below the pair's first sure
+    # hit and at most the follower's smallest sure hit (above that, no box can be the follower's first).
+    upto = torch.minimum(sure, bound[ff] + 1)
+    some = torch.nonzero(points - (poss * rev).amax(0).long() < upto)[:, 0]  # pairs with such boxes
+    kk = torch.arange(points, device=dev)[:, None]
+    ke, pe = torch.nonzero(poss[:, some] & (kk < upto[some]), as_tuple=True)
+    pe = some[pe]
+    # 3. The corner-based test where the closed form cannot tell.
+    hit = _box_hits(xy, yaw, length, width, cos, sin, radius, bi[pe], fo[pe], li[pe], ke, lookahead)
+    first = sure.scatter_reduce(0, pe, torch.where(hit, ke, points), reduce="amin")  # first box that overlaps
+    # Per follower: the nearest first box; among the objects it hits, the slowest (ties: the lowest slot).
+    flat = bi * a + fo
+    nearest = torch.full((b * a,), points, dtype=torch.long, device=dev)
+    nearest = nearest.scatter_reduce(0, flat, first, reduce="amin")
     at_first = (first == nearest[flat]) & (first < points)
     speed = torch.linalg.vector_norm(vel, dim=-1)
-    # Several objects hit by the first box: the slowest is the lead; ties go to the lowest slot.
-    key = speed[bi, li] * (a + 1) + li.to(speed.dtype)  # exact for the float32 speeds and slot counts used
-    best = torch.full((b * a,), float("inf"), dtype=speed.dtype, device=xy.device)
-    best = best.scatter_reduce(0, flat[at_first], key[at_first], reduce="amin")
-    pick = torch.full((b * a,), -1, dtype=torch.long, device=xy.device)
+    # As before issue 27: the key orders by speed, then slot, only where speeds differ by more than a slot gap
+    # / (a + 1) m/s; closer speeds can go to a faster object in a lower slot (Waymax takes the minimum speed).
+    key = speed[bi, li] * (a + 1) + li.to(speed.dtype)
+    best = torch.full((b * a,), float("inf"), dtype=speed.dtype, device=dev)
+    best = best.scatter_reduce(0, flat, torch.where(at_first, key, math.inf), reduce="amin")
     won = at_first & (key == best[flat])
-    pick = pick.scatter_reduce(0, flat[won], li[won], reduce="amin", include_self=False).view(b, a)
+    pick = torch.full((b * a,), a, dtype=torch.long, device=dev)
+    pick = pick.scatter_reduce(0, flat, torch.where(won, li, a), reduce="amin").view(b, a)  # a: none
     nearest = nearest.view(b, a)
     has = nearest < points
-    gap_k = nearest.to(xy.dtype)
+    gap_k = nearest.to(dtype)
     gap = torch.where(has, torch.where(gap_k == 0, torch.full_like(gap_k, MIN_GAP), gap_k), torch.zeros_like(gap_k))
     lead = torch.where(has, pick, torch.full_like(pick, -1))
     v_lead = torch.where(has, torch.gather(speed, 1, lead.clamp(min=0)), torch.zeros_like(gap))
     return has, gap, v_lead, lead
+
+
+def _slack_eps(mag, span, side, unit: float):
+    """A bound on how far the corner-based separating-axis test of `_box_hits` can err [m], for
+    boxes whose coordinates are at most `mag` in magnitude, whose corners lie within `span` of each
+    other, whose shortest side is `side`, in a float format of the given eps (`unit`): corners are
+    off by a few units of mag, edge normals, their differences, turn by that over the side, which
+    moves projections by as much over the span. 64x the first-order estimate; infinite for
+    degenerate (zero-sized) boxes, so those always run the corner test."""
+    return 64.0 * unit * (mag + 1.0) * (1.0 + span / side)
+
+
+def _box_hits(xy, yaw, length, width, cos, sin, radius, bi, fi, li, k, lookahead: float) -> torch.Tensor:
+    """(Q,) bool: follower fi's box k m ahead overlaps object li (scenario bi), each (Q,): Waymax's
+    test, a bounding circle per box (and one per pair, over the whole look-ahead) before the
+    separating-axis test on the corners."""
+    d = torch.linalg.vector_norm(xy[bi, fi] - xy[bi, li], dim=-1)
+    kf = k.to(xy.dtype)
+    cx = xy[bi, fi, 0] + kf * cos[bi, fi]  # the box's centre
+    cy = xy[bi, fi, 1] + kf * sin[bi, fi]
+    near = (d <= lookahead + radius[bi, fi] + radius[bi, li]) & (
+        torch.hypot(cx - xy[bi, li, 0], cy - xy[bi, li, 1]) <= radius[bi, fi] + radius[bi, li]
+    )
+    look = box_corners(cx, cy, yaw[bi, fi], length[bi, fi], width[bi, fi])  # (Q, 4, 2)
+    other = box_corners(xy[bi, li, 0], xy[bi, li, 1], yaw[bi, li], length[bi, li], width[bi, li])
+    return near & boxes_overlap(look, other)
 
 
 def tangent_follow(
@@ -446,11 +533,15 @@ def tangent_follow(
     heading = torch.stack([torch.cos(yaw), torch.sin(yaw)], -1)  # (..., 2)
     v = torch.linalg.vector_norm(vel, dim=-1)
     moved = xy + (0.5 * (v + v_idm) * dt)[..., None] * heading
-    dist = torch.linalg.vector_norm(log_xy - moved[..., None, :], dim=-1)  # (..., T)
-    dist = torch.where(log_valid, dist, torch.full_like(dist, far))
+    # Distances to the logged points as sqrt(fma(dy, dy, dx²)): the value torch.linalg.vector_norm gives all
+    # but ~1 % of them (in the last bit), at a third of its cost (its reduction over pairs is slow). The two
+    # can only pick different points where two are equidistant to within a rounding; ties go to the first.
+    dx, dy = log_xy[..., 0] - moved[..., 0, None], log_xy[..., 1] - moved[..., 1, None]  # (..., T)
+    dist = torch.where(log_valid, torch.addcmul(dx * dx, dy, dy).sqrt_(), far)
     d_near, i_near = dist.min(dim=-1)
     pick = lambda i: torch.gather(log_xy, -2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
     q, q_last = pick(i_near), pick(log_last)
+    d_near = torch.where(d_near < far, torch.linalg.vector_norm(q - moved, dim=-1), d_near)  # the norm, as before
     psi = torch.gather(log_yaw, -1, i_near[..., None])[..., 0]
     hold = (torch.linalg.vector_norm(q_last - q, dim=-1) < END_OF_LOG) | (d_near > OFF_LOG_HOLD)
     tangent = torch.stack([torch.cos(psi), torch.sin(psi)], -1)
