@@ -93,85 +93,10 @@ def _sig(x: float) -> float:
     return float(f"{x:.4g}")
 
 
-# --------------------------------------------------------------------------- procedural scenarios
-def _arc(s: np.ndarray, offset: float, curvature: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points at arc length s along a lane offset laterally (left +) from a circular centre line."""
-    heading = curvature * s
-    if abs(curvature) < 1e-9:
-        cx, cy = s, np.zeros_like(s)
-    else:
-        cx, cy = np.sin(heading) / curvature, (1 - np.cos(heading)) / curvature
-    return cx - offset * np.sin(heading), cy + offset * np.cos(heading), heading
-
-
-def make_scenario(seed: int, scenario_id: str):
-    """One deterministic WOMD scenario: lanes (type 2), lane markings (6) and road edges (15) along
-    an arc, ~20 vehicles keeping their lane at a shared speed profile, 16 m apart."""
-    from pipeline.womd.features import TL_FLOAT_FIELDS, TL_INT_FIELDS, TRACK_FLOAT_FIELDS, WomdScenario
-    from sim.scenario import DT, NUM_STEPS
-
-    slots, lights, lane_w, length = 128, 16, 3.6, 700.0
-    rng = np.random.default_rng(seed)
-    lanes = int(rng.integers(3, 5))
-    curvature = float(rng.uniform(-1 / 300, 1 / 300))
-    s_road = np.arange(0.0, length + 1e-6, 0.5)
-    half = lanes * lane_w / 2
-    lines = [(-half + (k + 0.5) * lane_w, 2, False) for k in range(lanes)]
-    lines += [(-half + k * lane_w, 6, False) for k in range(1, lanes)] + [(-half, 15, False), (half, 15, True)]
-    xyz, dirs, ids, types = [], [], [], []
-    for pid, (offset, kind, reverse) in enumerate(lines):  # the left edge runs backward: drivable on its left
-        x, y, _ = _arc(s_road[::-1] if reverse else s_road, offset, curvature)
-        p = np.stack([x, y, np.zeros_like(x)], axis=-1)
-        d = np.diff(p, axis=0)
-        d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-        xyz.append(p), dirs.append(np.concatenate([d, np.zeros((1, 3))]))
-        ids.append(np.full(len(p), pid)), types.append(np.full(len(p), kind))
-    n = int(rng.integers(14, 27))
-    tracks = {f: np.full((slots, NUM_STEPS), -1.0, np.float32) for f in TRACK_FLOAT_FIELDS}
-    valid = np.zeros((slots, NUM_STEPS), bool)
-    lane_of = np.arange(n) % lanes
-    s0 = 20.0 + 16.0 * (np.arange(n) // lanes) + rng.uniform(0, 3, n)
-    speed = np.maximum(rng.uniform(5.0, 12.0) + rng.uniform(-0.3, 0.3) * np.arange(NUM_STEPS) * DT, 0.5)
-    travelled = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * DT)])
-    for i in range(n):
-        x, y, heading = _arc(s0[i] + travelled, -half + (lane_of[i] + 0.5) * lane_w, curvature)
-        tracks["x"][i], tracks["y"][i], tracks["z"][i] = x, y, 0.0
-        tracks["bbox_yaw"][i] = tracks["vel_yaw"][i] = heading
-        tracks["velocity_x"][i], tracks["velocity_y"][i] = speed * np.cos(heading), speed * np.sin(heading)
-        tracks["speed"][i] = speed
-        tracks["length"][i], tracks["width"][i], tracks["height"][i] = 4.5, 2.0, 1.6
-        valid[i] = True
-    sdc = int(rng.integers(0, n))
-    object_id = np.full(slots, -1.0, np.float32)
-    object_id[:n] = np.arange(n) + 100
-    object_type = np.full(slots, -1.0, np.float32)
-    object_type[:n] = 1.0
-    is_sdc = np.zeros(slots, np.int64)
-    is_sdc[sdc] = 1
-    tl = {f: np.full((NUM_STEPS, lights), -1, np.int64) for f in TL_INT_FIELDS}
-    tl.update({f: np.full((NUM_STEPS, lights), -1.0, np.float32) for f in TL_FLOAT_FIELDS})
-    tl["valid"][:] = 0
-    rg_xyz = np.concatenate(xyz).astype(np.float32)
-    return WomdScenario(
-        scenario_id=scenario_id, object_id=object_id, object_type=object_type, is_sdc=is_sdc,
-        tracks_to_predict=is_sdc.copy(), objects_of_interest=np.zeros(slots, np.int64), difficulty_level=None,
-        tracks=tracks, valid=valid,
-        timestamp_micros=np.where(valid, (np.arange(NUM_STEPS) * 100_000)[None], -1).astype(np.int64),
-        rg_xyz=rg_xyz, rg_dir=np.concatenate(dirs).astype(np.float32), rg_id=np.concatenate(ids).astype(np.int64),
-        rg_type=np.concatenate(types).astype(np.int64), rg_valid=np.ones(len(rg_xyz), bool), tl=tl,
-        tl_timestamp_micros=(np.arange(NUM_STEPS) * 100_000).astype(np.int64),
-    )  # fmt: skip
-
-
-def write_scenarios(path: Path, count: int, seed: int, prefix: str) -> Path:
-    from pipeline.womd.features import encode_scenario
-    from pipeline.womd.tfrecord import Compression, TFRecordWriter
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with TFRecordWriter(path, Compression.NONE) as w:
-        for k in range(count):
-            w.write(encode_scenario(make_scenario(seed * 100_003 + k, f"{prefix}-{k:05d}")))
-    return path
+# The procedural scenarios' road (pipeline/synth/procedural.py RoadShape): of the real data's size (128 object
+# slots, ~20 vehicles, ~10,000 roadgraph points)
+CAL_ROAD = {"lanes_low": 3, "lanes_high": 5, "max_curvature": 1 / 300, "road_length": 700.0, "objects_low": 14,
+            "objects_high": 27, "car_share": None}  # fmt: skip
 
 
 # --------------------------------------------------------------------------- the measurements
@@ -199,9 +124,11 @@ class _Clock:
 def _ingest(root: Path) -> tuple[Path, float]:
     from pipeline.store.ingest import IngestConfig
     from pipeline.store.ingest import run as ingest
+    from pipeline.synth.procedural import RoadShape, write_scenarios
 
-    sources = {"train": write_scenarios(root / "data" / "train.tfrecord", CAL_TRAIN, 1, "cal-train"),
-               "val": write_scenarios(root / "data" / "val.tfrecord", CAL_VAL, 2, "cal-val")}  # fmt: skip
+    data, road = root / "data", RoadShape(**CAL_ROAD)
+    sources = {"train": write_scenarios(data / "train.tfrecord", CAL_TRAIN, 1, "cal-train", shape=road),
+               "val": write_scenarios(data / "val.tfrecord", CAL_VAL, 2, "cal-val", shape=road)}  # fmt: skip
     store = root / "store"
     start = time.perf_counter()
     for split, path in sources.items():

@@ -89,6 +89,12 @@ def scale_at(f: float, ppo_boost: float = 1.0) -> QuickScale:
     )
 
 
+def _another_quickstart(out: Path, old: dict) -> InputError:
+    """The refusal of a folder whose quickstart.json (`old`) was made with another budget or scale."""
+    return InputError(f"{out}: holds a quickstart with another budget or scale ({old.get('budget_minutes')} "
+                      "minutes); choose another --out")  # fmt: skip
+
+
 def _check_budget(minutes: float) -> None:
     if not minutes > 0:
         raise InputError(f"--budget-minutes must be > 0, got {minutes:g}")
@@ -268,8 +274,7 @@ class Quickstart:
         if path.is_file():
             old = json.loads(path.read_text())
             if old.get("budget_minutes") != budget:
-                raise InputError(f"{self.out}: holds a quickstart with another budget or scale "
-                                 f"({old.get('budget_minutes')} minutes); choose another --out")  # fmt: skip
+                raise _another_quickstart(self.out, old)
             try:
                 scale = QuickScale(**old["scale"])
             except (KeyError, TypeError):
@@ -418,8 +423,7 @@ class Quickstart:
         if path.is_file():
             old = json.loads(path.read_text())
             if old.get("fingerprint") != key:
-                raise InputError(f"{self.out}: holds a quickstart with another budget or scale "
-                                 f"({old.get('budget_minutes')} minutes); choose another --out")  # fmt: skip
+                raise _another_quickstart(self.out, old)
             return
         self.out.mkdir(parents=True, exist_ok=True)
         extra = {"fingerprint": key, "device": self.cfg.device, "code_version": code_version(), "paths": self.paths()}
