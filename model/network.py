@@ -84,6 +84,28 @@ class SceneEncoder(nn.Module):
         return self.encoder(x, src_key_padding_mask=pad)[:, 0]
 
 
+class _ReluRowMax(torch.autograd.Function):
+    """out[i] = max(0, max of z[j] over j with rows[j] = i) = the max of relu(z[j]) over the row's
+    j, 0 for a row without any: z (M, C), rows (M,), out (B, C).
+
+    The ReLU folded into the max saves two passes over (M, C). The gradient goes to every z[j]
+    equal to its row's max where that max is > 0 (ReLU's gradient at 0 is 0); ties share it
+    undivided. It costs two gathers and a compare."""
+
+    @staticmethod
+    def forward(ctx, z: torch.Tensor, rows: torch.Tensor, b: int) -> torch.Tensor:
+        out = z.new_zeros(b, z.shape[1]).scatter_reduce_(0, rows[:, None].expand_as(z), z, "amax")
+        ctx.save_for_backward(z, rows, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        z, rows, out = ctx.saved_tensors
+        top = torch.where(out > 0, out, float("nan"))  # (B, C): a 0 max passes no gradient (nan equals nothing)
+        won = z == top.index_select(0, rows)  # (M, C)
+        return torch.where(won, grad.index_select(0, rows), 0.0), None, None
+
+
 class LateFusionEncoder(nn.Module):
     """Scene latent without attention (GPUDrive/PufferDrive's late fusion): each token's 6
     attributes through a two-layer MLP whose first layer is its type's own, a max over the valid
@@ -91,9 +113,11 @@ class LateFusionEncoder(nn.Module):
     the latent, layer-normalised as the transformer's output is.
 
     A token slot holds one type in every sample (the layout fixes it; `compact` keeps whole slots),
-    so the tokens are taken a run of same-type slots at a time: each run's own first layer, and the
-    max over a contiguous slice. The per-token features are ReLU outputs (≥ 0), so a padding slot
-    set to 0 never wins a max over real tokens, and a type without tokens pools to 0."""
+    so the tokens are taken a run of same-type slots at a time: each run's valid tokens alone,
+    gathered flat (M, 6) in sample order, through the run's first layer and the shared second,
+    and a segment max per sample. Padding costs nothing, so the batch needs neither compaction
+    nor sorting by token count. The per-token features are ReLU outputs (≥ 0), so a type without
+    tokens pools to 0 (the segment max starts at 0)."""
 
     def __init__(self, cfg: LateFusionConfig) -> None:
         super().__init__()
@@ -116,7 +140,6 @@ class LateFusionEncoder(nn.Module):
         facts = torch.cat([runs, counts.to(runs.dtype), mixed[None].to(runs.dtype)]).tolist()  # one host sync
         if facts[-1]:
             raise ValueError("token slots of mixed types across the batch; the late-fusion encoder needs one layout")
-        attrs = values[..., 1:] / self.scale  # (B, N, 6)
         th = self.second.out_features
         pooled: list[torch.Tensor | None] = [None] * t
         start = 0
@@ -124,12 +147,12 @@ class LateFusionEncoder(nn.Module):
             sl, start = slice(start, start + int(c)), start + int(c)
             if k < 0:  # slots empty in every sample
                 continue
-            x = torch.relu(self.embed[int(k)](attrs[:, sl]))  # (B, run, TH)
-            x = torch.relu(self.second(self.drop(x))) * mask[:, sl, None]
-            # max, not amax, under autograd: its backward is a scatter by index (amax's compares every entry)
-            top = x.max(dim=1).values if torch.is_grad_enabled() else x.amax(dim=1)  # (B, TH)
+            rows, cols = mask[:, sl].nonzero(as_tuple=True)  # (M,) each: the run's valid tokens, sample by sample
+            attrs = values[:, sl, 1:][rows, cols] / self.scale  # (M, 6)
+            x = torch.relu(self.embed[int(k)](attrs))
+            top = _ReluRowMax.apply(self.second(self.drop(x)), rows, b)  # (B, TH): max over the row's relu
             pooled[int(k)] = top if pooled[int(k)] is None else torch.maximum(pooled[int(k)], top)
-        fused = torch.cat([p if p is not None else attrs.new_zeros(b, th) for p in pooled], dim=-1)  # (B, T·TH)
+        fused = torch.cat([p if p is not None else values.new_zeros(b, th) for p in pooled], dim=-1)  # (B, T·TH)
         return self.norm(self.fuse(self.drop(fused)))
 
 

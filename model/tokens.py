@@ -82,11 +82,16 @@ class Tokens(_TensorTree):
     mask: torch.Tensor  # (B, N) bool, True = a real token
 
 
-def _to_frame(x, y, yaw, ex, ey, eyaw):
-    """(x', y', yaw') of world poses (B, K) in the frames of (ex, ey, eyaw) (B,)."""
+def _to_frame(x, y, ex, ey, eyaw):
+    """(x', y') of world positions (B, K) in the frames of (ex, ey, eyaw) (B,)."""
     c, s = torch.cos(eyaw)[:, None], torch.sin(eyaw)[:, None]
     dx, dy = x - ex[:, None], y - ey[:, None]
-    return c * dx + s * dy, -s * dx + c * dy, wrap_angle(yaw - eyaw[:, None])
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def _yaw_in_frame(yaw, eyaw):
+    """Headings (B, K) relative to eyaw (B,), wrapped: taken after the gather, for the kept tokens only."""
+    return wrap_angle(yaw - eyaw[:, None])
 
 
 _SLOT_BITS = 24  # slots per row the exact top-k key leaves room for (16.7 M)
@@ -146,7 +151,7 @@ def tokenise(
 
     # Route: from the segment nearest to the SDC on, in route order.
     r = route.rect
-    rx, ry, ryaw = _to_frame(r[..., 0], r[..., 1], r[..., 4], ex, ey, eyaw)
+    rx, ry = _to_frame(r[..., 0], r[..., 1], ex, ey, eyaw)
     dist = torch.hypot(rx, ry).masked_fill(~route.valid, float("inf"))
     nearest = torch.gather(route.index, 1, dist.argmin(dim=1, keepdim=True))  # (B, 1)
     keep = route.valid & (route.index >= nearest - layout.route_behind)
@@ -156,25 +161,26 @@ def tokenise(
     order = torch.sort(torch.where(keep, rank, rank.new_full((), 1 << 30)), dim=1, stable=True).indices
     order, ok = _fit(order, keep, layout.max_route)
     g = lambda t: torch.gather(t, 1, order)  # noqa: E731
-    parts.append(
-        (_pack("route", [g(rx), g(ry), g(r[..., 2]), g(r[..., 3]), g(ryaw), g(route.index).to(rx.dtype)], ok), ok)
-    )
+    route_parts = [g(rx), g(ry), g(r[..., 2]), g(r[..., 3]), _yaw_in_frame(g(r[..., 4]), eyaw)]
+    parts.append((_pack("route", [*route_parts, g(route.index).to(rx.dtype)], ok), ok))
 
     # Road edges: centre in the field of view, nearest first.
     e = road_edges.rect
-    qx, qy, qyaw = _to_frame(e[..., 0], e[..., 1], e[..., 4], ex, ey, eyaw)
+    qx, qy = _to_frame(e[..., 0], e[..., 1], ex, ey, eyaw)
     inside = road_edges.valid & (qx.abs() <= layout.fov_x) & (qy.abs() <= layout.fov_y)
     order, ok = _nearest(torch.hypot(qx, qy), inside, layout.max_road)
     g = lambda t: torch.gather(t, 1, order)  # noqa: E731
-    road = [g(qx), g(qy), g(e[..., 2]), g(e[..., 3]), g(qyaw), g(road_edges.index).to(qx.dtype)]
+    road = [g(qx), g(qy), g(e[..., 2]), g(e[..., 3]), _yaw_in_frame(g(e[..., 4]), eyaw)]
+    road.append(g(road_edges.index).to(qx.dtype))
     parts.append((_pack("road", road, ok), ok))
 
     # Agents: centre in the field of view, nearest first.
-    ax, ay, ayaw = _to_frame(obj_pose[..., 0], obj_pose[..., 1], obj_pose[..., 2], ex, ey, eyaw)
+    ax, ay = _to_frame(obj_pose[..., 0], obj_pose[..., 1], ex, ey, eyaw)
     inside = obj_valid & (ax.abs() <= layout.fov_x) & (ay.abs() <= layout.fov_y)
     order, ok = _nearest(torch.hypot(ax, ay), inside, layout.max_agents)
     g = lambda t: torch.gather(t, 1, order)  # noqa: E731
-    agent = [g(ax), g(ay), g(obj_size[..., 1]), g(obj_size[..., 0]), g(ayaw), g(obj_speed)]
+    agent = [g(ax), g(ay), g(obj_size[..., 1]), g(obj_size[..., 0]), _yaw_in_frame(g(obj_pose[..., 2]), eyaw),
+             g(obj_speed)]  # fmt: skip
     parts.append((_pack("agent", agent, ok), ok))
 
     values = torch.cat([p for p, _ in parts], dim=1).to(torch.float32)

@@ -45,6 +45,29 @@ def test_late_fusion_matches_a_per_token_loop():
         assert torch.allclose(enc(values, mask), want, atol=1e-5)
 
 
+def test_late_fusion_gradients_match_the_per_token_loop():
+    """The encoder's own backward (the ReLU folded into the row max) gives the parameters and the
+    token values the gradients that autograd computes through the plain loop."""
+    torch.manual_seed(4)
+    enc = LateFusionEncoder(PRESETS[Preset.FAST])
+    values, mask = random_tokens(7, seed=5)
+    weight = torch.randn(7, PRESETS[Preset.FAST].hidden)
+
+    def grads(fn):
+        enc.zero_grad()
+        v = values.clone().requires_grad_()
+        (fn(enc, v, mask) * weight).sum().backward()
+        return {n: p.grad.clone() for n, p in enc.named_parameters()}, v.grad[..., 1:].clone()
+
+    got, got_v = grads(lambda e, v, m: e(v, m))
+    want, want_v = grads(_reference)
+    assert got.keys() == want.keys()
+    for name in want:
+        assert torch.allclose(got[name], want[name], atol=1e-5, rtol=1e-4), name
+    assert bool(got_v[~mask].eq(0).all())  # padding gets no gradient
+    assert torch.allclose(got_v, want_v, atol=1e-5, rtol=1e-4)
+
+
 def test_late_fusion_ignores_padding_compaction_and_the_rest_of_the_batch():
     torch.manual_seed(1)
     enc = LateFusionEncoder(PRESETS[Preset.FAST]).eval()

@@ -73,27 +73,39 @@ class ActorCritic(nn.Module):
     def encode(self, values: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(policy latent (B, H), critic latent (B, H) or None) of tokens in the layout's slots.
 
-        The samples are sorted by their token count and cut into `token_buckets` runs (of at
-        least MIN_RUN samples: a smaller run costs more in per-call overhead than its padding),
-        each compacted on its own (model/network.py `compact`), so a sample with few tokens is
-        not padded to the batch's largest: the same latents (up to summation order) for half the
-        token slots or fewer; the encoders see each run in turn."""
+        A late-fusion encoder takes the batch as it is (it sees valid tokens only). A transformer
+        takes it sorted by token count and cut into `token_buckets` runs (of at least MIN_RUN
+        samples: a smaller run costs more in per-call overhead than its padding), each compacted
+        on its own (model/network.py `compact`), so a sample with few tokens is not padded to the
+        batch's largest: the same latents (up to summation order) for half the token slots or
+        fewer."""
+        critic = self.critic_encoder
+        policy = None if isinstance(self.model.encoder, LateFusionEncoder) else self.model.encoder
+        latent = None if policy is not None else self.model.encoder(values, mask)
+        critic_latent = critic(values, mask) if isinstance(critic, LateFusionEncoder) else None
+        bucketed = [e for e in (policy, critic if critic_latent is None else None) if e is not None]
+        if not bucketed:
+            return latent, critic_latent
         b = values.shape[0]
         runs = min(self.token_buckets, max(b // MIN_RUN, 1))
         if runs == 1:
             v, m = compact(values, mask, self.layout)
-            return self.model.encoder(v, m), None if self.critic_encoder is None else self.critic_encoder(v, m)
-        order = torch.argsort(mask.sum(dim=1), stable=True)  # (B,) fewest tokens first
-        latents, critic = [], []
-        for idx in order.chunk(runs):
-            v, m = compact(values[idx], mask[idx], self.layout)
-            latents.append(self.model.encoder(v, m))
-            if self.critic_encoder is not None:
-                critic.append(self.critic_encoder(v, m))
-        back = torch.empty_like(order)
-        back[order] = torch.arange(b, device=order.device)  # the inverse permutation
-        latent = torch.cat(latents).index_select(0, back)
-        return latent, torch.cat(critic).index_select(0, back) if critic else None
+            outs = [e(v, m) for e in bucketed]
+        else:
+            order = torch.argsort(mask.sum(dim=1), stable=True)  # (B,) fewest tokens first
+            parts: list[list[torch.Tensor]] = [[] for _ in bucketed]
+            for idx in order.chunk(runs):
+                v, m = compact(values[idx], mask[idx], self.layout)
+                for part, e in zip(parts, bucketed, strict=True):
+                    part.append(e(v, m))
+            back = torch.empty_like(order)
+            back[order] = torch.arange(b, device=order.device)  # the inverse permutation
+            outs = [torch.cat(part).index_select(0, back) for part in parts]
+        if policy is not None:
+            latent = outs.pop(0)
+        if outs:
+            critic_latent = outs.pop(0)
+        return latent, critic_latent
 
     def forward(self, values, mask, unit=None):
         """(unit action (B, d), log-prob (B,), entropy (B,), value (B,)) of tokens (B, N, 7), (B, N)
