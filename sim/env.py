@@ -107,6 +107,42 @@ def tree_where(mask: torch.Tensor, a, b):
     return tree_map(lambda va, vb: torch.where(mask.view(-1, *([1] * (va.dim() - 1))), va, vb), a, b)
 
 
+@dataclass(frozen=True)
+class Followers(_TensorTree):
+    """The objects IDM may drive (`idm_mask`) compacted to the front of their own axis F, with
+    their logged trajectories (Waymax's path following reads whole rows every step): gathered
+    once per simulator instead of at every step. Padding entries have slot A (past the last)."""
+
+    slot: torch.Tensor  # (B, F) long: the object slot; A for padding
+    log_xy: torch.Tensor  # (B, F, T, 2)
+    log_yaw: torch.Tensor  # (B, F, T)
+    log_valid: torch.Tensor  # (B, F, T) bool
+    log_last: torch.Tensor  # (B, F) long: the last valid logged step
+
+    @classmethod
+    def of(cls, idm_mask: torch.Tensor, log, log_last: torch.Tensor) -> Followers:
+        b, a = idm_mask.shape
+        nf = max(int(idm_mask.sum(1).max()) if b else 0, 1)
+        order = torch.argsort((~idm_mask).to(torch.int8), dim=1, stable=True)[:, :nf]  # (B, F)
+        rows = torch.arange(b, device=idm_mask.device)[:, None]
+        return cls(
+            slot=torch.where(torch.gather(idm_mask, 1, order), order, a),
+            log_xy=log.xyz[rows, order, :, :2].contiguous(), log_yaw=log.yaw[rows, order],
+            log_valid=log.valid[rows, order], log_last=torch.gather(log_last, 1, order),
+        )  # fmt: skip
+
+    def gather(self, t: torch.Tensor) -> torch.Tensor:
+        """(B, F, ...) rows of a per-object tensor t (B, A, ...) (padding: the last object's)."""
+        idx = self.slot.clamp(max=t.shape[1] - 1)
+        return torch.gather(t, 1, idx.view(*idx.shape, *[1] * (t.dim() - 2)).expand(-1, -1, *t.shape[2:]))
+
+    def scatter(self, t: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+        """t (B, A, ...) with the followers' rows replaced by new (B, F, ...)."""
+        grown = torch.cat([t, t[:, :1]], dim=1)  # (B, A + 1, ...): padding writes to the spare row
+        idx = self.slot.view(*self.slot.shape, *[1] * (t.dim() - 2)).expand(-1, -1, *t.shape[2:])
+        return grown.scatter(1, idx, new)[:, : t.shape[1]]
+
+
 class Simulator:
     """Closed-loop simulation of a batch of scenarios under one configuration."""
 
@@ -142,6 +178,9 @@ class Simulator:
         else:
             self.paths = None
             self.idm_mask = torch.zeros(b, a, dtype=torch.bool, device=device)
+        self.follow = None
+        if cfg.agents == "reactive" and cfg.idm.path_following is PathFollowing.TANGENT:
+            self.follow = Followers.of(self.idm_mask, log, self.log_last)
 
     # ------------------------------------------------------------------ helpers
 
@@ -344,14 +383,10 @@ class Simulator:
         if p.path_following is PathFollowing.TANGENT:
             v = torch.linalg.vector_norm(state.vel, dim=-1)
             v_idm = torch.clamp(v + idm_acceleration(v, v_lead, gap, has, p) * DT, min=0.0)
-            bi, ai = torch.nonzero(ctrl, as_tuple=True)  # (N,) the controlled objects only
-            rows = bi * ctrl.shape[1] + ai
-            logged = lambda t: t.flatten(0, 1).index_select(0, rows)  # noqa: E731  (N, T, ...): whole rows, fast
-            nxy, nyaw, nvel = tangent_follow(cur_xy[bi, ai], state.yaw[bi, ai], state.vel[bi, ai], v_idm[bi, ai],
-                                             logged(log.xyz)[..., :2], logged(log.yaw), logged(log.valid),
-                                             self.log_last[bi, ai])  # fmt: skip
-            pxy, pyaw, pvel = cur_xy.clone(), state.yaw.clone(), state.vel.clone()
-            pxy[bi, ai], pyaw[bi, ai], pvel[bi, ai] = nxy, nyaw, nvel
+            f = self.follow  # every object IDM may drive, (B, F): the controlled ones among them
+            nxy, nyaw, nvel = tangent_follow(f.gather(cur_xy), f.gather(state.yaw), f.gather(state.vel),
+                                             f.gather(v_idm), f.log_xy, f.log_yaw, f.log_valid, f.log_last)  # fmt: skip
+            pxy, pyaw, pvel = f.scatter(cur_xy, nxy), f.scatter(state.yaw, nyaw), f.scatter(state.vel, nvel)
             s_new, v_new, stays = state.idm_s, torch.linalg.vector_norm(pvel, dim=-1), ctrl
         else:
             s_new, v_new = idm_step(state.idm_s, state.idm_v, self.paths, has, gap, v_lead, p)
