@@ -56,6 +56,27 @@ def compact(values: torch.Tensor, mask: torch.Tensor, layout: TokenLayout) -> tu
     return values[:, idx], mask[:, idx]
 
 
+def slot_runs(values: torch.Tensor, mask: torch.Tensor) -> list[tuple[int, slice]] | None:
+    """The token slots (B, N) as runs of consecutive slots of one type across the batch: [(type,
+    slots)], type -1 for slots empty in every sample; None when a slot holds different types in
+    different samples. The layout's slots each hold one type (`compact` keeps whole slots), so
+    runs exist for every batch the tokeniser makes. One host sync."""
+    b = mask.shape[0]
+    kind = values[..., 0]
+    slot_type = torch.where(mask, kind, -1.0).amax(dim=0) if b else kind.new_full(kind.shape[1:], -1.0)  # (N,)
+    lowest = torch.where(mask, kind, float("inf")).amin(dim=0) if b else slot_type
+    mixed = ((slot_type >= 0) & (lowest != slot_type)).any()
+    types, counts = torch.unique_consecutive(slot_type, return_counts=True)
+    facts = torch.cat([types, counts.to(types.dtype), mixed[None].to(types.dtype)]).tolist()
+    if facts[-1]:
+        return None
+    runs, start = [], 0
+    for k, c in zip(facts[: len(types)], facts[len(types) : 2 * len(types)], strict=True):
+        runs.append((int(k), slice(start, start + int(c))))
+        start += int(c)
+    return runs
+
+
 class SceneEncoder(nn.Module):
     def __init__(self, cfg: EncoderConfig) -> None:
         super().__init__()
@@ -75,8 +96,12 @@ class SceneEncoder(nn.Module):
         """Scene latent (B, hidden) of tokens values (B, N, 7), mask (B, N)."""
         types = values[..., 0].long().clamp(0, len(TOKEN_TYPES) - 1)  # (B, N)
         attrs = values[..., 1:] / self.scale  # (B, N, 6)
-        per_type = torch.stack([e(attrs) for e in self.embed], dim=2)  # (B, N, T, H)
-        x = torch.gather(per_type, 2, types[..., None, None].expand(-1, -1, 1, per_type.shape[-1]))[:, :, 0]
+        runs = slot_runs(values, mask)
+        if runs is None:  # slots of mixed types: every type's embedding of every token, then the token's own
+            per_type = torch.stack([e(attrs) for e in self.embed], dim=2)  # (B, N, T, H)
+            x = torch.gather(per_type, 2, types[..., None, None].expand(-1, -1, 1, per_type.shape[-1]))[:, :, 0]
+        else:  # each run of same-type slots through its type's layer alone (padding slots: any, they are masked)
+            x = torch.cat([self.embed[max(k, 0)](attrs[:, sl]) for k, sl in runs], dim=1)  # (B, N, H)
         x = x + self.type_embed(types)
         x = torch.cat([self.query.expand(x.shape[0], -1, -1), x], dim=1)  # (B, 1 + N, H)
         pad = torch.cat([torch.zeros_like(mask[:, :1]), ~mask], dim=1)  # True = ignore
@@ -132,26 +157,19 @@ class LateFusionEncoder(nn.Module):
     def forward(self, values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """Scene latent (B, hidden) of tokens values (B, N, 7), mask (B, N)."""
         b, t = mask.shape[0], len(TOKEN_TYPES)
-        kind = values[..., 0]
-        slot_type = torch.where(mask, kind, -1.0).amax(dim=0) if b else kind.new_full(kind.shape[1:], -1.0)  # (N,)
-        lowest = torch.where(mask, kind, float("inf")).amin(dim=0) if b else slot_type
-        mixed = ((slot_type >= 0) & (lowest != slot_type)).any()
-        runs, counts = torch.unique_consecutive(slot_type, return_counts=True)
-        facts = torch.cat([runs, counts.to(runs.dtype), mixed[None].to(runs.dtype)]).tolist()  # one host sync
-        if facts[-1]:
+        runs = slot_runs(values, mask)
+        if runs is None:
             raise ValueError("token slots of mixed types across the batch; the late-fusion encoder needs one layout")
         th = self.second.out_features
         pooled: list[torch.Tensor | None] = [None] * t
-        start = 0
-        for k, c in zip(facts[: len(runs)], facts[len(runs) : 2 * len(runs)], strict=True):
-            sl, start = slice(start, start + int(c)), start + int(c)
+        for k, sl in runs:
             if k < 0:  # slots empty in every sample
                 continue
             rows, cols = mask[:, sl].nonzero(as_tuple=True)  # (M,) each: the run's valid tokens, sample by sample
             attrs = values[:, sl, 1:][rows, cols] / self.scale  # (M, 6)
-            x = torch.relu(self.embed[int(k)](attrs))
+            x = torch.relu(self.embed[k](attrs))
             top = _ReluRowMax.apply(self.second(self.drop(x)), rows, b)  # (B, TH): max over the row's relu
-            pooled[int(k)] = top if pooled[int(k)] is None else torch.maximum(pooled[int(k)], top)
+            pooled[k] = top if pooled[k] is None else torch.maximum(pooled[k], top)
         fused = torch.cat([p if p is not None else values.new_zeros(b, th) for p in pooled], dim=-1)  # (B, T·TH)
         return self.norm(self.fuse(self.drop(fused)))
 
