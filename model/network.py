@@ -77,6 +77,34 @@ def slot_runs(values: torch.Tensor, mask: torch.Tensor) -> list[tuple[int, slice
     return runs
 
 
+def _query_output(layers: nn.ModuleList, x: torch.Tensor, pad: torch.Tensor) -> torch.Tensor:
+    """The first token's output (B, H) of post-norm `nn.TransformerEncoderLayer`s (their own
+    parameters and dropouts) on x (B, L, H), pad (B, L) True = ignored as a key.
+
+    What `nn.TransformerEncoder(x, src_key_padding_mask=pad)[:, 0]` gives (up to summation order),
+    for less: the last layer computes keys and values for every token but the query, the
+    attention output, the feed-forward and the norms for the first token alone (only its output
+    is read), which is 40 % of a 2-layer encoder's work."""
+    b, n_layers = x.shape[0], len(layers)
+    bias = torch.zeros(pad.shape, dtype=x.dtype, device=x.device).masked_fill_(pad, float("-inf"))[:, None, None]
+    for i, layer in enumerate(layers):
+        attn = layer.self_attn
+        h, heads = attn.embed_dim, attn.num_heads
+        w, bias_in = attn.in_proj_weight, attn.in_proj_bias
+        if i < n_layers - 1:
+            q, k, v = nn.functional.linear(x, w, bias_in).view(b, -1, 3, heads, h // heads).permute(2, 0, 3, 1, 4)
+        else:
+            k, v = nn.functional.linear(x, w[h:], bias_in[h:]).view(b, -1, 2, heads, h // heads).permute(2, 0, 3, 1, 4)
+            x = x[:, :1]
+            q = nn.functional.linear(x, w[:h], bias_in[:h]).view(b, 1, heads, h // heads).transpose(1, 2)
+        drop = attn.dropout if layer.training else 0.0
+        a = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=bias, dropout_p=drop)  # (B, heads, L', d)
+        a = attn.out_proj(a.transpose(1, 2).reshape(b, x.shape[1], h))
+        x = layer.norm1(x + layer.dropout1(a))
+        x = layer.norm2(x + layer.dropout2(layer.linear2(layer.dropout(layer.activation(layer.linear1(x))))))
+    return x[:, 0]
+
+
 class SceneEncoder(nn.Module):
     def __init__(self, cfg: EncoderConfig) -> None:
         super().__init__()
@@ -106,7 +134,7 @@ class SceneEncoder(nn.Module):
         x = torch.cat([self.query.expand(x.shape[0], -1, -1), x], dim=1)  # (B, 1 + N, H)
         pad = torch.cat([torch.zeros_like(mask[:, :1]), ~mask], dim=1)  # True = ignore
         x = self.drop(self.norm(x))
-        return self.encoder(x, src_key_padding_mask=pad)[:, 0]
+        return _query_output(self.encoder.layers, x, pad)
 
 
 class _ReluRowMax(torch.autograd.Function):
