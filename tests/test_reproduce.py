@@ -110,11 +110,11 @@ def test_every_step_command_builds_the_steps_own_configs(procedural_store, tmp_p
 def test_the_cost_model_takes_the_nearest_measured_rate_and_knows_what_it_never_measured():
     from pipeline.workflows import costs
 
-    at_64 = costs.ppo_seconds("tiny", "cpu", 37_000, envs=64)
-    assert at_64 == pytest.approx(costs.PPO_OVERHEAD_S + 100.0)  # 370 env-steps/s at 64 envs
-    assert costs.ppo_seconds("tiny", "cpu", 57_000, envs=1000) == pytest.approx(costs.PPO_OVERHEAD_S + 100.0)
+    at_64 = costs.ppo_seconds("tiny", "cpu", 102_000, envs=64)
+    assert at_64 == pytest.approx(costs.PPO_OVERHEAD_S + 100.0)  # 1,020 env-steps/s at 64 envs
+    assert costs.ppo_seconds("tiny", "cpu", 190_000, envs=1000) == pytest.approx(costs.PPO_OVERHEAD_S + 100.0)
     assert costs.il_seconds("tiny", "cpu", 53, epochs=5, processes=2) == pytest.approx(
-        costs.IL_OVERHEAD_S + 53 * 80 * 5 / (1_060 * 2)
+        costs.IL_OVERHEAD_S + 53 * 80 * 5 / (2_440 * 2)
     )
     assert costs.il_seconds("paper", "cuda", 100, epochs=1) is None and costs.fmt_duration(None) == "no measured rate"
     assert costs.fmt_duration(3 * 86400) == "3.0 days" and costs.fmt_duration(90) == "90 s"

@@ -1,10 +1,12 @@
 """The cost model of `ecd quickstart` and `ecd reproduce`: seconds per stage on the reference
 machine (2-core Xeon, torch 2.13.0+cpu), from rates measured end to end.
 
-Sources: `make run` on a fresh clone (2026-12-17, docs/quickstart.md: synth, ingest, IL tiny with
-its validations, embed, SNE-Sampling, PPO tiny at 64 envs, reactive and log-replay evaluation) and
-docs/benchmarks.md (PPO tiny at 256 envs, `paper` IL and PPO, SNE maps of 10 K and 100 K points,
-embedding rates). A rate a (preset, device) was never measured at is None: the estimate is unknown.
+Sources: `make run` on a fresh clone (2026-12-18, after issue 27, docs/quickstart.md: synth,
+ingest, IL tiny with its validations, embed, PPO tiny at 64 envs, reactive and log-replay
+evaluation) and docs/benchmarks.md (PPO tiny at 256 envs over 204,800 env-steps; `paper` IL and
+PPO, SNE maps of 10 K and 100 K points, embedding rates: measured before issue 27, whose encoder
+changes made the transformer faster, so the `paper` rates are conservative). A rate a (preset,
+device) was never measured at is None: the estimate is unknown.
 
 Another machine: `Speed`, this machine's speed per kind of work relative to the reference machine,
 from the quickstart's calibration (pipeline/workflows/calibrate.py): the rates it measures here
@@ -34,24 +36,28 @@ class Rates:
 
 
 RATES = {
-    ("tiny", "cpu"): Rates(il_samples=1_060.0, ppo_env_steps={64: 370.0, 256: 570.0}, embed_scenarios=500.0,
-                           eval_episodes=18.5),
+    ("tiny", "cpu"): Rates(il_samples=2_440.0, ppo_env_steps={64: 1_020.0, 256: 1_900.0}, embed_scenarios=500.0,
+                           eval_episodes=19.9),
     ("paper", "cpu"): Rates(il_samples=40.0, ppo_env_steps={64: 19.0}, embed_scenarios=190.0, eval_episodes=10.0),
 }  # fmt: skip
 # `ecd synth` (SUMO and the encoder of WOMD records) costs by the simulated seconds of its runs (a network's
-# warm-up and its windows, pipeline/synth/run.py), not by the scenarios they are cut into: make run's 400
-# scenarios (12 runs, 1,901 simulated s) took 45 s on 2 workers
-SYNTH_WALL_S_PER_RUN_S = 45.0 * 2 / 1901.2  # one worker's seconds per simulated second
-INGEST_SCENARIOS_PER_S = 40.0
+# warm-up and its windows, pipeline/synth/run.py), not by the scenarios they are cut into: make run's 679
+# scenarios (3,102 simulated s) took 53 s on 2 workers
+SYNTH_WALL_S_PER_RUN_S = 53.1 * 2 / 3101.7  # one worker's seconds per simulated second
+INGEST_SCENARIOS_PER_S = 80.0
 IL_OVERHEAD_S, PPO_OVERHEAD_S = 10.0, 20.0  # start-up, tokenising a small split, the first validation
 # SNE-Sampling: t-SNE and k-means, linear in the pool (10 K points 30 s, 100 K 182 s; 320 points 10 s)
 SNE_BASE_S, SNE_PER_POINT_S = 10.0, 0.0017
 
 
-# What pipeline/workflows/calibrate.py measures on the reference machine, per second: the median of
-# calibrations with nothing else running (the CPU idle before and after), with the code RATES were
-# measured with (2026-12-18). Re-measure: `calibrate("cpu", 64).rates()` on an idle machine, several times.
-CALIBRATION_REFERENCE = {"ingest_scenarios": 97.0, "il_samples": 2_310.0, "ppo_env_steps": 715.0, "eval_episodes": 9.5}
+# What pipeline/workflows/calibrate.py measures on the reference machine, per second: the median of five
+# calibrations, each in a fresh process as the quickstart's is (its imports and first calls cold), with
+# nothing else running, the same hour and code as RATES' make run (2026-12-18, after issue 27). Re-measure:
+# `python -c "from pipeline.workflows.calibrate import calibrate; print(calibrate('cpu', 64).rates())"`,
+# several times on an idle machine, together with a make run for RATES.
+CALIBRATION_REFERENCE = {
+    "ingest_scenarios": 65.8, "il_samples": 3_990.0, "ppo_env_steps": 1_607.0, "eval_episodes": 6.77,
+}  # fmt: skip
 
 
 @dataclass(frozen=True)
