@@ -53,7 +53,7 @@ from pipeline.util.device import Device, resolve_device
 from pipeline.util.lock import release_all
 from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.womd.tfrecord import Compression
-from sim.choices import Agents, Dynamics, IdmMode, ProgressForm, Protocol, ShiftMode
+from sim.choices import Agents, Dynamics, IdmMode, ProgressForm, Protocol, RewardForm, ShiftMode
 from sim.errors import UserError
 from sim.reward import RewardConfig
 
@@ -659,10 +659,21 @@ def train_ppo(
     train_agents: Annotated[Agents, typer.Option(help="Other objects while training.")] = PPOConfig.train_agents,
     train_idm: Annotated[IdmMode, typer.Option(help="Reactive training agents' conventions.")] = PPOConfig.train_idm,
     end_on_collision: Annotated[
-        bool, typer.Option(help="A collision ends a training episode.")
+        bool | None, typer.Option(help="A collision ends a training episode (default: the reward form's).")
     ] = PPOConfig.end_on_collision,
-    end_on_offroad: Annotated[bool, typer.Option(help="Offroad ends a training episode.")] = PPOConfig.end_on_offroad,
+    end_on_offroad: Annotated[
+        bool | None, typer.Option(help="Offroad ends a training episode (default: the reward form's).")
+    ] = PPOConfig.end_on_offroad,
     end_on_arrival: Annotated[bool, typer.Option(help="Arrival ends a training episode.")] = PPOConfig.end_on_arrival,
+    reward_form: Annotated[
+        RewardForm,
+        typer.Option(
+            "--reward",
+            help="bounded: 1 - min(|dv| / scale, 1), episodes end at a failure; authors: "
+            "-|dv| m/s, full-length episodes (docs/ppo.md).",
+            rich_help_panel=Reward,
+        ),
+    ] = RewardConfig.form,
     reward_weights: Annotated[str, typer.Option(help="w_s, w_o, w_c, w_w.", rich_help_panel=Reward)] = _numbers(
         (RewardConfig.w_speed, RewardConfig.w_offroad, RewardConfig.w_collision, RewardConfig.w_wrongway)
     ),
@@ -704,7 +715,7 @@ def train_ppo(
     """PPO with a Beta policy in the batched simulator, from an IL checkpoint (docs/ppo.md)."""
     from pipeline import train_ppo as stage
 
-    reward = RewardConfig(*float_list(reward_weights, "--reward-weights", signed=True, count=4),
+    reward = RewardConfig(reward_form, *float_list(reward_weights, "--reward-weights", signed=True, count=4),
                           speed_scale=speed_scale, w_progress=progress_weight, progress_cap=progress_cap,
                           progress_forfeit=progress_forfeit, progress_form=progress_form)  # fmt: skip
     cfg = preset_config(preset, num_envs=num_envs, rollout_steps=rollout_steps, total_steps=total_steps,

@@ -106,6 +106,17 @@ class IdmMode(StrEnum):
     ECD = "ecd"  # ecd's own reading, without Waymax's artefacts (sim/idm.py IdmParams.for_mode)
 
 
+class RewardForm(StrEnum):
+    """The PPO reward's form (`--reward`; sim/reward.py RewardConfig defines each)."""
+
+    BOUNDED = "bounded"  # ecd's: 1 − min(|Δv| / speed_scale, 1) ≥ 0 per step, episodes end at a failure
+    AUTHORS = "authors"  # the authors' released config: −|Δv| m/s, every term ≤ 0, full-length episodes
+
+    @classmethod
+    def parse(cls, name: str | RewardForm) -> RewardForm:
+        return _parse(cls, name, "reward form")
+
+
 class ProgressForm(StrEnum):
     """The optional PPO progress reward's shape (sim/config.py RewardConfig)."""
 

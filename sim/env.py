@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from sim.choices import ProgressForm
+from sim.choices import ProgressForm, RewardForm
 from sim.config import SimConfig
 from sim.dynamics import KinematicState, bicycle_forward, bicycle_inverse, delta_forward, delta_inverse
 from sim.edges import EdgeCache, RoadEdges, build_cache, cached_signed_distance
@@ -408,7 +408,10 @@ class Simulator:
     def _reward(self, speed, t, log_ok, offroad, overlap, wrong) -> torch.Tensor:
         r = self.config.reward
         v_log = self.sdc_speed[self.bidx, t]
-        speed_term = 1.0 - ((v_log - speed).abs() / r.speed_scale).clamp(max=1.0)
+        if r.form is RewardForm.AUTHORS:
+            speed_term = -(v_log - speed).abs()  # m/s
+        else:
+            speed_term = 1.0 - ((v_log - speed).abs() / r.speed_scale).clamp(max=1.0)
         speed_term = torch.where(log_ok, speed_term, torch.zeros_like(speed_term))
         return (
             r.w_speed * speed_term

@@ -5,16 +5,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from sim.choices import ProgressForm
+from sim.choices import ProgressForm, RewardForm
 
 
 @dataclass(frozen=True)
 class RewardConfig:
     """R = w_speed·R_speed + w_offroad·R_offroad + w_collision·R_collision + w_wrongway·R_wrongway.
 
-    R_speed = 1 − min(|v_log(t) − v(t)| / speed_scale, 1) ∈ [0, 1] (ecd's bounded form of the
-    paper's l1 speed difference: 1 when matching the logged speed, 0 beyond speed_scale m/s off;
-    0 where the log is invalid). The other terms are 0/1 per step.
+    R_speed by `form` (0 where the log is invalid), v(t) the SDC's speed and v_log(t) the logged one:
+    - `bounded` (ecd's): R_speed = 1 − min(|v_log(t) − v(t)| / speed_scale, 1) ∈ [0, 1], a bounded
+      form of the paper's l1 speed difference: 1 when matching the logged speed, 0 beyond
+      speed_scale m/s off. Every step of a clean episode earns up to w_speed, so ending an episode
+      early forfeits what its remaining steps would have earned.
+    - `authors` (the authors' released evaluation config, LatentDriver configs/simulate.yaml:
+      speed_divergence −1, offroad −1, overlap −1, wrong-way −1, progression 0): R_speed =
+      −|v_log(t) − v(t)| in m/s, unbounded. With the default weights every term is ≤ 0: falling
+      behind the log costs at every step, and there is no survival bonus. Its episodes run their
+      full length (PPOConfig: the end_on_* defaults follow the form).
+    The other terms are 0/1 per step.
 
     Optional, not in the paper (w_progress = 0 turns it off): + w_progress·R_progress, a progress term
     aligned with the full-episode arrival metric. With P(t) the maximum over the steps so far of the
@@ -26,6 +34,7 @@ class RewardConfig:
     τ ∈ {0.75, …, 0.95} with p > τ, so the return is the episode's AR[95:75] score (sparse).
     """
 
+    form: RewardForm = RewardForm.BOUNDED
     w_speed: float = 1.0
     w_offroad: float = -1.0
     w_collision: float = -1.0
@@ -38,3 +47,4 @@ class RewardConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "progress_form", ProgressForm.parse(self.progress_form))
+        object.__setattr__(self, "form", RewardForm.parse(self.form))

@@ -28,6 +28,7 @@ from pipeline.training.ppo_policy import distill_heads, load_init
 from sim.bank import ScenarioBank
 from sim.batching import select
 from sim.env import Simulator
+from sim.reward import RewardConfig
 
 runner = CliRunner()
 TIMING = ("sps_rollout", "sps_update", "sps")
@@ -76,6 +77,23 @@ def test_only_ending_collisions_and_offroad_are_terminal():
     assert terminal_end(state, none).tolist() == [False, False, False, False]
     only = PPOConfig(end_on_collision=False)
     assert terminal_end(state, only).tolist() == [False, True, False, True]
+
+
+def test_the_reward_form_sets_whether_failures_end_episodes():
+    """bounded: a collision or offroad ends the episode (unless told otherwise); authors: full
+    length, as the released config runs them; an explicit choice wins either way."""
+    assert PPOConfig().end_on_collision and PPOConfig().end_on_offroad
+    authors = RewardConfig(form="authors")
+    cfg = PPOConfig(reward=authors)
+    assert not cfg.end_on_collision and not cfg.end_on_offroad
+    assert not cfg.sim_config().end_on_collision and cfg.sim_config().reward.form == "authors"
+    assert PPOConfig(reward=authors, end_on_offroad=True).end_on_offroad
+    assert cfg.to_dict()["end_on_collision"] is False  # resolved before it is fingerprinted
+
+
+def test_an_unknown_reward_form_is_one_line():
+    res = runner.invoke(app, ["train", "ppo", "--reward", "carrot", "--init", "x"])
+    assert res.exit_code == 2 and "carrot" in res.output
 
 
 def test_scenario_stream_covers_every_scenario_per_pass_and_resumes():
@@ -317,7 +335,8 @@ def test_bench_ppo_prints_a_row_per_preset_and_env_count(procedural_store):
         rates = [float(c.replace(",", "")) for c in r[4:8]]
         assert all(x > 0 for x in rates), r  # four positive rates
         rounding = 0.5 / rates[3] + 0.5 / rates[0]  # the rates are printed to whole steps/s
-        assert float(r[8]) == pytest.approx(rates[3] / rates[0], rel=rounding, abs=0.006)  # end to end / sim
+        ratio = rates[3] / rates[0]  # end to end / sim, printed to 2 decimals from the unrounded rates
+        assert abs(float(r[8]) - ratio) <= 0.005 + rounding * ratio + 1e-9, r
         assert float(r[9].removesuffix(" h")) == pytest.approx(16e6 / rates[3] / 3600, rel=rounding + 0.01)
 
 

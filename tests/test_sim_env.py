@@ -201,6 +201,26 @@ def test_reward_terms():
     assert int(r.final.first_collision[0]) == 11 + k and r.final.collision[0]
 
 
+def test_authors_reward_is_the_raw_speed_divergence_and_the_penalties():
+    """`--reward authors`: R = −|v_log − v| (m/s) − offroad − overlap − wrong-way per step."""
+    authors = RewardConfig(form="authors")
+    sim = Simulator(_lane_scenario(10.0), SimConfig(reward=authors))
+    state = sim.reset()
+    _, out = sim.step(state, torch.tensor([[0.0, 0.0]]))
+    assert float(out.reward[0]) == pytest.approx(0.0, abs=1e-6)  # the logged speed, nothing flagged
+    _, out = sim.step(state, torch.tensor([[-6.0, 0.0]]))  # a = -6 m/s² for 0.1 s: 0.6 m/s slower
+    assert float(out.reward[0]) == pytest.approx(-0.6, abs=1e-5)
+    for _ in range(10):  # braking at -6 m/s² for 1 s: 6 m/s slower, past speed_scale (no bound)
+        state, out = sim.step(state, torch.tensor([[-6.0, 0.0]]))
+    assert float(out.reward[0]) == pytest.approx(-6.0, abs=1e-4)
+    blocker = constant_speed_track(15.0, 0.0, 0.0, 0.0)  # parked ahead: an overlap from t = 11 on
+    sim = Simulator(_lane_scenario(10.0, blocker), SimConfig(reward=authors, end_on_arrival=False,
+                                                             end_on_collision=False))  # fmt: skip
+    r = rollout(sim, ConstantVelocityPlanner())  # at the logged speed throughout: R = -overlap
+    assert torch.allclose(r.steps["reward"][0], -r.steps["overlap"][0].to(torch.float32), atol=1e-5)
+    assert int(r.steps["overlap"][0].sum()) > 1  # the episode went on past the first overlap
+
+
 @pytest.mark.slow  # seconds: left out of the quick tier
 def test_progress_reward_sums_to_capped_progress_and_is_forfeited_at_a_collision():
     # Route: the log at 10 m/s over t = 0..90, 90 m; the SDC starts 10 m along it at t = 10.

@@ -12,7 +12,7 @@ from pathlib import Path
 from model.presets import BETA_PARAMS, BetaParam, Preset
 from pipeline.util.choices import Critic, HeadInit
 from pipeline.util.errors import InputError
-from sim.choices import Agents, Dynamics, IdmMode, Protocol
+from sim.choices import Agents, Dynamics, IdmMode, Protocol, RewardForm
 from sim.reward import RewardConfig
 
 # Training scale per preset (the model's size comes from the init checkpoint and must match).
@@ -70,8 +70,8 @@ class PPOConfig:
     token_buckets: int = 4  # the encoders take a batch in this many runs of similar token counts (ActorCritic.encode)
     train_agents: Agents = Agents.LOG
     train_idm: IdmMode = IdmMode.WAYMAX
-    end_on_collision: bool = True
-    end_on_offroad: bool = True
+    end_on_collision: bool | None = None  # None: the reward form's (bounded: True; authors: False, full length)
+    end_on_offroad: bool | None = None  # None: as end_on_collision
     end_on_arrival: bool = False
     reward: RewardConfig = field(default_factory=RewardConfig)
     seed: int = 0
@@ -95,6 +95,10 @@ class PPOConfig:
                 raise InputError(
                     f"unknown --{name.replace('_', '-')} {getattr(self, name)!r}; expected {choices}"
                 ) from None
+        full_length = self.reward.form is RewardForm.AUTHORS  # the released config runs every episode to its end
+        for name in ("end_on_collision", "end_on_offroad"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, not full_length)
         if self.preset not in PRESETS:
             raise InputError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
         if self.dynamics is not Dynamics.BICYCLE:
