@@ -715,9 +715,9 @@ def train_ppo(
     """PPO with a Beta policy in the batched simulator, from an IL checkpoint (docs/ppo.md)."""
     from pipeline import train_ppo as stage
 
-    reward = RewardConfig(reward_form, *float_list(reward_weights, "--reward-weights", signed=True, count=4),
+    reward = RewardConfig(*float_list(reward_weights, "--reward-weights", signed=True, count=4),
                           speed_scale=speed_scale, w_progress=progress_weight, progress_cap=progress_cap,
-                          progress_forfeit=progress_forfeit, progress_form=progress_form)  # fmt: skip
+                          progress_forfeit=progress_forfeit, progress_form=progress_form, form=reward_form)  # fmt: skip
     cfg = preset_config(preset, num_envs=num_envs, rollout_steps=rollout_steps, total_steps=total_steps,
                         minibatch_size=minibatch_size, lr=lr, value_lr=value_lr, spread_lr=spread_lr, epochs=epochs,
                         gamma=gamma, gae_lambda=gae_lambda, clip=clip, max_grad_norm=max_grad_norm, ent_coef=ent_coef,

@@ -34,7 +34,6 @@ class RewardConfig:
     τ ∈ {0.75, …, 0.95} with p > τ, so the return is the episode's AR[95:75] score (sparse).
     """
 
-    form: RewardForm = RewardForm.BOUNDED
     w_speed: float = 1.0
     w_offroad: float = -1.0
     w_collision: float = -1.0
@@ -44,6 +43,7 @@ class RewardConfig:
     progress_cap: float = 0.95  # the arrival metric's top threshold: no reward for progress beyond it
     progress_forfeit: bool = True
     progress_form: ProgressForm = ProgressForm.LINEAR
+    form: RewardForm = RewardForm.BOUNDED  # R_speed's form (and, in PPOConfig, whether failures end episodes)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "progress_form", ProgressForm.parse(self.progress_form))

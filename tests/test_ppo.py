@@ -91,6 +91,22 @@ def test_the_reward_form_sets_whether_failures_end_episodes():
     assert cfg.to_dict()["end_on_collision"] is False  # resolved before it is fingerprinted
 
 
+def test_the_cli_builds_the_reward_form_and_its_episode_ends(monkeypatch, tmp_path):
+    from pipeline import train_ppo as stage
+
+    seen = []
+    monkeypatch.setattr(stage, "run", lambda cfg, control, bars=None: seen.append(cfg) or {})
+    monkeypatch.setattr(stage, "report", lambda out, summary: "")
+    base = ["train", "ppo", "--init", str(tmp_path), "--out", str(tmp_path / "run"), "--device", "cpu"]
+    _ok([*base, "--reward", "authors"])
+    _ok([*base, "--reward", "authors", "--end-on-collision"])
+    _ok(base)
+    authors, authors_ends, bounded = seen
+    assert authors.reward.form == "authors" and not authors.end_on_collision and not authors.end_on_offroad
+    assert authors_ends.end_on_collision and not authors_ends.end_on_offroad
+    assert bounded.reward == RewardConfig() and bounded.end_on_collision and bounded.end_on_offroad
+
+
 def test_an_unknown_reward_form_is_one_line():
     res = runner.invoke(app, ["train", "ppo", "--reward", "carrot", "--init", "x"])
     assert res.exit_code == 2 and "carrot" in res.output
