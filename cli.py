@@ -32,6 +32,7 @@ from pipeline.util.choices import (
     Critic,
     DataMode,
     Format,
+    GradClip,
     HeadInit,
     LossUnits,
     LrSchedule,
@@ -626,7 +627,10 @@ def train_ppo(
     gamma: Annotated[float, typer.Option(help="Discount.")] = PPOConfig.gamma,
     gae_lambda: Annotated[float, typer.Option(help="GAE lambda.")] = PPOConfig.gae_lambda,
     clip: Annotated[float, typer.Option(help="PPO ratio clipping range.")] = PPOConfig.clip,
-    max_grad_norm: Annotated[float, typer.Option(help="Global gradient-norm clip.")] = PPOConfig.max_grad_norm,
+    max_grad_norm: Annotated[float, typer.Option(help="Gradient-norm clip.")] = PPOConfig.max_grad_norm,
+    grad_clip: Annotated[
+        GradClip, typer.Option(help="joint: one norm over policy and critic; separate: each its own.")
+    ] = PPOConfig.grad_clip,
     ent_coef: Annotated[float, typer.Option(help="w_ent (the paper's table: 1).")] = PPOConfig.ent_coef,
     value_coef: Annotated[float, typer.Option(help="w_value (the paper's table: 0.01).")] = PPOConfig.value_coef,
     norm_adv: Annotated[bool, typer.Option(help="Normalise advantages per minibatch.")] = PPOConfig.norm_adv,
@@ -720,7 +724,8 @@ def train_ppo(
                           progress_forfeit=progress_forfeit, progress_form=progress_form, form=reward_form)  # fmt: skip
     cfg = preset_config(preset, num_envs=num_envs, rollout_steps=rollout_steps, total_steps=total_steps,
                         minibatch_size=minibatch_size, lr=lr, value_lr=value_lr, spread_lr=spread_lr, epochs=epochs,
-                        gamma=gamma, gae_lambda=gae_lambda, clip=clip, max_grad_norm=max_grad_norm, ent_coef=ent_coef,
+                        gamma=gamma, gae_lambda=gae_lambda, clip=clip, max_grad_norm=max_grad_norm, grad_clip=grad_clip,
+                        ent_coef=ent_coef,
                         value_coef=value_coef, norm_adv=norm_adv, clip_value=clip_value, target_kl=target_kl,
                         beta_offset=beta_offset, beta_param=beta_param, init_heads=init_heads,
                         distill_steps=distill_steps, init_std=tuple(float_list(init_std, "--init-std")),

@@ -81,7 +81,7 @@ from pipeline.training.memory import check_env_memory
 from pipeline.training.ppo_config import PPOConfig, PPOControl
 from pipeline.training.ppo_envs import TrainingEnvs
 from pipeline.training.ppo_loss import gae, ppo_loss
-from pipeline.training.ppo_policy import ActorCritic, distill_heads, load_init, param_groups
+from pipeline.training.ppo_policy import ActorCritic, clip_gradients, distill_heads, load_init, param_groups
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.choices import HeadInit
 from pipeline.util.errors import InputError
@@ -154,7 +154,6 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     distill = distill_heads(model, bank, layout, cfg, device) if cfg.init_heads is HeadInit.DISTILL else None
     policy = ActorCritic(model, layout, cfg.critic, cfg.token_buckets).to(device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
-    params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.Adam(param_groups(policy, cfg), eps=1e-5)
     env = TrainingEnvs(bank, envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
     iteration, env_steps = 0, 0
@@ -263,7 +262,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                         raise InputError(f"{out}: iteration {iteration}: non-finite {name} loss; {_last_good(out)}")
                 opt.zero_grad(set_to_none=True)
                 loss.total.backward()
-                nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+                clip_gradients(policy, cfg.max_grad_norm, cfg.grad_clip)
                 opt.step()
                 updates += 1
                 for column, term in STATS.items():

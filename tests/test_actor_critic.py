@@ -48,3 +48,36 @@ def test_token_buckets_change_nothing_but_the_padding(preset, critic, monkeypatc
     for out, grad in zip(outs[1:], grads[1:], strict=True):
         assert torch.allclose(out, outs[0], atol=1e-5)
         assert torch.allclose(grad, grads[0], atol=1e-5, rtol=1e-4)
+
+
+def test_separate_gradient_clipping_keeps_a_large_value_gradient_from_shrinking_the_policys():
+    """Policy gradients of norm 0.3 and critic gradients of norm 40, max norm 0.5 (hand-computed):
+    `joint` scales both by 0.5 / hypot(0.3, 40); `separate` leaves the policy's alone and scales
+    the critic's to 0.5."""
+    torch.manual_seed(4)
+    model = EasyChauffeur("fast", "bicycle", head="policy", beta_param="il-mean")
+    policy = ActorCritic(model, LAYOUT, Critic.SMALL)
+    critic = {id(p) for p in ppo_policy.critic_parameters(policy)}
+    trained = [p for p in policy.parameters() if p.requires_grad]
+    rest = [p for p in trained if id(p) not in critic]
+    assert critic and rest and len(critic) + len(rest) == len(trained)
+
+    def set_grads():
+        for group, norm in ((rest, 0.3), ([p for p in trained if id(p) in critic], 40.0)):
+            n = sum(p.numel() for p in group)
+            for p in group:  # every entry equal: the group's norm is `norm`
+                p.grad = torch.full_like(p, norm / n**0.5)
+
+    def norm(group):
+        return float(torch.linalg.vector_norm(torch.cat([p.grad.flatten() for p in group])))
+
+    critic_group = [p for p in trained if id(p) in critic]
+    set_grads()
+    ppo_policy.clip_gradients(policy, 0.5, "joint")
+    scale = 0.5 / (0.3**2 + 40.0**2) ** 0.5
+    assert norm(rest) == pytest.approx(0.3 * scale, rel=1e-4)
+    assert norm(critic_group) == pytest.approx(40.0 * scale, rel=1e-4)
+    set_grads()
+    ppo_policy.clip_gradients(policy, 0.5, "separate")
+    assert norm(rest) == pytest.approx(0.3, rel=1e-4)
+    assert norm(critic_group) == pytest.approx(0.5, rel=1e-4)

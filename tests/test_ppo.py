@@ -91,7 +91,7 @@ def test_the_reward_form_sets_whether_failures_end_episodes():
     assert cfg.to_dict()["end_on_collision"] is False  # resolved before it is fingerprinted
 
 
-def test_the_cli_builds_the_reward_form_and_its_episode_ends(monkeypatch, tmp_path):
+def test_the_cli_builds_the_reward_form_its_episode_ends_and_the_clipping(monkeypatch, tmp_path):
     from pipeline import train_ppo as stage
 
     seen = []
@@ -101,7 +101,9 @@ def test_the_cli_builds_the_reward_form_and_its_episode_ends(monkeypatch, tmp_pa
     _ok([*base, "--reward", "authors"])
     _ok([*base, "--reward", "authors", "--end-on-collision"])
     _ok(base)
-    authors, authors_ends, bounded = seen
+    _ok([*base, "--grad-clip", "separate"])
+    authors, authors_ends, bounded, separate = seen
+    assert bounded.grad_clip == "joint" and separate.grad_clip == "separate"
     assert authors.reward.form == "authors" and not authors.end_on_collision and not authors.end_on_offroad
     assert authors_ends.end_on_collision and not authors_ends.end_on_offroad
     assert bounded.reward == RewardConfig() and bounded.end_on_collision and bounded.end_on_offroad

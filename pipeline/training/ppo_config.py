@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from model.presets import BETA_PARAMS, BetaParam, Preset
-from pipeline.util.choices import Critic, HeadInit
+from pipeline.util.choices import Critic, GradClip, HeadInit
 from pipeline.util.errors import InputError
 from sim.choices import Agents, Dynamics, IdmMode, Protocol, RewardForm
 from sim.reward import RewardConfig
@@ -54,6 +54,7 @@ class PPOConfig:
     gae_lambda: float = 0.9
     clip: float = 0.2
     max_grad_norm: float = 0.5
+    grad_clip: GradClip = GradClip.JOINT  # one norm over policy and critic, or each its own (issue 28)
     ent_coef: float = 0.01  # the paper's table: w_ent, w_value = 1, 0.01 (SPEC §5); w_ent = 1 drives the Beta
     value_coef: float = 0.5  # to uniform (docs/ppo.md). w_value only weighs a critic that shares the encoder
     norm_adv: bool = True  # advantages normalised per minibatch
@@ -87,7 +88,8 @@ class PPOConfig:
         for name, parse in (("dynamics", Dynamics.parse), ("train_agents", Agents.parse),
                             ("val_agents", Agents.parse), ("val_protocol", Protocol.parse)):  # fmt: skip
             object.__setattr__(self, name, parse(getattr(self, name)))
-        for name, kind in (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode), ("critic", Critic)):
+        for name, kind in (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode), ("critic", Critic),
+                           ("grad_clip", GradClip)):  # fmt: skip
             try:
                 object.__setattr__(self, name, kind(getattr(self, name)))
             except ValueError:

@@ -20,7 +20,7 @@ from model.network import EasyChauffeur, LateFusionEncoder, compact
 from model.presets import PRESETS, Preset
 from model.tokens import TokenLayout, observe
 from pipeline.training.ppo_config import PPOConfig
-from pipeline.util.choices import Critic
+from pipeline.util.choices import Critic, GradClip
 from pipeline.util.errors import InputError
 from sim.bank import ScenarioBank
 
@@ -125,13 +125,31 @@ class ActorCritic(nn.Module):
         return {} if self.critic_encoder is None else self.critic_encoder.state_dict()
 
 
+def critic_parameters(policy: ActorCritic) -> list[nn.Parameter]:
+    """The value's own parameters: its head, and its encoder when it has one."""
+    critic = list(policy.model.value_head.parameters())
+    if policy.critic_encoder is not None:
+        critic += list(policy.critic_encoder.parameters())
+    return critic
+
+
+def clip_gradients(policy: ActorCritic, max_norm: float, mode: GradClip) -> None:
+    """Clip the gradient norm of the trained parameters to max_norm: over all of them together
+    (`joint`), or over the critic's (`critic_parameters`) and the rest's each on its own (`separate`)."""
+    params = [p for p in policy.parameters() if p.requires_grad]
+    if GradClip(mode) is GradClip.JOINT:
+        nn.utils.clip_grad_norm_(params, max_norm)
+        return
+    critic = {id(p) for p in critic_parameters(policy)}
+    nn.utils.clip_grad_norm_([p for p in params if id(p) in critic], max_norm)
+    nn.utils.clip_grad_norm_([p for p in params if id(p) not in critic], max_norm)
+
+
 def param_groups(policy: ActorCritic, cfg: PPOConfig) -> list[dict]:
     """Adam groups: the policy's mean (encoder, IL head or policy head) at lr; the critic at
     value_lr; with il-mean the policy head, which then only sets the spread, at spread_lr."""
     model = policy.model
-    critic = list(model.value_head.parameters())
-    if policy.critic_encoder is not None:
-        critic += list(policy.critic_encoder.parameters())
+    critic = critic_parameters(policy)
     spread = list(model.policy_head.parameters()) if cfg.beta_param == "il-mean" else []
     taken = {id(p) for p in critic + spread}
     mean = [p for p in policy.parameters() if p.requires_grad and id(p) not in taken]

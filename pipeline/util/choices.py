@@ -38,6 +38,13 @@ class Critic(StrEnum):
     SMALL = "small"  # its own late-fusion encoder (the fast preset's), freshly initialised: ecd's default
 
 
+class GradClip(StrEnum):
+    """How PPO clips the gradient norm before each optimiser step (pipeline/training/ppo_policy.py)."""
+
+    JOINT = "joint"  # one norm over the policy's and the critic's parameters together (cleanrl, SB3)
+    SEPARATE = "separate"  # each at max_grad_norm on its own: a large value gradient does not shrink the policy's
+
+
 class LossUnits(StrEnum):
     NORMALIZED = "normalized"  # weights apply to actions / half their range (Waymax's normalize_actions)
     RAW = "raw"
