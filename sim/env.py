@@ -120,15 +120,16 @@ class Followers(_TensorTree):
     log_last: torch.Tensor  # (B, F) long: the last valid logged step
 
     @classmethod
-    def of(cls, idm_mask: torch.Tensor, log, log_last: torch.Tensor) -> Followers:
+    def of(cls, idm_mask: torch.Tensor, log) -> Followers:
         b, a = idm_mask.shape
         nf = max(int(idm_mask.sum(1).max()) if b else 0, 1)
         order = torch.argsort((~idm_mask).to(torch.int8), dim=1, stable=True)[:, :nf]  # (B, F)
         rows = torch.arange(b, device=idm_mask.device)[:, None]
+        valid = log.valid[rows, order]
         return cls(
             slot=torch.where(torch.gather(idm_mask, 1, order), order, a),
             log_xy=log.xyz[rows, order, :, :2].contiguous(), log_yaw=log.yaw[rows, order],
-            log_valid=log.valid[rows, order], log_last=torch.gather(log_last, 1, order),
+            log_valid=valid, log_last=last_valid_step(valid),
         )  # fmt: skip
 
     def gather(self, t: torch.Tensor) -> torch.Tensor:
@@ -170,7 +171,6 @@ class Simulator:
         t0 = cfg.first_step
         if cfg.agents == "reactive":
             self.paths = build_paths(log.xyz[..., :2], log.yaw, log.valid)
-            self.log_last = last_valid_step(log.valid)  # (B, A), for Waymax's path following
             self.idm_mask = control_set(
                 log.xyz[:, :, 0, :2], log.yaw[:, :, 0], self.length, self.width, log.valid[:, :, 0],
                 log.valid[:, :, t0], self.sdc_onehot, cfg.idm.control_set,
@@ -178,9 +178,8 @@ class Simulator:
         else:
             self.paths = None
             self.idm_mask = torch.zeros(b, a, dtype=torch.bool, device=device)
-        self.follow = None
-        if cfg.agents == "reactive" and cfg.idm.path_following is PathFollowing.TANGENT:
-            self.follow = Followers.of(self.idm_mask, log, self.log_last)
+        tangent = cfg.agents == "reactive" and cfg.idm.path_following is PathFollowing.TANGENT
+        self.follow = Followers.of(self.idm_mask, log) if tangent else None  # Waymax's path following
 
     # ------------------------------------------------------------------ helpers
 
