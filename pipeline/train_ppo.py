@@ -81,7 +81,14 @@ from pipeline.training.memory import check_env_memory
 from pipeline.training.ppo_config import PPOConfig, PPOControl
 from pipeline.training.ppo_envs import TrainingEnvs
 from pipeline.training.ppo_loss import gae, ppo_loss
-from pipeline.training.ppo_policy import ActorCritic, clip_gradients, distill_heads, load_init, param_groups
+from pipeline.training.ppo_policy import (
+    ActorCritic,
+    clip_gradients,
+    clip_groups,
+    distill_heads,
+    load_init,
+    param_groups,
+)
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.choices import HeadInit
 from pipeline.util.errors import InputError
@@ -155,6 +162,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     policy = ActorCritic(model, layout, cfg.critic, cfg.token_buckets).to(device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
     opt = torch.optim.Adam(param_groups(policy, cfg), eps=1e-5)
+    clipped = clip_groups(policy, cfg.grad_clip)  # each group's gradient norm clipped on its own
     env = TrainingEnvs(bank, envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
     iteration, env_steps = 0, 0
     if control.resume:
@@ -262,7 +270,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                         raise InputError(f"{out}: iteration {iteration}: non-finite {name} loss; {_last_good(out)}")
                 opt.zero_grad(set_to_none=True)
                 loss.total.backward()
-                clip_gradients(policy, cfg.max_grad_norm, cfg.grad_clip)
+                clip_gradients(clipped, cfg.max_grad_norm)
                 opt.step()
                 updates += 1
                 for column, term in STATS.items():

@@ -73,11 +73,11 @@ def test_separate_gradient_clipping_keeps_a_large_value_gradient_from_shrinking_
 
     critic_group = [p for p in trained if id(p) in critic]
     set_grads()
-    ppo_policy.clip_gradients(policy, 0.5, "joint")
+    ppo_policy.clip_gradients(ppo_policy.clip_groups(policy, "joint"), 0.5)
     scale = 0.5 / (0.3**2 + 40.0**2) ** 0.5
     assert norm(rest) == pytest.approx(0.3 * scale, rel=1e-4)
     assert norm(critic_group) == pytest.approx(40.0 * scale, rel=1e-4)
     set_grads()
-    ppo_policy.clip_gradients(policy, 0.5, "separate")
+    ppo_policy.clip_gradients(ppo_policy.clip_groups(policy, "separate"), 0.5)
     assert norm(rest) == pytest.approx(0.3, rel=1e-4)
     assert norm(critic_group) == pytest.approx(0.5, rel=1e-4)

@@ -79,33 +79,36 @@ class ActorCritic(nn.Module):
         on its own (model/network.py `compact`), so a sample with few tokens is not padded to the
         batch's largest: the same latents (up to summation order) for half the token slots or
         fewer."""
-        critic = self.critic_encoder
-        policy = None if isinstance(self.model.encoder, LateFusionEncoder) else self.model.encoder
-        latent = None if policy is not None else self.model.encoder(values, mask)
-        critic_latent = critic(values, mask) if isinstance(critic, LateFusionEncoder) else None
-        bucketed = [e for e in (policy, critic if critic_latent is None else None) if e is not None]
-        if not bucketed:
-            return latent, critic_latent
+        encoders = (self.model.encoder, self.critic_encoder)
+        latents: list[torch.Tensor | None] = [None, None]
+        in_runs = []  # the transformers' positions in `encoders`
+        for i, e in enumerate(encoders):
+            if isinstance(e, LateFusionEncoder):
+                latents[i] = e(values, mask)
+            elif e is not None:
+                in_runs.append(i)
+        if in_runs:
+            for i, latent in zip(in_runs, self._in_runs([encoders[i] for i in in_runs], values, mask), strict=True):
+                latents[i] = latent
+        return latents[0], latents[1]
+
+    def _in_runs(self, encoders: list[nn.Module], values: torch.Tensor, mask: torch.Tensor) -> list[torch.Tensor]:
+        """Each encoder's latents (B, H) of the batch taken in `token_buckets` runs of similar
+        token counts, each compacted on its own (`encode`)."""
         b = values.shape[0]
         runs = min(self.token_buckets, max(b // MIN_RUN, 1))
         if runs == 1:
             v, m = compact(values, mask, self.layout)
-            outs = [e(v, m) for e in bucketed]
-        else:
-            order = torch.argsort(mask.sum(dim=1), stable=True)  # (B,) fewest tokens first
-            parts: list[list[torch.Tensor]] = [[] for _ in bucketed]
-            for idx in order.chunk(runs):
-                v, m = compact(values[idx], mask[idx], self.layout)
-                for part, e in zip(parts, bucketed, strict=True):
-                    part.append(e(v, m))
-            back = torch.empty_like(order)
-            back[order] = torch.arange(b, device=order.device)  # the inverse permutation
-            outs = [torch.cat(part).index_select(0, back) for part in parts]
-        if policy is not None:
-            latent = outs.pop(0)
-        if outs:
-            critic_latent = outs.pop(0)
-        return latent, critic_latent
+            return [e(v, m) for e in encoders]
+        order = torch.argsort(mask.sum(dim=1), stable=True)  # (B,) fewest tokens first
+        parts: list[list[torch.Tensor]] = [[] for _ in encoders]
+        for idx in order.chunk(runs):
+            v, m = compact(values[idx], mask[idx], self.layout)
+            for part, e in zip(parts, encoders, strict=True):
+                part.append(e(v, m))
+        back = torch.empty_like(order)
+        back[order] = torch.arange(b, device=order.device)  # the inverse permutation
+        return [torch.cat(part).index_select(0, back) for part in parts]
 
     def forward(self, values, mask, unit=None):
         """(unit action (B, d), log-prob (B,), entropy (B,), value (B,)) of tokens (B, N, 7), (B, N)
@@ -133,16 +136,20 @@ def critic_parameters(policy: ActorCritic) -> list[nn.Parameter]:
     return critic
 
 
-def clip_gradients(policy: ActorCritic, max_norm: float, mode: GradClip) -> None:
-    """Clip the gradient norm of the trained parameters to max_norm: over all of them together
-    (`joint`), or over the critic's (`critic_parameters`) and the rest's each on its own (`separate`)."""
+def clip_groups(policy: ActorCritic, mode: GradClip) -> list[list[nn.Parameter]]:
+    """The trained parameters as the groups whose gradient norms are clipped each on its own: all
+    of them together (`joint`), or the critic's (`critic_parameters`) and the rest (`separate`)."""
     params = [p for p in policy.parameters() if p.requires_grad]
     if GradClip(mode) is GradClip.JOINT:
-        nn.utils.clip_grad_norm_(params, max_norm)
-        return
+        return [params]
     critic = {id(p) for p in critic_parameters(policy)}
-    nn.utils.clip_grad_norm_([p for p in params if id(p) in critic], max_norm)
-    nn.utils.clip_grad_norm_([p for p in params if id(p) not in critic], max_norm)
+    return [[p for p in params if id(p) in critic], [p for p in params if id(p) not in critic]]
+
+
+def clip_gradients(groups: list[list[nn.Parameter]], max_norm: float) -> None:
+    """Clip each group's gradient norm (`clip_groups`) to max_norm."""
+    for group in groups:
+        nn.utils.clip_grad_norm_(group, max_norm)
 
 
 def param_groups(policy: ActorCritic, cfg: PPOConfig) -> list[dict]:
