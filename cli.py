@@ -719,7 +719,12 @@ def train_ppo(
         bool, typer.Option(help="The first offroad or collision forfeits the progress.", rich_help_panel=Reward)
     ] = RewardConfig.progress_forfeit,
     anchor_coef: Annotated[
-        float, typer.Option(min=0.0, help="Weight of KL(policy || the IL start) in the loss (0: off).")
+        float | None,
+        typer.Option(
+            min=0.0,
+            help="Weight of KL(policy || the start) in the loss (0: off). Default: 1 where the start is the IL "
+            "policy (--beta-param il-mean, or --init-heads distill), else 0.",
+        ),
     ] = PPOConfig.anchor_coef,
     reward_scaling: Annotated[
         RewardScaling,

@@ -24,7 +24,7 @@ ppo() {  # ppo PRESET INIT CRITIC SEED
   local resume=; [ -f $out/config.json ] && resume=--resume  # a stopped run continues
   [ -f $out/summary.json ] || $ECD train ppo --init $R/$2/checkpoint --store $S --preset $1 --critic $3 \
       --seed $4 --num-envs 256 --rollout-steps 20 --total-steps 204800 --value-warmup 20 --val-every 10 \
-      --out $out --device cpu $resume
+      --anchor-coef 0 --out $out --device cpu $resume  # (the pilot predates the anchor default)
 }
 # PRESETS="fast" runs one preset; SEEDS="0" one seed
 for preset in ${PRESETS:-tiny fast}; do

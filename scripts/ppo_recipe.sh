@@ -5,7 +5,8 @@
 # both protocols, and under HEAVY Ego-Shifting (reactive), paired against the IL start.
 # Usage: bash scripts/ppo_recipe.sh PRESET [train|eval|report]...   e.g.  bash scripts/ppo_recipe.sh fast train
 #   SEEDS (default "0 1"), STEPS (default: fast 16 M, tiny 4 M), MAX_MINUTES per run and invocation (default 40),
-#   RECIPE: the options that differ from ecd's defaults (docs/ppo-experiments.md says which and why).
+#   RECIPE: options on top of ecd's defaults. The runs of docs/ppo-experiments.md passed "--anchor-coef 1", the
+#   default since (the same configuration, the same fingerprint).
 set -euo pipefail
 source "$(dirname "$0")/runs.sh"
 ECD=${ECD:-.venv/bin/ecd}

@@ -16,14 +16,15 @@ MAX_MINUTES=${MAX_MINUTES:-40}
 STEPS=${*:-train eval shift report}
 mkdir -p $P
 # PPO-bicycle on K = 400 training scenarios (runs/bench/subset-400.json: `ecd sample --k 400 --seed 0`, as in the
-# IL fraction study) from the IL-bicycle checkpoint, ecd's defaults (docs/ppo.md), 2 M env-steps
+# IL fraction study) from the IL-bicycle checkpoint, ecd's defaults of then (docs/ppo.md), 2 M env-steps: no anchor
+# (--anchor-coef 0; the default is 1 since issue 28), so that the rows of docs/results.md re-derive
 train() {  # train OUT SEED [extra train options...]
   local out=$1 seed=$2; shift 2
   finished $P/$out && return 0
   local resume; resume=$(resume_flag $P/$out)  # (none saved yet: starts over)
   $ECD train ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$out \
       --seed $seed --total-steps 2000000 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu \
-      ${STOP:+--stop-after-iterations $STOP} $resume "$@"
+      ${STOP:+--stop-after-iterations $STOP} --anchor-coef 0 $resume "$@"
 }
 ev() {  # ev OUT [eval options...]: one evaluation under both protocols
   local out=$1; shift
@@ -72,7 +73,7 @@ why)  # why PPO does not beat IL here (docs/results.md): the deterministic polic
     resume=$(resume_flag $P/$pilot)  # (none saved yet: starts over)
     # shellcheck disable=SC2086
     $ECD train ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$pilot \
-        --seed 0 --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts
+        --seed 0 --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu --anchor-coef 0 $resume $opts
   done <<'LIST'
 w-prog50 --progress-weight 50
 w-prog100 --progress-weight 100
@@ -91,7 +92,7 @@ ablation)  # each option the paper leaves open, one at a time against ecd's defa
     resume=$(resume_flag $P/$ab)  # (none saved yet: starts over)
     # shellcheck disable=SC2086
     $ECD train ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$ab \
-        --total-steps 307200 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume $opts
+        --total-steps 307200 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu --anchor-coef 0 $resume $opts
   done <<'LIST'
 paper --beta-param alpha-beta --critic shared --lr 3e-4 --value-lr 3e-4 --ent-coef 1 --value-coef 0.01 --value-warmup 0
 ent1 --ent-coef 1

@@ -37,7 +37,8 @@ ppo)  # PPO-bicycle from IL-bicycle on each subset, ecd's defaults, the same bud
     finished $out && continue
     resume=$(resume_flag $out)  # (none saved yet: starts over)
     $ECD train ppo --store $S --subset $P/$m-$k-s$s.json --init $R/il-bicycle/checkpoint --out $out \
-        --seed $s --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu $resume
+        --seed $s --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu \
+        --anchor-coef 0 $resume  # the rows of docs/results.md predate the anchor default (issue 28)
   done; done; done ;;
 il)  # the cheaper question: IL-bicycle trained on each subset alone, the IL issue's recipe (tiny, batch 128,
   # lr 5e-4 cosine) at IL_STEPS optimiser steps (default 2,500, the fractions study's short budget; 10,000 is

@@ -91,6 +91,17 @@ def test_the_reward_form_sets_whether_failures_end_episodes():
     assert cfg.to_dict()["end_on_collision"] is False  # resolved before it is fingerprinted
 
 
+def test_the_anchor_defaults_to_one_where_the_start_is_the_il_policy():
+    """The pull towards the start is on by default (issue 28's E4) only where the start is the IL
+    policy: il-mean, or heads distilled from the IL head; fresh alpha-beta heads start untrained."""
+    assert PPOConfig().anchor_coef == 1.0 and PPOConfig().to_dict()["anchor_coef"] == 1.0
+    assert PPOConfig(init_heads="distill", beta_param="mean-concentration").anchor_coef == 1.0
+    assert PPOConfig(beta_param="alpha-beta").anchor_coef == 0.0
+    assert PPOConfig(beta_param="alpha-beta", anchor_coef=0.5).anchor_coef == 0.5
+    assert PPOConfig(anchor_coef=0.0).anchor_coef == 0.0
+    assert PPOConfig(anchor_coef=1.0).to_dict() == PPOConfig().to_dict()  # explicit or default: one fingerprint
+
+
 def test_the_cli_builds_the_reward_form_its_episode_ends_and_the_clipping(monkeypatch, tmp_path):
     from pipeline import train_ppo as stage
 
@@ -103,7 +114,10 @@ def test_the_cli_builds_the_reward_form_its_episode_ends_and_the_clipping(monkey
     _ok(base)
     _ok([*base, "--grad-clip", "separate", "--val-split", "train", "--val-subset", str(tmp_path / "held.json")])
     _ok([*base, "--reward", "carl", "--wrongway-factor", "0.25"])
-    authors, authors_ends, bounded, separate, carl = seen
+    _ok([*base, "--beta-param", "alpha-beta"])
+    _ok([*base, "--beta-param", "alpha-beta", "--anchor-coef", "0.5"])
+    authors, authors_ends, bounded, separate, carl, fresh, fresh_anchored = seen
+    assert bounded.anchor_coef == 1.0 and fresh.anchor_coef == 0.0 and fresh_anchored.anchor_coef == 0.5
     assert carl.reward.form == "carl" and carl.reward.wrongway_factor == 0.25 and carl.end_on_collision
     assert bounded.val_subset is None and separate.val_subset == str(tmp_path / "held.json")
     assert bounded.grad_clip == "joint" and separate.grad_clip == "separate"

@@ -85,7 +85,9 @@ class PPOConfig:
     val_protocol: Protocol = Protocol.FULL_EPISODE
     checkpoint_every: int = 10  # iterations between checkpoints (and always at the end)
     reward_scaling: RewardScaling = RewardScaling.NONE  # return-std: rewards / running std of the return (issue 28)
-    anchor_coef: float = 0.0  # weight of KL(π ‖ π_start) on the update's states: a pull towards the IL start (0: off)
+    anchor_coef: float | None = None  # weight of KL(π ‖ π_start) on the update's states, a pull towards the start
+    # (0: off). None: 1 where the start is the IL policy (il-mean, or heads distilled from it), 0 for fresh heads of
+    # another parametrisation, whose start is untrained (issue 28, docs/ppo-experiments.md "E4")
 
     def __post_init__(self) -> None:
         for name, parse in (("dynamics", Dynamics.parse), ("train_agents", Agents.parse),
@@ -103,6 +105,9 @@ class PPOConfig:
         for name in ("end_on_collision", "end_on_offroad"):  # authors: every episode to its end, as Waymax's
             if getattr(self, name) is None:
                 object.__setattr__(self, name, ends_at_failure(self.reward.form))
+        if self.anchor_coef is None:
+            starts_at_il = self.beta_param == "il-mean" or self.init_heads is not HeadInit.FRESH
+            object.__setattr__(self, "anchor_coef", 1.0 if starts_at_il else 0.0)
         if self.preset not in PRESETS:
             raise InputError(f"unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
         if self.dynamics is not Dynamics.BICYCLE:
