@@ -50,6 +50,7 @@ from pipeline.util.defaults import (
     DEFAULT_STORE,
     DEFAULT_SWEEP_XY,
     DEFAULT_SWEEP_YAW,
+    SYNTH_MAX_RUNS,
 )  # fmt: skip
 from pipeline.util.device import Device, resolve_device
 from pipeline.util.lock import release_all
@@ -242,13 +243,27 @@ def synth_command(
         "grid,roundabout,rural,highway,tjunction"
     ),
     seed: Annotated[int, typer.Option(help="Seed: the same seed gives byte-identical files.")] = DEFAULT_SEED,
+    mix: Annotated[
+        str,
+        typer.Option(
+            help="The training split's mix: uniform, long-tail, balanced, or a spec of FAMILY=weight and "
+            "intention.CLASS<=share / manoeuvre.CLASS<=share items (docs/synth.md)."
+        ),
+    ] = "uniform",
+    val_mix: Annotated[str | None, typer.Option(help="The validation split's mix (default: --mix).")] = None,
+    max_runs: Annotated[
+        int, typer.Option(min=1, help="Simulation runs per split at most (a mix's caps need more).")
+    ] = SYNTH_MAX_RUNS,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes (output is identical for any count).")] = 2,
 ) -> None:
     """Generate WOMD-format scenarios from SUMO traffic on generated road networks."""
     from pipeline import synthesize
+    from pipeline.synth.mix import parse_mix
     from pipeline.synth.run import SynthConfig
 
-    cfg = SynthConfig(out=out, train=train, val=val, families=tuple(split_list(families)), seed=seed)
+    train_mix, valid_mix = parse_mix(mix).spec(), parse_mix(mix if val_mix is None else val_mix).spec()
+    cfg = SynthConfig(out=out, train=train, val=val, families=tuple(split_list(families)), seed=seed,
+                      max_runs=max_runs, mix=train_mix, val_mix=valid_mix)  # fmt: skip
     with _Bars() as bars:
         typer.echo(synthesize.run(synthesize.SynthStageConfig(cfg, workers), bars))
 

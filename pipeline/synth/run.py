@@ -1,8 +1,9 @@
 """`ecd synth`: simulation runs -> scenarios -> `DIR/{train,val}.tfrecord` + `DIR/summary.json`.
 
-Run r of a split uses family `families[r % len(families)]` and a network seed derived from
-(seed, split, r), so train and val never share a map. Runs are processed in order and the
-first N scenarios (in run order) are kept, so the output does not depend on `workers`.
+Run r of a split uses the family the split's mix schedules for it (`families[r % len(families)]`
+without a mix: pipeline/synth/mix.py) and a network seed derived from (seed, split, r), so train
+and val never share a map. Runs are processed in order and the first N scenarios (in run order)
+that fit under the mix's class caps are kept, so the output does not depend on `workers`.
 """
 
 from __future__ import annotations
@@ -20,12 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.synth.demand import build_demand
+from pipeline.synth.mix import Mix, admit, family_schedule, parse_mix
 from pipeline.synth.networks import FAMILIES, build_network
 from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
 from pipeline.synth.scenarios import MANOEUVRES, WindowConfig, cut_scenarios
 from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, simulate
 from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.defaults import SYNTH_MAX_RUNS
 from pipeline.util.errors import InputError
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.workers import worker_context, worker_init
@@ -52,7 +55,16 @@ class SynthConfig:
     windows: WindowConfig = field(default_factory=lambda: WindowConfig(windows_per_run=16))
     lane_change_duration_s: float = 3.0
     max_windows_per_run: int = 16  # a run cuts ceil(N / families / sdcs_per_window) windows, at most this many
-    max_runs: int = 400  # per split
+    max_runs: int = SYNTH_MAX_RUNS  # per split
+    mix: str = ""  # the training split's mix spec (pipeline/synth/mix.py; "": uniform, as before mixes)
+    val_mix: str = ""  # the validation split's
+
+    def mix_of(self, split: str) -> Mix:
+        return parse_mix(self.val_mix if split == "val" else self.mix)
+
+    def schedule(self, split: str) -> list[str]:
+        """The family of every run of a split (max_runs of them)."""
+        return family_schedule(self.mix_of(split).families(self.families), self.max_runs)
 
     def validate(self) -> None:
         unknown = [f for f in self.families if f not in FAMILIES]
@@ -62,10 +74,15 @@ class SynthConfig:
             raise InputError("--families must name at least one family")
         if self.train <= 0 or self.val <= 0:
             raise InputError(f"--train and --val must be positive, got {self.train} and {self.val}")
+        for split in SPLIT_CODES:
+            self.mix_of(split).families(self.families)  # a mix that leaves no family: one line
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["out"] = str(self.out)
+        for key in ("mix", "val_mix"):  # uniform: the record of data made before mixes existed, unchanged
+            if not d[key]:
+                del d[key]
         return d
 
     def split_windows(self, count: int) -> WindowConfig:
@@ -101,10 +118,11 @@ class RunOutput:
     params: dict
     records_path: Path  # this run's scenarios as TFRecords (written by the worker: no bulk IPC)
     record_bytes: list[int]  # framed size of each record in records_path, in order
-    labels: list[dict]
+    labels: list[dict]  # of each record
     dropped_overlap: int
     dropped_offroad: int
     windows_without_sdc: int
+    capped: int = 0  # records the split's mix left out (over a class cap); set when the split is collected
 
 
 def network_seed(seed: int, split: str, run: int) -> int:
@@ -146,10 +164,10 @@ def simulate_run(job: RunJob) -> RunOutput:
 
 def _jobs(split: str, count: int, cfg: SynthConfig, start: int, n: int) -> list[RunJob]:
     """Runs start..start+n-1 of a split (at most max_runs in all)."""
-    windows = cfg.split_windows(count)
+    windows, families = cfg.split_windows(count), cfg.schedule(split)
     return [
-        RunJob(split, r, cfg.families[r % len(cfg.families)], network_seed(cfg.seed, split, r), windows,
-               cfg.lane_change_duration_s, cfg.out / ".runs")
+        RunJob(split, r, families[r], network_seed(cfg.seed, split, r), windows, cfg.lane_change_duration_s,
+               cfg.out / ".runs")
         for r in range(start, min(start + n, cfg.max_runs))
     ]  # fmt: skip
 
@@ -162,31 +180,40 @@ def _first_wave(split: str, count: int, cfg: SynthConfig, workers: int) -> list[
     )
 
 
-def _collect(split: str, count: int, cfg: SynthConfig, pool, progress, first: tuple[list[RunJob], Iterator]) -> list:
-    """RunOutputs of `split` in run order until `count` scenarios exist; extra scenarios are cut.
+def _collect(
+    split: str, count: int, cfg: SynthConfig, pool, progress, first: tuple[list[RunJob], Iterator]
+) -> list[tuple[RunOutput, list[int]]]:
+    """(RunOutput, indices of its kept records) of `split` in run order until `count` scenarios
+    are kept; scenarios over the mix's class caps and beyond `count` are left out.
 
     `first` is the already submitted first wave (its jobs and results iterator); later waves
-    (needed only after drops) submit one run per worker.
+    (needed only after drops or caps) submit one run per worker.
     """
     workers = max(1, getattr(pool, "_max_workers", 1))
-    outputs: list[RunOutput] = []
+    limits, taken = cfg.mix_of(split).limits(count), {}
+    outputs: list[tuple[RunOutput, list[int]]] = []
     have = 0
     jobs, results = first
     while True:
         for out in results:  # in run order, whatever order the workers finish in
             if have >= count:
                 break
-            keep = min(len(out.record_bytes), count - have)
-            out.record_bytes, out.labels = out.record_bytes[:keep], out.labels[:keep]
-            outputs.append(out)
-            have += keep
+            admitted = admit(out.labels, limits, taken)
+            out.capped = len(out.labels) - len(admitted)
+            kept = admitted[: count - have]
+            outputs.append((out, kept))
+            have += len(kept)
             if progress:
                 progress(split, have, count)
         if have >= count:
             return outputs
         run = jobs[-1].run + 1 if jobs else 0
         if run >= cfg.max_runs:
-            raise InputError(f"split {split}: only {have} of {count} scenarios after {run} simulation runs")
+            capped = f" (the mix's caps left out {sum(o.capped for o, _ in outputs)})" if limits else ""
+            raise InputError(
+                f"split {split}: only {have} of {count} scenarios after {run} simulation runs{capped}; "
+                "raise --max-runs or lower the count"
+            )
         jobs = _jobs(split, count, cfg, run, workers)
         results = pool.map(simulate_run, jobs) if pool else map(simulate_run, jobs)
 
@@ -241,13 +268,13 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
         if pool:
             pool.shutdown(cancel_futures=True)
     summary: dict = {"fingerprint": key, "config": cfg.to_dict(), "code_version": code_version(), "splits": {}}
-    for split, outs in outputs.items():
+    for split, kept_runs in outputs.items():
         path = cfg.out / f"{split}.tfrecord"
         with atomic_path(path) as tmp, open(tmp, "wb") as f:
-            for out in outs:  # the kept records of each run, framed bytes copied as they are
-                with open(out.records_path, "rb") as src:
-                    f.write(src.read(sum(out.record_bytes)))
-        labels = [lab for out in outs for lab in out.labels]
+            for out, kept in kept_runs:  # the kept records of each run, framed bytes copied as they are
+                f.write(_records(out, kept))
+        outs = [out for out, _ in kept_runs]
+        labels = [out.labels[i] for out, kept in kept_runs for i in kept]
         dropped = sum(o.dropped_overlap + o.dropped_offroad for o in outs)
         summary["splits"][split] = {
             "file": path.name,
@@ -263,9 +290,18 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
             "networks": [{"run": o.run, "family": o.family, "net_seed": o.net_seed, "params": o.params} for o in outs],
             "scenarios_list": labels,
         }
+        if not cfg.mix_of(split).is_uniform:  # (uniform: the summary of data made before mixes, unchanged)
+            summary["splits"][split] |= {"mix": cfg.mix_of(split).spec(), "capped": sum(o.capped for o in outs)}
     write_json_atomic(summary_path, summary)
     shutil.rmtree(cfg.out / ".runs", ignore_errors=True)
     return summary
+
+
+def _records(out: RunOutput, kept: list[int]) -> bytes:
+    """The framed bytes of a run's records at indices `kept` (in order)."""
+    data = out.records_path.read_bytes()
+    starts = np.concatenate([[0], np.cumsum(out.record_bytes)])
+    return b"".join(data[starts[i] : starts[i + 1]] for i in kept)
 
 
 def summary_table(summary: dict) -> str:
@@ -275,9 +311,11 @@ def summary_table(summary: dict) -> str:
         fam = ", ".join(f"{k} {v}" for k, v in s["per_family"].items())
         man = ", ".join(f"{k} {v}" for k, v in s["manoeuvres"].items() if v)
         intent = ", ".join(f"{k} {v}" for k, v in s.get("intentions", {}).items() if v)
+        mix = f"; mix {s['mix']} (left out {s['capped']} over its caps)" if s.get("mix") else ""
         lines.append(
             f"{split}: {s['scenarios']} scenarios from {s['runs']} networks ({fam}); dropped {s['dropped_overlap']} "
             f"overlap + {s['dropped_offroad']} offroad (drop rate {100 * s['drop_rate']:.1f} %); manoeuvres: {man}"
             + (f"; intention classes: {intent}" if intent else "")
+            + mix
         )
     return "\n".join(lines)
