@@ -25,7 +25,6 @@ scenario named.
 from __future__ import annotations
 
 import hashlib
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,10 +45,9 @@ from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.scenario_ids import family_of
 from sim.intention import INTENTIONS, sdc_intention
 from sim.scenario import CURRENT_STEP
-
-_FAMILY = re.compile(r"^synth-(?:train|val|test)-([a-z]+)-")
 
 
 @dataclass(frozen=True)
@@ -68,12 +66,6 @@ class EmbedConfig:
     def out_dir(self) -> Path:
         """Where this process writes: out, or out/shard-IIIII-of-NNNNN/ for one shard of several."""
         return self.shard.out_dir(self.out)
-
-
-def family_of(scenario_id: str) -> str | None:
-    """The network family of a synthetic scenario id (synth-train-grid-...); None for other ids."""
-    m = _FAMILY.match(scenario_id)
-    return m.group(1) if m else None
 
 
 def checkpoint_sha256(path: Path) -> str:

@@ -26,8 +26,9 @@ Two more paired tables (`--mode`, pipeline/episodes/paired.py), under the same c
 checks: `robustness`, each planner's loss of the primary metric from an unshifted to a shifted run
 (the arguments RUN or RUN#PLANNER in (unshifted, shifted) pairs, the first pair the baseline), and
 `sne-vs-random`, SNE-sampled against random subsets paired per (K, agents, seed) and over seeds (the
-one argument a directory of eval-{trainer}-{sne,random}-{K}-s{seed}-{agents} runs). `--out F` writes
-F.md, and F.csv where the table has rows.
+one argument a directory of eval-{trainer}-{sne,random}-{K}-s{seed}-{agents} runs), followed by the
+same per intention class and network family with the class mean. `--out F` writes F.md, and F.csv
+where the table has rows (sne-vs-random: F-by-class.csv too).
 """
 
 from __future__ import annotations
@@ -46,6 +47,8 @@ import pyarrow.parquet as pq
 from pipeline.episodes.paired import (
     PlannerEpisodes,
     SubsetKey,
+    class_markdown,
+    class_rows,
     one_protocol,
     planner_episodes,
     robustness_markdown,
@@ -352,8 +355,9 @@ def find_subset_runs(directory: Path, trainer: Trainer) -> dict[SubsetKey, dict[
     return dict(found)
 
 
-def subset_report(runs: Sequence[Path], trainer: Trainer) -> tuple[str, list[dict]]:
-    """The SNE-against-random table (markdown) and its rows of `trainer`'s runs in the one directory `runs`."""
+def subset_report(runs: Sequence[Path], trainer: Trainer) -> tuple[str, list[dict], list[dict]]:
+    """The SNE-against-random tables (markdown: overall, then by class) and the rows of each, of `trainer`'s
+    runs in the one directory `runs`."""
     if len(runs) != 1:
         raise InputError(f"--mode sne-vs-random takes one directory of runs, got {len(runs)}")
     found = find_subset_runs(runs[0], trainer)
@@ -363,8 +367,11 @@ def subset_report(runs: Sequence[Path], trainer: Trainer) -> tuple[str, list[dic
         for key, methods in found.items()
     }
     protocol = one_protocol([run for methods in episodes.values() for run in methods.values()])
-    rows = subset_rows(episodes)
-    return subset_markdown(str(trainer), protocol, rows), rows
+    rows, by_class = subset_rows(episodes), class_rows(episodes)
+    text = subset_markdown(str(trainer), protocol, rows)
+    if by_class:
+        text += "\n" + class_markdown(str(trainer), by_class)
+    return text, rows, by_class
 
 
 def _compare_report(runs: Sequence[Path], baseline: str | None) -> tuple[str, list[dict]]:
@@ -386,12 +393,19 @@ def run(cfg: ReportConfig) -> str:
     """The table of cfg.mode (markdown), written to cfg.out too when given."""
     if cfg.mode is not ReportMode.COMPARE and cfg.baseline is not None:
         raise InputError(f"--baseline applies to --mode compare; under {cfg.mode} the first run (pair) is the baseline")
+    by_class: list[dict] = []
     if cfg.mode is ReportMode.ROBUSTNESS:
         text, rows = robustness_report(cfg.runs)
     elif cfg.mode is ReportMode.SNE_VS_RANDOM:
-        text, rows = subset_report(cfg.runs, cfg.trainer)
+        text, rows, by_class = subset_report(cfg.runs, cfg.trainer)
     else:
         text, rows = _compare_report(cfg.runs, cfg.baseline)
     if cfg.out is not None:
-        text += "wrote " + " and ".join(str(p) for p in write_tables(cfg.out, text, rows)) + "\n"
+        written = write_tables(cfg.out, text, rows)
+        if by_class:  # OUT-by-class.csv beside OUT.csv (another row layout)
+            csv = Path(cfg.out).with_name(Path(cfg.out).name + "-by-class.csv")
+            with atomic_path(csv) as tmp:
+                pacsv.write_csv(pa.Table.from_pylist(by_class), tmp)
+            written.append(csv)
+        text += "wrote " + " and ".join(str(p) for p in written) + "\n"
     return text.rstrip("\n")

@@ -18,10 +18,10 @@ from cli import app
 from model.checkpoint import load_model
 from model.network import compact
 from model.tokens import observe
-from pipeline.embed import family_of
 from pipeline.sample import SneSettings, nearest_unique, sne_sample, tsne_map
 from pipeline.store.embeddings import read_embeddings
 from pipeline.store.loader import ScenarioStore
+from pipeline.util.scenario_ids import family_of
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.intention import INTENTIONS

@@ -202,7 +202,7 @@ def test_sne_vs_random_pairs_each_seed_and_the_mean_over_seeds(subset_dir, tmp_p
     assert res.exit_code == 0, res.output
     lines = res.output.splitlines()
     assert lines[0].startswith("PPO on SNE-sampled against random subsets: AR[95:75] [%]")
-    body = [line for line in lines if line.startswith("| 100 |")]
+    body = [line for line in lines[: lines.index("", 2)] if line.startswith("| 100 |")]  # the first table
     assert len(body) == 3 and not any(line.startswith("| 400 |") for line in lines)  # K = 400 has no random run
     for seed, line in enumerate(body[:2]):
         sne, rnd = SUBSETS[("sne", seed)], SUBSETS[("random", seed)]
@@ -218,6 +218,62 @@ def test_sne_vs_random_pairs_each_seed_and_the_mean_over_seeds(subset_dir, tmp_p
     assert [(r["seed"], r["seeds"]) for r in rows] == [("0", "1"), ("1", "1"), ("", "2")]
     assert float(rows[2]["diff"]) == pytest.approx(d[0]) and float(rows[2]["diff_high"]) == pytest.approx(d[2])
     assert out.with_suffix(".md").read_text() == "\n".join(lines[:-1]) + "\n"
+
+
+CLASSES = {  # validation scenario -> (intention, family); AR per (method, seed) below
+    "synth-val-grid-0000-00-0": ("straight", "grid"), "synth-val-grid-0000-01-0": ("straight", "grid"),
+    "synth-val-grid-0000-02-0": ("turning_left", "grid"), "synth-val-highway-0001-00-0": ("straight", "highway"),
+    "synth-val-highway-0001-01-0": ("turning_left", "highway"),
+    "synth-val-highway-0001-02-0": ("turning_left", "highway"),
+    "synth-val-roundabout-0002-00-0": ("u_turn_left", "roundabout"),
+}  # fmt: skip
+CLASS_AR = {
+    ("sne", 0): [1.0, 0.6, 0.8, 1.0, 0.4, 1.0, 0.2], ("random", 0): [1.0, 0.8, 0.2, 1.0, 0.0, 0.6, 0.6],
+    ("sne", 1): [0.8, 1.0, 1.0, 0.6, 0.6, 0.8, 0.4], ("random", 1): [1.0, 0.8, 0.4, 0.4, 0.2, 0.8, 0.0],
+}  # fmt: skip
+
+
+def test_sne_vs_random_by_class_pairs_within_each_class_and_averages_over_classes(tmp_path):
+    runs = tmp_path / "sne"
+    ids = list(CLASSES)
+    for (method, seed), values in CLASS_AR.items():
+        rows = [_episode(sid, f"ppo-bicycle:{method}", v, NO_SHIFT, "full-episode") | {"intention": CLASSES[sid][0]}
+                for sid, v in zip(ids, values, strict=True)]  # fmt: skip
+        _write_run(runs / f"eval-ppo-{method}-100-s{seed}-reactive", rows)
+    out = tmp_path / "rep"
+    res = runner.invoke(app, ["report", "--mode", "sne-vs-random", str(runs), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    # by hand: the per-scenario mean over the two seeds, then the paired difference within each class
+    mean = {
+        m: [100 * (CLASS_AR[(m, 0)][i] + CLASS_AR[(m, 1)][i]) / 2 for i in range(len(ids))] for m in ("sne", "random")
+    }
+    diff = [a - b for a, b in zip(mean["sne"], mean["random"], strict=True)]
+    rows = list(csv.DictReader((tmp_path / "rep-by-class.csv").open()))
+    got = {(r["by"], r["class"]): r for r in rows}
+    for by, pos in (("intention", 0), ("family", 1)):
+        classes = sorted({c[pos] for c in CLASSES.values()})
+        usable = []
+        for c in classes:
+            inside = [i for i, sid in enumerate(ids) if CLASSES[sid][pos] == c]
+            row = got[(by, c)]
+            assert int(row["scenarios"]) == len(inside)
+            assert float(row["sne"]) == pytest.approx(_mean([mean["sne"][i] for i in inside]))
+            assert float(row["diff"]) == pytest.approx(_mean([diff[i] for i in inside]))
+            if len(inside) >= 2:
+                d = _normal_interval([diff[i] for i in inside])
+                assert float(row["diff_high"]) == pytest.approx(d[2])
+                usable.append([diff[i] for i in inside])
+        # the class mean: the mean of the usable classes' mean differences, se = sqrt(sum s_c^2 / n_c) / C
+        centre = _mean([_mean(v) for v in usable])
+        var = sum(sum((x - _mean(v)) ** 2 for x in v) / (len(v) - 1) / len(v) for v in usable)
+        half = Z * math.sqrt(var) / len(usable)
+        row = got[(by, "class mean")]
+        assert float(row["diff"]) == pytest.approx(centre) and float(row["diff_low"]) == pytest.approx(centre - half)
+        sne_by_class = [[mean["sne"][i] for i, sid in enumerate(ids) if CLASSES[sid][pos] == c] for c in classes]
+        assert float(row["sne"]) == pytest.approx(_mean([_mean(v) for v in sne_by_class if len(v) >= 2]))
+    assert len(rows) == 3 + 1 + 3 + 1  # straight, turning_left, u_turn_left; grid, highway, roundabout; two means
+    # the single u-turn (and the single roundabout) scenario is left out of its grouping's class mean
+    assert "| 100 | reactive | 2 | family | class mean | 6 |" in res.output
 
 
 def test_sne_vs_random_of_a_trainer_without_complete_pairs_writes_an_empty_table(subset_dir, tmp_path):

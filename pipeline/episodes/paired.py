@@ -11,7 +11,11 @@
   scenarios both runs hold; then, per (K, agents) with two seeds or more, the mean over seeds: the
   per-scenario mean over seeds of each method, the difference of those, its interval over scenarios.
   Runs are found by folder name, eval-{trainer}-{sne,random}-{K}-s{seed}-{agents}
-  (scripts/sne_synthetic.sh).
+  (scripts/sne_synthetic.sh). By class (`class_rows`): per (K, agents), over all its seeds, the same
+  paired difference within each intention class and each network family (synthetic ids), and the
+  class mean, the unweighted mean over classes: Δ̄ = mean_c Δ_c with standard error
+  sqrt(Σ_c s_c² / n_c) / C (the classes' scenarios are disjoint; a class with fewer than 2
+  scenarios has no s_c and is left out of the class mean, its SNE and random columns too).
 
 Values are in percent, differences in percentage points, intervals 95 % (normal over scenarios for
 differences and losses, pipeline/util/stats.py). The functions here work on tables already read;
@@ -20,6 +24,7 @@ pipeline/report.py finds and reads the runs.
 
 from __future__ import annotations
 
+import math
 import re
 from collections import Counter, defaultdict
 from collections.abc import Sequence
@@ -31,7 +36,8 @@ import pyarrow.compute as pc
 
 from pipeline.episodes.tables import estimate, table_protocol
 from pipeline.util.errors import InputError
-from pipeline.util.stats import PairedDifference, paired_difference
+from pipeline.util.scenario_ids import family_of
+from pipeline.util.stats import Z95, PairedDifference, paired_difference
 from sim.choices import Protocol
 from sim.protocol import primary
 
@@ -40,6 +46,8 @@ SUBSET_RUN = re.compile(
     r"^eval-(?P<trainer>ppo|il)-(?P<method>sne|random)-(?P<k>\d+)-s(?P<seed>\d+)-(?P<agents>log|reactive)$"
 )
 METHODS = ("sne", "random")
+CLASS_MEAN = "class mean"
+GROUPINGS = ("intention", "family")  # what `class_rows` groups the validation scenarios by
 
 
 @dataclass(frozen=True)
@@ -281,4 +289,79 @@ def subset_markdown(trainer: str, protocol: Protocol, rows: list[dict]) -> str:
         lines.append(f"| {r['k']} | {r['agents']} | {seed} | {cells[0]} | {cells[1]} | {_signed(r, 'diff')} |")
     if not rows:
         lines += ["", "No (K, agents, seed) has both an SNE and a random run yet."]
+    return "\n".join(lines) + "\n"
+
+
+def _groups(run: PlannerEpisodes, ids: Sequence[str], by: str) -> list[str | None]:
+    """The class of each scenario of `ids` under grouping `by` (None: unknown, e.g. the family of a WOMD id)."""
+    if by == "family":
+        return [family_of(sid) for sid in ids]
+    require_columns(run.episodes, run.source, ("intention",))
+    label = dict(zip(run.episodes.column("scenario_id").to_pylist(), run.episodes.column("intention").to_pylist(),
+                     strict=True))  # fmt: skip
+    return [label[sid] for sid in ids]
+
+
+def class_mean_difference(diffs: np.ndarray, classes: Sequence[str], z: float = Z95) -> PairedDifference:
+    """The unweighted mean over classes of the per-class mean paired difference, with its interval
+    (module docstring); n is the number of classes that enter it."""
+    per_class = defaultdict(list)
+    for d, c in zip(diffs, classes, strict=True):
+        per_class[c].append(float(d))
+    usable = [np.array(v) for v in per_class.values() if len(v) >= 2]
+    if not usable:
+        return PairedDifference(math.nan, math.nan, math.nan, 0)
+    mean = float(np.mean([v.mean() for v in usable]))
+    half = z * math.sqrt(sum(v.var(ddof=1) / v.size for v in usable)) / len(usable)
+    return PairedDifference(mean, mean - half, mean + half, len(usable))
+
+
+def class_rows(runs: dict[SubsetKey, dict[str, PlannerEpisodes]]) -> list[dict]:
+    """Per (K, agents) with complete pairs, over all its seeds (the per-scenario mean where there are several):
+    one row per intention class and per family, then each grouping's class mean (module docstring)."""
+    complete = {key: methods for key, methods in sorted(runs.items()) if set(methods) == set(METHODS)}
+    by_setting = defaultdict(list)
+    for key, methods in complete.items():
+        by_setting[(key.k, key.agents)].append(methods)
+    rows = []
+    for (k, agents), pairs in sorted(by_setting.items()):
+        every = [run for pair in pairs for run in pair.values()]
+        ids = shared_scenarios(every)
+        sne, random = (100 * np.mean([primary_fractions(p[m], ids) for p in pairs], axis=0) for m in METHODS)
+        identity = {"k": k, "agents": agents, "seeds": len(pairs), "metric": primary(every[0].protocol).name}
+        for by in GROUPINGS:
+            labels = _groups(every[0], ids, by)
+            known = [c for c in labels if c is not None]
+            if not known:
+                continue
+            keep = np.array([c is not None for c in labels])
+            classes = sorted(set(known))
+            for c in classes:
+                inside = np.array([x == c for x in labels])
+                rows.append(identity | {"by": by, "class": c, "scenarios": int(inside.sum()),
+                                        "sne": float(sne[inside].mean()), "random": float(random[inside].mean())}
+                            | _interval_fields("diff", paired_difference(sne[inside], random[inside])))  # fmt: skip
+            usable = [np.array(labels) == c for c in classes if known.count(c) >= 2]  # the classes it averages
+            means = {m: float(np.mean([v[u].mean() for u in usable])) if usable else math.nan
+                     for m, v in zip(METHODS, (sne, random), strict=True)}  # fmt: skip
+            mean = class_mean_difference((sne - random)[keep], known)
+            rows.append(identity | {"by": by, "class": CLASS_MEAN, "scenarios": int(sum(u.sum() for u in usable))}
+                        | means | _interval_fields("diff", mean))  # fmt: skip
+    return rows
+
+
+def class_markdown(trainer: str, rows: list[dict]) -> str:
+    """The by-class table: a sentence, then one line per (K, agents, grouping, class)."""
+    if not rows:
+        return ""
+    metric = rows[0]["metric"]
+    lines = [f"{trainer.upper()} on SNE-sampled against random subsets, by intention class and network family: "
+             f"{metric} [%] (the mean over seeds per scenario), Δ = SNE − random paired within the class, 95 % "
+             f"intervals; `{CLASS_MEAN}` is the unweighted mean over the classes of 2 scenarios or more.", "",
+             "| K | agents | seeds | by | class | scenarios | SNE | random | Δ SNE − random |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        diff = _signed(r, "diff") if r["diff_low"] is not None and not math.isnan(r["diff_low"]) else "n/a"
+        lines.append(f"| {r['k']} | {r['agents']} | {r['seeds']} | {r['by']} | {r['class']} | {r['scenarios']} | "
+                     f"{r['sne']:.2f} | {r['random']:.2f} | {diff} |")  # fmt: skip
     return "\n".join(lines) + "\n"
