@@ -14,6 +14,12 @@ method with:
 - rarest: how many of the pool's rarest manoeuvre the subset holds, against the count proportional
   to its share.
 
+Then the rare classes (issue 29): every intention class and network family with at most --rare of
+the pool (default 10 %), how many scenarios of it each subset holds, with the count expected under
+random sampling (K · n_c / N, the hypergeometric mean) and the central 95 % range of that count
+under random sampling (hypergeometric quantiles, `hypergeom_range`) in the header: an SNE count outside the range is
+coverage that random sampling would rarely give.
+
 Reads the `ecd embed` output directly (docs/sampling.md): manifest.json lists the Parquet shards,
 whose columns are scenario_id, vector (fixed-size float32 list), family and intention.
 """
@@ -22,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 from collections import Counter
 from dataclasses import dataclass
@@ -74,10 +81,51 @@ def total_variation(labels: list, chosen: np.ndarray) -> float:
     return 50.0 * sum(abs(pool[v] / n - sub[v] / k) for v in pool)
 
 
+def hypergeom_range(pool: int, n: int, k: int, mass: float = 0.95) -> tuple[int, int]:
+    """The central `mass` range of the count of a class of n in a uniform sample of k of `pool`
+    (hypergeometric; the lowest and the highest count whose tail probabilities reach (1 - mass) / 2)."""
+    counts = np.arange(max(0, k - (pool - n)), min(n, k) + 1)
+    log_c = lambda a, b: math.lgamma(a + 1) - math.lgamma(b + 1) - math.lgamma(a - b + 1)  # noqa: E731
+    pmf = np.exp([log_c(n, c) + log_c(pool - n, k - c) - log_c(pool, k) for c in counts])
+    cdf, tail = np.cumsum(pmf), (1 - mass) / 2
+    return int(counts[np.searchsorted(cdf, tail)]), int(counts[np.searchsorted(cdf, 1 - tail)])
+
+
+def rare_classes(emb: Embeddings, share: float) -> list[tuple[str, str, int]]:
+    """(grouping, class, pool count) of every intention class and family with at most `share` of the pool."""
+    out = []
+    for by, labels in (("intention", emb.intention), ("family", emb.family)):
+        for label, n in sorted(Counter(v for v in labels if v is not None).items()):
+            if n <= share * len(labels):
+                out.append((by, label, n))
+    return out
+
+
+def rare_table(emb: Embeddings, found: list, share: float) -> str:
+    """Per subset manifest, its count of each rare class; the header gives the count under random sampling."""
+    rare = rare_classes(emb, share)
+    if not rare:
+        return f"No intention class or family has {100 * share:g} % of the pool or less."
+    ks = sorted({k for k, *_ in found})
+    head = ["K", "seed", "method"]
+    for by, label, n in rare:
+        ranges = "; ".join(f"K={k}: {k * n / len(emb.ids):.1f} {list(hypergeom_range(len(emb.ids), n, k))}" for k in ks)
+        head.append(f"{label} ({by}, {n} of {len(emb.ids)}; random: {ranges})")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    labels = {"intention": emb.intention, "family": emb.family}
+    row = {sid: i for i, sid in enumerate(emb.ids)}
+    for k, seed, _, path in found:
+        chosen = [row[i] for i in json.loads(path.read_text())["ids"]]
+        counts = [sum(labels[by][i] == label for i in chosen) for by, label, _ in rare]
+        lines.append(f"| {k} | {seed} | {path.name.split('-')[0]} | " + " | ".join(map(str, counts)) + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("embeddings", type=Path)
     ap.add_argument("runs", type=Path)
+    ap.add_argument("--rare", type=float, default=0.10, help="a class with at most this share of the pool is rare")
     args = ap.parse_args()
     emb = read_embeddings(args.embeddings)
     row = {sid: i for i, sid in enumerate(emb.ids)}
@@ -121,6 +169,8 @@ def main() -> None:
             f"| {k} | {seed} | {method} | {cells[0]} | {cells[1]} | {fam:.1f} | {man:.1f} | {n_rare} ({expected:.1f}) |"
         )
     print("\n".join(lines))
+    print()
+    print(rare_table(emb, found, args.rare))
 
 
 if __name__ == "__main__":
