@@ -5,7 +5,9 @@
 `sne` (SNE-Sampling, SPEC §6): from the encoder latents of `ecd embed`,
 1. a random pool φ of M scenarios (default min(N, 20,000)), drawn with the seed;
 2. t-SNE of the pool's latents to 2-D (openTSNE: FFT-accelerated gradients, PCA initialisation,
-   perplexity and iterations as options, all cores, seeded);
+   perplexity and iterations as options, all cores, seeded); a pool of more than `pca_above`
+   points (20,000: the default pool and smaller keep their maps) is first projected on its first
+   `pca_dims` (50) principal components, so that the neighbour search costs less (issue 29);
 3. k-means with K centres on the 2-D map (scikit-learn, seeded);
 4. for each centre the nearest real point, without duplicates: (centre, point) pairs are taken in
    increasing distance among each centre's nearest candidates, a centre whose candidates are all
@@ -61,6 +63,10 @@ class SneSettings:
     # costs ~20 s per map however few the points (BH: < 1 s for 200), and BH on several threads
     # would make the map depend on the thread count
     bh_below: int = 256
+    # pools of more points than pca_above are projected on their first pca_dims principal components before the
+    # neighbour search, which runs on one thread and took most of the time at 100 K points (docs/benchmarks.md)
+    pca_dims: int = 50
+    pca_above: int = DEFAULT_POOL
 
 
 @dataclass(frozen=True)
@@ -86,6 +92,17 @@ def random_subset(ids: list[str], k: int, seed: int) -> list[str]:
     return [ids[i] for i in chosen]
 
 
+def principal_components(x: np.ndarray, dims: int) -> np.ndarray:
+    """(M, dims) projection of (M, D) points on their first `dims` principal components (the
+    centred points times the covariance's leading eigenvectors, each signed so that its largest
+    entry is positive: the same in any process)."""
+    centred = x - x.mean(axis=0)
+    _, vectors = np.linalg.eigh(centred.T @ centred)  # ascending eigenvalues
+    top = vectors[:, ::-1][:, :dims]
+    top *= np.sign(top[np.argmax(np.abs(top), axis=0), np.arange(top.shape[1])])
+    return centred @ top
+
+
 def tsne_map(vectors: np.ndarray, seed: int, s: SneSettings) -> np.ndarray:
     """(M, 2) float64 t-SNE map of (M, D) latents; the same for any thread count.
 
@@ -96,6 +113,8 @@ def tsne_map(vectors: np.ndarray, seed: int, s: SneSettings) -> np.ndarray:
     from openTSNE import TSNE, affinity, initialization
 
     x = vectors.astype(np.float64)
+    if len(x) > s.pca_above and x.shape[1] > s.pca_dims:
+        x = principal_components(x, s.pca_dims)
     perplexity = min(s.perplexity, max((len(x) - 1) / 3.0, 1.0))  # openTSNE needs 3·perplexity < M
     aff = affinity.PerplexityBasedNN(x, perplexity=perplexity, n_jobs=1, random_state=seed)
     if s.initialization == "pca":

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pyarrow as pa
@@ -18,7 +19,7 @@ from cli import app
 from model.checkpoint import load_model
 from model.network import compact
 from model.tokens import observe
-from pipeline.sample import SneSettings, nearest_unique, sne_sample, tsne_map
+from pipeline.sample import SneSettings, nearest_unique, principal_components, sne_sample, tsne_map
 from pipeline.store.embeddings import read_embeddings
 from pipeline.store.loader import ScenarioStore
 from pipeline.util.scenario_ids import family_of
@@ -67,6 +68,30 @@ def test_tsne_map_does_not_depend_on_the_thread_count():
     x = _clusters(n_per=60)
     one, two = (tsne_map(x, 3, SneSettings(early_exaggeration_iter=50, n_iter=50, n_jobs=j)) for j in (1, 2))
     assert np.array_equal(one, two)
+
+
+def test_principal_components_match_scikit_learn_up_to_sign():
+    from sklearn.decomposition import PCA
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 12)) @ rng.normal(size=(12, 12))  # correlated, distinct variances
+    ours = principal_components(x, 4)
+    theirs = PCA(n_components=4, svd_solver="full").fit_transform(x)
+    signs = np.sign((ours * theirs).sum(axis=0))
+    assert np.allclose(ours, theirs * signs, atol=1e-8)
+    assert (np.diff(np.var(ours, axis=0)) <= 0).all()  # in decreasing variance
+    # the axes are signed by the covariance's eigenvectors alone: the mirrored points project to the negation
+    assert np.allclose(principal_components(-x, 4), -ours, atol=1e-8)
+
+
+@pytest.mark.slow  # seconds: left out of the quick tier
+def test_a_pool_above_pca_above_is_mapped_from_its_principal_components_on_any_thread_count():
+    x = _clusters(n_per=60)
+    s = SneSettings(early_exaggeration_iter=50, n_iter=50, pca_dims=8, pca_above=100)
+    one, two = (tsne_map(x, 3, replace(s, n_jobs=j)) for j in (1, 2))
+    assert np.array_equal(one, two)
+    assert np.array_equal(one, tsne_map(principal_components(x.astype(np.float64), 8), 3, replace(s, n_jobs=1)))
+    assert not np.array_equal(one, tsne_map(x, 3, replace(s, pca_above=10**6, n_jobs=1)))  # the step did act
 
 
 @pytest.mark.slow  # seconds: left out of the quick tier
