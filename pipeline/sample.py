@@ -289,8 +289,13 @@ def spread_table(family: list, intention: list, chosen: np.ndarray) -> str:
     return "\n".join(lines)
 
 
+RARE_SHARE = 0.10  # plot_map: a class of at most this share of the pool is drawn on top, larger, marked rare
+
+
 def plot_map(coords, family, intention, cluster, chosen, path: Path, title: str) -> None:
-    """The t-SNE map: coloured by family (by cluster without families) and by manoeuvre; the chosen marked."""
+    """The t-SNE map: coloured by family (by cluster without families) and by manoeuvre; the chosen
+    marked. Classes are drawn from the most to the least common, so the rare ones (at most
+    RARE_SHARE of the pool) lie on top, larger, with their counts in the legend."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -303,9 +308,13 @@ def plot_map(coords, family, intention, cluster, chosen, path: Path, title: str)
         if labels is None:
             ax.scatter(coords[:, 0], coords[:, 1], c=cluster % 20, cmap="tab20", s=3, linewidths=0)
         else:
-            for i, v in enumerate(sorted({str(x) for x in labels})):
+            counts = Counter(str(x) for x in labels)
+            colour = {v: f"C{i % 10}" for i, v in enumerate(sorted(counts))}  # by name: the same in every picture
+            for v, n in sorted(counts.items(), key=lambda vn: (-vn[1], vn[0])):
                 keep = np.array([str(x) == v for x in labels])
-                ax.scatter(coords[keep, 0], coords[keep, 1], s=3, linewidths=0, color=f"C{i % 10}", label=v)
+                rare = n <= RARE_SHARE * len(labels)
+                ax.scatter(coords[keep, 0], coords[keep, 1], s=9 if rare else 3, linewidths=0, color=colour[v],
+                           label=f"{v} ({n}{', rare' if rare else ''})")  # fmt: skip
             ax.legend(markerscale=4, fontsize=8, loc="best")
         ax.scatter(coords[chosen, 0], coords[chosen, 1], s=14, marker="x", color="black", linewidths=0.8,
                    label="chosen")  # fmt: skip
