@@ -3,7 +3,9 @@
 # training scenarios (runs/recipe/k400.json), model selection on 200 held-out training scenarios
 # (runs/recipe/held200.json), then RUN/best evaluated on the 200 validation scenarios in both agent settings and
 # both protocols, and under HEAVY Ego-Shifting (reactive), paired against the IL start.
-# Usage: bash scripts/ppo_recipe.sh PRESET [train|eval|report]...   e.g.  bash scripts/ppo_recipe.sh fast train
+# Usage: bash scripts/ppo_recipe.sh PRESET [start|train|eval|report]...   e.g.  bash scripts/ppo_recipe.sh fast train
+#   start (on a fresh checkout): the benchmark store, the subset manifests from results/ppo-levers, and the IL start
+#   (fast: results/il-fast's checkpoint; tiny: trained with scripts/il_synthetic.sh's recipe, 10 epochs, no cap)
 #   SEEDS (default "0 1"), STEPS (default: fast 16 M, tiny 4 M), MAX_MINUTES per run and invocation (default 40),
 #   RECIPE: options on top of ecd's defaults. The runs of docs/ppo-experiments.md passed "--anchor-coef 1", the
 #   default since (the same configuration, the same fingerprint).
@@ -29,7 +31,17 @@ ev() {  # ev OUT [eval options...]: one evaluation under both protocols, on the 
   [ -f $out-arrival/summary.json ] || $ECD eval --store $S --split val --device cpu "$@" --protocol end-at-arrival \
       --out $out-arrival >/dev/null
 }
-for step in ${*:-train eval report}; do case $step in
+for step in ${*:-start train eval report}; do case $step in
+start)
+  [ -f $S/manifest.json ] || { $ECD synth --out data/bench --train 1600 --val 200 --seed 1
+    $ECD ingest data/bench/train.tfrecord --out $S --split train; $ECD ingest data/bench/val.tfrecord --out $S --split val; }
+  for m in k400 held200; do [ -f runs/recipe/$m.json ] || cp results/ppo-levers/$m.json runs/recipe/; done
+  if [ $preset = fast ]; then
+    [ -d $IL ] || { mkdir -p runs/bench; cp -r results/il-fast/il-bicycle-fast $IL; }
+  else
+    finished $IL || $ECD train il --dynamics bicycle --store $S --preset tiny --batch-size 128 --lr 5e-4 \
+        --lr-schedule cosine --epochs 10 --val-every 1 --out $IL --device cpu $(resume_flag $IL)
+  fi ;;
 train)
   for s in $SEEDS; do
     out=$P/ppo-s$s
