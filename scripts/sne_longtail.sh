@@ -3,7 +3,7 @@
 # protocol on the uniform pool of issue 13, so that both pools share one recipe and one validation split.
 #   POOL=longtail  10,000 training scenarios of `ecd synth --mix long-tail` (seed 3; docs/synth.md)
 #   POOL=uniform   the 10,000 of issue 13's pool (seed 2, every family in turn, no caps)
-# Both are evaluated on the same 400 validation scenarios of `--val-mix balanced` (seed 3's validation networks),
+# Both are evaluated on the same 640 validation scenarios of `--val-mix balanced` (seed 3's validation networks),
 # which hold enough of every intention class and family for the per-class tables.
 # Per pool: IL-bicycle (fast preset) on the whole pool, the encoder whose latents SNE maps and the start of every
 # PPO run; SNE and random subsets, K = 100 and 400, seeds 0 and 1; IL-bicycle trained on each subset alone
@@ -18,7 +18,7 @@ ECD=${ECD:-.venv/bin/ecd}
 POOL=${POOL:-longtail}
 case $POOL in
   longtail) D=data/longtail; S=data/longtail-store
-            synth=(--train 10000 --val 400 --seed 3 --mix long-tail --val-mix balanced --max-runs 600) ;;
+            synth=(--train 10000 --val 640 --seed 3 --mix long-tail --val-mix balanced --max-runs 600) ;;
   uniform) D=data/pool10k; S=data/pool-store; synth=(--train 10000 --val 4 --seed 2) ;;  # (its 4 val: unused)
   *) echo "POOL must be longtail or uniform" >&2; exit 2 ;;
 esac
@@ -66,7 +66,7 @@ ppo)  # PPO-bicycle from the pool's IL on each subset, ecd's defaults (the ancho
     $ECD train ppo --preset fast --store $S --subset $P/$m-$k-s$s.json --init $IL/checkpoint --out $out --seed $s \
         --total-steps $PPO_STEPS --val-every 0 --max-minutes $MAX_MINUTES --device cpu $(resume_flag $out)
   done; done; done ;;
-eval)  # every final checkpoint and the pool IL, both agent settings, the 400 balanced validation scenarios
+eval)  # every final checkpoint and the pool IL, both agent settings, the 640 balanced validation scenarios
   for run in $IL $P/il-*-s* $P/ppo-*-s*; do [ -d $run/checkpoint ] || continue; for a in log reactive; do
     e=$P/eval-$(basename $run)-$a
     [ -f $e/summary.json ] || $ECD eval --store $S --split val --planner $run/checkpoint --agents $a --device cpu \

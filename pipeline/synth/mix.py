@@ -33,9 +33,10 @@ NAMED = {
     "long-tail": "grid=40,highway=40,rural=14,roundabout=3,tjunction=3,"
     "intention.turning_left<=0.015,intention.u_turn_left<=0.02,intention.turning_right<=0.06,"
     "intention.stationary<=0.06,manoeuvre.lane_change<=0.02",
-    # Enough of every intention class and family to measure each (a validation split for per-class tables).
-    "balanced": "grid=1,highway=1,rural=1,roundabout=1,tjunction=1,"
-    "intention.straight<=0.3,intention.stationary<=0.15,intention.turning_right<=0.2,intention.u_turn_left<=0.2",
+    # A validation split for per-class tables: straight driving capped, so that a split of a few hundred holds
+    # tens of every rarer class (capping every class instead leaves families that give one class, highways,
+    # almost nothing once it is full)
+    "balanced": "intention.straight<=0.3",
 }
 
 
