@@ -101,7 +101,7 @@ def rare_classes(emb: Embeddings, share: float) -> list[tuple[str, str, int]]:
     return out
 
 
-def rare_table(emb: Embeddings, found: list, share: float) -> str:
+def rare_table(emb: Embeddings, row: dict[str, int], found: list, share: float) -> str:
     """Per subset manifest, its count of each rare class; the header gives the count under random sampling."""
     rare = rare_classes(emb, share)
     if not rare:
@@ -113,7 +113,6 @@ def rare_table(emb: Embeddings, found: list, share: float) -> str:
         head.append(f"{label} ({by}, {n} of {len(emb.ids)}; random: {ranges})")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     labels = {"intention": emb.intention, "family": emb.family}
-    row = {sid: i for i, sid in enumerate(emb.ids)}
     for k, seed, _, path in found:
         chosen = [row[i] for i in json.loads(path.read_text())["ids"]]
         counts = [sum(labels[by][i] == label for i in chosen) for by, label, _ in rare]
@@ -170,7 +169,7 @@ def main() -> None:
         )
     print("\n".join(lines))
     print()
-    print(rare_table(emb, found, args.rare))
+    print(rare_table(emb, row, found, args.rare))
 
 
 if __name__ == "__main__":

@@ -302,17 +302,15 @@ def _groups(run: PlannerEpisodes, ids: Sequence[str], by: str) -> list[str | Non
     return [label[sid] for sid in ids]
 
 
-def class_mean_difference(diffs: np.ndarray, classes: Sequence[str], z: float = Z95) -> PairedDifference:
-    """The unweighted mean over classes of the per-class mean paired difference, with its interval
-    (module docstring); n is the number of classes that enter it."""
-    per_class = defaultdict(list)
-    for d, c in zip(diffs, classes, strict=True):
-        per_class[c].append(float(d))
-    usable = [np.array(v) for v in per_class.values() if len(v) >= 2]
+def class_mean_difference(per_class: Sequence[np.ndarray], z: float = Z95) -> PairedDifference:
+    """The unweighted mean over classes of the per-class mean paired difference (each class's
+    differences one array), with its interval (module docstring); n is the number of classes that
+    enter it, those of 2 scenarios or more."""
+    usable = [d for d in per_class if d.size >= 2]
     if not usable:
         return PairedDifference(math.nan, math.nan, math.nan, 0)
-    mean = float(np.mean([v.mean() for v in usable]))
-    half = z * math.sqrt(sum(v.var(ddof=1) / v.size for v in usable)) / len(usable)
+    mean = float(np.mean([d.mean() for d in usable]))
+    half = z * math.sqrt(sum(d.var(ddof=1) / d.size for d in usable)) / len(usable)
     return PairedDifference(mean, mean - half, mean + half, len(usable))
 
 
@@ -330,21 +328,18 @@ def class_rows(runs: dict[SubsetKey, dict[str, PlannerEpisodes]]) -> list[dict]:
         sne, random = (100 * np.mean([primary_fractions(p[m], ids) for p in pairs], axis=0) for m in METHODS)
         identity = {"k": k, "agents": agents, "seeds": len(pairs), "metric": primary(every[0].protocol).name}
         for by in GROUPINGS:
-            labels = _groups(every[0], ids, by)
-            known = [c for c in labels if c is not None]
-            if not known:
-                continue
-            keep = np.array([c is not None for c in labels])
-            classes = sorted(set(known))
-            for c in classes:
-                inside = np.array([x == c for x in labels])
+            labels = np.array(_groups(every[0], ids, by), dtype=object)
+            masks = {c: labels == c for c in sorted({c for c in labels if c is not None})}  # class -> its scenarios
+            for c, inside in masks.items():
                 rows.append(identity | {"by": by, "class": c, "scenarios": int(inside.sum()),
                                         "sne": float(sne[inside].mean()), "random": float(random[inside].mean())}
                             | _interval_fields("diff", paired_difference(sne[inside], random[inside])))  # fmt: skip
-            usable = [np.array(labels) == c for c in classes if known.count(c) >= 2]  # the classes it averages
+            if not masks:
+                continue
+            usable = [m for m in masks.values() if m.sum() >= 2]  # the classes the class mean averages
             means = {m: float(np.mean([v[u].mean() for u in usable])) if usable else math.nan
                      for m, v in zip(METHODS, (sne, random), strict=True)}  # fmt: skip
-            mean = class_mean_difference((sne - random)[keep], known)
+            mean = class_mean_difference([(sne - random)[m] for m in masks.values()])
             rows.append(identity | {"by": by, "class": CLASS_MEAN, "scenarios": int(sum(u.sum() for u in usable))}
                         | means | _interval_fields("diff", mean))  # fmt: skip
     return rows

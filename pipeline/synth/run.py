@@ -290,8 +290,9 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
             "networks": [{"run": o.run, "family": o.family, "net_seed": o.net_seed, "params": o.params} for o in outs],
             "scenarios_list": labels,
         }
-        if not cfg.mix_of(split).is_uniform:  # (uniform: the summary of data made before mixes, unchanged)
-            summary["splits"][split] |= {"mix": cfg.mix_of(split).spec(), "capped": sum(o.capped for o in outs)}
+        mix = cfg.mix_of(split)
+        if not mix.is_uniform:  # (uniform: the summary of data made before mixes, unchanged)
+            summary["splits"][split] |= {"mix": mix.spec(), "capped": sum(o.capped for o in outs)}
     write_json_atomic(summary_path, summary)
     shutil.rmtree(cfg.out / ".runs", ignore_errors=True)
     return summary
