@@ -101,10 +101,33 @@ def test_the_anchor_kl_is_the_betas_kl_to_the_frozen_start_and_trains_the_policy
     start = EasyChauffeur(preset, "bicycle", dropout=0.0, head="policy", beta_param="il-mean")
     start.load_state_dict(policy.anchor.state_dict())
     v, m = ppo_policy.compact(values, mask, LAYOUT)
-    want = torch.distributions.kl_divergence(model.policy(model.encoder(v, m)), start.policy(start.encoder(v, m)))
+
+    def wide(beta):  # the closed form in float64: in float32 it cancels to ~1e-3 nats for a narrow Beta
+        return torch.distributions.Beta(beta.concentration1.double(), beta.concentration0.double())
+
+    with torch.no_grad():
+        p, q = model.policy(model.encoder(v, m)), start.policy(start.encoder(v, m))
+    want = torch.distributions.kl_divergence(wide(p), wide(q)).float()
     _, logp, _, _, kl = policy(values, mask, unit, True)
     assert float(kl.detach().min()) > 1e-4 and torch.allclose(kl, want.sum(-1), rtol=1e-4, atol=1e-6)
     kl.sum().backward()
     assert all(p.grad is None for p in policy.anchor.parameters())  # the anchor stays where it started
     assert model.il_head[-1].bias.grad is not None and float(model.il_head[-1].bias.grad.abs().sum()) > 0
     assert policy(values, mask, unit)[1].shape == logp.shape  # without with_kl: the four outputs as before
+
+
+def test_the_anchor_kl_of_narrow_betas_does_not_cancel_to_noise():
+    # κ ~ 2e4 (an IL start's spread of ~0.004): the closed form subtracts lgamma terms of ~2e5 nats,
+    # whose float32 ulp is ~0.02; two Betas one float32 ulp apart have a KL below 1e-9 nats
+    torch.manual_seed(3)
+    a = 1e4 * (1 + torch.rand(256))
+    b = 1e4 * (1 + torch.rand(256))
+    p = torch.distributions.Beta(a, b)
+    q = torch.distributions.Beta(torch.nextafter(a, a + 1), b)
+    kl = ppo_policy.beta_kl(p, q)
+    assert kl.dtype == torch.float32 and float(kl.abs().max()) < 1e-6
+    # far apart, the closed form: KL(Beta(2, 3) ‖ Beta(3, 2)) = ln B(3, 2) − ln B(2, 3) − ψ(2) + ψ(3)
+    # + 0·ψ(5) = ψ(3) − ψ(2) = 1/2 nat
+    x, y = torch.tensor([2.0]), torch.tensor([3.0])
+    kl = ppo_policy.beta_kl(torch.distributions.Beta(x, y), torch.distributions.Beta(y, x))
+    assert float(kl) == pytest.approx(0.5, rel=1e-6)

@@ -130,11 +130,23 @@ class ActorCritic(nn.Module):
             return out
         with torch.no_grad():
             start = self.anchor.policy(latents[2])
-        return (*out, torch.distributions.kl_divergence(dist, start).sum(-1))
+        return (*out, beta_kl(dist, start).sum(-1))
 
     def critic_state(self) -> dict:
         """What the checkpoint's model.pt does not hold (the separate critic's encoder)."""
         return {} if self.critic_encoder is None else self.critic_encoder.state_dict()
+
+
+def beta_kl(p: torch.distributions.Beta, q: torch.distributions.Beta) -> torch.Tensor:
+    """KL(p ‖ q) of two Betas (..., d), computed in float64 and returned in p's dtype. The closed
+    form is a difference of lgamma terms of the size of κ log κ: for a narrow Beta (κ ~ 1e4, an IL
+    start's spread) one float32 ulp of those terms is ~1e-2 nats, more than the KL of two close
+    policies (CI saw 1.4e-5 for a policy and its own copy, one ulp apart in the latent)."""
+
+    def wide(b: torch.distributions.Beta) -> torch.distributions.Beta:
+        return torch.distributions.Beta(b.concentration1.double(), b.concentration0.double(), validate_args=False)
+
+    return torch.distributions.kl_divergence(wide(p), wide(q)).to(p.concentration1.dtype)
 
 
 def critic_parameters(policy: ActorCritic) -> list[nn.Parameter]:
