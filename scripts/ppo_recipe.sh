@@ -5,7 +5,9 @@
 # both protocols, and under HEAVY Ego-Shifting (reactive), paired against the IL start.
 # Usage: bash scripts/ppo_recipe.sh PRESET [start|train|eval|report]...   e.g.  bash scripts/ppo_recipe.sh fast train
 #   start (on a fresh checkout): the benchmark store, the subset manifests from results/ppo-levers, and the IL start
-#   (fast: results/il-fast's checkpoint; tiny: trained with scripts/il_synthetic.sh's recipe, 10 epochs, no cap)
+#   (fast: results/il-fast's checkpoint; tiny: results/il-tiny's, else trained with scripts/il_synthetic.sh's recipe,
+#   10 epochs, no cap: two such trainings of 2026-12-18 and -21 parted after the first epoch, so a resumed tiny run
+#   needs the copy it started from)
 #   SEEDS (default "0 1"), STEPS (default: fast 16 M, tiny 4 M), MAX_MINUTES per run and invocation (default 40),
 #   RECIPE: options on top of ecd's defaults. The runs of docs/ppo-experiments.md passed "--anchor-coef 1", the
 #   default since (the same configuration, the same fingerprint).
@@ -38,6 +40,8 @@ start)
   for m in k400 held200; do [ -f runs/recipe/$m.json ] || cp results/ppo-levers/$m.json runs/recipe/; done
   if [ $preset = fast ]; then
     [ -d $IL ] || { mkdir -p runs/bench; cp -r results/il-fast/il-bicycle-fast $IL; }
+  elif [ ! -d $IL ] && [ -d results/il-tiny/il-bicycle ]; then  # the start the committed tiny runs resume from
+    mkdir -p runs/bench; cp -r results/il-tiny/il-bicycle $IL
   else
     finished $IL || $ECD train il --dynamics bicycle --store $S --preset tiny --batch-size 128 --lr 5e-4 \
         --lr-schedule cosine --epochs 10 --val-every 1 --out $IL --device cpu $(resume_flag $IL)
