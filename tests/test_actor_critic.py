@@ -101,13 +101,8 @@ def test_the_anchor_kl_is_the_betas_kl_to_the_frozen_start_and_trains_the_policy
     start = EasyChauffeur(preset, "bicycle", dropout=0.0, head="policy", beta_param="il-mean")
     start.load_state_dict(policy.anchor.state_dict())
     v, m = ppo_policy.compact(values, mask, LAYOUT)
-
-    def wide(beta):  # the closed form in float64: in float32 it cancels to ~1e-3 nats for a narrow Beta
-        return torch.distributions.Beta(beta.concentration1.double(), beta.concentration0.double())
-
-    with torch.no_grad():
-        p, q = model.policy(model.encoder(v, m)), start.policy(start.encoder(v, m))
-    want = torch.distributions.kl_divergence(wide(p), wide(q)).float()
+    with torch.no_grad():  # the policy's and the start's Betas, each from its own encoder (beta_kl: tested below)
+        want = ppo_policy.beta_kl(model.policy(model.encoder(v, m)), start.policy(start.encoder(v, m)))
     _, logp, _, _, kl = policy(values, mask, unit, True)
     assert float(kl.detach().min()) > 1e-4 and torch.allclose(kl, want.sum(-1), rtol=1e-4, atol=1e-6)
     kl.sum().backward()
