@@ -21,9 +21,12 @@ setup: $(STAMP)
 run: $(STAMP)
 	$(BIN)/ecd quickstart --out runs/quickstart
 
-# The whole suite (what CI runs); the 15 slowest tests are listed at the end.
+# The whole suite (what CI runs); the 15 slowest tests are listed at the end. TEST_WORKERS processes
+# (pytest-xdist), each test file on one of them so its module fixtures are built once, one torch thread
+# each (subprocesses inherit OMP_NUM_THREADS): two fill this project's 2-core reference machine.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/pytest -q --durations=15
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 # The quick tier while iterating (about a minute on 2 cores): no SUMO, no subprocesses, no worker processes,
 # no test of a second or more.
