@@ -38,6 +38,7 @@ from pipeline.util.choices import (
     LrSchedule,
     Method,
     Mode,
+    PcaMode,
     RecordFormat,
     ReportMode,
     RewardScaling,
@@ -1035,13 +1036,16 @@ def bench_sample(
     pools: Annotated[str, typer.Option(help="Comma-separated SNE pool sizes (synthetic latents).")] = "10000,100000",
     k: Annotated[int, typer.Option(min=1, help="Scenarios to choose.")] = 400,
     dims: Annotated[int, typer.Option(min=2, help="Synthetic latent width (paper: 256).")] = 256,
+    pca: Annotated[
+        PcaMode, typer.Option(help="PCA before t-SNE: as ecd sample does (above 20,000 points), off, or both.")
+    ] = PcaMode.DEFAULT,
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """`ecd embed` scenarios/s per preset next to the loader, and SNE-Sampling time and memory per pool size."""
     from pipeline.bench import sample as stage
 
     cfg = stage.BenchSampleConfig(store, split, tuple(split_list(preset)), tuple(int_list(pools, "--pools")), k, dims,
-                                  str(resolve_device(device)))  # fmt: skip
+                                  str(resolve_device(device)), pca.value)  # fmt: skip
     typer.echo(stage.run(cfg))
 
 

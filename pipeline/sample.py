@@ -103,6 +103,11 @@ def principal_components(x: np.ndarray, dims: int) -> np.ndarray:
     return centred @ top
 
 
+def uses_pca(points: int, dims: int, s: SneSettings) -> bool:
+    """Whether a pool of `points` latents of `dims` is mapped from its principal components."""
+    return points > s.pca_above and dims > s.pca_dims
+
+
 def tsne_map(vectors: np.ndarray, seed: int, s: SneSettings) -> np.ndarray:
     """(M, 2) float64 t-SNE map of (M, D) latents; the same for any thread count.
 
@@ -113,7 +118,7 @@ def tsne_map(vectors: np.ndarray, seed: int, s: SneSettings) -> np.ndarray:
     from openTSNE import TSNE, affinity, initialization
 
     x = vectors.astype(np.float64)
-    if len(x) > s.pca_above and x.shape[1] > s.pca_dims:
+    if uses_pca(*x.shape, s):
         x = principal_components(x, s.pca_dims)
     perplexity = min(s.perplexity, max((len(x) - 1) / 3.0, 1.0))  # openTSNE needs 3·perplexity < M
     aff = affinity.PerplexityBasedNN(x, perplexity=perplexity, n_jobs=1, random_state=seed)

@@ -243,4 +243,16 @@ def test_bench_sample_prints_rates_and_a_row_per_pool(procedural_store):
     rates = [line for line in res.output.splitlines() if line.startswith(("| store loader", "| ecd embed"))]
     assert len(rates) == 2 and all(float(r.split("|")[3].replace(",", "")) > 0 for r in rates), res.output
     pools = [line.split("|") for line in res.output.splitlines() if line.startswith(("| 100 |", "| 200 |"))]
-    assert len(pools) == 2 and all(float(p[2].replace(",", "")) > 0 and float(p[3].replace(",", "")) > 0 for p in pools)
+    assert len(pools) == 2 and all(float(p[3].replace(",", "")) > 0 and float(p[4].replace(",", "")) > 0 for p in pools)
+    assert [p[2].strip() for p in pools] == ["none", "none"]  # 8-d latents: nothing to project
+    res = _ok(["bench", "sample", "--store", str(procedural_store), "--preset", "tiny", "--pools", "100",
+               "--k", "5", "--dims", "8", "--pca", "both", "--device", "cpu"])  # fmt: skip
+    rows = [line.split("|")[2].strip() for line in res.output.splitlines() if line.startswith("| 100 |")]
+    assert rows == ["none", "off"], res.output
+
+
+def test_the_pca_label_follows_the_rule_tsne_map_applies():
+    from pipeline.bench.sample import pca_label
+
+    assert pca_label(True, 100_000, 256) == "50 of 256 dims" and pca_label(False, 100_000, 256) == "off"
+    assert pca_label(True, 20_000, 256) == "none" and pca_label(True, 100_000, 50) == "none"  # at or under the bounds

@@ -7,13 +7,16 @@ SNE: synthetic latents (a mixture of 64 Gaussian clusters in `dims` dimensions, 
 stand in for a large store's; each pool size runs in a fresh subprocess (its peak RSS is its own)
 with the full `sne_sample` (the t-SNE map, k-means with K centres, the nearest points); peak MB is
 that process's peak RSS (VmHWM; without torch: the SNE path does not import it), and the growth above the
-RSS it had with the latents in memory.
+RSS it had with the latents in memory. `pca` picks the settings: `default` as `ecd sample` runs them (a
+pool of more than `pca_above` points projected on `pca_dims` principal components first), `off` (never),
+`both` (each pool both ways, so that the two times come from one run).
 """
 
 from __future__ import annotations
 
 import platform
 import resource
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -30,6 +33,7 @@ class Case:
     k: int
     dims: int
     seed: int
+    pca: bool = True  # the default settings' PCA step (it applies above SneSettings.pca_above points)
 
 
 def synthetic_latents(n: int, dims: int, seed: int) -> np.ndarray:
@@ -54,10 +58,11 @@ def peak_rss_mb() -> float:
 def run_case(case: Case) -> dict:
     from pipeline.sample import SneSettings, sne_sample
 
+    settings = SneSettings() if case.pca else SneSettings(pca_above=sys.maxsize)
     x = synthetic_latents(case.pool, case.dims, case.seed)
     base = peak_rss_mb()
     t0 = time.perf_counter()
-    sne_sample(x, case.k, case.pool, case.seed, SneSettings())
+    sne_sample(x, case.k, case.pool, case.seed, settings)
     seconds = time.perf_counter() - t0
     peak = peak_rss_mb()
     return {"pool": case.pool, "seconds": seconds, "peak_mb": peak, "above_input_mb": peak - base}  # RSS, MB
@@ -99,6 +104,21 @@ class BenchSampleConfig:
     k: int = 400
     dims: int = 256
     device: str = "cpu"
+    pca: str = "default"  # default | off | both
+
+
+PCA_MODES = {"default": (True,), "off": (False,), "both": (True, False)}
+
+
+def pca_label(pca: bool, pool: int, dims: int) -> str:
+    """What the PCA step does to a pool: `pca_dims` of `dims`, none (the default settings leave the pool
+    as it is), or off."""
+    from pipeline.sample import SneSettings, uses_pca
+
+    s = SneSettings()
+    if pca and uses_pca(pool, dims, s):
+        return f"{s.pca_dims} of {dims} dims"
+    return "none" if pca else "off"
 
 
 def run(cfg: BenchSampleConfig) -> str:
@@ -114,8 +134,11 @@ def run(cfg: BenchSampleConfig) -> str:
     for r in embed_rates(cfg.store, cfg.split, cfg.presets, cfg.device):
         lines.append(f"| {r['what']} | {r['scenarios']:,} | {r['per_s']:,.0f} |")
     lines += ["", f"SNE-Sampling, K = {cfg.k}, synthetic {cfg.dims}-d latents:", "",
-              "| pool M | seconds | peak MB | MB above the latents |", "|---|---|---|---|"]  # fmt: skip
+              "| pool M | PCA before t-SNE | seconds | peak MB | MB above the latents |",
+              "|---|---|---|---|---|"]  # fmt: skip
     for m in cfg.pools:
-        r = in_subprocess("pipeline.bench.sample", Case(m, cfg.k, cfg.dims, 0))
-        lines.append(f"| {m:,} | {r['seconds']:,.1f} | {r['peak_mb']:,.0f} | {r['above_input_mb']:,.0f} |")
+        for pca in PCA_MODES[cfg.pca]:
+            r = in_subprocess("pipeline.bench.sample", Case(m, cfg.k, cfg.dims, 0, pca))
+            lines.append(f"| {m:,} | {pca_label(pca, m, cfg.dims)} | {r['seconds']:,.1f} | {r['peak_mb']:,.0f} "
+                         f"| {r['above_input_mb']:,.0f} |")  # fmt: skip
     return "\n".join(lines)

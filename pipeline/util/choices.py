@@ -87,3 +87,11 @@ class Trainer(StrEnum):
 
     PPO = "ppo"
     IL = "il"
+
+
+class PcaMode(StrEnum):
+    """`ecd bench sample --pca`: which settings each pool's SNE-Sampling runs with (pipeline/bench/sample.py)."""
+
+    DEFAULT = "default"  # as `ecd sample` runs it: pools above SneSettings.pca_above on their principal components
+    OFF = "off"  # the neighbour search on the full latents at any pool size
+    BOTH = "both"  # each pool both ways, in one run
