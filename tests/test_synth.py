@@ -179,11 +179,52 @@ def test_scenarios_pass_the_gate_by_independent_check(tmp_path):
                     assert box.intersection(other).area < 1e-9
 
 
-def test_same_seed_same_bytes_and_workers_do_not_matter(synth_dir, tmp_path):
-    again = tmp_path / "again"
-    synth(_small_cfg(again), workers=1)
+def test_same_seed_same_bytes_workers_do_not_matter_and_an_interrupted_synth_resumes(synth_dir, tmp_path, monkeypatch):
+    # synth_dir was made in one go with 2 workers; this one runs on 1, is interrupted in its 4th
+    # simulation run, and resumes: only the runs not finished are simulated again, to the same bytes.
+    from pipeline.synth import run as run_module
+
+    again, real, calls = tmp_path / "again", run_module.simulate, []
+
+    def interrupted(*args, **kwargs):
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(run_module, "simulate", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        synth(_small_cfg(again), workers=1)
+    assert len(list((again / ".runs").glob("train-*.json"))) == 3 and not (again / "train.tfrecord").exists()
+    calls.clear()
+    monkeypatch.setattr(run_module, "simulate", lambda *a, **k: calls.append(1) or real(*a, **k))
+    summary = synth(_small_cfg(again), workers=1)
+    assert len(calls) == sum(s["runs"] for s in summary["splits"].values()) - 3
     for split in ("train", "val"):
         assert (again / f"{split}.tfrecord").read_bytes() == (synth_dir / f"{split}.tfrecord").read_bytes()
+    assert not (again / ".runs").exists()
+
+
+def test_the_scratch_of_another_config_starts_afresh_and_a_short_run_file_is_simulated_again(tmp_path):
+    from pipeline.synth.run import RunJob, WindowConfig, _job_record, _open_scratch, finished_run
+
+    scratch = tmp_path / ".runs"
+    _open_scratch(scratch, "key-a")
+    job = RunJob("train", 2, "grid", 7, WindowConfig(), 3.0, scratch)
+    records = scratch / "train-0002.tfrecord"
+    records.write_bytes(b"x" * 30)
+    output = {"split": "train", "run": 2, "family": "grid", "net_seed": 7, "params": {}, "record_bytes": [10, 20],
+              "labels": [{}, {}], "dropped_overlap": 0, "dropped_offroad": 1, "windows_without_sdc": 0}  # fmt: skip
+    (scratch / "train-0002.json").write_text(json.dumps({"job": _job_record(job), "output": output}))
+    done = finished_run(job)
+    assert done is not None and done.records_path == records and done.dropped_offroad == 1
+    assert finished_run(RunJob("train", 2, "grid", 8, WindowConfig(), 3.0, scratch)) is None  # another network
+    records.write_bytes(b"x" * 29)  # cut short: the record says 30 bytes
+    assert finished_run(job) is None
+    _open_scratch(scratch, "key-a")
+    assert records.exists()  # the same fingerprint keeps what was finished
+    _open_scratch(scratch, "key-b")
+    assert not records.exists() and (scratch / "fingerprint").read_text() == "key-b"
 
 
 def test_splits_use_different_networks(synth_dir):

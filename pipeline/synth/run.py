@@ -4,6 +4,11 @@ Run r of a split uses the family the split's mix schedules for it (`families[r %
 without a mix: pipeline/synth/mix.py) and a network seed derived from (seed, split, r), so train
 and val never share a map. Runs are processed in order and the first N scenarios (in run order)
 that fit under the mix's class caps are kept, so the output does not depend on `workers`.
+
+An interrupted synth resumes: each finished run leaves its records and a record of what it made
+(`DIR/.runs/SPLIT-RUN.json`, written after the records) in the scratch folder, which carries the
+config's fingerprint; a re-run with the same config and code simulates only the runs not finished,
+and makes the same bytes. Another config starts the scratch afresh.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
 from pipeline.synth.scenarios import MANOEUVRES, WindowConfig, cut_scenarios
 from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, simulate
-from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.atomic import atomic_path, write_bytes_atomic, write_json_atomic
 from pipeline.util.defaults import SYNTH_MAX_RUNS
 from pipeline.util.errors import InputError
 from pipeline.util.provenance import code_version, fingerprint
@@ -38,6 +43,7 @@ from sim.intention import INTENTIONS
 
 SPLIT_CODES = {"train": 0, "val": 1}
 SUMMARY = "summary.json"
+SCRATCH = ".runs"  # finished runs of an unfinished synth (records + RunOutput records) and its fingerprint
 # Bumped whenever the same config makes different scenarios (2: geometric velocities), so that
 # stale data made by an older ecd is regenerated rather than reused (3: no near-duplicate roadgraph points).
 SYNTH_FORMAT = 3
@@ -130,8 +136,41 @@ def network_seed(seed: int, split: str, run: int) -> int:
     return int(np.random.SeedSequence([seed, SPLIT_CODES[split], run]).generate_state(1)[0])
 
 
+def _job_record(job: RunJob) -> dict:
+    """What makes a run's output (as JSON would give it back)."""
+    record = {"split": job.split, "run": job.run, "family": job.family, "net_seed": job.net_seed,
+              "windows": asdict(job.windows), "lane_change_duration_s": job.lane_change_duration_s}  # fmt: skip
+    return json.loads(json.dumps(record))
+
+
+def _run_paths(job: RunJob) -> tuple[Path, Path]:
+    """(records, the record of the finished run) in the scratch folder."""
+    stem = f"{job.split}-{job.run:04d}"
+    return job.scratch / f"{stem}.tfrecord", job.scratch / f"{stem}.json"
+
+
+def finished_run(job: RunJob) -> RunOutput | None:
+    """The output of `job` left by an interrupted synth, or None where the run must be simulated (no
+    record, another job's, or records of another length than the record says)."""
+    records_path, done_path = _run_paths(job)
+    try:
+        record = json.loads(done_path.read_text())
+        if record["job"] != _job_record(job):
+            return None
+        out = record["output"]
+        if records_path.stat().st_size != sum(out["record_bytes"]):
+            return None
+        return RunOutput(**out, records_path=records_path)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def simulate_run(job: RunJob) -> RunOutput:
-    """Build one network and its demand, simulate, cut scenarios (runs in a worker process)."""
+    """Build one network and its demand, simulate, cut scenarios (runs in a worker process); a run an
+    interrupted synth finished is read back instead."""
+    done = finished_run(job)
+    if done is not None:
+        return done
     seconds = duration_s(job.windows)
     work = Path(tempfile.mkdtemp(prefix=f"ecd-synth-{job.split}-{job.run:04d}-"))
     try:
@@ -144,7 +183,7 @@ def simulate_run(job: RunJob) -> RunOutput:
         log = simulate(net.net_path, demand.route_files, demand.additional_files, lanes, sim, sumo_binary("sumo"))
         cut = cut_scenarios(log, roadgraph, family=job.family, split=job.split, run=job.run, seed=job.net_seed,
                             cfg=job.windows)  # fmt: skip
-        records_path = job.scratch / f"{job.split}-{job.run:04d}.tfrecord"
+        records_path, done_path = _run_paths(job)
         records_path.parent.mkdir(parents=True, exist_ok=True)
         sizes = []
         with TFRecordWriter(records_path) as w:
@@ -154,12 +193,15 @@ def simulate_run(job: RunJob) -> RunOutput:
                 sizes.append(len(data) + 16)  # 12-byte header + data + 4-byte CRC
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return RunOutput(
+    out = RunOutput(
         split=job.split, run=job.run, family=job.family, net_seed=job.net_seed, params=net.params,
         records_path=records_path, record_bytes=sizes, labels=cut.labels,
         dropped_overlap=cut.dropped_overlap, dropped_offroad=cut.dropped_offroad,
         windows_without_sdc=cut.windows_without_sdc,
     )  # fmt: skip
+    fields = {k: v for k, v in asdict(out).items() if k not in ("records_path", "capped")}
+    write_json_atomic(done_path, {"job": _job_record(job), "output": fields})  # after the records: the run is done
+    return out
 
 
 def _jobs(split: str, count: int, cfg: SynthConfig, start: int, n: int) -> list[RunJob]:
@@ -167,7 +209,7 @@ def _jobs(split: str, count: int, cfg: SynthConfig, start: int, n: int) -> list[
     windows, families = cfg.split_windows(count), cfg.schedule(split)
     return [
         RunJob(split, r, families[r], network_seed(cfg.seed, split, r), windows, cfg.lane_change_duration_s,
-               cfg.out / ".runs")
+               cfg.out / SCRATCH)
         for r in range(start, min(start + n, cfg.max_runs))
     ]  # fmt: skip
 
@@ -248,7 +290,7 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
     key = synth_fingerprint(cfg)
     if synth_is_current(cfg):
         return json.loads(summary_path.read_text())  # already made with the same config: nothing to do
-    shutil.rmtree(cfg.out / ".runs", ignore_errors=True)  # scratch of an interrupted earlier call
+    _open_scratch(cfg.out / SCRATCH, key)
     pool = (
         ProcessPoolExecutor(max_workers=workers, mp_context=worker_context(), initializer=worker_init)
         if workers > 1
@@ -294,8 +336,21 @@ def synth(cfg: SynthConfig, workers: int = 1, progress: Callable[[str, int, int]
         if not mix.is_uniform:  # (uniform: the summary of data made before mixes, unchanged)
             summary["splits"][split] |= {"mix": mix.spec(), "capped": sum(o.capped for o in outs)}
     write_json_atomic(summary_path, summary)
-    shutil.rmtree(cfg.out / ".runs", ignore_errors=True)
+    shutil.rmtree(cfg.out / SCRATCH, ignore_errors=True)
     return summary
+
+
+def _open_scratch(scratch: Path, key: str) -> None:
+    """Keep the finished runs of an interrupted synth of the same fingerprint; start afresh otherwise."""
+    stamp = scratch / "fingerprint"
+    try:
+        same = stamp.read_text() == key
+    except OSError:
+        same = False
+    if not same:
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+        write_bytes_atomic(stamp, key.encode())
 
 
 def _records(out: RunOutput, kept: list[int]) -> bytes:
