@@ -130,7 +130,7 @@ _RESUME = {
     None: ("finished parts are kept", "re-run the same command to resume"),
     "train il": ("the last checkpoint is kept", "re-run the same command with --resume to continue"),
     "train ppo": ("the last checkpoint is kept", "re-run the same command with --resume to continue"),
-    "synth": ("nothing is kept", "re-run the same command to make the data again"),
+    "synth": ("its finished simulation runs are kept", "re-run the same command to resume"),
 }
 _INTERRUPTED: list[str] = []  # the commands that reported a Ctrl-C (OneLineErrors.main then stays quiet)
 
