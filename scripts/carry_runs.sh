@@ -17,7 +17,7 @@ for run in "$@"; do
   save)
     [ -f "$run/checkpoint/trainer.pt" ] || { echo "$run: no checkpoint/trainer.pt to carry" >&2; exit 2; }
     rm -rf "$wip.tmp"; mkdir -p "$wip.tmp"
-    for f in config.json iterations.csv validation.csv curves.png checkpoint best; do
+    for f in config.json iterations.csv losses.csv validation.csv curves.png checkpoint best; do  # PPO and IL logs
       [ -e "$run/$f" ] && cp -r "$run/$f" "$wip.tmp/"
     done
     rm -rf "$wip"; mv "$wip.tmp" "$wip"
