@@ -1045,7 +1045,7 @@ def bench_sample(
     from pipeline.bench import sample as stage
 
     cfg = stage.BenchSampleConfig(store, split, tuple(split_list(preset)), tuple(int_list(pools, "--pools")), k, dims,
-                                  str(resolve_device(device)), pca.value)  # fmt: skip
+                                  str(resolve_device(device)), pca)  # fmt: skip
     typer.echo(stage.run(cfg))
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.bench import in_subprocess
+from pipeline.util.choices import PcaMode
 
 
 @dataclass(frozen=True)
@@ -104,10 +105,10 @@ class BenchSampleConfig:
     k: int = 400
     dims: int = 256
     device: str = "cpu"
-    pca: str = "default"  # default | off | both
+    pca: PcaMode = PcaMode.DEFAULT
 
 
-PCA_MODES = {"default": (True,), "off": (False,), "both": (True, False)}
+PCA_RUNS = {PcaMode.DEFAULT: (True,), PcaMode.OFF: (False,), PcaMode.BOTH: (True, False)}  # Case.pca per pool
 
 
 def pca_label(pca: bool, pool: int, dims: int) -> str:
@@ -137,7 +138,7 @@ def run(cfg: BenchSampleConfig) -> str:
               "| pool M | PCA before t-SNE | seconds | peak MB | MB above the latents |",
               "|---|---|---|---|---|"]  # fmt: skip
     for m in cfg.pools:
-        for pca in PCA_MODES[cfg.pca]:
+        for pca in PCA_RUNS[cfg.pca]:
             r = in_subprocess("pipeline.bench.sample", Case(m, cfg.k, cfg.dims, 0, pca))
             lines.append(f"| {m:,} | {pca_label(pca, m, cfg.dims)} | {r['seconds']:,.1f} | {r['peak_mb']:,.0f} "
                          f"| {r['above_input_mb']:,.0f} |")  # fmt: skip

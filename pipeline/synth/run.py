@@ -137,10 +137,8 @@ def network_seed(seed: int, split: str, run: int) -> int:
 
 
 def _job_record(job: RunJob) -> dict:
-    """What makes a run's output (as JSON would give it back)."""
-    record = {"split": job.split, "run": job.run, "family": job.family, "net_seed": job.net_seed,
-              "windows": asdict(job.windows), "lane_change_duration_s": job.lane_change_duration_s}  # fmt: skip
-    return json.loads(json.dumps(record))
+    """What makes a run's output: the job less where it writes (as JSON would give it back)."""
+    return json.loads(json.dumps({k: v for k, v in asdict(job).items() if k != "scratch"}))
 
 
 def _run_paths(job: RunJob) -> tuple[Path, Path]:
