@@ -20,6 +20,10 @@ random sampling (K · n_c / N, the hypergeometric mean) and the central 95 % ran
 under random sampling (hypergeometric quantiles, `hypergeom_range`) in the header: an SNE count outside the range is
 coverage that random sampling would rarely give.
 
+Last, whether each rare class is a mode of its own: the share of its scenarios' 10 nearest
+neighbours that are of the same class, in latent space and on the first whole-pool map, beside the
+class's pool share (`mode_table`).
+
 Reads the `ecd embed` output directly (docs/sampling.md): manifest.json lists the Parquet shards,
 whose columns are scenario_id, vector (fixed-size float32 list), family and intention.
 """
@@ -120,6 +124,50 @@ def rare_table(emb: Embeddings, row: dict[str, int], found: list, share: float) 
     return "\n".join(lines)
 
 
+def neighbour_labels(points: np.ndarray, k: int, chunk: int = 1024) -> np.ndarray:
+    """(N, k) row indices of each point's k nearest other points (Euclidean), in no particular order."""
+    out = np.empty((len(points), k), np.int64)
+    p64 = points.astype(np.float64)
+    sq = (p64**2).sum(1)
+    for s in range(0, len(points), chunk):
+        d2 = sq[s : s + chunk, None] + sq[None, :] - 2.0 * p64[s : s + chunk] @ p64.T
+        d2[np.arange(len(d2)), np.arange(s, s + len(d2))] = np.inf  # not itself
+        out[s : s + chunk] = np.argpartition(d2, k, axis=1)[:, :k]
+    return out
+
+
+def mode_table(emb: Embeddings, xy: np.ndarray | None, share: float, k: int = 10) -> str:
+    """Whether each rare class is a mode of its own: the share of its scenarios' k nearest neighbours
+    that are of the same class, in latent space and on the map, against the class's pool share (what
+    neighbours drawn at random would give). A class with a high same-class share but a small map area
+    (a tight cluster) gets few k-means picks; one spread thinly over its own regions gets many."""
+    rare = rare_classes(emb, share)
+    spaces = [("latent", neighbour_labels(emb.vectors, k))]
+    if xy is not None:
+        spaces.append(("map", neighbour_labels(xy, k)))
+    head = ["class", "grouping", "pool share [%]"] + [f"same-class {k}-NN, {name} [%]" for name, _ in spaces]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    labels = {"intention": np.array(emb.intention, object), "family": np.array(emb.family, object)}
+    for by, label, n in rare:
+        members = labels[by] == label
+        cells = [label, by, f"{100 * n / len(emb.ids):.1f}"]
+        cells += [f"{100 * (labels[by][nn[members]] == label).mean():.1f}" for _, nn in spaces]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def read_map(path: Path, row: dict[str, int], n: int) -> np.ndarray | None:
+    """(N, 2) map coordinates in the embeddings' row order, or None when the map is of another pool."""
+    t = pq.read_table(path)
+    if t.num_rows != n:  # the map is of a pool smaller than the embeddings: not comparable
+        return None
+    xy = np.zeros((n, 2))
+    xy[[row[i] for i in t.column("scenario_id").to_pylist()]] = np.stack(
+        [t.column("x").to_numpy(), t.column("y").to_numpy()], 1
+    )
+    return xy
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("embeddings", type=Path)
@@ -147,19 +195,12 @@ def main() -> None:
         chosen[[row[i] for i in ids]] = True
         gap = nearest_gap(emb.vectors, emb.vectors[chosen])
         cells = [f"{gap.mean():.3f} / {np.percentile(gap, 95):.3f}"]
-        if map_file.is_file():
-            t = pq.read_table(map_file)
-            if t.num_rows != len(emb.ids):  # the map is of a pool smaller than the embeddings: not comparable
-                cells.append("—")
-            else:
-                xy = np.zeros((len(emb.ids), 2))
-                xy[[row[i] for i in t.column("scenario_id").to_pylist()]] = np.stack(
-                    [t.column("x").to_numpy(), t.column("y").to_numpy()], 1
-                )
-                mgap = nearest_gap(xy, xy[chosen])
-                cells.append(f"{mgap.mean():.2f} / {np.percentile(mgap, 95):.2f}")
-        else:
+        xy = read_map(map_file, row, len(emb.ids)) if map_file.is_file() else None
+        if xy is None:
             cells.append("—")
+        else:
+            mgap = nearest_gap(xy, xy[chosen])
+            cells.append(f"{mgap.mean():.2f} / {np.percentile(mgap, 95):.2f}")
         fam = total_variation(emb.family, chosen) if any(f is not None for f in emb.family) else float("nan")
         man = total_variation(emb.intention, chosen)
         n_rare = sum(emb.intention[i] == rarest[0] for i in np.flatnonzero(chosen))
@@ -170,6 +211,13 @@ def main() -> None:
     print("\n".join(lines))
     print()
     print(rare_table(emb, row, found, args.rare))
+    maps = sorted(args.runs.glob("sne-*-s*.map.parquet"))
+    xy = read_map(maps[0], row, len(emb.ids)) if maps else None
+    if rare_classes(emb, args.rare):
+        print()
+        print(f"Map: {maps[0].name if xy is not None else 'none of the whole pool'}")
+        print()
+        print(mode_table(emb, xy, args.rare))
 
 
 if __name__ == "__main__":
