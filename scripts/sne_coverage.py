@@ -24,6 +24,10 @@ Last, whether each rare class is a mode of its own: the share of its scenarios' 
 neighbours that are of the same class, in latent space and on the first whole-pool map, beside the
 class's pool share (`mode_table`).
 
+With --queries EMB (the `ecd embed` output of other scenarios from the same checkpoint, e.g. the
+validation split), the mean latent distance from those scenarios to each subset's nearest chosen
+one, overall and per class (`query_gap_table`): how close each subset comes to what it is tested on.
+
 Reads the `ecd embed` output directly (docs/sampling.md): manifest.json lists the Parquet shards,
 whose columns are scenario_id, vector (fixed-size float32 list), family and intention.
 """
@@ -156,6 +160,22 @@ def mode_table(emb: Embeddings, xy: np.ndarray | None, share: float, k: int = 10
     return "\n".join(lines)
 
 
+def query_gap_table(emb: Embeddings, queries: Embeddings, row: dict[str, int], found: list) -> str:
+    """Per subset manifest, the mean latent distance from the query scenarios (e.g. the validation split's
+    latents from the same checkpoint) to the nearest chosen scenario: over all queries, and per
+    intention class and family of the queries."""
+    labels = {"intention": np.array(queries.intention, object), "family": np.array(queries.family, object)}
+    groups = [(by, c) for by in ("intention", "family") for c in sorted({v for v in labels[by] if v is not None})]
+    head = ["K", "seed", "method", "all"] + [f"{c} ({by})" for by, c in groups]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for k, seed, _, path in found:
+        chosen = [row[i] for i in json.loads(path.read_text())["ids"]]
+        gap = nearest_gap(queries.vectors, emb.vectors[chosen])
+        cells = [f"{gap.mean():.3f}"] + [f"{gap[labels[by] == c].mean():.3f}" for by, c in groups]
+        lines.append(f"| {k} | {seed} | {path.name.split('-')[0]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def read_map(path: Path, row: dict[str, int], n: int) -> np.ndarray | None:
     """(N, 2) map coordinates in the embeddings' row order, or None when the map is of another pool."""
     t = pq.read_table(path)
@@ -172,6 +192,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("embeddings", type=Path)
     ap.add_argument("runs", type=Path)
+    ap.add_argument("--queries", type=Path, help="`ecd embed` output of other scenarios (e.g. the validation split)")
     ap.add_argument("--rare", type=float, default=0.10, help="a class with at most this share of the pool is rare")
     args = ap.parse_args()
     emb = read_embeddings(args.embeddings)
@@ -218,6 +239,11 @@ def main() -> None:
         print(f"Map: {maps[0].name if xy is not None else 'none of the whole pool'}")
         print()
         print(mode_table(emb, xy, args.rare))
+    if args.queries is not None:
+        print()
+        print(f"Mean latent distance from the scenarios of {args.queries} to the nearest chosen one:")
+        print()
+        print(query_gap_table(emb, read_embeddings(args.queries), row, found))
 
 
 if __name__ == "__main__":

@@ -79,6 +79,9 @@ report)  # SNE - random per trainer (overall, per class, class mean), every run 
     $ECD report $P/eval-il-pool-$a $(ls -d $P/eval-{il,ppo}-*-s*-$a 2>/dev/null) --baseline "il-bicycle:il-pool" \
         --out $P/report-$a
   done
-  .venv/bin/python scripts/sne_coverage.py $P/emb-train $P > $P/coverage.md ;;
+  # the validation split's latents from the same encoder, for the distance from each class to each subset
+  [ -f $P/emb-val/manifest.json ] || $ECD embed --store $S --split val --checkpoint $IL/checkpoint --device cpu \
+      --out $P/emb-val
+  .venv/bin/python scripts/sne_coverage.py $P/emb-train $P --queries $P/emb-val > $P/coverage.md ;;
 *) echo "unknown step $step" >&2; exit 2 ;;
 esac; done

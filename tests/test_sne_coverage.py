@@ -1,5 +1,5 @@
 """scripts/sne_coverage.py: the count range under random sampling against enumerating every subset; the
-neighbour search against a loop; the same-class neighbour shares on a hand-made pool."""
+neighbour search against a loop; the same-class neighbour shares and the query gaps on hand-made pools."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
 
 import numpy as np
-from sne_coverage import Embeddings, hypergeom_range, mode_table, neighbour_labels
+from sne_coverage import Embeddings, hypergeom_range, mode_table, neighbour_labels, query_gap_table
 
 
 def test_the_random_range_is_the_central_95_percent_of_the_exact_count_distribution():
@@ -48,3 +48,20 @@ def test_a_separate_cluster_is_its_own_mode_and_a_scattered_class_is_not():
     assert rows["stationary"][2] == "6.0" and rows["stationary"][3].strip(" |") == "100.0"  # 5 of its 5 others
     assert float(rows["u_turn_left"][3].strip(" |")) < 50.0  # its neighbours are mostly the blob's
     assert "straight" not in rows  # 90 % of the pool: not rare
+
+
+def test_query_gaps_are_the_distances_to_the_nearest_chosen_scenario_per_class(tmp_path):
+    pool = Embeddings(["a", "b", "c"], np.array([[0, 0], [10, 0], [0, 5]], np.float32), ["grid"] * 3, ["straight"] * 3)
+    queries = Embeddings(
+        ["q1", "q2", "q3"],
+        np.array([[3, 4], [10, 1], [0, 8]], np.float32),  # nearest of {a, b}: a at 5, b at 1, a at 8
+        ["grid", "highway", "grid"],
+        ["straight", "u_turn_left", "straight"],
+    )
+    manifest = tmp_path / "sne-2-s0.json"
+    manifest.write_text('{"ids": ["a", "b"]}')
+    table = query_gap_table(pool, queries, {"a": 0, "b": 1, "c": 2}, [(2, 0, False, manifest)])
+    head, _, row = table.splitlines()
+    assert head.split(" | ")[3:] == ["all", "straight (intention)", "u_turn_left (intention)", "grid (family)",
+                                     "highway (family) |"]  # fmt: skip
+    assert row == "| 2 | 0 | sne | 4.667 | 6.500 | 1.000 | 6.500 | 1.000 |"
