@@ -128,16 +128,12 @@ def rare_table(emb: Embeddings, row: dict[str, int], found: list, share: float) 
     return "\n".join(lines)
 
 
-def neighbour_labels(points: np.ndarray, k: int, chunk: int = 1024) -> np.ndarray:
-    """(N, k) row indices of each point's k nearest other points (Euclidean), in no particular order."""
-    out = np.empty((len(points), k), np.int64)
-    p64 = points.astype(np.float64)
-    sq = (p64**2).sum(1)
-    for s in range(0, len(points), chunk):
-        d2 = sq[s : s + chunk, None] + sq[None, :] - 2.0 * p64[s : s + chunk] @ p64.T
-        d2[np.arange(len(d2)), np.arange(s, s + len(d2))] = np.inf  # not itself
-        out[s : s + chunk] = np.argpartition(d2, k, axis=1)[:, :k]
-    return out
+def neighbour_labels(points: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) row indices of each point's k nearest other points (Euclidean), as `ecd sample` finds
+    its picks (scikit-learn's NearestNeighbors; queried on its own points, a point is not its own)."""
+    from sklearn.neighbors import NearestNeighbors
+
+    return NearestNeighbors(n_neighbors=k).fit(points).kneighbors(return_distance=False)
 
 
 def mode_table(emb: Embeddings, xy: np.ndarray | None, share: float, k: int = 10) -> str:

@@ -31,12 +31,12 @@ def study_rows(runs: Path, rare: list[str]) -> list[str]:
         if not overall.is_file() or not by_class.is_file():
             continue
         means = {(r["k"], r["agents"]): r for r in csv.DictReader(overall.open()) if r["seed"] == ""}
-        classes = {(r["k"], r["agents"], r["by"], r["class"]): r for r in csv.DictReader(by_class.open())}
+        # class names are unique across intentions and families but for "class mean": keep the intentions' one
+        classes = {(r["k"], r["agents"], r["class"]): r for r in csv.DictReader(by_class.open())
+                   if r["by"] == "intention" or r["class"] != "class mean"}  # fmt: skip
         for (k, agents), mean in sorted(means.items(), key=lambda kv: (int(kv[0][0]), kv[0][1])):
-            cells = [trainer.upper(), k, agents, _cell(mean), _cell(classes[(k, agents, "intention", "class mean")])]
-            for label in rare:
-                hit = [r for (kk, aa, _, c), r in classes.items() if (kk, aa, c) == (k, agents, label)]
-                cells.append(_cell(hit[0]) if hit else "—")
+            cells = [trainer.upper(), k, agents, _cell(mean), _cell(classes[(k, agents, "class mean")])]
+            cells += [_cell(classes[(k, agents, label)]) if (k, agents, label) in classes else "—" for label in rare]
             lines.append("| " + " | ".join(cells) + " |")
     return lines
 

@@ -30,7 +30,7 @@ def test_the_random_range_is_the_central_95_percent_of_the_exact_count_distribut
 
 def test_neighbours_are_the_k_nearest_other_points_found_by_a_loop():
     points = np.random.default_rng(0).normal(size=(37, 3))
-    found = neighbour_labels(points, 4, chunk=8)  # several chunks, the last one short
+    found = neighbour_labels(points, 4)
     for i, p in enumerate(points):
         dist = sorted((math.dist(p, q), j) for j, q in enumerate(points) if j != i)
         assert set(found[i]) == {j for _, j in dist[:4]}, i
