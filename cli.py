@@ -172,6 +172,26 @@ def _write_failure_line(exc: BaseException, command: str, out: object) -> str | 
     return describe_write_error(getattr(exc, "filename", None) or under, code, stage=stage, resume=resume, verb=verb)
 
 
+# The commands whose --out names a file (a manifest, a picture, a report's OUT.md); every other --out is a folder.
+FILE_OUTPUTS = frozenset({"report", "sample", "rollout", "render grid"})
+
+
+def check_out(command: str, out: object) -> None:
+    """Refuse, before anything is written, an --out that cannot be what `command` writes there: a
+    file where a folder goes (or a folder where a file goes), or a path under a file."""
+    if out is None:
+        return
+    path = Path(str(out))
+    for parent in path.parents:
+        if parent.exists() and not parent.is_dir():
+            raise UserError(f"--out {path}: {parent} is a file, not a folder; choose another --out")
+    if command in FILE_OUTPUTS:
+        if path.is_dir():
+            raise UserError(f"--out {path}: is a folder; ecd {command} writes a file there: name a file")
+    elif path.exists() and not path.is_dir():
+        raise UserError(f"--out {path}: is a file; ecd {command} writes a folder there: choose a folder")
+
+
 def user_errors(fn):
     """Turn a UserError into `error: <one line>` on stderr and exit code 2; so too an OS write error
     (full disk, quota, read-only, permissions, open files) and torch.save's failure on a full disk.
@@ -181,6 +201,7 @@ def user_errors(fn):
     def wrapper(*args, **kwargs):
         command = _command_path(fn)
         try:
+            check_out(command, kwargs.get("out"))
             return fn(*args, **kwargs)
         except WriteError as exc:
             kept, rerun = _how_to_go_on(command)
@@ -921,11 +942,18 @@ def quickstart(
     ] = 20.0,
     workers: Annotated[int, typer.Option(min=1, help="Processes for data generation and ingest.")] = 2,
     device: DeviceOpt = Device.AUTO,
+    slow_stage: Annotated[
+        str | None,
+        typer.Option(
+            help="STAGE:FACTOR: that stage runs FACTOR times slower from its halfway point (a check of "
+            "the re-plan, docs/quickstart.md)."
+        ),
+    ] = None,
 ) -> None:
     """The whole pipeline at smoke scale: synth, ingest, IL, embed, SNE sample, PPO, eval, report."""
     from pipeline.workflows import quickstart as stage
 
-    cfg = stage.QuickstartConfig(out, budget_minutes, resolve_device(device), workers)
+    cfg = stage.QuickstartConfig(out, budget_minutes, resolve_device(device), workers, slow_stage)
     page = stage.Quickstart(cfg, lambda line: typer.echo(line, err=True)).run()
     typer.echo(f"report: {page} (and {page.with_suffix('.md')})")
 

@@ -49,13 +49,26 @@ from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.workflows import costs
 from pipeline.workflows.calibrate import Calibration, calibrate
+from pipeline.workflows.replan import (
+    PLAN_FRACTION,
+    SHIFT_LEVELS,
+    STAGE_SIZES,
+    Floors,
+    Replan,
+    Sizes,
+    pace,
+    replan,
+    shrink,
+)
 from sim.choices import Agents, Dynamics, ShiftMode
 
 REFERENCE_MINUTES = 20.0  # the budget QuickScale's sizes were set for (reference 2-core CPU, docs/quickstart.md)
-PLAN_FRACTION = 0.9  # of the budget that the plan's estimate may fill (the rest: a margin for a busy machine)
+DEADLINE_AT = 0.97  # of the budget: IL and PPO stop there, less the floors of the stages after them
+MIN_STAGE_MINUTES = 0.25  # a deadline leaves a training stage at least this long
 PROGRESS_EVERY_S = 15.0  # a long stage's progress line at most this often: with callbacks < 15 s apart, one every 30 s
 ROLLOUT_STEPS = 20  # PPO steps per env per iteration (tiny's)
 SHIFTS = {"light": (1.0, 4.0), "heavy": (5.0, 20.0)}  # the paper's Ego-Shift settings: max xy [m], max yaw [deg]
+STAGE_NAMES = ("data", "store", "il-bicycle", "il-waypoints", "embed", "sample", "ppo", "eval", "render", "report")
 
 
 @dataclass(frozen=True)
@@ -179,6 +192,22 @@ class QuickstartConfig:
     budget_minutes: float = REFERENCE_MINUTES
     device: str = "cpu"
     workers: int = 2  # ecd synth and ingest processes
+    slow: str | None = None  # "STAGE:FACTOR": that stage runs FACTOR times slower from its halfway point (a check)
+
+
+def parse_slow(text: str | None) -> tuple[str, float] | None:
+    """`--slow-stage STAGE:FACTOR` as (stage, factor); one line for anything else."""
+    if text is None:
+        return None
+    name, _, factor = text.partition(":")
+    try:
+        value = float(factor)
+    except ValueError:
+        value = float("nan")
+    if name not in STAGE_NAMES or not value >= 1:
+        raise InputError(f"--slow-stage {text!r}: expected STAGE:FACTOR with a stage of {', '.join(STAGE_NAMES)} "
+                         "and FACTOR >= 1")  # fmt: skip
+    return name, value
 
 
 @dataclass(frozen=True)
@@ -188,19 +217,26 @@ class Stage:
     run: Callable[[], None]
 
 
-def _estimates(s: QuickScale, speed: costs.Speed | None = None) -> dict[str, float]:
+def first_sizes(s: QuickScale) -> Sizes:
+    """The sizes a plan gives the stages after the store (before any re-plan)."""
+    return Sizes(s.il_epochs, s.il_epochs, s.ppo_steps, s.val, SHIFT_LEVELS)
+
+
+def _estimates(s: QuickScale, speed: costs.Speed | None = None, sizes: Sizes | None = None) -> dict[str, float]:
     """Seconds per stage: the reference 2-core CPU's (pipeline/workflows/costs.py, the model `ecd
     reproduce` uses too: the quickstart's sizes at its rates, measured by a whole `make run`), each
-    divided by this machine's speed at its kind of work (all 1: the reference machine)."""
-    sp = speed or costs.Speed()
-    il = costs.il_seconds("tiny", "cpu", s.train, s.il_epochs) / sp.il  # either action space
-    evaluations = s.val * (5 * 2 + 3 * 2)  # 5 planners x 2 agent settings + 3 learned x 2 shifts
+    divided by this machine's speed at its kind of work (all 1: the reference machine). sizes: what
+    the stages after the store are given (default: the plan's, `first_sizes`)."""
+    sp, z = speed or costs.Speed(), sizes or first_sizes(s)
+    evaluations = z.eval_scenarios * (5 * 2 + 3 * len(z.shifts))  # 5 planners x 2 agent settings + 3 learned x shifts
     n = s.train + s.val
     return {
         "data": costs.synth_seconds(s.train, s.val) / sp.host, "store": costs.ingest_seconds(n) / sp.host,
-        "il-bicycle": il, "il-waypoints": il, "embed": costs.embed_seconds("tiny", "cpu", s.train) / sp.il,
+        "il-bicycle": costs.il_seconds("tiny", "cpu", s.train, z.il_bicycle_epochs) / sp.il,
+        "il-waypoints": costs.il_seconds("tiny", "cpu", s.train, z.il_waypoints_epochs) / sp.il,
+        "embed": costs.embed_seconds("tiny", "cpu", s.train) / sp.il,
         "sample": costs.sample_seconds("sne", s.train) / sp.host,
-        "ppo": costs.ppo_seconds("tiny", "cpu", s.ppo_steps, s.ppo_envs) / sp.ppo,
+        "ppo": costs.ppo_seconds("tiny", "cpu", z.ppo_steps, s.ppo_envs) / sp.ppo,
         "eval": costs.eval_seconds("tiny", "cpu", evaluations) / sp.eval, "render": 5.0 / sp.eval,
         "report": 1.0 / sp.host,
     }  # fmt: skip
@@ -222,14 +258,21 @@ def _fmt_s(seconds: float) -> str:
 
 class _Ticker:
     """A running stage's progress callback: a line at most every PROGRESS_EVERY_S seconds (the
-    stages call it per optimiser step, PPO iteration, episode batch, scenario)."""
+    stages call it per optimiser step, PPO iteration, episode batch, scenario). slow_by: from the
+    stage's halfway point (done >= total / 2) each call first sleeps (slow_by - 1) times the time
+    since the previous one, so the stage's second half takes slow_by times as long (`--slow-stage`,
+    for checking the re-plan on a real run)."""
 
-    def __init__(self, say: Callable[[str], None], stage: str) -> None:
-        self.say, self.stage = say, stage
-        self.start = self.last = time.perf_counter()
+    def __init__(self, say: Callable[[str], None], stage: str, slow_by: float = 1.0) -> None:
+        self.say, self.stage, self.slow_by = say, stage, slow_by
+        self.start = self.last = self.previous = time.perf_counter()
 
     def __call__(self, label: str, done: int, total: int) -> None:
         now = time.perf_counter()
+        if self.slow_by > 1 and total and done >= total / 2:
+            time.sleep((self.slow_by - 1) * (now - self.previous))
+            now = time.perf_counter()
+        self.previous = now
         if now - self.last < PROGRESS_EVERY_S:
             return
         self.last = now
@@ -241,10 +284,12 @@ class Quickstart:
     """The stages of one quickstart directory and their execution."""
 
     def __init__(self, cfg: QuickstartConfig, say: Callable[[str], None] = print,
-                 measure: Callable[[], Calibration] | None = None) -> None:  # fmt: skip
+                 measure: Callable[[], Calibration] | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:  # fmt: skip
         """measure: the calibration (default: `calibrate` on cfg's device); run only for a folder
-        without a quickstart.json."""
-        self.cfg, self.say = cfg, say
+        without a quickstart.json. clock: seconds (a test's fake one drives the re-plan)."""
+        self.cfg, self.say, self.clock = cfg, say, clock
+        self.slow = parse_slow(cfg.slow)
         self.measure = measure or (lambda: calibrate(cfg.device, QuickScale().ppo_envs))
         self.out = Path(cfg.out)
         if not _relative_paths(self.out):
@@ -254,6 +299,12 @@ class Quickstart:
         self.calibration: Calibration | None = None
         self._plan: Plan | None = None
         self.tick: Progress | None = None  # the running stage's progress lines (None: silent)
+        self.given: Sizes | None = None  # the running stage's sizes (`sizes_of`)
+        self.deadline_min: float | None = None  # the running training stage's time limit (minutes)
+        self.deadline_at: float | None = None  # the clock reading by which the running stage should end
+        self.cut: list[str] = []  # what the running stage left out to keep its deadline
+        self.pace = 1.0  # measured / estimated seconds of the latest stages (replan.pace)
+        self._t0, self._spent_before = 0.0, 0.0  # `elapsed`
 
     # ------------------------------------------------------------------ the plan
     @property
@@ -294,6 +345,46 @@ class Quickstart:
         self.calibration = cal = self.measure()
         self.say(f"calibration: {_fmt_s(cal.seconds)}: {cal.describe()}")
         return plan_for_budget(budget, cal)
+
+    # ------------------------------------------------------------------ sizes and re-plans
+    def replans(self) -> list[Replan]:
+        """OUT/replans.json: every re-plan of this folder, in order."""
+        path = self.out / "replans.json"
+        if not path.is_file():
+            return []
+        try:
+            return [Replan.from_dict(d) for d in json.loads(path.read_text())]
+        except (ValueError, TypeError, KeyError):
+            raise InputError(f"{path}: unreadable re-plans; choose another --out") from None
+
+    def sizes(self) -> Sizes:
+        """What a stage starting now is given: the last re-plan's sizes, else the plan's."""
+        made = self.replans()
+        return made[-1].sizes if made else first_sizes(self.scale)
+
+    def started(self, stage: str) -> dict | None:
+        """OUT/stages/STAGE.start.json: the sizes a stage was started with (a resume keeps them)."""
+        path = self.out / "stages" / f"{stage}.start.json"
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def sizes_of(self, stage: str) -> Sizes:
+        """The sizes `stage` runs (or ran) with: those it was started with, else the current ones
+        (the fields it does not use are the current ones either way)."""
+        now, record = self.sizes(), self.started(stage)
+        if record is None:
+            return now
+        was = Sizes.from_dict(record["sizes"])
+        return replace(now, **{f: getattr(was, f) for f in STAGE_SIZES.get(stage, ())})
+
+    def estimates_now(self) -> dict[str, float]:
+        """Each stage's estimate on this machine at the sizes it runs (or ran) with."""
+        est = {}
+        for name in STAGE_NAMES:
+            est[name] = _estimates(self.scale, self.plan.speed, self.sizes_of(name))[name]
+        return est
+
+    def floors(self) -> Floors:
+        return Floors(ppo_steps=2 * self.scale.ppo_envs * ROLLOUT_STEPS)
 
     # ------------------------------------------------------------------ paths
     def run_dir(self, name: str) -> Path:
@@ -338,12 +429,15 @@ class Quickstart:
 
         name = "il-bicycle" if dynamics is Dynamics.BICYCLE else "il-waypoints"
         out = self.run_dir(name)
-        epochs = self.scale.il_epochs
+        z = self.given or self.sizes_of(name)
+        epochs = z.il_bicycle_epochs if dynamics is Dynamics.BICYCLE else z.il_waypoints_epochs
         cfg = ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
                                 seed=self.scale.seed, val_every=max(1, epochs // 5))  # fmt: skip
         control = RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
-                                      device=self.cfg.device)  # fmt: skip
-        train_il.run(cfg, control, self.tick)
+                             device=self.cfg.device, max_minutes=self.deadline_min)  # fmt: skip
+        summary = train_il.run(cfg, control, self.tick)
+        if summary.get("stopped_early"):
+            self.cut.append(f"stopped at its deadline after {summary['steps']:,} optimiser steps")
 
     def _embed(self) -> None:
         from pipeline import embed
@@ -364,13 +458,17 @@ class Quickstart:
         from pipeline.training.ppo_config import PPOControl, preset_config
 
         out = self.run_dir("ppo")
-        iterations = self.scale.ppo_steps // (self.scale.ppo_envs * ROLLOUT_STEPS)
-        cfg = preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=self.scale.ppo_steps,
+        steps = (self.given or self.sizes_of("ppo")).ppo_steps
+        iterations = steps // (self.scale.ppo_envs * ROLLOUT_STEPS)
+        cfg = preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=steps,
                                       seed=self.scale.seed, val_every=max(1, iterations // 8),
                                       checkpoint_every=max(1, iterations // 8))  # fmt: skip
         control = PPOControl(self.store, out, self.run_dir("il-bicycle") / "checkpoint", self.subset,
-                                       resume=(out / "config.json").is_file(), device=self.cfg.device)  # fmt: skip
-        train_ppo.run(cfg, control, self.tick)
+                             resume=(out / "config.json").is_file(), device=self.cfg.device,
+                             max_minutes=self.deadline_min)  # fmt: skip
+        summary = train_ppo.run(cfg, control, self.tick)
+        if summary.get("stopped_early"):
+            self.cut.append(f"stopped at its deadline after {summary['env_steps']:,} env-steps")
 
     def planners(self) -> dict[str, str]:
         """Name in the report -> what `ecd eval --planner` takes."""
@@ -388,13 +486,25 @@ class Quickstart:
         return out
 
     def _eval(self) -> None:
+        """Every setting of `settings()` the sizes keep, on their first eval_scenarios validation
+        scenarios; a shift setting that would end past the stage's deadline is left out."""
         from pipeline import evaluate
 
         planners = self.planners()
+        z = self.given or self.sizes_of("eval")
+        limit = None if z.eval_scenarios >= self.scale.val else z.eval_scenarios
+        one = _estimates(self.scale, self.plan.speed, replace(z, eval_scenarios=1, shifts=()))["eval"] / 10  # episode
         for folder, (agents, shift, xy, yaw, names) in self.settings().items():
+            level = folder.split("-", 1)[1] if "-" in folder else None
+            if level is not None and level not in z.shifts:
+                continue
+            need = self.pace * one * z.eval_scenarios * len(names)
+            if level is not None and self.deadline_at is not None and self.clock() + need > self.deadline_at:
+                self.cut.append(f"left out the {level.upper()} shift to keep its deadline")
+                continue
             cfg = evaluate.EvalConfig(self.store, self.eval_dir(folder), "val", tuple(planners[n] for n in names),
                                       agents=agents, shift=shift, max_xy=xy or 1.0, max_yaw_deg=yaw or 4.0,
-                                      device=self.cfg.device)  # fmt: skip
+                                      limit=limit, device=self.cfg.device)  # fmt: skip
             evaluate.run(cfg, self.tick)
 
     def _render(self) -> None:
@@ -435,32 +545,104 @@ class Quickstart:
         path = self.out / "stages" / f"{stage}.json"
         return json.loads(path.read_text()) if path.is_file() else None
 
+    def elapsed(self) -> float:
+        """Seconds spent on this folder's pipeline: the calibration, the stages finished by earlier
+        invocations, and this invocation's time so far."""
+        return self._spent_before + (self.clock() - self._t0)
+
+    def _finished(self) -> list[tuple[str, float, float]]:
+        """(stage, seconds, estimate at its sizes) of the finished stages, in pipeline order."""
+        est = self.estimates_now()
+        return [(n, float(d["seconds"]), est[n]) for n in STAGE_NAMES if (d := self.done(n)) is not None]
+
+    def _pending(self, stages: list[Stage]) -> list[str]:
+        return [st.name for st in stages if self.done(st.name) is None and self.started(st.name) is None]
+
+    def _record_replan(self, r: Replan) -> None:
+        write_json_atomic(self.out / "replans.json", [x.to_dict() for x in [*self.replans(), r]])
+
+    def _estimate_of(self) -> Callable[[Sizes], dict[str, float]]:
+        return lambda z: _estimates(self.scale, self.plan.speed, z)
+
+    def floor_sizes(self, stages: list[str]) -> Sizes:
+        """The current sizes with those of `stages` at their floors and no shift settings."""
+        z = shrink(self.sizes(), stages, 0.0, self.floors(), self.scale.ppo_envs * ROLLOUT_STEPS)
+        return replace(z, shifts=()) if "eval" in stages else z
+
+    def _deadline_s(self, later: list[str], rate: float) -> float:
+        """Seconds from now that the next stage may take: until DEADLINE_AT of the budget, less the
+        later stages at their floors (at the current pace)."""
+        est = _estimates(self.scale, self.plan.speed, self.floor_sizes(later))
+        return DEADLINE_AT * self.cfg.budget_minutes * 60 - self.elapsed() - rate * sum(est[n] for n in later)
+
+    def _before_stage(self, stage: Stage, stages: list[Stage]) -> str:
+        """Re-plan the stages not yet started (recorded in replans.json), fix this stage's sizes
+        (stages/started/STAGE.json, which a resume keeps) and its deadline; returns a note for its
+        line when the run is behind and this stage cannot shrink further."""
+        finished = self._finished()
+        self.pace = pace(finished)
+        behind = False
+        if self.started(stage.name) is None:
+            r = replan(finished[-1][0] if finished else "calibration", self.sizes(), self._pending(stages), finished,
+                       self.elapsed(), self.cfg.budget_minutes * 60, self._estimate_of(), self.floors(),
+                       self.scale.ppo_envs * ROLLOUT_STEPS)  # fmt: skip
+            if r is not None and r.sizes != r.before:
+                self._record_replan(r)
+                self.say(r.line())
+            behind = r is not None and not r.fits
+            write_json_atomic(self.out / "stages" / "started" / f"{stage.name}.json", {"sizes": self.sizes().to_dict()})
+        self.given = self.sizes_of(stage.name)
+        self.cut = []
+        self.deadline_min = self.deadline_at = None
+        if stage.name in STAGE_SIZES:
+            later = [n for n in STAGE_NAMES[STAGE_NAMES.index(stage.name) + 1 :] if self.done(n) is None]
+            seconds = self._deadline_s(later, self.pace)
+            self.deadline_at = self.clock() + seconds
+            self.deadline_min = max(MIN_STAGE_MINUTES, seconds / 60)
+        if not behind:
+            return ""
+        floor = self.floor_sizes([stage.name])
+        fields = STAGE_SIZES.get(stage.name, ())
+        if fields and all(getattr(self.given, f) == getattr(floor, f) for f in fields):
+            return "; behind the plan and at its floor: cannot shrink further"
+        return "; behind the plan, with nothing left to shrink before it"
+
     def run(self) -> Path:
-        t0 = time.perf_counter()  # the calibration counts against the budget too
+        self._t0 = self.clock()  # the calibration counts against the budget too
+        fresh = not (self.out / "quickstart.json").is_file()
         self.claim()
+        self._spent_before = (0.0 if fresh else self.plan.calibration_s) + sum(s for _, s, _ in self._finished())
         for line in self.plan.lines():
             self.say(line)
+        for r in self.replans():
+            self.say(f"as recorded: {r.line()}")
         stages = self.stages()
-        ratio = 1.0  # measured / estimated seconds of the stages run so far
-        measured = estimated = 0.0
         for i, stage in enumerate(stages, 1):
             head = f"[{i}/{len(stages)}] {stage.name}"
             if (prior := self.done(stage.name)) is not None:
                 self.say(f"{head}: done earlier ({_fmt_s(prior['seconds'])}), skipped")
                 continue
-            left = ratio * sum(s.estimate_s for s in stages[i - 1 :])
-            self.say(f"{head}: running (elapsed {_fmt_s(time.perf_counter() - t0)}, about {_fmt_s(left)} left)")
-            start = time.perf_counter()
-            self.tick = _Ticker(self.say, stage.name)
+            note = self._before_stage(stage, stages)
+            est = self.estimates_now()
+            left = self.pace * sum(est[n] for n in STAGE_NAMES[i - 1 :])
+            self.say(f"{head}: running (elapsed {_fmt_s(self.elapsed())}, about {_fmt_s(left)} left{note})")
+            start = self.clock()
+            slow_by = self.slow[1] if self.slow and self.slow[0] == stage.name else 1.0
+            self.tick = _Ticker(self.say, stage.name, slow_by)
             try:
-                stage.run()
+                self.execute(stage)
             finally:
                 self.tick = None
-            seconds = time.perf_counter() - start
-            write_json_atomic(self.out / "stages" / f"{stage.name}.json", {"seconds": round(seconds, 2)})
-            measured, estimated = measured + seconds, estimated + stage.estimate_s
-            ratio = measured / estimated if estimated else 1.0
-            self.say(f"{head}: done in {_fmt_s(seconds)}")
-        self.say(f"quickstart finished in {_fmt_s(time.perf_counter() - t0)} (estimate {_fmt_s(self.plan.total_s)}, "
-                 f"budget {_fmt_s(self.cfg.budget_minutes * 60)})")  # fmt: skip
+            seconds = self.clock() - start
+            record = {"seconds": round(seconds, 2)} | ({"cut": self.cut} if self.cut else {})
+            write_json_atomic(self.out / "stages" / f"{stage.name}.json", record)
+            self.say(f"{head}: done in {_fmt_s(seconds)}" + "".join(f"; {c}" for c in self.cut))
+        self.given = None
+        self.say(f"quickstart finished: {_fmt_s(self.elapsed())} with the calibration (plan "
+                 f"{_fmt_s(self.plan.total_s)}, budget {_fmt_s(self.cfg.budget_minutes * 60)}, "
+                 f"{len(self.replans())} re-plans)")  # fmt: skip
         return self.out / "report.html"
+
+    def execute(self, stage: Stage) -> None:
+        """Run one stage (a test's subclass fakes the work)."""
+        stage.run()

@@ -147,6 +147,54 @@ def main_table(rows: list[dict], names: list[str]) -> Block:
     return Block("table", rows=(header, *body))
 
 
+def _given(name: str, z, val: int) -> str:
+    """What a stage ran with, of the sizes a re-plan can change."""
+    if name == "il-bicycle":
+        return f"{z.il_bicycle_epochs} epochs"
+    if name == "il-waypoints":
+        return f"{z.il_waypoints_epochs} epochs"
+    if name == "ppo":
+        return f"{z.ppo_steps:,} env-steps"
+    if name == "eval":
+        shifts = " and ".join(s.upper() for s in z.shifts) or "no"
+        return f"{min(z.eval_scenarios, val)} scenarios, {shifts} shifts"
+    return ""
+
+
+def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict, shifts: tuple) -> list[Block]:
+    """The plan, its re-plans and each stage's seconds against its estimates."""
+    plan = qs.plan
+    now = qs.estimates_now()
+    replans = qs.replans()
+    out = [Block("h2", "Stage times, the plan and its re-plans")]
+    if replans:
+        out.append(Block("p", "The stages ran slower than the calibration predicted, so the stages not yet started "
+                              "were re-planned to end inside the budget (pipeline/workflows/replan.py):"))  # fmt: skip
+        out += [Block("p", f"{i}. {r.line()}") for i, r in enumerate(replans, 1)]
+    else:
+        out.append(Block("p", "No re-plan: the run kept inside the budget at the sizes first planned."))
+    if len(shifts) < 2:
+        missing = [lv.upper() for lv in ("light", "heavy") if lv not in shifts]
+        out.append(Block("p", f"Left out to fit the budget: the {' and '.join(missing)} Ego-Shift evaluation."))
+    note = (
+        "Seconds of each stage's last run (a resumed stage counts only its last part); the first plan's "
+        "estimate; the estimate at the sizes the stage ran with; those sizes, and what a stage left out to "
+        "keep its deadline. The report is written after this table."
+    )
+    out.append(Block("p", note))
+    rows = [("stage", "seconds", "first plan", "at its sizes", "ran with"),
+            ("calibration", f"{plan.calibration_s:.0f}", "–", "–", "")]  # fmt: skip
+    for k, v in stages.items():
+        given = "; ".join(filter(None, [_given(k, ran[k], qs.scale.val), *records[k].get("cut", [])]))
+        rows.append((k, f"{v:.0f}", f"{planned[k]:.0f}", f"{now[k]:.0f}", given))
+    total_now = plan.calibration_s + sum(now[k] for k in planned)
+    used = sum(stages.values()) + plan.calibration_s
+    rows.append(("all", f"{used:.0f}", f"{plan.total_s:.0f}", f"{total_now:.0f}",
+                 f"budget {qs.cfg.budget_minutes * 60:.0f}"))  # fmt: skip
+    out.append(Block("table", rows=tuple(rows)))
+    return out
+
+
 def _image_data(path: Path) -> str:
     return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode("ascii")
 
@@ -201,23 +249,27 @@ def write_report(qs) -> tuple[Path, Path]:
     shift_png = fig_dir / "ego_shifting.png"
     shift_figure(rows, shift_png, primary)
     planned = {st.name: st.estimate_s for st in qs.stages()}
-    times = {p.stem: json.loads(p.read_text())["seconds"] for p in (out / "stages").glob("*.json")}
-    stages = {name: times[name] for name in planned if name in times}  # in pipeline order
+    records = {p.stem: json.loads(p.read_text()) for p in (out / "stages").glob("*.json")}
+    stages = {name: records[name]["seconds"] for name in planned if name in records}  # in pipeline order
     used = sum(stages.values())
     s, plan = qs.scale, qs.plan
+    ran = {name: qs.sizes_of(name) for name in planned}
+    epochs = sorted({ran["il-bicycle"].il_bicycle_epochs, ran["il-waypoints"].il_waypoints_epochs})
+    shifts = ran["eval"].shifts
     blocks = [
         Block("h1", "ecd quickstart: EasyChauffeur end to end on generated data"),
         Block(
             "p",
             f"Smoke scale, not a benchmark: {s.train} training and {s.val} validation scenarios from ecd "
-            f"synth, IL with the tiny preset for {s.il_epochs} epochs, PPO for {s.ppo_steps:,} env-steps on "
-            f"K = {s.k} SNE-sampled scenarios. Budget {qs.cfg.budget_minutes:g} minutes, planned "
-            f"{plan.total_s / 60:.1f} from the rates measured on this machine first, used "
+            f"synth, IL with the tiny preset for {' and '.join(map(str, epochs))} epochs (bicycle, waypoints), "
+            f"PPO for {ran['ppo'].ppo_steps:,} env-steps on K = {s.k} SNE-sampled scenarios, evaluated on "
+            f"{min(ran['eval'].eval_scenarios, s.val)} validation scenarios. Budget {qs.cfg.budget_minutes:g} "
+            f"minutes, planned {plan.total_s / 60:.1f} from the rates measured on this machine first, used "
             f"{(used + plan.calibration_s) / 60:.1f} for the calibration and the stages (device {qs.cfg.device}). "
             "The benchmark recipes (scripts/il_synthetic.sh, scripts/ppo_synthetic.sh, scripts/sne_synthetic.sh; "
             "docs/results.md) make the real numbers.",
         ),
-        Block("h2", "Closed-loop results (all validation scenarios, full-episode protocol)"),
+        Block("h2", "Closed-loop results (full-episode protocol)"),
         main_table(rows, names),
         Block(
             "p",
@@ -247,14 +299,7 @@ def write_report(qs) -> tuple[Path, Path]:
             blocks.append(Block("img", f"a {kind}: {m['scenario_id']}", path=Path(m["path"])))
         else:
             blocks.append(Block("p", f"No {kind} among the PPO planner's episodes."))
-    blocks.append(Block("h2", "Stage times"))
-    blocks.append(Block("p", "Seconds of each stage's last run (a resumed stage counts only its last part) and "
-                             "the plan's estimate of it from the calibration's rates; the report itself is written "
-                             "after this table."))  # fmt: skip
-    rows = (("stage", "seconds", "estimate"), ("calibration", f"{plan.calibration_s:.0f}", "–"),
-            *((k, f"{v:.0f}", f"{planned[k]:.0f}") for k, v in stages.items()),
-            ("all", f"{used + plan.calibration_s:.0f}", f"{plan.total_s:.0f}"))  # fmt: skip
-    blocks.append(Block("table", rows=rows))
+    blocks += stage_blocks(qs, planned, stages, records, ran, shifts)
     md, page = out / "report.md", out / "report.html"
     with atomic_path(md) as tmp:
         tmp.write_text(to_markdown(blocks, out))
