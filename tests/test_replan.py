@@ -187,21 +187,29 @@ def test_a_resumed_run_keeps_the_sizes_of_its_started_stage(tmp_path):
     out = tmp_path / "qs"
     started = json.loads((out / "stages" / "started" / "ppo.json").read_text())["sizes"]
     before = json.loads((out / "replans.json").read_text())
+    # il-waypoints took 3x longer than recorded: PPO resumes as started, and eval is re-planned after it
+    record = out / "stages" / "il-waypoints.json"
+    record.write_text(json.dumps({"seconds": 3 * json.loads(record.read_text())["seconds"]}))
     qs, _ = _run(tmp_path, slow, clock=clock)
-    assert qs.ran["ppo"].ppo_steps == started["ppo_steps"]  # not re-planned on the resume
-    assert json.loads((out / "replans.json").read_text())[: len(before)] == before
+    assert qs.ran["ppo"].ppo_steps == started["ppo_steps"]  # the interrupted stage resumes with its sizes
+    after = json.loads((out / "replans.json").read_text())
+    assert after[: len(before)] == before and len(after) == len(before) + 1
+    assert after[-1]["after"] == "ppo" and after[-1]["sizes"]["ppo_steps"] == started["ppo_steps"]
+    assert after[-1]["sizes"]["eval_scenarios"] < started["eval_scenarios"]
     assert any(line.startswith("as recorded: re-plan after") for line in Faked.lines)
-    assert qs.elapsed() <= 20 * 60
 
 
 def test_a_training_stage_gets_a_deadline_that_leaves_room_for_the_floors(tmp_path):
     qs, _ = _run(tmp_path, {})
     qs._spent_before, qs._t0 = 0.0, qs.clock()
-    seconds = qs._deadline_s(["ppo", "eval", "render", "report"], 1.0)
-    floor = qs.floor_sizes(["ppo", "eval", "render", "report"])
+    later = ["ppo", "eval", "render", "report"]
+    floor = qs.floor_sizes(["il-waypoints", *later])
     est = qs_module._estimates(qs.scale, qs.plan.speed, floor)
-    assert seconds == pytest.approx(0.97 * 1200 - sum(est[n] for n in ("ppo", "eval", "render", "report")))
-    assert floor.ppo_steps == 2 * ITERATION and floor.shifts == ()
+    seconds = qs._deadline_s("il-waypoints", later, 1.0)
+    assert seconds == pytest.approx(0.97 * 1200 - sum(est[n] for n in later))
+    assert floor.ppo_steps == 2 * ITERATION and floor.shifts == () and floor.il_waypoints_epochs == 1
+    qs._spent_before = 1200.0  # over the budget already: the stage still gets 1.5 x its floor
+    assert qs._deadline_s("il-waypoints", later, 2.0) == pytest.approx(1.5 * 2.0 * est["il-waypoints"])
 
 
 def test_slow_stage_is_parsed_or_refused_in_one_line():

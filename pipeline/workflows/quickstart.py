@@ -64,7 +64,7 @@ from sim.choices import Agents, Dynamics, ShiftMode
 
 REFERENCE_MINUTES = 20.0  # the budget QuickScale's sizes were set for (reference 2-core CPU, docs/quickstart.md)
 DEADLINE_AT = 0.97  # of the budget: IL and PPO stop there, less the floors of the stages after them
-MIN_STAGE_MINUTES = 0.25  # a deadline leaves a training stage at least this long
+FLOOR_SLACK = 1.5  # a deadline leaves a stage at least this many times its floor's estimate (at the pace)
 PROGRESS_EVERY_S = 15.0  # a long stage's progress line at most this often: with callbacks < 15 s apart, one every 30 s
 ROLLOUT_STEPS = 20  # PPO steps per env per iteration (tiny's)
 SHIFTS = {"light": (1.0, 4.0), "heavy": (5.0, 20.0)}  # the paper's Ego-Shift settings: max xy [m], max yaw [deg]
@@ -363,8 +363,8 @@ class Quickstart:
         return made[-1].sizes if made else first_sizes(self.scale)
 
     def started(self, stage: str) -> dict | None:
-        """OUT/stages/STAGE.start.json: the sizes a stage was started with (a resume keeps them)."""
-        path = self.out / "stages" / f"{stage}.start.json"
+        """OUT/stages/started/STAGE.json: the sizes a stage was started with (a resume keeps them)."""
+        path = self.out / "stages" / "started" / f"{stage}.json"
         return json.loads(path.read_text()) if path.is_file() else None
 
     def sizes_of(self, stage: str) -> Sizes:
@@ -569,11 +569,13 @@ class Quickstart:
         z = shrink(self.sizes(), stages, 0.0, self.floors(), self.scale.ppo_envs * ROLLOUT_STEPS)
         return replace(z, shifts=()) if "eval" in stages else z
 
-    def _deadline_s(self, later: list[str], rate: float) -> float:
-        """Seconds from now that the next stage may take: until DEADLINE_AT of the budget, less the
-        later stages at their floors (at the current pace)."""
-        est = _estimates(self.scale, self.plan.speed, self.floor_sizes(later))
-        return DEADLINE_AT * self.cfg.budget_minutes * 60 - self.elapsed() - rate * sum(est[n] for n in later)
+    def _deadline_s(self, stage: str, later: list[str], rate: float) -> float:
+        """Seconds from now that `stage` may take: until DEADLINE_AT of the budget, less the later
+        stages at their floors (at the current pace), but at least FLOOR_SLACK times its own floor:
+        a safety net for a stage slowed while it runs, not a cut below what the re-plan gave it."""
+        est = _estimates(self.scale, self.plan.speed, self.floor_sizes([stage, *later]))
+        left = DEADLINE_AT * self.cfg.budget_minutes * 60 - self.elapsed() - rate * sum(est[n] for n in later)
+        return max(left, FLOOR_SLACK * rate * est[stage])
 
     def _before_stage(self, stage: Stage, stages: list[Stage]) -> str:
         """Re-plan the stages not yet started (recorded in replans.json), fix this stage's sizes
@@ -596,9 +598,9 @@ class Quickstart:
         self.deadline_min = self.deadline_at = None
         if stage.name in STAGE_SIZES:
             later = [n for n in STAGE_NAMES[STAGE_NAMES.index(stage.name) + 1 :] if self.done(n) is None]
-            seconds = self._deadline_s(later, self.pace)
+            seconds = self._deadline_s(stage.name, later, self.pace)
             self.deadline_at = self.clock() + seconds
-            self.deadline_min = max(MIN_STAGE_MINUTES, seconds / 60)
+            self.deadline_min = seconds / 60
         if not behind:
             return ""
         floor = self.floor_sizes([stage.name])
