@@ -76,8 +76,15 @@ def test_quickstart_end_to_end_resumes_and_skips(tmp_path, monkeypatch):
     assert html.count("data:image/png;base64,") >= 5  # shift figure, map, 3 curves (+ rollouts)
     md = (out / "report.md").read_text()
     for row in ("| IL-bicycle | log replay |", "| IL-bicycle | reactive |", "| PPO-bicycle (SNE subset) | reactive |",
-                "| PPO-bicycle (SNE subset) | reactive, HEAVY shift |", "| IDM | log replay |"):  # fmt: skip
+                "| IDM | log replay |"):  # fmt: skip
         assert row in md, row
+    # half a minute is below the floors here: the re-plan drops the shift settings and the report says so
+    shifts = Quickstart(cfg, lines.append).sizes_of("eval").shifts
+    if shifts:
+        assert "| PPO-bicycle (SNE subset) | reactive, HEAVY shift |" in md
+    else:
+        assert "Left out to fit the budget: the LIGHT and HEAVY Ego-Shift evaluation" in md
+        assert "re-plan after" in md and not (out / "eval" / "reactive-heavy").exists()
     assert "Smoke scale, not a benchmark" in md
 
     record = json.loads((out / "quickstart.json").read_text())

@@ -60,17 +60,17 @@ def test_a_run_at_its_planned_pace_keeps_its_plan():
     done = finished_at({"data": 1.0, "store": 1.0, "il-bicycle": 1.0})
     elapsed = sum(s for _, s, _ in done)
     budget = (elapsed + sum(estimate(SIZES)[n] for n in PENDING)) / PLAN_FRACTION  # the plan fills 90 %
-    assert replan("il-bicycle", SIZES, PENDING, done, elapsed, budget, estimate, Floors(), ITERATION) is None
+    assert replan("il-bicycle", SIZES, SIZES, PENDING, done, elapsed, budget, estimate, Floors(), ITERATION) is None
     # noise of a few per cent does not re-plan either (the trigger is REPLAN_ABOVE of the budget)
     done = finished_at({"data": 1.0, "store": 1.0, "il-bicycle": 1.04})
-    assert replan("il-bicycle", SIZES, PENDING, done, elapsed, budget, estimate, Floors(), ITERATION) is None
+    assert replan("il-bicycle", SIZES, SIZES, PENDING, done, elapsed, budget, estimate, Floors(), ITERATION) is None
 
 
 def test_a_slower_run_shrinks_the_stages_left_to_fit_the_budget():
     done = finished_at({"data": 1.0, "store": 1.0, "il-bicycle": 2.0})
     elapsed = sum(s for _, s, _ in done)
     budget = 1200.0
-    r = replan("il-bicycle", SIZES, PENDING, done, elapsed, budget, estimate, Floors(), ITERATION)
+    r = replan("il-bicycle", SIZES, SIZES, PENDING, done, elapsed, budget, estimate, Floors(), ITERATION)
     assert r is not None and r.fits and r.pace == pytest.approx(2.0)
     assert r.projected_s > REPLAN_ABOVE * budget
     # the projection at the new sizes, recomputed by hand, fits 90 % of the budget
@@ -97,11 +97,33 @@ def test_when_not_even_the_floors_fit_the_shifts_go_and_the_replan_says_so():
     floor = shrink(SIZES, PENDING, 0.0, floors, ITERATION)
     no_shift = replace(floor, shifts=())
     tight = (elapsed + 2.0 * sum(estimate(no_shift)[n] for n in PENDING) + 1) / PLAN_FRACTION
-    r = replan("il-bicycle", SIZES, PENDING, done, elapsed, tight, estimate, floors, ITERATION)
+    r = replan("il-bicycle", SIZES, SIZES, PENDING, done, elapsed, tight, estimate, floors, ITERATION)
     assert r.fits and r.sizes.shifts == () and "without the LIGHT and HEAVY shift" in r.line()
-    r = replan("il-bicycle", SIZES, PENDING, done, elapsed, elapsed, estimate, floors, ITERATION)  # already over
+    r = replan("il-bicycle", SIZES, SIZES, PENDING, done, elapsed, elapsed, estimate, floors, ITERATION)  # already over
     assert not r.fits and r.sizes == no_shift and "the floors do not fit either" in r.line()
     assert r.sizes.il_waypoints_epochs == 1 and r.sizes.ppo_steps == 2 * ITERATION and r.sizes.eval_scenarios == 20
+
+
+def test_a_run_that_catches_up_gets_back_towards_the_plan_but_never_past_it():
+    done = finished_at({"data": 1.0, "store": 1.0, "il-bicycle": 2.0})
+    elapsed = sum(s for _, s, _ in done)
+    cut = replan("il-bicycle", SIZES, SIZES, PENDING, done, elapsed, 1200.0, estimate, Floors(), ITERATION).sizes
+    # il-waypoints then ran at its estimate: the latest minute's pace is 1 again, and PPO and eval get some back
+    later = [*done, ("il-waypoints", 30.0 * cut.il_waypoints_epochs, 30.0 * cut.il_waypoints_epochs)]
+    rest = PENDING[1:]
+    elapsed2 = elapsed + later[-1][1]
+    r = replan("il-waypoints", cut, SIZES, rest, later, elapsed2, 1200.0, estimate, Floors(), ITERATION)
+    assert r is not None and r.fits and r.pace == pytest.approx(1.0)
+    assert cut.ppo_steps < r.sizes.ppo_steps <= SIZES.ppo_steps and cut.eval_scenarios < r.sizes.eval_scenarios
+    assert r.sizes.il_waypoints_epochs == cut.il_waypoints_epochs  # started: kept
+    assert elapsed2 + sum(estimate(r.sizes)[n] for n in rest) <= PLAN_FRACTION * 1200.0
+    assert "ppo " in r.line() and "->" in r.line()
+    # with a budget so large that the plan's sizes fit, they come back in full, and no further
+    r = replan("il-waypoints", cut, SIZES, rest, later, elapsed2, 1e5, estimate, Floors(), ITERATION)
+    assert r.sizes == replace(SIZES, il_waypoints_epochs=cut.il_waypoints_epochs)
+    # on pace but inside the band (fits 95 %, not 90 %): a cut run is left as it is, not grown or cut again
+    tight = (elapsed2 + sum(estimate(cut)[n] for n in rest)) / (PLAN_FRACTION + REPLAN_ABOVE) * 2
+    assert replan("il-waypoints", cut, SIZES, rest, later, elapsed2, tight, estimate, Floors(), ITERATION) is None
 
 
 def test_a_size_below_its_floor_is_kept():
@@ -179,6 +201,17 @@ def test_a_run_slowed_mid_way_re_plans_and_ends_inside_the_budget(tmp_path, from
     assert json.loads(md)["sizes"]["ppo_steps"] == qs.ran["ppo"].ppo_steps
 
 
+def test_a_stage_slowed_alone_costs_less_than_a_lasting_slow_down(tmp_path):
+    """IL-bicycle 1.5 times its estimate, the rest on time: the re-plan after IL-bicycle cuts, the one
+    after IL-waypoints (on time again) gives back, and the run ends inside the budget, nearer it."""
+    qs, _ = _run(tmp_path, {"il-bicycle": 1.5})
+    made = qs.replans()
+    assert [r.after for r in made][:2] == ["il-bicycle", "il-waypoints"]
+    assert made[1].sizes.ppo_steps > made[0].sizes.ppo_steps  # given back
+    assert made[1].sizes.ppo_steps <= first_sizes(qs.scale).ppo_steps
+    assert 0.8 * 1200 < qs.elapsed() <= 1200
+
+
 def test_a_resumed_run_keeps_the_sizes_of_its_started_stage(tmp_path):
     clock = FakeClock()
     slow = {n: 2.0 for n in STAGE_NAMES[2:]}
@@ -228,3 +261,27 @@ def test_a_slowed_stage_takes_factor_times_as_long_from_its_halfway_point(monkey
     tick("x", 1, 4)  # 1.0: before the halfway point
     tick("x", 2, 4)  # 2.0: slept 1 x (2.0 - 1.0)
     assert slept == [1.0]
+
+
+def test_a_smaller_evaluation_spreads_its_scenarios_over_every_family(tmp_path, monkeypatch):
+    qs, _ = _run(tmp_path, {})
+    families = ["grid"] * 96 + ["rural"] * 85 + ["roundabout"] * 67 + ["highway"] * 48 + ["tjunction"] * 48
+    ids = [f"synth-val-{f}-{i:04d}" for i, f in enumerate(families)]  # the store's order: one family after another
+
+    class Store:
+        def __init__(self, root) -> None:
+            pass
+
+        def ids(self, split: str) -> list[str]:
+            return ids
+
+    monkeypatch.setattr("pipeline.store.loader.ScenarioStore", Store)
+    qs_big = replace(qs.scale, val=len(ids))
+    monkeypatch.setattr(Quickstart, "scale", property(lambda self: qs_big))
+    assert qs.eval_subset(len(ids)) is None  # all of them: no subset
+    path = qs.eval_subset(86)
+    picked = json.loads(path.read_text())["ids"]
+    assert len(picked) == len(set(picked)) == 86 and set(picked) <= set(ids)
+    share = {f: sum(f"-{f}-" in i for i in picked) / 86 for f in set(families)}
+    for f in set(families):  # each family in proportion, within one scenario
+        assert abs(share[f] - families.count(f) / len(ids)) <= 1 / 86 + 1e-9, (f, share)

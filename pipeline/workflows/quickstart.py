@@ -431,8 +431,9 @@ class Quickstart:
         out = self.run_dir(name)
         z = self.given or self.sizes_of(name)
         epochs = z.il_bicycle_epochs if dynamics is Dynamics.BICYCLE else z.il_waypoints_epochs
+        # validations as often per epoch as the plan had them, so that the stage's cost shrinks with its epochs
         cfg = ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
-                                seed=self.scale.seed, val_every=max(1, epochs // 5))  # fmt: skip
+                                seed=self.scale.seed, val_every=max(1, self.scale.il_epochs // 5))  # fmt: skip
         control = RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
                              device=self.cfg.device, max_minutes=self.deadline_min)  # fmt: skip
         summary = train_il.run(cfg, control, self.tick)
@@ -459,10 +460,9 @@ class Quickstart:
 
         out = self.run_dir("ppo")
         steps = (self.given or self.sizes_of("ppo")).ppo_steps
-        iterations = steps // (self.scale.ppo_envs * ROLLOUT_STEPS)
-        cfg = preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=steps,
-                                      seed=self.scale.seed, val_every=max(1, iterations // 8),
-                                      checkpoint_every=max(1, iterations // 8))  # fmt: skip
+        every = max(1, self.scale.ppo_steps // (self.scale.ppo_envs * ROLLOUT_STEPS) // 8)  # the plan's, as IL's
+        cfg = preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=steps, seed=self.scale.seed,
+                            val_every=every, checkpoint_every=every)  # fmt: skip
         control = PPOControl(self.store, out, self.run_dir("il-bicycle") / "checkpoint", self.subset,
                              resume=(out / "config.json").is_file(), device=self.cfg.device,
                              max_minutes=self.deadline_min)  # fmt: skip
@@ -485,14 +485,29 @@ class Quickstart:
             out[f"reactive-{name}"] = (Agents.REACTIVE, ShiftMode.BOTH, xy, yaw, learned)
         return out
 
+    def eval_subset(self, scenarios: int) -> Path | None:
+        """OUT/eval/val-N.json: N validation scenarios spread evenly over the split's order (which
+        holds each network family together, so its first N would be a few families), or None for
+        all of them. Written once; an interrupted eval resumes on the same file."""
+        from pipeline.store.loader import ScenarioStore
+
+        if scenarios >= self.scale.val:
+            return None
+        path = self.out / "eval" / f"val-{scenarios}.json"
+        if not path.is_file():
+            ids = ScenarioStore(self.store).ids("val")
+            pick = [ids[i * len(ids) // scenarios] for i in range(min(scenarios, len(ids)))]
+            write_json_atomic(path, {"ids": pick, "of": len(ids), "note": "every len/N-th validation scenario"})
+        return path
+
     def _eval(self) -> None:
-        """Every setting of `settings()` the sizes keep, on their first eval_scenarios validation
-        scenarios; a shift setting that would end past the stage's deadline is left out."""
+        """Every setting of `settings()` the sizes keep, on eval_scenarios validation scenarios
+        (`eval_subset`); a shift setting that would end past the stage's deadline is left out."""
         from pipeline import evaluate
 
         planners = self.planners()
         z = self.given or self.sizes_of("eval")
-        limit = None if z.eval_scenarios >= self.scale.val else z.eval_scenarios
+        subset = self.eval_subset(z.eval_scenarios)
         one = _estimates(self.scale, self.plan.speed, replace(z, eval_scenarios=1, shifts=()))["eval"] / 10  # episode
         for folder, (agents, shift, xy, yaw, names) in self.settings().items():
             level = folder.split("-", 1)[1] if "-" in folder else None
@@ -504,7 +519,7 @@ class Quickstart:
                 continue
             cfg = evaluate.EvalConfig(self.store, self.eval_dir(folder), "val", tuple(planners[n] for n in names),
                                       agents=agents, shift=shift, max_xy=xy or 1.0, max_yaw_deg=yaw or 4.0,
-                                      limit=limit, device=self.cfg.device)  # fmt: skip
+                                      subset=subset, device=self.cfg.device)  # fmt: skip
             evaluate.run(cfg, self.tick)
 
     def _render(self) -> None:
@@ -585,9 +600,9 @@ class Quickstart:
         self.pace = pace(finished)
         behind = False
         if self.started(stage.name) is None:
-            r = replan(finished[-1][0] if finished else "calibration", self.sizes(), self._pending(stages), finished,
-                       self.elapsed(), self.cfg.budget_minutes * 60, self._estimate_of(), self.floors(),
-                       self.scale.ppo_envs * ROLLOUT_STEPS)  # fmt: skip
+            r = replan(finished[-1][0] if finished else "calibration", self.sizes(), first_sizes(self.scale),
+                       self._pending(stages), finished, self.elapsed(), self.cfg.budget_minutes * 60,
+                       self._estimate_of(), self.floors(), self.scale.ppo_envs * ROLLOUT_STEPS)  # fmt: skip
             if r is not None and r.sizes != r.before:
                 self._record_replan(r)
                 self.say(r.line())

@@ -256,6 +256,7 @@ def write_report(qs) -> tuple[Path, Path]:
     ran = {name: qs.sizes_of(name) for name in planned}
     epochs = sorted({ran["il-bicycle"].il_bicycle_epochs, ran["il-waypoints"].il_waypoints_epochs})
     shifts = ran["eval"].shifts
+    spread = f" (of {s.val}, spread evenly over the split)" if ran["eval"].eval_scenarios < s.val else ""
     blocks = [
         Block("h1", "ecd quickstart: EasyChauffeur end to end on generated data"),
         Block(
@@ -263,7 +264,7 @@ def write_report(qs) -> tuple[Path, Path]:
             f"Smoke scale, not a benchmark: {s.train} training and {s.val} validation scenarios from ecd "
             f"synth, IL with the tiny preset for {' and '.join(map(str, epochs))} epochs (bicycle, waypoints), "
             f"PPO for {ran['ppo'].ppo_steps:,} env-steps on K = {s.k} SNE-sampled scenarios, evaluated on "
-            f"{min(ran['eval'].eval_scenarios, s.val)} validation scenarios. Budget {qs.cfg.budget_minutes:g} "
+            f"{min(ran['eval'].eval_scenarios, s.val)} validation scenarios{spread}. Budget {qs.cfg.budget_minutes:g} "
             f"minutes, planned {plan.total_s / 60:.1f} from the rates measured on this machine first, used "
             f"{(used + plan.calibration_s) / 60:.1f} for the calibration and the stages (device {qs.cfg.device}). "
             "The benchmark recipes (scripts/il_synthetic.sh, scripts/ppo_synthetic.sh, scripts/sne_synthetic.sh; "

@@ -14,12 +14,15 @@ scenarios; what is left to shrink is the work per scenario:
 Pace: measured over estimated seconds of the latest finished stages whose estimates add up to at
 least RECENT_S (the most recent speed, not the mean since the start, which a late slow-down
 hides). Projected end: the seconds spent so far plus pace x the estimates of the stages left at
-their current sizes. Above REPLAN_ABOVE of the budget, every pending size is multiplied by one
-factor g (with its floor), the largest g whose projection fits PLAN_FRACTION of the budget; when
-not even the floors fit, the shift settings are dropped too, and when that does not fit either
-the re-plan says so (`fits` False) and the floors run. A projection inside the budget changes
-nothing, so a run at its planned speed keeps its plan; a faster run keeps its sizes too (it ends
-early rather than growing stages it has not measured).
+their current sizes. Above REPLAN_ABOVE of the budget, the pending stages get the plan's sizes
+times one factor g (each with its floor), the largest g whose projection fits PLAN_FRACTION of the
+budget; when not even the floors fit, the shift settings are dropped too, and when that does not
+fit either the re-plan says so (`fits` False) and the floors run. After a cut, a stage that ran at
+a better pace lets the re-plan give back (the largest fit again, when it gives some stage more and
+none less), never past the plan's sizes: a slow stretch costs the stages that ran during it, not
+the whole rest of the run. A projection inside the budget at the plan's sizes changes nothing, so
+a run at its planned pace keeps its plan, and a faster one ends early rather than growing stages
+whose cost it has not measured.
 """
 
 from __future__ import annotations
@@ -86,7 +89,7 @@ class Replan:
     def from_dict(cls, d: dict) -> Replan:
         return cls(**{**d, "before": Sizes.from_dict(d["before"]), "sizes": Sizes.from_dict(d["sizes"])})
 
-    def cuts(self) -> list[str]:
+    def changes(self) -> list[str]:
         """What changed, as a person reads it: "il-waypoints 10 -> 6 epochs"."""
         b, a, out = self.before, self.sizes, []
         for name, field, unit in (("il-bicycle", "il_bicycle_epochs", "epochs"),
@@ -97,12 +100,14 @@ class Replan:
                 out.append(f"{name} {x:,} -> {y:,} {unit}")
         if dropped := [s for s in b.shifts if s not in a.shifts]:
             out.append(f"eval without the {' and '.join(s.upper() for s in dropped)} shift")
+        if back := [s for s in a.shifts if s not in b.shifts]:
+            out.append(f"eval with the {' and '.join(s.upper() for s in back)} shift again")
         return out
 
     def line(self) -> str:
         head = (f"re-plan after {self.after}: the stages ran at {self.pace:.2f}x their estimates, projecting "
                 f"{_fmt_s(self.projected_s)} against a {_fmt_s(self.target_s / PLAN_FRACTION)} budget")  # fmt: skip
-        cuts = ", ".join(self.cuts()) or "nothing left to shrink"
+        cuts = ", ".join(self.changes()) or "nothing left to shrink"
         tail = "" if self.fits else "; the floors do not fit either: the stages left run at their floors"
         return f"{head}: {cuts} (now {_fmt_s(self.planned_s)}){tail}"
 
@@ -143,9 +148,17 @@ def shrink(sizes: Sizes, pending: Sequence[str], g: float, floors: Floors, itera
     return out
 
 
+def _grows(new: Sizes, old: Sizes) -> bool:
+    """new gives some stage more and none less than old."""
+    fields = ("il_bicycle_epochs", "il_waypoints_epochs", "ppo_steps", "eval_scenarios")
+    more = [getattr(new, f) - getattr(old, f) for f in fields] + [len(set(new.shifts)) - len(set(old.shifts))]
+    return min(more) >= 0 and max(more) > 0 and set(old.shifts) <= set(new.shifts)
+
+
 def replan(
     after: str,
     sizes: Sizes,
+    first: Sizes,
     pending: Sequence[str],
     finished: Sequence[tuple[str, float, float]],
     elapsed_s: float,
@@ -154,11 +167,17 @@ def replan(
     floors: Floors,
     iteration: int,
 ) -> Replan | None:
-    """The re-plan after stage `after` (None: the projection fits, nothing changes).
+    """The re-plan after stage `after` (None: nothing changes).
 
-    pending: the stages not yet started, in order; finished: (stage, seconds, estimate) of those run
-    (in this invocation or an earlier one); estimate(sizes): each stage's seconds on this machine at
-    those sizes (the calibrated estimate); iteration: PPO's env-steps per iteration."""
+    sizes: the current ones; first: the plan's, which a re-plan scales (so a run that falls behind
+    and then catches up grows back towards them, never past them); pending: the stages not yet
+    started, in order; finished: (stage, seconds, estimate) of those run (in this invocation or an
+    earlier one); estimate(sizes): each stage's seconds on this machine at those sizes (the
+    calibrated estimate); iteration: PPO's env-steps per iteration.
+
+    Behind (the projection at the current sizes beyond REPLAN_ABOVE of the budget): the largest
+    fit, smaller. Otherwise, after an earlier cut: the largest fit when it gives back to some stage
+    and takes from none. A run at its planned pace keeps its plan."""
     rate = pace(finished)
 
     def projected(s: Sizes) -> float:
@@ -166,22 +185,28 @@ def replan(
         return elapsed_s + rate * sum(est[name] for name in pending)
 
     before = projected(sizes)
-    if before <= REPLAN_ABOVE * budget_s:
-        return None
+    behind = before > REPLAN_ABOVE * budget_s
     target = PLAN_FRACTION * budget_s
-    candidates = [sizes]
-    if "eval" in pending and sizes.shifts:
-        candidates.append(replace(sizes, shifts=()))
-    for base in candidates:
-        if projected(shrink(base, pending, 0.0, floors, iteration)) > target:
+    fields = {f for name in pending for f in STAGE_SIZES.get(name, ())}
+    base = replace(sizes, **{f: getattr(first, f) for f in fields})  # the pending stages at the plan's sizes
+    candidates = [base]
+    if "eval" in pending and base.shifts:
+        candidates.append(replace(base, shifts=()))
+    new, fits = None, False
+    for start in candidates:
+        if projected(shrink(start, pending, 0.0, floors, iteration)) > target:
             continue
         lo, hi = 0.0, 1.0
-        for _ in range(40):  # the projection only grows with g: bisect to the largest g that fits
+        if projected(shrink(start, pending, 1.0, floors, iteration)) <= target:
+            lo = 1.0
+        for _ in range(40 if lo < 1.0 else 0):  # the projection only grows with g: the largest g that fits
             mid = (lo + hi) / 2
-            lo, hi = (mid, hi) if projected(shrink(base, pending, mid, floors, iteration)) <= target else (lo, mid)
-        new = shrink(base, pending, lo, floors, iteration)
-        return Replan(after, round(elapsed_s, 1), round(rate, 4), round(before, 1), round(target, 1),
-                      round(projected(new), 1), sizes, new, True)  # fmt: skip
-    new = shrink(candidates[-1], pending, 0.0, floors, iteration)
+            lo, hi = (mid, hi) if projected(shrink(start, pending, mid, floors, iteration)) <= target else (lo, mid)
+        new, fits = shrink(start, pending, lo, floors, iteration), True
+        break
+    if new is None:
+        new = shrink(candidates[-1], pending, 0.0, floors, iteration)
+    if not behind and not (fits and _grows(new, sizes)):
+        return None
     return Replan(after, round(elapsed_s, 1), round(rate, 4), round(before, 1), round(target, 1),
-                  round(projected(new), 1), sizes, new, False)  # fmt: skip
+                  round(projected(new), 1), sizes, new, fits)  # fmt: skip
