@@ -190,7 +190,9 @@ def test_a_run_slowed_mid_way_re_plans_and_ends_inside_the_budget(tmp_path, from
     assert unplanned > budget * 1.05 or from_stage == "ppo"
     assert qs.elapsed() <= budget, (qs.elapsed(), [r.line() for r in qs.replans()])
     made = qs.replans()
-    assert made and made[0].after == from_stage  # the first stage after the slow one re-plans
+    # the first stage with sizes of its own after the slow one re-plans, after the stage just before it
+    first = next(n for n in STAGE_NAMES[k + 1 :] if n in qs_module.STAGE_SIZES)
+    assert made and made[0].after == STAGE_NAMES[STAGE_NAMES.index(first) - 1]
     assert any(line.startswith("re-plan after") for line in Faked.lines)
     # a stage's sizes are fixed when it starts: what it ran with is what its start record says
     for name, z in qs.ran.items():
@@ -202,11 +204,12 @@ def test_a_run_slowed_mid_way_re_plans_and_ends_inside_the_budget(tmp_path, from
 
 
 def test_a_stage_slowed_alone_costs_less_than_a_lasting_slow_down(tmp_path):
-    """IL-bicycle 1.5 times its estimate, the rest on time: the re-plan after IL-bicycle cuts, the one
-    after IL-waypoints (on time again) gives back, and the run ends inside the budget, nearer it."""
+    """IL-bicycle 1.5 times its estimate, the rest on time: the re-plan before IL-waypoints cuts, the
+    one before PPO (IL-waypoints on time again) gives back, and the run ends inside the budget, nearer
+    it. No re-plan before a stage without sizes of its own (embed, sample)."""
     qs, _ = _run(tmp_path, {"il-bicycle": 1.5})
     made = qs.replans()
-    assert [r.after for r in made][:2] == ["il-bicycle", "il-waypoints"]
+    assert [r.after for r in made] == ["il-bicycle", "sample"]
     assert made[1].sizes.ppo_steps > made[0].sizes.ppo_steps  # given back
     assert made[1].sizes.ppo_steps <= first_sizes(qs.scale).ppo_steps
     assert 0.8 * 1200 < qs.elapsed() <= 1200

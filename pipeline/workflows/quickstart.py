@@ -593,13 +593,16 @@ class Quickstart:
         return max(left, FLOOR_SLACK * rate * est[stage])
 
     def _before_stage(self, stage: Stage, stages: list[Stage]) -> str:
-        """Re-plan the stages not yet started (recorded in replans.json), fix this stage's sizes
-        (stages/started/STAGE.json, which a resume keeps) and its deadline; returns a note for its
-        line when the run is behind and this stage cannot shrink further."""
+        """Before a stage with sizes of its own (IL, PPO, eval): re-plan the stages not yet started
+        (recorded in replans.json). Then fix this stage's sizes (stages/started/STAGE.json, which a
+        resume keeps) and its deadline; returns a note for its line when the run is behind so far
+        that not even the floors fit."""
         finished = self._finished()
         self.pace = pace(finished)
         behind = False
-        if self.started(stage.name) is None:
+        # A re-plan only before a stage whose sizes it sets: the sizes matter from there, and a short stage
+        # between (store, embed, sample) would otherwise flip the plan back and forth on its noise
+        if self.started(stage.name) is None and stage.name in STAGE_SIZES:
             r = replan(finished[-1][0] if finished else "calibration", self.sizes(), first_sizes(self.scale),
                        self._pending(stages), finished, self.elapsed(), self.cfg.budget_minutes * 60,
                        self._estimate_of(), self.floors(), self.scale.ppo_envs * ROLLOUT_STEPS)  # fmt: skip
@@ -607,6 +610,7 @@ class Quickstart:
                 self._record_replan(r)
                 self.say(r.line())
             behind = r is not None and not r.fits
+        if self.started(stage.name) is None:
             write_json_atomic(self.out / "stages" / "started" / f"{stage.name}.json", {"sizes": self.sizes().to_dict()})
         self.given = self.sizes_of(stage.name)
         self.cut = []
@@ -619,10 +623,9 @@ class Quickstart:
         if not behind:
             return ""
         floor = self.floor_sizes([stage.name])
-        fields = STAGE_SIZES.get(stage.name, ())
-        if fields and all(getattr(self.given, f) == getattr(floor, f) for f in fields):
+        if all(getattr(self.given, f) == getattr(floor, f) for f in STAGE_SIZES[stage.name]):
             return "; behind the plan and at its floor: cannot shrink further"
-        return "; behind the plan, with nothing left to shrink before it"
+        return "; behind the plan: the stages after it at their floors"
 
     def run(self) -> Path:
         self._t0 = self.clock()  # the calibration counts against the budget too

@@ -168,8 +168,12 @@ def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict, shif
     replans = qs.replans()
     out = [Block("h2", "Stage times, the plan and its re-plans")]
     if replans:
-        out.append(Block("p", "The stages ran slower than the calibration predicted, so the stages not yet started "
-                              "were re-planned to end inside the budget (pipeline/workflows/replan.py):"))  # fmt: skip
+        why = (
+            "The stages ran at another pace than the calibration predicted, so the stages not yet started were "
+            "re-planned to end inside the budget: smaller when the run fell behind, back towards the plan when "
+            "it was on time again (pipeline/workflows/replan.py):"
+        )
+        out.append(Block("p", why))
         out += [Block("p", f"{i}. {r.line()}") for i, r in enumerate(replans, 1)]
     else:
         out.append(Block("p", "No re-plan: the run kept inside the budget at the sizes first planned."))
@@ -254,7 +258,8 @@ def write_report(qs) -> tuple[Path, Path]:
     used = sum(stages.values())
     s, plan = qs.scale, qs.plan
     ran = {name: qs.sizes_of(name) for name in planned}
-    epochs = sorted({ran["il-bicycle"].il_bicycle_epochs, ran["il-waypoints"].il_waypoints_epochs})
+    b, w = ran["il-bicycle"].il_bicycle_epochs, ran["il-waypoints"].il_waypoints_epochs
+    epochs = f"{b} epochs" if b == w else f"{b} (bicycle) and {w} (waypoints) epochs"
     shifts = ran["eval"].shifts
     spread = f" (of {s.val}, spread evenly over the split)" if ran["eval"].eval_scenarios < s.val else ""
     blocks = [
@@ -262,7 +267,7 @@ def write_report(qs) -> tuple[Path, Path]:
         Block(
             "p",
             f"Smoke scale, not a benchmark: {s.train} training and {s.val} validation scenarios from ecd "
-            f"synth, IL with the tiny preset for {' and '.join(map(str, epochs))} epochs (bicycle, waypoints), "
+            f"synth, IL with the tiny preset for {epochs}, "
             f"PPO for {ran['ppo'].ppo_steps:,} env-steps on K = {s.k} SNE-sampled scenarios, evaluated on "
             f"{min(ran['eval'].eval_scenarios, s.val)} validation scenarios{spread}. Budget {qs.cfg.budget_minutes:g} "
             f"minutes, planned {plan.total_s / 60:.1f} from the rates measured on this machine first, used "

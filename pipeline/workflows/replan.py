@@ -18,9 +18,10 @@ their current sizes. Above REPLAN_ABOVE of the budget, the pending stages get th
 times one factor g (each with its floor), the largest g whose projection fits PLAN_FRACTION of the
 budget; when not even the floors fit, the shift settings are dropped too, and when that does not
 fit either the re-plan says so (`fits` False) and the floors run. After a cut, a stage that ran at
-a better pace lets the re-plan give back (the largest fit again, when it gives some stage more and
-none less), never past the plan's sizes: a slow stretch costs the stages that ran during it, not
-the whole rest of the run. A projection inside the budget at the plan's sizes changes nothing, so
+a better pace lets the re-plan give back (the largest fit again, when it gives some stage more,
+none less, and either all the plan's sizes or at least GIVE_BACK_AT_LEAST of the budget), never
+past the plan's sizes: a slow stretch costs the stages that ran during it, not the whole rest of
+the run. A projection inside the budget at the plan's sizes changes nothing, so
 a run at its planned pace keeps its plan, and a faster one ends early rather than growing stages
 whose cost it has not measured.
 """
@@ -33,6 +34,7 @@ from dataclasses import asdict, dataclass, replace
 REPLAN_ABOVE = 0.95  # of the budget: a projected end beyond it re-plans
 PLAN_FRACTION = 0.9  # of the budget that a re-plan's projection may fill (the first plan's too)
 RECENT_S = 60.0  # the pace is measured over the latest stages whose estimates sum to at least this
+GIVE_BACK_AT_LEAST = 0.02  # of the budget: a give-back smaller than this (rounding's few scenarios) is not made
 EVAL_FLOOR = 20  # validation scenarios an evaluation keeps at least
 SHIFT_LEVELS = ("light", "heavy")
 
@@ -44,7 +46,7 @@ class Sizes:
     il_bicycle_epochs: int
     il_waypoints_epochs: int
     ppo_steps: int  # env-steps, a whole number of iterations
-    eval_scenarios: int  # the first this many validation scenarios
+    eval_scenarios: int  # validation scenarios evaluated (spread over the split when fewer than all)
     shifts: tuple[str, ...] = SHIFT_LEVELS  # Ego-Shift settings evaluated (of SHIFT_LEVELS)
 
     def to_dict(self) -> dict:
@@ -71,7 +73,7 @@ class Floors:
 class Replan:
     """One re-plan, as quickstart's replans.json records it."""
 
-    after: str  # the stage whose end triggered it
+    after: str  # the last stage finished when it was made (it is made before the next stage with sizes)
     elapsed_s: float  # spent when it was made (calibration included)
     pace: float  # measured / estimated seconds of the recent stages
     projected_s: float  # the end the sizes before it projected at that pace
@@ -206,7 +208,8 @@ def replan(
         break
     if new is None:
         new = shrink(candidates[-1], pending, 0.0, floors, iteration)
-    if not behind and not (fits and _grows(new, sizes)):
+    worth = new == base or projected(new) - before >= GIVE_BACK_AT_LEAST * budget_s  # all back, or enough
+    if not behind and not (fits and _grows(new, sizes) and worth):
         return None
     return Replan(after, round(elapsed_s, 1), round(rate, 4), round(before, 1), round(target, 1),
                   round(projected(new), 1), sizes, new, fits)  # fmt: skip
