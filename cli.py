@@ -187,9 +187,9 @@ def check_out(command: str, out: object) -> None:
             raise UserError(f"--out {path}: {parent} is a file, not a folder; choose another --out")
     if command in FILE_OUTPUTS:
         if path.is_dir():
-            raise UserError(f"--out {path}: is a folder; ecd {command} writes a file there: name a file")
+            raise UserError(f"--out {path}: is a folder; ecd {command} writes a file there; choose another --out")
     elif path.exists() and not path.is_dir():
-        raise UserError(f"--out {path}: is a file; ecd {command} writes a folder there: choose a folder")
+        raise UserError(f"--out {path}: is a file; ecd {command} writes a folder there; choose another --out")
 
 
 def user_errors(fn):

@@ -80,7 +80,7 @@ def test_out_naming_a_file_and_empty_or_unreadable_inputs(tmp_path):
     src = write_scenarios(tmp_path / "a.tfrecord", 2, seed=1, prefix="a")
     afile = tmp_path / "afile"
     afile.write_text("keep me")
-    _fails(["ingest", str(src), "--out", str(afile)], "names a file")
+    _fails(["ingest", str(src), "--out", str(afile)], "is a file; ecd ingest writes a folder there")  # cli.check_out
     _fails(["eval", "--store", str(tmp_path / "x"), "--out", str(afile)], "")  # no store: refused, file kept
     assert afile.read_text() == "keep me"
     empty = tmp_path / "empty.tfrecord"

@@ -83,6 +83,7 @@ def test_an_out_that_cannot_be_the_output_is_one_line_and_changes_nothing(name, 
         assert _snapshot(tmp_path) == before, name  # nothing written, nothing removed
 
 
+@pytest.mark.slow  # a subprocess: left out of the quick tier
 def test_a_real_process_prints_one_line_on_stderr(tmp_path):
     """The path the issue found: `ecd eval --out FILE` in a process of its own, no traceback."""
     a_file = tmp_path / "a-file"
@@ -90,6 +91,6 @@ def test_a_real_process_prints_one_line_on_stderr(tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "cli.py"), "eval", "--planner", "expert", "--out", str(a_file)],
                          capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
     assert res.returncode == 2, res.stderr
-    assert res.stderr.strip().splitlines() == [f"error: --out {a_file}: is a file; ecd eval writes a folder there: "
-                                               "choose a folder"]  # fmt: skip
+    assert res.stderr.strip().splitlines() == [f"error: --out {a_file}: is a file; ecd eval writes a folder there; "
+                                               "choose another --out"]  # fmt: skip
     assert a_file.read_text() == "x"

@@ -187,7 +187,7 @@ def test_a_run_slowed_mid_way_re_plans_and_ends_inside_the_budget(tmp_path, from
     qs, _ = _run(tmp_path, slow)
     budget = 20 * 60
     unplanned = qs.plan.calibration_s + sum(slow.get(n, 1.0) * qs.plan.estimates[n] for n in STAGE_NAMES)
-    assert unplanned > budget * 1.05 or from_stage == "ppo"
+    assert unplanned > budget * 1.1  # without a re-plan: 15-76 % past the budget
     assert qs.elapsed() <= budget, (qs.elapsed(), [r.line() for r in qs.replans()])
     made = qs.replans()
     # the first stage with sizes of its own after the slow one re-plans, after the stage just before it

@@ -250,7 +250,7 @@ def test_bad_options_are_one_line_errors(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     res = runner.invoke(app, ["synth", "--out", str(blocker / "sub"), *SMALL])
-    assert res.exit_code == 2 and "not writable" in res.stderr
+    assert res.exit_code == 2 and f"{blocker} is a file, not a folder" in res.stderr  # cli.check_out
     assert not list(tmp_path.rglob("*.tfrecord"))
 
 

@@ -91,7 +91,7 @@ def test_a_folder_that_is_not_synthetic_data_is_refused(tmp_path):
     assert sorted(p.name for p in foreign.iterdir() if not p.name.startswith(".")) == ["notes.txt", "summary.json"]
     file = tmp_path / "file"
     file.write_text("x")
-    _refused(_synth(file, *SMALL), file, "does not hold synthetic data")
+    _refused(_synth(file, *SMALL), file, "is a file; ecd synth writes a folder there")  # cli.check_out
     assert not _fake_synth.calls
 
 

@@ -24,8 +24,13 @@ whose estimate, calibration included, fits PLAN_FRACTION of the budget. A PPO fa
 machine's IL speed predicts spends its saving on env-steps. The plan is printed with its per-stage
 estimates before any stage runs. OUT/quickstart.json records the budget, the measured rates, the
 plan and the paths the stages are given; a re-run reuses them (nothing is measured again, the plan
-does not change). A finished stage writes OUT/stages/<stage>.json (its seconds) last, so it is
-skipped on the next run. Long stages print a progress line every PROGRESS_EVERY_S seconds.
+does not change). Before each stage with sizes of its own (IL, PPO, eval) the stages not yet
+started are re-planned from the pace of the finished ones (pipeline/workflows/replan.py), so that
+the run ends inside the budget on a host whose speed moves: OUT/replans.json records each re-plan,
+OUT/stages/started/<stage>.json the sizes a stage started with (a resume keeps them), and IL and PPO
+get a time limit as a safety net. A finished stage writes OUT/stages/<stage>.json (its seconds, and
+what it cut to keep its deadline) last, so it is skipped on the next run. Long stages print a
+progress line every PROGRESS_EVERY_S seconds.
 
 The stages are given absolute paths (the store, the checkpoints, the subset, the folders), so
 what they record (an eval's store and planners, PPO's init and subset) names the same folders
