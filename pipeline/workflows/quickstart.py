@@ -305,7 +305,6 @@ class Quickstart:
         self._plan: Plan | None = None
         self.tick: Progress | None = None  # the running stage's progress lines (None: silent)
         self.given: Sizes | None = None  # the running stage's sizes (`sizes_of`)
-        self.deadline_min: float | None = None  # the running training stage's time limit (minutes)
         self.deadline_at: float | None = None  # the clock reading by which the running stage should end
         self.cut: list[str] = []  # what the running stage left out to keep its deadline
         self.pace = 1.0  # measured / estimated seconds of the latest stages (replan.pace)
@@ -388,8 +387,17 @@ class Quickstart:
             est[name] = _estimates(self.scale, self.plan.speed, self.sizes_of(name))[name]
         return est
 
+    @property
+    def iteration(self) -> int:
+        """PPO's env-steps per iteration."""
+        return self.scale.ppo_envs * ROLLOUT_STEPS
+
     def floors(self) -> Floors:
-        return Floors(ppo_steps=2 * self.scale.ppo_envs * ROLLOUT_STEPS)
+        return Floors(ppo_steps=2 * self.iteration)
+
+    def _minutes_left(self) -> float | None:
+        """The running stage's time limit (`--max-minutes` of IL and PPO), from its deadline."""
+        return None if self.deadline_at is None else (self.deadline_at - self.clock()) / 60
 
     # ------------------------------------------------------------------ paths
     def run_dir(self, name: str) -> Path:
@@ -440,7 +448,7 @@ class Quickstart:
         cfg = ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
                                 seed=self.scale.seed, val_every=max(1, self.scale.il_epochs // 5))  # fmt: skip
         control = RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
-                             device=self.cfg.device, max_minutes=self.deadline_min)  # fmt: skip
+                             device=self.cfg.device, max_minutes=self._minutes_left())  # fmt: skip
         summary = train_il.run(cfg, control, self.tick)
         if summary.get("stopped_early"):
             self.cut.append(f"stopped at its deadline after {summary['steps']:,} optimiser steps")
@@ -465,12 +473,12 @@ class Quickstart:
 
         out = self.run_dir("ppo")
         steps = (self.given or self.sizes_of("ppo")).ppo_steps
-        every = max(1, self.scale.ppo_steps // (self.scale.ppo_envs * ROLLOUT_STEPS) // 8)  # the plan's, as IL's
+        every = max(1, self.scale.ppo_steps // self.iteration // 8)  # the plan's, as IL's
         cfg = preset_config("tiny", num_envs=self.scale.ppo_envs, total_steps=steps, seed=self.scale.seed,
                             val_every=every, checkpoint_every=every)  # fmt: skip
         control = PPOControl(self.store, out, self.run_dir("il-bicycle") / "checkpoint", self.subset,
                              resume=(out / "config.json").is_file(), device=self.cfg.device,
-                             max_minutes=self.deadline_min)  # fmt: skip
+                             max_minutes=self._minutes_left())  # fmt: skip
         summary = train_ppo.run(cfg, control, self.tick)
         if summary.get("stopped_early"):
             self.cut.append(f"stopped at its deadline after {summary['env_steps']:,} env-steps")
@@ -513,7 +521,7 @@ class Quickstart:
         planners = self.planners()
         z = self.given or self.sizes_of("eval")
         subset = self.eval_subset(z.eval_scenarios)
-        one = _estimates(self.scale, self.plan.speed, replace(z, eval_scenarios=1, shifts=()))["eval"] / 10  # episode
+        one = costs.eval_seconds("tiny", "cpu", 1) / self.plan.speed.eval  # an episode, as `_estimates` counts it
         for folder, (agents, shift, xy, yaw, names) in self.settings().items():
             level = folder.split("-", 1)[1] if "-" in folder else None
             if level is not None and level not in z.shifts:
@@ -586,7 +594,7 @@ class Quickstart:
 
     def floor_sizes(self, stages: list[str]) -> Sizes:
         """The current sizes with those of `stages` at their floors and no shift settings."""
-        z = shrink(self.sizes(), stages, 0.0, self.floors(), self.scale.ppo_envs * ROLLOUT_STEPS)
+        z = shrink(self.sizes(), stages, 0.0, self.floors(), self.iteration)
         return replace(z, shifts=()) if "eval" in stages else z
 
     def _deadline_s(self, stage: str, later: list[str], rate: float) -> float:
@@ -610,7 +618,7 @@ class Quickstart:
         if self.started(stage.name) is None and stage.name in STAGE_SIZES:
             r = replan(finished[-1][0] if finished else "calibration", self.sizes(), first_sizes(self.scale),
                        self._pending(stages), finished, self.elapsed(), self.cfg.budget_minutes * 60,
-                       self._estimate_of(), self.floors(), self.scale.ppo_envs * ROLLOUT_STEPS)  # fmt: skip
+                       self._estimate_of(), self.floors(), self.iteration)  # fmt: skip
             if r is not None and r.sizes != r.before:
                 self._record_replan(r)
                 self.say(r.line())
@@ -619,12 +627,10 @@ class Quickstart:
             write_json_atomic(self.out / "stages" / "started" / f"{stage.name}.json", {"sizes": self.sizes().to_dict()})
         self.given = self.sizes_of(stage.name)
         self.cut = []
-        self.deadline_min = self.deadline_at = None
+        self.deadline_at = None
         if stage.name in STAGE_SIZES:
             later = [n for n in STAGE_NAMES[STAGE_NAMES.index(stage.name) + 1 :] if self.done(n) is None]
-            seconds = self._deadline_s(stage.name, later, self.pace)
-            self.deadline_at = self.clock() + seconds
-            self.deadline_min = seconds / 60
+            self.deadline_at = self.clock() + self._deadline_s(stage.name, later, self.pace)
         if not behind:
             return ""
         floor = self.floor_sizes([stage.name])

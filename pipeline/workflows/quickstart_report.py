@@ -14,6 +14,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from pipeline.util.atomic import atomic_path
+from pipeline.workflows.replan import COUNTS, SHIFT_LEVELS, Sizes
 
 PLANNER_LABELS = {"expert": "expert (log)", "idm": "IDM", "il-bicycle": "IL-bicycle", "il-waypoints": "IL-waypoints",
                   "ppo": "PPO-bicycle (SNE subset)"}  # fmt: skip
@@ -147,25 +148,24 @@ def main_table(rows: list[dict], names: list[str]) -> Block:
     return Block("table", rows=(header, *body))
 
 
-def _given(name: str, z, val: int) -> str:
+def _given(name: str, z: Sizes, val: int) -> str:
     """What a stage ran with, of the sizes a re-plan can change."""
-    if name == "il-bicycle":
-        return f"{z.il_bicycle_epochs} epochs"
-    if name == "il-waypoints":
-        return f"{z.il_waypoints_epochs} epochs"
-    if name == "ppo":
-        return f"{z.ppo_steps:,} env-steps"
-    if name == "eval":
-        shifts = " and ".join(s.upper() for s in z.shifts) or "no"
-        return f"{min(z.eval_scenarios, val)} scenarios, {shifts} shifts"
-    return ""
+    count = next(((f, unit) for stage, f, unit in COUNTS if stage == name), None)
+    if count is None:
+        return ""
+    value = getattr(z, count[0])
+    if name != "eval":
+        return f"{value:,} {count[1]}"
+    shifts = " and ".join(s.upper() for s in z.shifts) or "no"
+    return f"{min(value, val)} {count[1]}, {shifts} shifts"
 
 
-def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict, shifts: tuple) -> list[Block]:
+def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict) -> list[Block]:
     """The plan, its re-plans and each stage's seconds against its estimates."""
     plan = qs.plan
     now = qs.estimates_now()
     replans = qs.replans()
+    shifts = ran["eval"].shifts
     out = [Block("h2", "Stage times, the plan and its re-plans")]
     if replans:
         why = (
@@ -177,8 +177,8 @@ def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict, shif
         out += [Block("p", f"{i}. {r.line()}") for i, r in enumerate(replans, 1)]
     else:
         out.append(Block("p", "No re-plan: the run kept inside the budget at the sizes first planned."))
-    if len(shifts) < 2:
-        missing = [lv.upper() for lv in ("light", "heavy") if lv not in shifts]
+    if len(shifts) < len(SHIFT_LEVELS):
+        missing = [lv.upper() for lv in SHIFT_LEVELS if lv not in shifts]
         out.append(Block("p", f"Left out to fit the budget: the {' and '.join(missing)} Ego-Shift evaluation."))
     note = (
         "Seconds of each stage's last run (a resumed stage counts only its last part); the first plan's "
@@ -260,7 +260,6 @@ def write_report(qs) -> tuple[Path, Path]:
     ran = {name: qs.sizes_of(name) for name in planned}
     b, w = ran["il-bicycle"].il_bicycle_epochs, ran["il-waypoints"].il_waypoints_epochs
     epochs = f"{b} epochs" if b == w else f"{b} (bicycle) and {w} (waypoints) epochs"
-    shifts = ran["eval"].shifts
     spread = f" (of {s.val}, spread evenly over the split)" if ran["eval"].eval_scenarios < s.val else ""
     blocks = [
         Block("h1", "ecd quickstart: EasyChauffeur end to end on generated data"),
@@ -305,7 +304,7 @@ def write_report(qs) -> tuple[Path, Path]:
             blocks.append(Block("img", f"a {kind}: {m['scenario_id']}", path=Path(m["path"])))
         else:
             blocks.append(Block("p", f"No {kind} among the PPO planner's episodes."))
-    blocks += stage_blocks(qs, planned, stages, records, ran, shifts)
+    blocks += stage_blocks(qs, planned, stages, records, ran)
     md, page = out / "report.md", out / "report.html"
     with atomic_path(md) as tmp:
         tmp.write_text(to_markdown(blocks, out))

@@ -60,6 +60,9 @@ class Sizes:
 # Which sizes each stage runs with (a stage's sizes are fixed when it starts)
 STAGE_SIZES = {"il-bicycle": ("il_bicycle_epochs",), "il-waypoints": ("il_waypoints_epochs",), "ppo": ("ppo_steps",),
                "eval": ("eval_scenarios", "shifts")}  # fmt: skip
+# The counted sizes as people read them: (stage, field, unit)
+COUNTS = (("il-bicycle", "il_bicycle_epochs", "epochs"), ("il-waypoints", "il_waypoints_epochs", "epochs"),
+          ("ppo", "ppo_steps", "env-steps"), ("eval", "eval_scenarios", "scenarios"))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -94,9 +97,7 @@ class Replan:
     def changes(self) -> list[str]:
         """What changed, as a person reads it: "il-waypoints 10 -> 6 epochs"."""
         b, a, out = self.before, self.sizes, []
-        for name, field, unit in (("il-bicycle", "il_bicycle_epochs", "epochs"),
-                                  ("il-waypoints", "il_waypoints_epochs", "epochs"), ("ppo", "ppo_steps", "env-steps"),
-                                  ("eval", "eval_scenarios", "scenarios")):  # fmt: skip
+        for name, field, unit in COUNTS:
             x, y = getattr(b, field), getattr(a, field)
             if x != y:
                 out.append(f"{name} {x:,} -> {y:,} {unit}")
@@ -152,8 +153,7 @@ def shrink(sizes: Sizes, pending: Sequence[str], g: float, floors: Floors, itera
 
 def _grows(new: Sizes, old: Sizes) -> bool:
     """new gives some stage more and none less than old."""
-    fields = ("il_bicycle_epochs", "il_waypoints_epochs", "ppo_steps", "eval_scenarios")
-    more = [getattr(new, f) - getattr(old, f) for f in fields] + [len(set(new.shifts)) - len(set(old.shifts))]
+    more = [getattr(new, f) - getattr(old, f) for _, f, _ in COUNTS] + [len(set(new.shifts)) - len(set(old.shifts))]
     return min(more) >= 0 and max(more) > 0 and set(old.shifts) <= set(new.shifts)
 
 
