@@ -24,7 +24,7 @@ except ImportError:
     from typer._click.globals import get_current_context
 from typer.exceptions import TyperException
 
-from model.presets import BetaParam, Preset
+from model.presets import BetaParam, LayoutName, Preset
 from pipeline.training.il_config import DEFAULT_WEIGHTS, ILConfig, RunControl
 from pipeline.training.ppo_config import PPOConfig, PPOControl, preset_config
 from pipeline.util.atomic import WriteError, describe_write_error, write_errno
@@ -502,7 +502,8 @@ RunsArg = Annotated[
 ReportModeOpt = Annotated[
     ReportMode,
     typer.Option(help="compare (paired differences to a baseline), robustness (AR lost to Ego-Shifting, the first "
-                 "pair the baseline) or sne-vs-random (paired per K, agents and seed)."),
+                 "pair the baseline), sne-vs-random (paired per K, agents and seed) or failures (first failure "
+                 "kinds per intention and family, what every learned planner fails, frames)."),
 ]  # fmt: skip
 TrainerOpt = Annotated[Trainer, typer.Option(help="sne-vs-random: whose runs (eval-TRAINER-{sne,random}-...).")]
 
@@ -515,12 +516,24 @@ def report(
     baseline: Annotated[str | None, typer.Option(help="compare: planner (name or name-dynamics) to pair with.")] = None,
     trainer: TrainerOpt = Trainer.PPO,
     out: Annotated[Path | None, typer.Option(help="Also write OUT.md (and OUT.csv where the table has rows).")] = None,
+    reference: Annotated[
+        str | None, typer.Option(help="failures: the reference planner learned planners are held to (default: idm).")
+    ] = None,
+    render: Annotated[
+        int, typer.Option(min=0, help="failures: frames of first failures per learned planner (0: none; --out).")
+    ] = 4,
 ) -> None:
     """Merge evaluation runs into one table with paired differences: to a baseline, of the losses to Ego-Shifting,
-    or of SNE-sampled against random subsets (docs/evaluation.md)."""
+    or of SNE-sampled against random subsets; or a failure report (docs/evaluation.md)."""
     from pipeline import report as stage
 
-    typer.echo(stage.run(stage.ReportConfig(tuple(runs), mode, trainer, baseline, out)))
+    typer.echo(stage.run(stage.ReportConfig(tuple(runs), mode, trainer, baseline, out, reference, render)))
+
+
+LayoutOpt = Annotated[
+    LayoutName, typer.Option(help="Token layout: paper (the route as RDP rectangles) or path (the logged path "
+                             "sampled at fixed arc lengths; docs/model.md).")
+]  # fmt: skip
 
 
 @app.command()
@@ -534,11 +547,37 @@ def tokenise(
     chunk: Annotated[int, typer.Option(min=1, help="Scenarios per shard.")] = 32,
     ego_token: Annotated[bool, typer.Option(help="delta: include the ego token (docs/model.md).")] = True,
     device: DeviceOpt = Device.AUTO,
+    replays: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="Corrective replays per scenario: the tracker with noise, "
+            "labelled by the tracker (pipeline/tokens/shards.py).",
+        ),
+    ] = 0,
+    replay_noise: Annotated[str, typer.Option(help="The replays' noise: sigma of a [m/s²],κ [1/m].")] = "0.5,0.02",
+    replay_rho: Annotated[float, typer.Option(min=0.0, max=0.999, help="The noise's step-to-step correlation.")] = 0.9,
+    replay_max_error: Annotated[float, typer.Option(help="Replay rows kept within this distance of the log [m].")] = (
+        2.5
+    ),
+    replay_seed: Annotated[int, typer.Option(help="Seed of the replays' noise.")] = 0,
+    replay_lead: Annotated[
+        int, typer.Option(min=0, help="The replays' clock runs 0..N steps ahead of the log's (an early arrival).")
+    ] = 0,
+    replay_stop: Annotated[
+        float,
+        typer.Option(min=0.0, help="> 0: the replays' tracker stands at the route's end, braking at this [m/s²]."),
+    ] = 0.0,
+    layout: LayoutOpt = LayoutName.PAPER,
 ) -> None:
     """Replay logs and write tokenised Parquet shards (tokens, mask, expert action per scenario-step)."""
     from pipeline import tokenise as stage
+    from pipeline.util.replays import Replays
 
-    cfg = stage.TokeniseConfig(store, split, dynamics, subset, out, chunk, ego_token, resolve_device(device))
+    sigma_a, sigma_k = float_list(replay_noise, "--replay-noise", count=2)
+    plan = Replays(replays, sigma_a, sigma_k, replay_rho, replay_max_error, replay_seed, replay_lead, replay_stop)
+    cfg = stage.TokeniseConfig(store, split, dynamics, subset, out, chunk, ego_token, resolve_device(device), plan,
+                               layout)  # fmt: skip
     with _Bars() as bars:
         man = stage.run(cfg, bars)
     typer.echo(f"{cfg.target}: {man['total_rows']} samples from {man['scenarios']} scenarios in "
@@ -587,6 +626,10 @@ def train_il(
     split: SplitOpt = RunControl.split,
     subset: SubsetOpt = None,
     tokens: Annotated[Path | None, typer.Option(help="Tokenised shards (default: made in STORE/tokens).")] = None,
+    layout: LayoutOpt = RunControl.layout,
+    replays: Annotated[
+        int, typer.Option(min=0, help="Corrective replays per scenario in the tokens made (ecd tokenise --replays).")
+    ] = 0,
     out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/il"),
     preset: Annotated[Preset, typer.Option(help="Model size.")] = ILConfig.preset,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = ILConfig.lr,
@@ -634,6 +677,7 @@ def train_il(
 ) -> None:
     """Behaviour cloning: weighted L1 on the expert's actions over tokenised log replays (docs/model.md)."""
     from pipeline import train_il as stage
+    from pipeline.util.replays import Replays
 
     loss_weights = tuple(float_list(weights, "--weights")) if weights else ()
     cfg = ILConfig(dynamics=dynamics, preset=preset, lr=lr, lr_schedule=lr_schedule, warmup_steps=warmup_steps,
@@ -642,7 +686,7 @@ def train_il(
                    val_idm=val_idm, val_protocol=val_protocol, ego_token=ego_token, dropout=dropout, data=data,
                    shuffle_buffer=shuffle_buffer)  # fmt: skip
     control = RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
-                         stop_after_steps)  # fmt: skip
+                         stop_after_steps, layout, Replays(replays))  # fmt: skip
     with _Bars() as bars:
         summary = stage.run(cfg, control, bars)
     typer.echo(stage.report(out, summary))

@@ -25,6 +25,13 @@ class BetaParam(StrEnum):
 BETA_PARAMS = tuple(p.value for p in BetaParam)
 
 
+class LayoutName(StrEnum):
+    """Token layouts by name (`--layout`, model/tokens.py LAYOUTS)."""
+
+    PAPER = "paper"  # the SPEC's: the route as the store's RDP rectangles
+    PATH = "path"  # the route slots hold the logged path sampled at fixed arc lengths (issue 39)
+
+
 class Preset(StrEnum):
     """Model sizes by name (`--preset`)."""
 

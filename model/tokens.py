@@ -19,6 +19,16 @@ Every token is 7 numbers `[type, x, y, w, h, yaw, attr]` in the SDC frame at the
   55 %), with a Δx error of 0.15 m per step. `TokenLayout.for_dynamics(d, ego_token=False)`
   (`--no-ego-token`) reproduces the SPEC.
 
+Layouts by name (`LAYOUTS`, `--layout`): `paper`, the SPEC's above, and `path` (issue 39), where
+the route slots hold the SDC's logged path itself, sampled at fixed arc lengths `path_offsets`
+(m, from the SDC's projection on it: 2 m behind to 60 m ahead, 1 m apart near the SDC): each
+[x, y, w = SDC width, h = the gap to the next sample, yaw = the path's heading, attr = the path
+left to the route's end from the sample, m, negative past it]. The first samples read the SDC's
+lateral and heading error exactly (the RDP rectangles are up to 0.5 m off the path), and past the
+route's end the samples continue straight along its last heading, so the planner still sees
+where the end is once it has driven past. The slots' count and the token's width stay those of
+`paper`, so every encoder takes either.
+
 Empty slots are zeros with mask False; the mask, never the values, says what is padding.
 `tokenise` is the one batched function behind both `ecd tokenise` (offline shards) and online
 observations in the simulator (`observe`); ties in distance keep slot order (stable sorts).
@@ -27,10 +37,12 @@ observations in the simulator (`observe`); ties in distance keep slot order (sta
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
 
 import torch
 
+from model.presets import LayoutName
 from sim.dynamics import wrap_angle
 from sim.scenario import RectSegments, _TensorTree
 from sim.tree import tree_map
@@ -38,6 +50,19 @@ from sim.tree import tree_map
 TOKEN_TYPES = {"route": 0, "road": 1, "agent": 2, "ego": 3}
 TOKEN_WIDTH = 7  # type, x, y, w, h, yaw, attr
 LAYOUT_VERSION = 1
+PATH_OFFSETS = (-2.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 14.0, 17.0, 20.0, 24.0, 28.0, 33.0, 40.0,
+                50.0, 60.0)  # fmt: skip  # m of arc from the SDC's projection on its logged path
+PATH_REMAINING_CLIP = 100.0  # m: the path-left attribute is clipped to ±this
+
+
+class RouteMode(StrEnum):
+    """What the route slots hold (module docstring)."""
+
+    RDP = "rdp"  # the store's RDP rectangles of the logged route (the SPEC)
+    PATH = "path"  # the logged path sampled at fixed arc lengths from the SDC
+
+
+LAYOUTS = {LayoutName.PAPER: {}, LayoutName.PATH: {"route": RouteMode.PATH}}  # --layout NAME: TokenLayout fields
 
 
 @dataclass(frozen=True)
@@ -50,16 +75,36 @@ class TokenLayout:
     fov_y: float = 10.0  # m, half-width along y
     route_behind: int = 1  # route segments kept before the nearest one
     version: int = LAYOUT_VERSION
+    route: RouteMode = RouteMode.RDP
+    path_offsets: tuple[float, ...] = field(default=PATH_OFFSETS)  # route = path: the samples' arc offsets [m]
+
+    def __post_init__(self) -> None:
+        try:
+            object.__setattr__(self, "route", RouteMode(self.route))
+        except ValueError:
+            raise ValueError(f"unknown route mode {self.route!r}; expected one of {', '.join(RouteMode)}") from None
+        offsets = tuple(float(v) for v in self.path_offsets)
+        if self.route is RouteMode.PATH and (len(offsets) < 2 or list(offsets) != sorted(set(offsets))):
+            raise ValueError(f"path_offsets must be at least two increasing numbers, got {offsets}")
+        object.__setattr__(self, "path_offsets", offsets)
 
     @classmethod
-    def for_dynamics(cls, dynamics: str, ego_token: bool = True, **kw) -> TokenLayout:
-        """The layout of a model acting with `dynamics`; ego_token=False drops the ego token from
-        the waypoint (delta) model as the SPEC does."""
-        return cls(ego=dynamics == "bicycle" or ego_token, **kw)
+    def for_dynamics(cls, dynamics: str, ego_token: bool = True, layout: str = LayoutName.PAPER, **kw) -> TokenLayout:
+        """The layout `layout` (LAYOUTS) of a model acting with `dynamics`; ego_token=False drops
+        the ego token from the waypoint (delta) model as the SPEC does."""
+        if layout not in LAYOUTS:
+            raise ValueError(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
+        return cls(ego=dynamics == "bicycle" or ego_token, **{**LAYOUTS[LayoutName(layout)], **kw})
+
+    @property
+    def name(self) -> LayoutName:
+        """The LAYOUTS name of this layout's route mode."""
+        return LayoutName.PATH if self.route is RouteMode.PATH else LayoutName.PAPER
 
     @property
     def counts(self) -> dict[str, int]:
-        return {"ego": int(self.ego), "route": self.max_route, "road": self.max_road, "agent": self.max_agents}
+        route = self.max_route if self.route is RouteMode.RDP else len(self.path_offsets)
+        return {"ego": int(self.ego), "route": route, "road": self.max_road, "agent": self.max_agents}
 
     @property
     def num_tokens(self) -> int:
@@ -73,7 +118,14 @@ class TokenLayout:
         return out
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The fields, without the path ones under the paper's RDP route: the records made before
+        they existed stay the same (and so do their fingerprints)."""
+        out = asdict(self)
+        if self.route is RouteMode.RDP:
+            del out["route"], out["path_offsets"]
+        else:
+            out["route"], out["path_offsets"] = str(self.route), list(self.path_offsets)
+        return out
 
 
 @dataclass(frozen=True)
@@ -114,6 +166,40 @@ def _nearest(dist: torch.Tensor, keep: torch.Tensor, k: int) -> tuple[torch.Tens
     return order, torch.gather(keep, 1, order)
 
 
+@dataclass(frozen=True)
+class PathSamples(_TensorTree):
+    """The SDC's logged path at K arc lengths (TokenLayout.path_offsets from its projection)."""
+
+    pose: torch.Tensor  # (B, K, 3) world x, y [m], heading [rad]
+    remaining: torch.Tensor  # (B, K) path left to the route's end from each sample [m], < 0 past it
+    valid: torch.Tensor  # (B, K) bool: the path has at least two logged points
+
+
+def path_samples(paths, s: torch.Tensor, offsets: tuple[float, ...]) -> PathSamples:
+    """Samples of one-object paths (sim.idm.Paths (B, 1, P)) at arc lengths s (B,) + offsets (K,),
+    interpolated between logged points, continued straight along the last heading past the end."""
+    arc, xy, yaw = paths.arc[:, 0], paths.xy[:, 0], paths.yaw[:, 0]  # (B, P), (B, P, 2), (B, P)
+    length, count = paths.length[:, 0], paths.count[:, 0]  # (B,)
+    q = s[:, None] + torch.tensor(offsets, dtype=s.dtype, device=s.device)  # (B, K)
+    beyond = (q - length[:, None]).clamp(min=0.0)
+    qc = torch.minimum(q.clamp(min=0.0), length[:, None])
+    last = (count - 1).clamp(min=1)[:, None]
+    # searchsorted(arc, qc, right=True) by counting: torch's batched CPU searchsorted costs 10x the whole tokeniser here
+    above = (arc[:, None, :] <= qc[..., None]).sum(-1)  # (B, K) points at or before each sample
+    hi = torch.minimum(above, last).clamp(min=1)
+    lo = hi - 1
+    a0, a1 = torch.gather(arc, 1, lo), torch.gather(arc, 1, hi)
+    u = torch.where(a1 - a0 > 1e-9, (qc - a0) / (a1 - a0).clamp(min=1e-9), torch.zeros_like(qc)).clamp(0.0, 1.0)
+    g2 = lambda i: torch.gather(xy, 1, i[..., None].expand(*i.shape, 2))  # noqa: E731
+    pts = g2(lo) + u[..., None] * (g2(hi) - g2(lo))
+    y0, y1 = torch.gather(yaw, 1, lo), torch.gather(yaw, 1, hi)
+    heading = wrap_angle(y0 + u * wrap_angle(y1 - y0))
+    pts = pts + beyond[..., None] * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
+    remaining = (length[:, None] - q).clamp(-PATH_REMAINING_CLIP, PATH_REMAINING_CLIP)
+    valid = (count >= 2)[:, None].expand_as(q)
+    return PathSamples(torch.cat([pts, heading[..., None]], -1), remaining, valid)
+
+
 def _pack(kind: str, parts: list[torch.Tensor], valid: torch.Tensor) -> torch.Tensor:
     """(B, K, 7) tokens of one type from six (B, K) attributes; zeros where not valid."""
     t = torch.full_like(parts[0], float(TOKEN_TYPES[kind]))
@@ -132,13 +218,15 @@ def tokenise(
     obj_size: torch.Tensor,
     obj_speed: torch.Tensor,
     obj_valid: torch.Tensor,
+    path: PathSamples | None = None,
 ) -> Tokens:
     """Tokens of B scenes.
 
     ego_pose (B, 3) world x, y, yaw; ego_size (B, 2) length, width; ego_speed (B,);
     route, road_edges: world-frame rectangles (B, S|E, 5) (x, y, width, length, yaw);
     obj_pose (B, A, 3), obj_size (B, A, 2) length, width, obj_speed (B, A), obj_valid (B, A)
-    (the SDC itself must be marked invalid here).
+    (the SDC itself must be marked invalid here); path: the logged path's samples, which the
+    route slots hold under RouteMode.PATH (`path_samples`; route is then unused).
     """
     ex, ey, eyaw = ego_pose.unbind(-1)
     parts: list[tuple[torch.Tensor, torch.Tensor]] = []  # (tokens (B, K, 7), valid (B, K)) per type
@@ -149,20 +237,12 @@ def tokenise(
         on = torch.ones(b, 1, dtype=torch.bool, device=ego_pose.device)
         parts.append((_pack("ego", ego, on), on))
 
-    # Route: from the segment nearest to the SDC on, in route order.
-    r = route.rect
-    rx, ry = _to_frame(r[..., 0], r[..., 1], ex, ey, eyaw)
-    dist = torch.hypot(rx, ry).masked_fill(~route.valid, float("inf"))
-    nearest = torch.gather(route.index, 1, dist.argmin(dim=1, keepdim=True))  # (B, 1)
-    keep = route.valid & (route.index >= nearest - layout.route_behind)
-    rank = torch.cumsum(keep.long(), dim=1) - 1
-    keep &= rank < layout.max_route
-    # Order kept segments by rank: a stable sort of (not kept, rank) puts them first in order.
-    order = torch.sort(torch.where(keep, rank, rank.new_full((), 1 << 30)), dim=1, stable=True).indices
-    order, ok = _fit(order, keep, layout.max_route)
-    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
-    route_parts = [g(rx), g(ry), g(r[..., 2]), g(r[..., 3]), _yaw_in_frame(g(r[..., 4]), eyaw)]
-    parts.append((_pack("route", [*route_parts, g(route.index).to(rx.dtype)], ok), ok))
+    if layout.route is RouteMode.PATH:
+        if path is None:
+            raise ValueError("a path layout needs the path's samples (path_samples)")
+        parts.append(_path_tokens(layout, path, ego_pose, ego_size))
+    else:
+        parts.append(_route_tokens(layout, route, ex, ey, eyaw))
 
     # Road edges: centre in the field of view, nearest first.
     e = road_edges.rect
@@ -186,6 +266,34 @@ def tokenise(
     values = torch.cat([p for p, _ in parts], dim=1).to(torch.float32)
     mask = torch.cat([m for _, m in parts], dim=1)
     return Tokens(values, mask)
+
+
+def _route_tokens(layout: TokenLayout, route: RectSegments, ex, ey, eyaw) -> tuple[torch.Tensor, torch.Tensor]:
+    """(tokens (B, max_route, 7), valid): the RDP route rectangles from the one nearest the SDC on, in route order."""
+    r = route.rect
+    rx, ry = _to_frame(r[..., 0], r[..., 1], ex, ey, eyaw)
+    dist = torch.hypot(rx, ry).masked_fill(~route.valid, float("inf"))
+    nearest = torch.gather(route.index, 1, dist.argmin(dim=1, keepdim=True))  # (B, 1)
+    keep = route.valid & (route.index >= nearest - layout.route_behind)
+    rank = torch.cumsum(keep.long(), dim=1) - 1
+    keep &= rank < layout.max_route
+    # Order kept segments by rank: a stable sort of (not kept, rank) puts them first in order.
+    order = torch.sort(torch.where(keep, rank, rank.new_full((), 1 << 30)), dim=1, stable=True).indices
+    order, ok = _fit(order, keep, layout.max_route)
+    g = lambda t: torch.gather(t, 1, order)  # noqa: E731
+    route_parts = [g(rx), g(ry), g(r[..., 2]), g(r[..., 3]), _yaw_in_frame(g(r[..., 4]), eyaw)]
+    return _pack("route", [*route_parts, g(route.index).to(rx.dtype)], ok), ok
+
+
+def _path_tokens(layout: TokenLayout, path: PathSamples, ego_pose, ego_size) -> tuple[torch.Tensor, torch.Tensor]:
+    """(tokens (B, K, 7), valid): the path samples in the SDC frame (module docstring)."""
+    ex, ey, eyaw = ego_pose.unbind(-1)
+    px, py = _to_frame(path.pose[..., 0], path.pose[..., 1], ex, ey, eyaw)
+    offsets = torch.tensor(layout.path_offsets, dtype=px.dtype, device=px.device)
+    gap = torch.diff(offsets, append=offsets[-1:] + (offsets[-1] - offsets[-2]))  # (K,) to the next sample [m]
+    width = ego_size[:, 1:2].expand_as(px)
+    parts = [px, py, width, gap.expand_as(px), _yaw_in_frame(path.pose[..., 2], eyaw), path.remaining.to(px.dtype)]
+    return _pack("route", parts, path.valid), path.valid
 
 
 def _fit(order: torch.Tensor, keep: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -217,7 +325,11 @@ def observe(sim, state, layout: TokenLayout, rows: torch.Tensor | None = None) -
     speed = torch.linalg.vector_norm(vel, dim=-1)  # (B, A)
     obj_pose = torch.cat([xyz[..., :2], yaw[..., None]], dim=-1)
     obj_size = torch.stack([length, width], dim=-1)
-    return tokenise(layout, ego_pose, ego_size, speed[b, s], route, edges, obj_pose, obj_size, speed, valid)
+    path = None
+    if layout.route is RouteMode.PATH:
+        path = path_samples(sim.sdc_paths, state.route_s, layout.path_offsets)
+        path = tree_map(pick, path) if rows is not None else path
+    return tokenise(layout, ego_pose, ego_size, speed[b, s], route, edges, obj_pose, obj_size, speed, valid, path)
 
 
 def layout_matches(a: dict, b: dict) -> bool:

@@ -29,6 +29,14 @@ checks: `robustness`, each planner's loss of the primary metric from an unshifte
 one argument a directory of eval-{trainer}-{sne,random}-{K}-s{seed}-{agents} runs), followed by the
 same per intention class and network family with the class mean. `--out F` writes F.md, and F.csv
 where the table has rows (sne-vs-random: F-by-class.csv too).
+
+`failures` (pipeline/episodes/failures.py, under the same checks): each episode's first failure kind,
+its shares per intention and per network family for every planner, the primary metric paired against
+the baseline per intention, the scenarios every learned planner fails and a reference planner
+(`--reference`, default idm) passes, and frames of the first failure of each (intention, kind) class
+of each learned planner with the observation tokens it saw (at most `--render` per planner, into
+F-frames/; pipeline/viz/failure_frames.py); `--out F` writes F.md, F.csv (the per-intention rows) and
+F.html (the same with the frames embedded).
 """
 
 from __future__ import annotations
@@ -44,6 +52,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
+from pipeline.episodes import failures
 from pipeline.episodes.paired import (
     PlannerEpisodes,
     SubsetKey,
@@ -60,10 +69,12 @@ from pipeline.episodes.paired import (
 from pipeline.episodes.tables import estimate_fields, interval_note, summarize, table_protocol
 from pipeline.util.atomic import atomic_path
 from pipeline.util.choices import ReportMode, Trainer
+from pipeline.util.document import Block, to_html, to_markdown
 from pipeline.util.errors import InputError
 from pipeline.util.stats import paired_difference
 from sim.choices import Protocol
-from sim.protocol import metrics
+from sim.errors import UserError
+from sim.protocol import metrics, primary
 
 
 @dataclass(frozen=True)
@@ -380,19 +391,131 @@ def _compare_report(runs: Sequence[Path], baseline: str | None) -> tuple[str, li
     return markdown(rows), rows
 
 
+def frames_dir(out: Path) -> Path:
+    """Where `--mode failures --out OUT` draws its frames: OUT-frames/ beside OUT.md."""
+    stem = Path(out).with_suffix("")
+    return stem.with_name(stem.name + "-frames")
+
+
+def _frame_blocks(df, render: int, out: Path | None) -> list[Block]:
+    """The frames of the failure report's first failures (at most `render` per learned planner), drawn into
+    frames_dir(out), as picture blocks; a sentence instead where none are drawn, and for each run whose
+    episodes cannot be simulated again (its store or checkpoint not found, ...)."""
+    if render == 0:
+        return [Block("p", "No frames (--render 0).")]
+    if out is None:
+        return [Block("p", "Frames are drawn with --out only (into OUT-frames/).")]
+    picks = failures.frame_picks(df, render)
+    if picks.is_empty():
+        return [Block("p", "No episode of a learned planner failed: no frames.")]
+    from pipeline.episodes.resimulate import read_run, resimulate
+    from pipeline.viz.failure_frames import LEAD, draw_failure_frames, observing
+
+    blocks = [Block("p", f"The first failed episode of each (intention, kind) class of each learned planner, the "
+                         f"largest classes first, at most {render} per planner, simulated again: left {LEAD} steps "
+                         "before the step that led to the failure, right that step, with the observation tokens "
+                         "the planner saw there (route: teal, road edges: magenta, agents: green; dashed: the field "
+                         "of view) and the SDC's box at the failure step in violet.")]  # fmt: skip
+    for (run,), members in picks.partition_by("run", as_dict=True, maintain_order=True).items():
+        try:
+            config, _ = read_run(Path(run))
+            drawn = draw_failure_frames(resimulate(Path(run), config, members.to_dicts(), wrap=observing),
+                                        frames_dir(out))  # fmt: skip
+        except UserError as exc:
+            blocks.append(Block("p", f"Frames of {run} not drawn: {exc.one_line()}"))
+            continue
+        for r, path in drawn:
+            when = f"t={r['failure_step']}" if r["failure_step"] >= 0 else "the end of the episode"
+            caption = (f"{r['label']} ({r['setting']}): {r['intention']}, {r['failure']} at {when}, the first of "
+                       f"{r['size']} such episodes: {r['scenario_id']}")  # fmt: skip
+            blocks.append(Block("img", caption, path=path))
+    return blocks
+
+
+def failures_report(
+    runs: Sequence[Path], baseline: str | None, reference: str | None, render: int, out: Path | None
+) -> tuple[list[Block], list[dict]]:
+    """The failure report's blocks (pipeline/util/document.py) and its per-intention rows."""
+    groups = load_groups(list(runs))
+    metric = primary(groups[0].protocol)
+    df = failures.episode_frame([(g.source, g.episodes) for g in groups])
+    paired, notes = failures.paired_rows(df, metric, baseline)
+    references = failures.reference_groups(df, reference)
+    by_intention, by_family = (failures.class_rows(df, by, metric) for by in ("intention", "family"))
+    kinds = ", ".join(f'"{k}"' for k in failures.KINDS)
+    named = list(dict.fromkeys(map(str, runs)))
+    intro = (f"{df.height} episodes of {len(groups)} planner setting{'s' * (len(groups) != 1)} in {len(named)} "
+             f"run{'s' * (len(named) != 1)} ({', '.join(named)}), "
+             f"protocol {groups[0].protocol}. "
+             f"Each episode's first failure kind is one of {kinds}: offroad or collision, whichever happened first "
+             "(offroad when both start at one step), marked 'after arrival' when the episode had arrived before it; "
+             "low progress when neither happened and it did not arrive (pipeline/episodes/failures.py).")  # fmt: skip
+    by_class = (f"Per planner and intention class of the SDC's logged path: episodes, {metric.name}, OR and CR, "
+                "and the share of each first failure kind (%; a row's kinds sum to 100).")  # fmt: skip
+    pairing = (f"Per intention, {metric.name} of each planner against its setting's baseline over the scenarios "
+               "both hold with the same shifts: the paired difference in percentage points with its 95 % "
+               "interval; n.s. = not significant (the interval contains 0).")  # fmt: skip
+    blocks = [
+        Block("h1", "Failure report"),
+        Block("p", intro),
+        Block("h2", "By intention"),
+        Block("p", by_class),
+        failures.class_block(by_intention, metric),
+        Block("h2", "By scenario family"),
+        Block("p", "The same per network family of the synthetic scenarios (other: ids of no family, e.g. WOMD)."),
+        failures.class_block(by_family, metric),
+        Block("h2", "Paired against the baseline"),
+        Block("p", pairing),
+        *[Block("p", n) for n in notes],
+        failures.paired_block(paired) if paired else Block("p", "No planner to pair with the baseline."),
+        Block("h2", "Failed by every learned planner, passed by the reference"),
+    ]
+    if references.is_empty():
+        blocks.append(Block("p", "No idm among the runs: name a reference planner with --reference."))
+    else:
+        blocks += failures.reference_blocks(*failures.reference_passes(df, references))
+    blocks += [Block("h2", "Frames of first failures"), *_frame_blocks(df, render, out)]
+    return blocks, by_intention
+
+
+def _failures(cfg: ReportConfig) -> str:
+    """The failure report as markdown; with cfg.out also OUT.md, OUT.csv and OUT.html written."""
+    blocks, rows = failures_report(cfg.runs, cfg.baseline, cfg.reference, cfg.render, cfg.out)
+    if cfg.out is None:
+        return to_markdown(blocks, Path.cwd()).rstrip("\n")
+    md = Path(cfg.out).with_suffix(".md")
+    text = to_markdown(blocks, md.parent)
+    written = write_tables(cfg.out, text, rows)
+    page = md.with_suffix(".html")
+    with atomic_path(page) as tmp:
+        tmp.write_text(to_html(blocks, "ecd failure report"))
+    frames = sum(b.kind == "img" for b in blocks)
+    drawn = f" ({frames} frames in {frames_dir(cfg.out)})" if frames else ""
+    return text + "wrote " + " and ".join(str(p) for p in [*written, page]) + drawn
+
+
 @dataclass(frozen=True)
 class ReportConfig:
     runs: tuple[Path, ...]  # `ecd eval` output directories (robustness: RUN or RUN#PLANNER; sne-vs-random: one folder)
     mode: ReportMode  # which table (module docstring)
     trainer: Trainer  # sne-vs-random: whose runs (eval-TRAINER-...)
-    baseline: str | None = None  # compare: planner (name or name-dynamics) compared with the others; default: first
-    out: Path | None = None  # also write OUT.md and OUT.csv
+    baseline: str | None = None  # compare, failures: planner (name or name-dynamics) paired with; default: first
+    out: Path | None = None  # also write OUT.md and OUT.csv (failures: OUT.html and OUT-frames/ too)
+    reference: str | None = None  # failures: the reference planner of the "every learned planner fails" list
+    render: int = 4  # failures: frames per learned planner (0: none)
 
 
 def run(cfg: ReportConfig) -> str:
     """The table of cfg.mode (markdown), written to cfg.out too when given."""
-    if cfg.mode is not ReportMode.COMPARE and cfg.baseline is not None:
-        raise InputError(f"--baseline applies to --mode compare; under {cfg.mode} the first run (pair) is the baseline")
+    if cfg.mode not in (ReportMode.COMPARE, ReportMode.FAILURES) and cfg.baseline is not None:
+        raise InputError(f"--baseline applies to --mode compare and failures; under {cfg.mode} the first run (pair) "
+                         "is the baseline")  # fmt: skip
+    if cfg.mode is not ReportMode.FAILURES and cfg.reference is not None:
+        raise InputError(f"--reference applies to --mode failures, not {cfg.mode}")
+    if cfg.render < 0:
+        raise InputError(f"--render takes a number of frames per planner, 0 or more (got {cfg.render})")
+    if cfg.mode is ReportMode.FAILURES:
+        return _failures(cfg)
     by_class: list[dict] = []
     if cfg.mode is ReportMode.ROBUSTNESS:
         text, rows = robustness_report(cfg.runs)

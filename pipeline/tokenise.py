@@ -17,12 +17,13 @@ same directory are refused. The format and its reader: pipeline/tokens/shards.py
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.tokens.shards import TOKEN_CHUNK, default_token_dir, write_tokens
 from pipeline.util.errors import InputError
 from pipeline.util.progress import Progress
+from pipeline.util.replays import Replays
 from sim.choices import Dynamics
 
 
@@ -36,6 +37,8 @@ class TokeniseConfig:
     chunk: int = TOKEN_CHUNK  # scenarios per shard
     ego_token: bool = True  # delta: include the ego token (SPEC omits it; docs/model.md)
     device: str = "cpu"
+    replays: Replays = field(default_factory=Replays)  # corrective replays per scenario (pipeline/tokens/shards.py)
+    layout: str = "paper"  # the token layout by name (model/tokens.py LAYOUTS)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
@@ -44,10 +47,11 @@ class TokeniseConfig:
 
     @property
     def target(self) -> Path:
-        return self.out or default_token_dir(self.store, self.split, self.dynamics, self.subset, self.ego_token)
+        return self.out or default_token_dir(self.store, self.split, self.dynamics, self.subset, self.ego_token,
+                                             self.replays, self.layout)  # fmt: skip
 
 
 def run(cfg: TokeniseConfig, progress: Progress | None = None) -> dict:
     """Write the shards and manifest into cfg.target (resuming finished shards); returns the manifest."""
     return write_tokens(cfg.store, cfg.split, cfg.dynamics, cfg.subset, cfg.target, cfg.chunk, cfg.ego_token,
-                        cfg.device, progress)  # fmt: skip
+                        cfg.device, progress, cfg.replays, cfg.layout)  # fmt: skip

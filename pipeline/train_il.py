@@ -102,10 +102,12 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
     """Train; returns the final summary (also RUN/summary.json). Tokenises `split` (or the
     subset) into the token directory first when it holds no shards yet."""
     store, out, resume, subset = control.store, Path(control.out), control.resume, control.subset
-    tokens_dir = control.tokens or default_token_dir(store, control.split, cfg.dynamics, subset, cfg.ego_token)
+    tokens_dir = control.tokens or default_token_dir(store, control.split, cfg.dynamics, subset, cfg.ego_token,
+                                                     control.replays, control.layout)  # fmt: skip
     dist = init_distributed(control.device)
     if dist.main and not (Path(tokens_dir) / "manifest.json").is_file():  # reported: a big split takes minutes
-        write_tokens(store, control.split, cfg.dynamics, subset, tokens_dir, ego_token=cfg.ego_token, progress=progress)
+        write_tokens(store, control.split, cfg.dynamics, subset, tokens_dir, ego_token=cfg.ego_token, progress=progress,
+                     replays=control.replays, layout_name=control.layout)  # fmt: skip
     dist.barrier()
     manifest = read_manifest(tokens_dir)
     if subset is not None and manifest.get("subset") != str(Path(subset).resolve()):

@@ -17,6 +17,7 @@ action, i.e. at t = 11..90 (the initial state is the log, or a validated Ego-Shi
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import torch
 
@@ -29,6 +30,7 @@ from sim.idm import (
     LeadSpeed,
     PathEnd,
     PathFollowing,
+    Paths,
     build_paths,
     control_set,
     find_leads,
@@ -187,6 +189,12 @@ class Simulator:
             self.idm_mask = torch.zeros(b, a, dtype=torch.bool, device=device)
         tangent = cfg.agents == "reactive" and cfg.idm.path_following is PathFollowing.TANGENT
         self.follow = Followers.of(self.idm_mask, log) if tangent else None  # Waymax's path following
+
+    @cached_property
+    def sdc_paths(self) -> Paths:
+        """The SDC's logged path as a one-object Paths (B, 1, T) (sim/idm.py): path tokens
+        (model/tokens.py) and the corrective tracker (sim/tracker.py) read it."""
+        return build_paths(self.sdc_xy[:, None], self.sdc_yaw[:, None], self.sdc_valid[:, None])
 
     # ------------------------------------------------------------------ helpers
 

@@ -14,7 +14,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.render import locate
+from pipeline.episodes.resimulate import locate
 from pipeline.workflows import quickstart as qs_module
 from pipeline.workflows.calibrate import Calibration
 from pipeline.workflows.costs import CALIBRATION_REFERENCE

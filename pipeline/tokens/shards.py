@@ -7,6 +7,15 @@ Parquet shards (tokens, mask, expert action), and read them back.
 
 `write_tokens` resumes (finished shards are kept) and refuses other arguments into the same
 directory; `load_shards` reads every row into memory, pipeline/tokens/stream.py streams them.
+
+Corrective replays (`Replays`, `ecd tokenise --replays N`): besides the log, every scenario is
+driven N more times by the corrective tracker (sim/tracker.py) with AR(1) noise added to its
+bicycle action, n_t = rho·n_(t-1) + sqrt(1 − rho²)·sigma·N(0, 1), so that the SDC wanders off
+its log as a planner's own errors would take it (DART, Laskey et al. 2017). Each state of a
+replay is a row labelled with the tracker's noise-free action in the requested action space (the
+action that takes the SDC back to its logged path), kept while the SDC is within `max_error` of
+its path. Such rows carry the replay's number in a `replay` column (the log's rows: 0); shards
+without replays have no such column and are byte for byte those of before.
 """
 
 from __future__ import annotations
@@ -22,7 +31,7 @@ import pyarrow.parquet as pq
 import torch
 
 from model.checkpoint import load_layout
-from model.tokens import TOKEN_WIDTH, TokenLayout, observe
+from model.tokens import LAYOUTS, TOKEN_WIDTH, TokenLayout, observe
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.shard_writer import write_shards
 from pipeline.store.subset import subset_ids
@@ -31,17 +40,25 @@ from pipeline.util.errors import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.replays import NO_REPLAYS, Replays
 from sim.choices import Dynamics
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.expert import log_actions
+from sim.tracker import TrackerGains, lateral_error, sdc_path, tracker_action
 
 FORMAT = "ecd-tokens"
 TOKEN_CHUNK = 32  # scenarios per shard (`ecd tokenise --chunk`)
 
 
-def default_token_dir(store: Path, split: str, dynamics: Dynamics, subset: Path | None, ego_token: bool = True) -> Path:
+def default_token_dir(
+    store: Path, split: str, dynamics: Dynamics, subset: Path | None, ego_token: bool = True,
+    replays: Replays | None = None, layout: str = "paper",
+) -> Path:  # fmt: skip
     tag = f"-{hashlib.sha256(str(Path(subset).resolve()).encode()).hexdigest()[:8]}" if subset else ""
+    tag += "" if layout == "paper" else f"-{layout}"
+    if replays is not None and replays.count:
+        tag += f"-replays{replays.count}-{fingerprint(replays.to_dict())[:8]}"
     return Path(store) / "tokens" / f"{split}-{dynamics}{'' if ego_token else '-noego'}{tag}"
 
 
@@ -57,44 +74,79 @@ class TokenShards:
     manifest: dict
 
 
-def _schema(layout: TokenLayout, d: int) -> pa.Schema:
+def _schema(layout: TokenLayout, d: int, replays: bool = False) -> pa.Schema:
     n = layout.num_tokens
     return pa.schema([
         ("scenario_id", pa.string()), ("t", pa.int16()),
         ("tokens", pa.list_(pa.float32(), n * TOKEN_WIDTH)), ("mask", pa.list_(pa.bool_(), n)),
-        ("action", pa.list_(pa.float32(), d)),
+        ("action", pa.list_(pa.float32(), d)), *([("replay", pa.int8())] if replays else []),
     ])  # fmt: skip
 
 
-def tokenise_chunk(reader: ScenarioStore, split: str, ids: list[str], dynamics: Dynamics, layout: TokenLayout, device):
-    """pa.Table of every valid (scenario, t) row of the scenarios `ids`."""
+def _keep_rows(cols: dict[str, list], ids, rows: np.ndarray, t: int, tok, action: torch.Tensor, replay: int) -> None:
+    """Append the rows (B,) bool of one step: tokens, mask and action labels."""
+    cols["scenario_id"] += [sid for sid, keep in zip(ids, rows, strict=True) if keep]
+    cols["t"].append(np.full(int(rows.sum()), t, np.int16))
+    cols["tokens"].append(tok.values.cpu().numpy()[rows].reshape(int(rows.sum()), -1))
+    cols["mask"].append(tok.mask.cpu().numpy()[rows])
+    cols["action"].append(action.cpu().numpy().astype(np.float32)[rows])
+    cols["replay"].append(np.full(int(rows.sum()), replay, np.int8))
+
+
+def _corrective_replay(sc, dynamics: Dynamics, layout: TokenLayout, replays: Replays, k: int, sdc_ok, cols) -> None:
+    """Replay k (1-based) of the chunk: the tracker plus AR(1) noise drives the SDC (bicycle), each
+    state labelled with the tracker's own action in `dynamics`."""
+    sim = Simulator(sc, SimConfig(dynamics=Dynamics.BICYCLE, agents="log", end_on_arrival=False))
+    paths = sdc_path(sim)
+    key = int(hashlib.sha256(f"{replays.seed}/{k}/{sc.scenario_id[0]}".encode()).hexdigest()[:15], 16)
+    gen = torch.Generator().manual_seed(key)
+    sigma = torch.tensor([replays.sigma_accel, replays.sigma_curvature])
+    noise = torch.zeros(sim.batch, 2)
+    gains = TrackerGains(stop_decel=replays.stop_decel)
+    lead = torch.randint(0, replays.lead_max + 1, (sim.batch,), generator=gen) if replays.lead_max else None
+    state = sim.reset()
+    for t in range(sim.config.first_step, sim.config.last_step):
+        label = tracker_action(sim, state, dynamics, gains, paths, lead)
+        near = lateral_error(sim, state, paths)[0].abs() <= replays.max_error
+        _keep_rows(cols, sc.scenario_id, (sdc_ok[:, t] & near).cpu().numpy(), t, observe(sim, state, layout), label, k)
+        draw = torch.randn(sim.batch, 2, generator=gen) * sigma
+        noise = replays.rho * noise + (1.0 - replays.rho**2) ** 0.5 * draw
+        drive = (
+            label if dynamics is Dynamics.BICYCLE else tracker_action(sim, state, Dynamics.BICYCLE, gains, paths, lead)
+        )
+        state, _ = sim.step(state, drive + noise.to(drive))
+
+
+def tokenise_chunk(
+    reader: ScenarioStore, split: str, ids: list[str], dynamics: Dynamics, layout: TokenLayout, device,
+    replays: Replays = NO_REPLAYS,
+):  # fmt: skip
+    """pa.Table of every valid (scenario, t) row of the scenarios `ids` (and of their corrective replays)."""
     sc = reader.load(split, ids, device=device)
     sim = Simulator(sc, SimConfig(dynamics=Dynamics.DELTA, agents="log", end_on_arrival=False))
     actions, ok = log_actions(sc.log, dynamics)  # (B, A, T-1, d), (B, A, T-1)
     b, s = sim.bidx, sim.sdc
     sdc_actions, sdc_ok = actions[b, s], ok[b, s]  # (B, T-1, d), (B, T-1)
     state = sim.reset()
-    cols: dict[str, list] = {"scenario_id": [], "t": [], "tokens": [], "mask": [], "action": []}
+    cols: dict[str, list] = {"scenario_id": [], "t": [], "tokens": [], "mask": [], "action": [], "replay": []}
     for t in range(sim.config.first_step, sim.config.last_step):
-        tok = observe(sim, state, layout)
         rows = sdc_ok[:, t].cpu().numpy()
-        cols["scenario_id"] += [sid for sid, keep in zip(sc.scenario_id, rows, strict=True) if keep]
-        cols["t"].append(np.full(int(rows.sum()), t, np.int16))
-        cols["tokens"].append(tok.values.cpu().numpy()[rows].reshape(int(rows.sum()), -1))
-        cols["mask"].append(tok.mask.cpu().numpy()[rows])
-        cols["action"].append(sdc_actions[:, t].cpu().numpy().astype(np.float32)[rows])
+        _keep_rows(cols, sc.scenario_id, rows, t, observe(sim, state, layout), sdc_actions[:, t], 0)
         state, _ = sim.step(state, sim.expert_action(state))
-    schema = _schema(layout, sdc_actions.shape[-1])
+    for k in range(1, replays.count + 1):
+        _corrective_replay(sc, dynamics, layout, replays, k, sdc_ok, cols)
+    schema = _schema(layout, sdc_actions.shape[-1], replays.count > 0)
 
     def fixed(arrays: list[np.ndarray], typ: pa.DataType) -> pa.Array:
         flat = np.concatenate(arrays).reshape(-1)
         return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=typ.value_type), typ.list_size)
 
+    replay = [pa.array(np.concatenate(cols["replay"]), pa.int8())] if replays.count else []
     return pa.table(
         [
             pa.array(cols["scenario_id"], pa.string()), pa.array(np.concatenate(cols["t"]), pa.int16()),
             fixed(cols["tokens"], schema.field("tokens").type), fixed(cols["mask"], schema.field("mask").type),
-            fixed(cols["action"], schema.field("action").type),
+            fixed(cols["action"], schema.field("action").type), *replay,
         ],
         schema=schema,
     )  # fmt: skip
@@ -110,6 +162,8 @@ def write_tokens(
     ego_token: bool = True,
     device: str = "cpu",
     progress: Progress | None = None,
+    replays: Replays = NO_REPLAYS,
+    layout_name: str = "paper",
 ) -> dict:
     """Write the shards and manifest of `split` (or of the subset manifest's scenarios, in its order)
     into `out`, resuming finished shards; returns the manifest."""
@@ -118,7 +172,9 @@ def write_tokens(
     if split not in reader.splits:
         raise InputError(f"{store}: no split {split!r} (the store has {', '.join(reader.splits) or 'none'})")
     ids = subset_ids(reader.ids(split), subset, split, store)
-    layout = TokenLayout.for_dynamics(dynamics, ego_token=ego_token)
+    if layout_name not in LAYOUTS:
+        raise InputError(f"unknown token layout {layout_name!r}; expected one of {', '.join(LAYOUTS)}")
+    layout = TokenLayout.for_dynamics(dynamics, ego_token=ego_token, layout=layout_name)
     chunks = [ids[i : i + chunk] for i in range(0, len(ids), chunk)]
     plan = {
         "format": FORMAT, "store": str(Path(store).resolve()), "split": split,
@@ -126,6 +182,7 @@ def write_tokens(
         "dynamics": str(dynamics),
         "action_names": list(dynamics.action_names),
         "layout": layout.to_dict(), "chunks": chunks,
+        **({"replays": replays.to_dict()} if replays.count else {}),  # absent: the plans of before keep their key
     }  # fmt: skip
     key = fingerprint(plan)
     claim_output_dir(
@@ -133,8 +190,11 @@ def write_tokens(
     )
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
-    rows = write_shards(out, chunks, lambda part: tokenise_chunk(reader, split, part, dynamics, layout, device),
-                        progress, f"tokenise {split} ({dynamics})")  # fmt: skip
+
+    def chunk_table(part: list[str]) -> pa.Table:
+        return tokenise_chunk(reader, split, part, dynamics, layout, device, replays)
+
+    rows = write_shards(out, chunks, chunk_table, progress, f"tokenise {split} ({dynamics})")
     manifest = {
         **{k: v for k, v in plan.items() if k != "chunks"}, "fingerprint": key, "scenarios": len(ids),
         "shards": [f"part-{k:05d}.parquet" for k in range(len(chunks))], "rows": rows, "total_rows": sum(rows),
@@ -152,8 +212,19 @@ def _tokenise_command(plan: dict, out: Path) -> str:
         words.append(f"--subset {plan['subset']}")
     if not (plan.get("layout") or {}).get("ego", True):
         words.append("--no-ego-token")
+    if (plan.get("layout") or {}).get("route", "rdp") != "rdp":
+        words.append("--layout path")
     if plan.get("chunks"):
         words.append(f"--chunk {len(plan['chunks'][0])}")
+    if (plan.get("replays") or {}).get("count"):
+        r = plan["replays"]
+        words += [
+            f"--replays {r['count']}",
+            f"--replay-noise {r['sigma_accel']},{r['sigma_curvature']}",
+            f"--replay-rho {r['rho']}",
+            f"--replay-max-error {r['max_error']}",
+            f"--replay-seed {r['seed']}",
+        ]
     return " ".join([*words, f"--out {out}"])
 
 
@@ -175,7 +246,7 @@ def read_manifest(path: Path) -> dict:
 def load_shards(path: Path, ids: set[str] | None = None) -> TokenShards:
     """All rows (optionally of the scenarios `ids`) into memory."""
     manifest = read_manifest(path)
-    n = manifest["layout"].num_tokens
+    n, d = manifest["layout"].num_tokens, manifest["dynamics"].action_dim
     tokens, masks, actions, sids, ts = [], [], [], [], []
     for name in manifest["shards"]:
         file = Path(path) / name
@@ -188,7 +259,7 @@ def load_shards(path: Path, ids: set[str] | None = None) -> TokenShards:
             table = table.filter(pa.array(keep))
         tokens.append(_flat(table, "tokens").reshape(-1, n, TOKEN_WIDTH))
         masks.append(_flat(table, "mask").reshape(-1, n))
-        actions.append(_flat(table, "action").reshape(table.num_rows, -1))
+        actions.append(_flat(table, "action").reshape(table.num_rows, d))  # (0, d) when no row is kept
         sids += table.column("scenario_id").to_pylist()
         ts.append(table.column("t").to_numpy())
     cat = lambda parts, dtype: torch.from_numpy(np.concatenate(parts).astype(dtype))  # noqa: E731

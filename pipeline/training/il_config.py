@@ -7,9 +7,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from model.presets import PRESETS, Preset
+from model.presets import PRESETS, LayoutName, Preset
 from pipeline.util.choices import DataMode, LossUnits, LrSchedule
 from pipeline.util.errors import InputError
+from pipeline.util.replays import Replays
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
@@ -24,11 +25,13 @@ class RunControl:
     out: Path
     split: str = "train"
     subset: Path | None = None
-    tokens: Path | None = None  # default STORE/tokens/SPLIT-DYNAMICS (made if missing)
+    tokens: Path | None = None  # default STORE/tokens/SPLIT-DYNAMICS[-LAYOUT][-replaysN-HASH] (made if missing)
     resume: bool = False
     device: str = "cpu"
     max_minutes: float | None = None  # stop (and save) after this much training time
     stop_after_steps: int | None = None  # stop (and save) after this many optimiser steps in this invocation
+    layout: LayoutName = LayoutName.PAPER  # the layout of the tokens made when missing (model/tokens.py LAYOUTS)
+    replays: Replays = field(default_factory=Replays)  # their corrective replays (pipeline/tokens/shards.py)
 
 
 @dataclass(frozen=True)

@@ -80,6 +80,7 @@ class ReportMode(StrEnum):
     COMPARE = "compare"  # every run against a baseline, paired per setting (agents + shift)
     ROBUSTNESS = "robustness"  # the primary metric lost to Ego-Shifting per planner, against a baseline's loss
     SNE_VS_RANDOM = "sne-vs-random"  # SNE-sampled against random subsets, paired per (K, agents, seed)
+    FAILURES = "failures"  # first failure kinds per intention and family, what every planner fails, frames
 
 
 class Trainer(StrEnum):

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import re
 
-_FAMILY = re.compile(r"^synth-(?:train|val|test)-([a-z]+)-")
+FAMILY_PATTERN = r"^synth-(?:train|val|test)-([a-z]+)-"  # its first group is the family (also for polars' str.extract)
+_FAMILY = re.compile(FAMILY_PATTERN)
 
 
 def family_of(scenario_id: str) -> str | None:

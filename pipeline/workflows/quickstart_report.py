@@ -1,31 +1,22 @@
 """The quickstart's report: OUT/report.md, and OUT/report.html with every picture embedded.
 
-Both come from one list of blocks (headings, paragraphs, tables, pictures), so they say the same.
+Both come from one list of blocks (headings, paragraphs, tables, pictures; pipeline/util/document.py),
+so they say the same.
 """
 
 from __future__ import annotations
 
-import base64
-import html
 import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
 from pipeline.util.atomic import atomic_path
+from pipeline.util.document import Block, to_html, to_markdown
 from pipeline.workflows.replan import COUNTS, SHIFT_LEVELS, Sizes
 
 PLANNER_LABELS = {"expert": "expert (log)", "idm": "IDM", "il-bicycle": "IL-bicycle", "il-waypoints": "IL-waypoints",
                   "ppo": "PPO-bicycle (SNE subset)"}  # fmt: skip
-
-
-@dataclass(frozen=True)
-class Block:
-    kind: str  # "h1", "h2", "p", "table" (text: header row | rows as lists), "img" (path, caption)
-    text: str = ""
-    rows: tuple[tuple[str, ...], ...] = ()
-    path: Path | None = None
 
 
 def planner_key(planner_column: str) -> str:
@@ -148,6 +139,41 @@ def main_table(rows: list[dict], names: list[str]) -> Block:
     return Block("table", rows=(header, *body))
 
 
+MAIN_EVALUATION = ("reactive", "log")  # the evaluation folders the per-intention table reads: the first there
+
+
+def main_evaluation(qs) -> Path | None:
+    """The folder of the quickstart's main evaluation (MAIN_EVALUATION), None before any has episodes."""
+    return next((d for d in map(qs.eval_dir, MAIN_EVALUATION) if (d / "episodes.parquet").is_file()), None)
+
+
+def intention_blocks(run_dir: Path | None) -> list[Block]:
+    """The per-intention table of one evaluation (its folder `run_dir`): for each planner, the primary metric
+    (AR[95:75]) and the offroad rate per intention class of the SDC's logged path, in %
+    (pipeline/episodes/failures.py); no blocks for None."""
+    from pipeline.episodes import failures
+    from pipeline.report import load_groups
+    from sim.protocol import primary
+
+    if run_dir is None:
+        return []
+    groups = load_groups([Path(run_dir)])
+    metric = primary(groups[0].protocol)
+    rows = failures.class_rows(failures.episode_frame([(g.source, g.episodes) for g in groups]), "intention", metric)
+    classes = list(dict.fromkeys(r["class"] for r in rows))
+    size = {c: next(r["episodes"] for r in rows if r["class"] == c) for c in classes}
+    cells = {(r["planner"], r["class"]): f"{r[metric.name]:.1f} / {r['OR']:.1f}" for r in rows}
+    order = list(PLANNER_LABELS)
+    planners = sorted(dict.fromkeys(r["planner"] for r in rows),
+                      key=lambda p: order.index(planner_key(p)) if planner_key(p) in order else len(order))  # fmt: skip
+    head = ("planner", *(f"{c} ({size[c]})" for c in classes))
+    body = [(PLANNER_LABELS.get(planner_key(p), p), *(cells.get((p, c), "–") for c in classes)) for p in planners]
+    note = (f"{metric.name} / OR [%] per intention class of the SDC's logged path ({Path(run_dir).name} "
+            "evaluation; episodes per class in brackets). `ecd report --mode failures` breaks the failures down "
+            "further.")  # fmt: skip
+    return [Block("h2", "Per intention"), Block("p", note), Block("table", rows=(head, *body))]
+
+
 def _given(name: str, z: Sizes, val: int) -> str:
     """What a stage ran with, of the sizes a re-plan can change."""
     count = next(((f, unit) for stage, f, unit in COUNTS if stage == name), None)
@@ -199,51 +225,6 @@ def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict) -> l
     return out
 
 
-def _image_data(path: Path) -> str:
-    return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode("ascii")
-
-
-def to_markdown(blocks: list[Block], base: Path) -> str:
-    out = []
-    for b in blocks:
-        if b.kind in ("h1", "h2"):
-            out.append(("# " if b.kind == "h1" else "## ") + b.text)
-        elif b.kind == "p":
-            out.append(b.text)
-        elif b.kind == "table":
-            head, *body = b.rows
-            out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-            out += ["| " + " | ".join(r) + " |" for r in body]
-        elif b.kind == "img" and b.path is not None:
-            out.append(f"![{b.text}]({Path(b.path).resolve().relative_to(base.resolve())})")
-            out.append(f"*{b.text}*")
-        out.append("")
-    return "\n".join(out)
-
-
-def to_html(blocks: list[Block], title: str) -> str:
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
-             "body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
-             "table{border-collapse:collapse;font-size:0.85em}td,th{border:1px solid #ccc;padding:3px 8px}"
-             "th{background:#f3f3f3}img{max-width:100%}figcaption{font-size:0.85em;color:#555}"
-             "</style></head><body>"]  # fmt: skip
-    for b in blocks:
-        if b.kind in ("h1", "h2"):
-            parts.append(f"<{b.kind}>{html.escape(b.text)}</{b.kind}>")
-        elif b.kind == "p":
-            parts.append(f"<p>{html.escape(b.text)}</p>")
-        elif b.kind == "table":
-            head, *body = b.rows
-            parts.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>")
-            parts += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body]
-            parts.append("</table>")
-        elif b.kind == "img" and b.path is not None:
-            parts.append(f"<figure><img src='{_image_data(b.path)}' alt='{html.escape(b.text)}'>"
-                         f"<figcaption>{html.escape(b.text)}</figcaption></figure>")  # fmt: skip
-    parts.append("</body></html>")
-    return "\n".join(parts)
-
-
 def write_report(qs) -> tuple[Path, Path]:
     out = Path(qs.out)
     rows, names = summary_rows(qs)
@@ -282,6 +263,7 @@ def write_report(qs) -> tuple[Path, Path]:
             "settings: the SDC's initial position and heading are shifted by Gaussian draws (σ = half the "
             "maximum, clipped at it) of at most 1 m / 4° and 5 m / 20°, the same draws for every planner.",
         ),
+        *intention_blocks(main_evaluation(qs)),
         Block("h2", "Ego-Shifting"),
         Block("img", f"{primary} of the learned planners under the Ego-Shift settings", path=shift_png),
         Block("h2", "SNE-Sampling"),

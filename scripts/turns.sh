@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Issue 39's lever runs on the synthetic benchmark (data/bench-store, as scripts/il_synthetic.sh
+# makes it), CPU: IL with the fast recipe (batch 128, lr 5e-4 cosine, 10 epochs) per arm and seed,
+# then each checkpoint's evaluation on the 200 validation scenarios, log replay and reactive agents.
+#   bash scripts/turns.sh ARM SEED [DYNAMICS] [PRESET]
+# Arms (one lever at a time, then the combination):
+#   base       the paper's layout, the log's rows alone (today's IL)
+#   long       the same for 30 epochs (the optimiser steps of the replay arms: the control)
+#   corr       + 2 corrective replays per scenario (ecd tokenise --replays 2, pipeline/tokens/shards.py)
+#   path       the path layout (model/tokens.py), the log's rows alone
+#   path-corr  the path layout + 2 corrective replays
+#   path-stop  path-corr whose replays' clock runs 0-2 s ahead and whose tracker brakes to a stand at
+#              the route's end (ecd tokenise --replay-lead 20 --replay-stop 4): the after-arrival lever
+#   corr-stop  the same replays under the paper's layout
+# EPOCHS=N overrides the epochs (tiny: the same optimiser steps as base). A finished run is skipped, a stopped one resumes; runs/turns/ARM-DYN-PRESET-sSEED, evals beside it.
+set -euo pipefail
+ECD=${ECD:-.venv/bin/ecd}
+S=data/bench-store
+R=runs/turns
+arm=$1 seed=$2 dyn=${3:-bicycle} preset=${4:-fast}
+epochs=${EPOCHS:-10} layout=paper replays=0 extra=
+case $arm in
+base) ;;
+long) epochs=${EPOCHS:-30} ;;
+corr) replays=2 ;;
+path) layout=path ;;
+path-corr) layout=path replays=2 ;;
+path-stop) layout=path replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
+corr-stop) replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
+*) echo "unknown arm $arm" >&2; exit 2 ;;
+esac
+run=$R/$arm-$dyn-$preset-s$seed
+mkdir -p $R
+tokens=
+if [ -n "$extra" ]; then  # replays beyond train il's own --replays N: tokenised here
+  tokens=$S/tokens/train-$dyn-$arm
+  [ -f $tokens/manifest.json ] || $ECD tokenise --store $S --split train --dynamics $dyn --layout $layout \
+    --replays $replays $extra --out $tokens
+  tokens="--tokens $tokens"
+fi
+if [ ! -f $run/summary.json ]; then
+  resume=; [ -f $run/config.json ] && resume=--resume
+  $ECD train il --dynamics $dyn --store $S --preset $preset --batch-size 128 --lr 5e-4 --lr-schedule cosine \
+    --epochs $epochs --val-every 0 --seed $seed --layout $layout --replays $replays $tokens --out $run \
+    --device cpu $resume
+fi
+for a in log reactive; do
+  [ -f $run-eval-$a/summary.json ] || $ECD eval --store $S --split val --device cpu --planner $run/checkpoint \
+    --agents $a --out $run-eval-$a
+done

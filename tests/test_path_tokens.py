@@ -1,0 +1,103 @@
+"""The `path` token layout (model/tokens.py): the route slots hold the SDC's logged path sampled at
+fixed arc lengths from its projection, checked against the logged points themselves."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from model.tokens import PATH_OFFSETS, PATH_REMAINING_CLIP, TOKEN_TYPES, RouteMode, TokenLayout, observe
+from pipeline.store.loader import ScenarioStore
+from sim.config import SimConfig
+from sim.env import Simulator
+
+ROUTE = TokenLayout.for_dynamics("bicycle", layout="path").slices()["route"]
+
+
+def _sim(store) -> Simulator:
+    reader = ScenarioStore(store)
+    return Simulator(reader.load("train", reader.ids("train")), SimConfig(dynamics="delta", end_on_arrival=False))
+
+
+def _distance_to_log(sim: Simulator, b: int, xy: np.ndarray) -> np.ndarray:
+    """Distance of world points (K, 2) to the SDC's logged polyline (a loop over segments: the reference)."""
+    pts = sim.sdc_xy[b][sim.sdc_valid[b]].numpy().astype(np.float64)
+    best = np.full(len(xy), np.inf)
+    for a, c in itertools.pairwise(pts):
+        ab = c - a
+        u = np.clip(((xy - a) @ ab) / max(ab @ ab, 1e-12), 0.0, 1.0)
+        best = np.minimum(best, np.linalg.norm(a + u[:, None] * ab - xy, axis=1))
+    return best
+
+
+def test_layout_records_and_defaults():
+    paper, path = TokenLayout(), TokenLayout.for_dynamics("bicycle", layout="path")
+    assert "route" not in paper.to_dict()  # the paper's records stay those of before
+    assert path.route is RouteMode.PATH and path.counts["route"] == len(PATH_OFFSETS)
+    assert TokenLayout(**path.to_dict()) == path and TokenLayout(**paper.to_dict()) == paper
+    with pytest.raises(ValueError, match="route mode"):
+        TokenLayout(route="spline")
+    with pytest.raises(ValueError, match="increasing"):
+        TokenLayout(route="path", path_offsets=(0.0, 2.0, 1.0))
+
+
+def test_samples_lie_on_the_logged_path(synth_store):
+    sim = _sim(synth_store)
+    layout = TokenLayout.for_dynamics("bicycle", layout="path")
+    state = sim.reset()
+    for _ in range(20):
+        state, _ = sim.step(state, sim.expert_action(state))
+    tok = observe(sim, state, layout)
+    route = tok.values[:, ROUTE]  # (B, K, 7)
+    assert tok.mask[:, ROUTE].all() and (route[..., 0] == TOKEN_TYPES["route"]).all()
+    at_sdc = route[:, PATH_OFFSETS.index(0.0)]
+    assert at_sdc[:, 1:3].abs().max() < 0.05 and at_sdc[:, 5].abs().max() < 0.05  # on the log: x, y, yaw ≈ 0
+    for b in range(sim.batch):
+        ex, ey = state.xyz[b, sim.sdc[b], :2].tolist()
+        yaw = float(state.yaw[b, sim.sdc[b]])
+        c, s = np.cos(yaw), np.sin(yaw)
+        local = route[b, :, 1:3].numpy().astype(np.float64)
+        world = np.stack([ex + c * local[:, 0] - s * local[:, 1], ey + s * local[:, 0] + c * local[:, 1]], -1)
+        left = route[b, :, 6].numpy()  # path left to the route's end [m]
+        on_path = (left >= 0) & (left <= float(sim.route.length[b]))  # arc in [0, L]: not clamped to the ends
+        assert _distance_to_log(sim, b, world[on_path]).max() < 0.05
+        if on_path.sum() >= 3:  # consecutive samples' chords are at most their arc offsets apart
+            chords = np.linalg.norm(np.diff(world[on_path], axis=0), axis=1)
+            arcs = np.diff(np.asarray(PATH_OFFSETS)[on_path])
+            assert (chords <= arcs + 1e-3).all() and (chords >= 0.8 * arcs).all()
+        free = (np.abs(left[:-1]) < PATH_REMAINING_CLIP) & (np.abs(left[1:]) < PATH_REMAINING_CLIP)  # not clipped
+        np.testing.assert_allclose(np.diff(left)[free], -np.diff(PATH_OFFSETS)[free], atol=1e-3)
+
+
+def test_a_shifted_sdc_reads_its_lateral_error(synth_store):
+    sim = _sim(synth_store)
+    layout = TokenLayout.for_dynamics("bicycle", layout="path")
+    state = sim.reset()
+    b, s = sim.bidx, sim.sdc
+    yaw = state.yaw[b, s]
+    xyz = state.xyz.clone()
+    xyz[b, s, 0] -= 1.0 * torch.sin(yaw)
+    xyz[b, s, 1] += 1.0 * torch.cos(yaw)  # 1 m to the left of the log
+    tok = observe(sim, replace(state, xyz=xyz), layout)
+    moving = sim.sdc_speed[:, 10] > 1.0
+    at_sdc = tok.values[:, ROUTE][:, PATH_OFFSETS.index(0.0)]
+    torch.testing.assert_close(at_sdc[moving, 2], torch.full_like(at_sdc[moving, 2], -1.0), atol=0.05, rtol=0)
+
+
+def test_past_the_end_the_path_continues_straight(synth_store):
+    sim = _sim(synth_store)
+    layout = TokenLayout.for_dynamics("bicycle", layout="path")
+    state = sim.reset()
+    end = sim.route.length
+    state = replace(state, route_s=end + 5.0)  # as if 5 m past the route's end
+    route = observe(sim, state, layout).values[:, ROUTE]
+    left = route[..., 6]
+    torch.testing.assert_close(left[:, 0], -(5.0 + torch.tensor(PATH_OFFSETS[0])).expand_as(left[:, 0]))
+    far = route[:, -4:, 1:3]  # the last samples, all past the end: on one straight line
+    d1, d2 = far[:, 1] - far[:, 0], far[:, 3] - far[:, 2]
+    cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    assert (cross.abs() < 1e-2 * d1.norm(dim=-1) * d2.norm(dim=-1)).all()
