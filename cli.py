@@ -630,6 +630,12 @@ def train_il(
     replays: Annotated[
         int, typer.Option(min=0, help="Corrective replays per scenario in the tokens made (ecd tokenise --replays).")
     ] = 0,
+    replay_lead: Annotated[
+        int, typer.Option(min=0, help="Their clock runs 0..N steps ahead of the log's (ecd tokenise --replay-lead).")
+    ] = 0,
+    replay_stop: Annotated[
+        float, typer.Option(min=0.0, help="> 0: their tracker stands at the route's end (ecd tokenise --replay-stop).")
+    ] = 0.0,
     out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/il"),
     preset: Annotated[Preset, typer.Option(help="Model size.")] = ILConfig.preset,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = ILConfig.lr,
@@ -685,8 +691,9 @@ def train_il(
                    val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents,
                    val_idm=val_idm, val_protocol=val_protocol, ego_token=ego_token, dropout=dropout, data=data,
                    shuffle_buffer=shuffle_buffer)  # fmt: skip
+    plan = Replays(replays, lead_max=replay_lead, stop_decel=replay_stop)
     control = RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
-                         stop_after_steps, layout, Replays(replays))  # fmt: skip
+                         stop_after_steps, layout, plan)  # fmt: skip
     with _Bars() as bars:
         summary = stage.run(cfg, control, bars)
     typer.echo(stage.report(out, summary))

@@ -46,7 +46,9 @@ from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.scenario_ids import family_of
+from sim.idm import Paths, build_paths
 from sim.intention import INTENTIONS, sdc_intention
+from sim.progress import build_route, project
 from sim.scenario import CURRENT_STEP
 
 
@@ -103,6 +105,19 @@ class _LogState:
         onehot[b, sdc] = True
         return cls(sc, b, sdc, onehot, log.dims[..., 0], log.dims[..., 1], log.xyz[:, :, t], log.yaw[:, :, t],
                    log.vel[:, :, t], log.valid[:, :, t])  # fmt: skip
+
+    @property
+    def sdc_paths(self) -> Paths:
+        """The SDC's logged path (the `path` layout's samples read it), as Simulator.sdc_paths."""
+        log, b, s = self.scenario.log, self.bidx, self.sdc
+        return build_paths(log.xyz[b, s, :, :2][:, None], log.yaw[b, s][:, None], log.valid[b, s][:, None])
+
+    @property
+    def route_s(self) -> torch.Tensor:
+        """(B,) the SDC's arc length on its route at t = 10, as Simulator.reset() projects it."""
+        log, b, s = self.scenario.log, self.bidx, self.sdc
+        route = build_route(log.xyz[b, s, :, :2], log.valid[b, s])
+        return project(route, self.xyz[b, s, :2], route.time_arc[:, CURRENT_STEP])
 
 
 @torch.no_grad()

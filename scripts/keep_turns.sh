@@ -8,6 +8,7 @@ src=${1:-runs/turns} dest=${2:-results/turns}
 mkdir -p "$dest"
 for run in "$src"/*/; do
   run=${run%/}; name=$(basename "$run"); out=$dest/$name
+  [ -f "$run/summary.json" ] || { echo "skip $run (not finished)"; continue; }
   mkdir -p "$out"
   if [ -d "$run/checkpoint" ]; then  # a training run
     cp "$run"/config.json "$run"/summary.json "$out"/

@@ -101,3 +101,19 @@ def test_past_the_end_the_path_continues_straight(synth_store):
     d1, d2 = far[:, 1] - far[:, 0], far[:, 3] - far[:, 2]
     cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
     assert (cross.abs() < 1e-2 * d1.norm(dim=-1) * d2.norm(dim=-1)).all()
+
+
+def test_embedding_in_the_path_layout_is_the_planners_observation_at_t10(synth_store):
+    """`ecd embed` observes the log at t = 10 without a simulator; under the path layout its tokens are
+    still those of the simulator's own reset."""
+    from pipeline.embed import _LogState
+
+    reader = ScenarioStore(synth_store)
+    sc = reader.load("train", reader.ids("train"))
+    layout = TokenLayout.for_dynamics("bicycle", layout="path")
+    sim = Simulator(sc, SimConfig())
+    want = observe(sim, sim.reset(), layout)
+    view = _LogState.at_current_step(sc)
+    got = observe(view, view, layout)
+    assert torch.equal(got.mask, want.mask)
+    torch.testing.assert_close(got.values, want.values, atol=1e-5, rtol=0)

@@ -99,6 +99,7 @@ def test_with_stop_decel_the_tracker_stands_at_the_route_end(synth_store):
     assert (speed[reached] < 0.1).all() and (beyond[reached] < braking[reached] + 2.0).all()
 
 
+@pytest.mark.slow
 def test_replays_rows_labels_and_determinism(synth_store, tmp_path):
     reader = ScenarioStore(synth_store)
     ids = reader.ids("train")
@@ -121,3 +122,25 @@ def test_replays_rows_labels_and_determinism(synth_store, tmp_path):
     out = write_tokens(synth_store, "train", "bicycle", None, tmp_path / "tok", replays=replays)
     assert out["replays"]["count"] == 2 and out["total_rows"] == table.num_rows
     assert "replay" in pq.read_schema(tmp_path / "tok" / out["shards"][0]).names
+
+
+def test_tokenise_cli_records_layout_and_replays(synth_store, tmp_path):
+    """`ecd tokenise --layout path --replays 1 --replay-lead 5 --replay-stop 4` writes path tokens with
+    a replay column and records both in its manifest; a bad noise option is one line, exit 2."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    out = tmp_path / "tok"
+    args = ["tokenise", "--store", str(synth_store), "--split", "train", "--dynamics", "bicycle", "--layout", "path",
+            "--replays", "1", "--replay-lead", "5", "--replay-stop", "4", "--out", str(out)]  # fmt: skip
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["layout"]["route"] == "path"
+    assert manifest["replays"] == {**Replays(count=1, lead_max=5, stop_decel=4.0).to_dict()}
+    assert "replay" in pq.read_schema(out / manifest["shards"][0]).names
+    bad = CliRunner().invoke(app, [*args[:-2], "--replay-noise", "0.5", "--out", str(tmp_path / "bad")])
+    assert bad.exit_code == 2 and "--replay-noise" in bad.output and "Traceback" not in bad.output
