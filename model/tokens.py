@@ -184,7 +184,7 @@ def path_samples(paths, s: torch.Tensor, offsets: tuple[float, ...]) -> PathSamp
     beyond = (q - length[:, None]).clamp(min=0.0)
     qc = torch.minimum(q.clamp(min=0.0), length[:, None])
     last = (count - 1).clamp(min=1)[:, None]
-    # searchsorted(arc, qc, right=True) by counting: torch's batched CPU searchsorted costs 10x the whole tokeniser here
+    # searchsorted(arc, qc, right=True) by counting (P <= 91 points; batched searchsorted was slow here under load)
     above = (arc[:, None, :] <= qc[..., None]).sum(-1)  # (B, K) points at or before each sample
     hi = torch.minimum(above, last).clamp(min=1)
     lo = hi - 1

@@ -115,6 +115,8 @@ def run(cfg: ILConfig, control: RunControl, progress: Progress | None = None) ->
     if manifest["dynamics"] != cfg.dynamics:
         raise InputError(f"{tokens_dir}: tokens carry {manifest['dynamics']} actions, the model is {cfg.dynamics}")
     layout = manifest["layout"]
+    if layout.name != control.layout:
+        raise InputError(f"{tokens_dir}: tokens in the {layout.name} layout, not --layout {control.layout}")
     if layout.ego != cfg.ego_token:
         raise InputError(f"{tokens_dir}: tokens {'with' if layout.ego else 'without'} the ego token do not match --"
                          f"{'' if cfg.ego_token else 'no-'}ego-token")  # fmt: skip

@@ -47,9 +47,7 @@ class TrackerGains:
     horizon: float = 1.0  # s: the look-ahead distance is v·horizon ...
     min_distance: float = 3.0  # m: ... but at least this
     speed_gain: float = 0.5  # 1/s: speed added per metre of lag behind the log's clock
-    stop_decel: float = (
-        0.0  # m/s²: > 0 stops at the route's end (module docstring); 0 drives on as the log's clock says
-    )
+    stop_decel: float = 0.0  # m/s²: > 0 brakes to a stand at the route's end; 0 drives on past it
     stop_margin: float = 1.0  # m: braking starts this far before the end
 
     def to_dict(self) -> dict:

@@ -144,3 +144,16 @@ def test_tokenise_cli_records_layout_and_replays(synth_store, tmp_path):
     assert "replay" in pq.read_schema(out / manifest["shards"][0]).names
     bad = CliRunner().invoke(app, [*args[:-2], "--replay-noise", "0.5", "--out", str(tmp_path / "bad")])
     assert bad.exit_code == 2 and "--replay-noise" in bad.output and "Traceback" not in bad.output
+
+
+def test_train_il_refuses_tokens_of_another_layout(synth_store, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    tok = tmp_path / "tok"
+    write_tokens(synth_store, "train", "bicycle", None, tok)  # the paper's layout
+    res = CliRunner().invoke(app, ["train", "il", "--store", str(synth_store), "--tokens", str(tok), "--layout", "path",
+                                   "--preset", "tiny", "--out", str(tmp_path / "run")])  # fmt: skip
+    assert res.exit_code == 2 and "paper layout, not --layout path" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "run" / "checkpoint").exists()
