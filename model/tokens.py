@@ -44,6 +44,7 @@ import torch
 
 from model.presets import LayoutName
 from sim.dynamics import wrap_angle
+from sim.idm import path_poses
 from sim.scenario import RectSegments, _TensorTree
 from sim.tree import tree_map
 
@@ -178,26 +179,11 @@ class PathSamples(_TensorTree):
 def path_samples(paths, s: torch.Tensor, offsets: tuple[float, ...]) -> PathSamples:
     """Samples of one-object paths (sim.idm.Paths (B, 1, P)) at arc lengths s (B,) + offsets (K,),
     interpolated between logged points, continued straight along the last heading past the end."""
-    arc, xy, yaw = paths.arc[:, 0], paths.xy[:, 0], paths.yaw[:, 0]  # (B, P), (B, P, 2), (B, P)
-    length, count = paths.length[:, 0], paths.count[:, 0]  # (B,)
     q = s[:, None] + torch.tensor(offsets, dtype=s.dtype, device=s.device)  # (B, K)
-    beyond = (q - length[:, None]).clamp(min=0.0)
-    qc = torch.minimum(q.clamp(min=0.0), length[:, None])
-    last = (count - 1).clamp(min=1)[:, None]
-    # searchsorted(arc, qc, right=True) by counting (P <= 91 points; batched searchsorted was slow here under load)
-    above = (arc[:, None, :] <= qc[..., None]).sum(-1)  # (B, K) points at or before each sample
-    hi = torch.minimum(above, last).clamp(min=1)
-    lo = hi - 1
-    a0, a1 = torch.gather(arc, 1, lo), torch.gather(arc, 1, hi)
-    u = torch.where(a1 - a0 > 1e-9, (qc - a0) / (a1 - a0).clamp(min=1e-9), torch.zeros_like(qc)).clamp(0.0, 1.0)
-    g2 = lambda i: torch.gather(xy, 1, i[..., None].expand(*i.shape, 2))  # noqa: E731
-    pts = g2(lo) + u[..., None] * (g2(hi) - g2(lo))
-    y0, y1 = torch.gather(yaw, 1, lo), torch.gather(yaw, 1, hi)
-    heading = wrap_angle(y0 + u * wrap_angle(y1 - y0))
-    pts = pts + beyond[..., None] * torch.stack([torch.cos(heading), torch.sin(heading)], -1)
-    remaining = (length[:, None] - q).clamp(-PATH_REMAINING_CLIP, PATH_REMAINING_CLIP)
-    valid = (count >= 2)[:, None].expand_as(q)
-    return PathSamples(torch.cat([pts, heading[..., None]], -1), remaining, valid)
+    xy, heading = path_poses(paths, q[:, None])  # (B, 1, K, 2), (B, 1, K)
+    remaining = (paths.length[:, :1] - q).clamp(-PATH_REMAINING_CLIP, PATH_REMAINING_CLIP)
+    valid = (paths.count[:, :1] >= 2).expand_as(q)
+    return PathSamples(torch.cat([xy[:, 0], heading[:, 0, :, None]], -1), remaining, valid)
 
 
 def _pack(kind: str, parts: list[torch.Tensor], valid: torch.Tensor) -> torch.Tensor:

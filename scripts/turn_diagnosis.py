@@ -170,7 +170,7 @@ def main() -> None:
             tokens = (
                 args.store / "tokens" / f"{split}-{planner.dynamics}{'' if planner.layout.name == 'paper' else '-path'}"
             )
-            ol = open_loop(ck, tokens, {k: v for k, v in intents.items()})
+            ol = open_loop(ck, tokens, intents)
             entry["open_loop"][split] = ol
         rows = drive(reader, "val", val_ids, planner, label=True)
         entry["closed_loop"] = per_intention(rows, [*keys, "visited_abs_err"])

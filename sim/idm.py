@@ -201,18 +201,24 @@ def build_paths(xy: torch.Tensor, yaw: torch.Tensor, valid: torch.Tensor) -> Pat
 def path_pose(paths: Paths, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(xy (B, A, 2), yaw (B, A)) at arc length s (B, A); beyond the path's end the pose continues
     straight along the last logged yaw."""
+    xy, yaw = path_poses(paths, s[..., None])
+    return xy[..., 0, :], yaw[..., 0]
+
+
+def path_poses(paths: Paths, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(xy (B, A, K, 2), yaw (B, A, K)) at K arc lengths s (B, A, K) per path, as `path_pose`."""
     p = paths.arc.shape[-1]
-    beyond = (s - paths.length).clamp(min=0.0)
-    s = torch.minimum(s.clamp(min=0.0), paths.length)
-    hi = torch.searchsorted(paths.arc.contiguous(), s[..., None].contiguous(), right=True)[..., 0]
-    hi = torch.minimum(hi, (paths.count - 1).clamp(min=0)).clamp(min=1 if p > 1 else 0)
+    beyond = (s - paths.length[..., None]).clamp(min=0.0)
+    s = torch.minimum(s.clamp(min=0.0), paths.length[..., None])
+    hi = torch.searchsorted(paths.arc.contiguous(), s.contiguous(), right=True)
+    hi = torch.minimum(hi, (paths.count - 1).clamp(min=0)[..., None]).clamp(min=1 if p > 1 else 0)
     lo = (hi - 1).clamp(min=0)
-    a0, a1 = torch.gather(paths.arc, 2, lo[..., None])[..., 0], torch.gather(paths.arc, 2, hi[..., None])[..., 0]
+    a0, a1 = torch.gather(paths.arc, 2, lo), torch.gather(paths.arc, 2, hi)
     span = a1 - a0
     u = torch.where(span > 1e-9, (s - a0) / span.clamp(min=1e-9), torch.zeros_like(s)).clamp(0.0, 1.0)
-    g2 = lambda i: torch.gather(paths.xy, 2, i[..., None, None].expand(*i.shape, 1, 2))[..., 0, :]  # noqa: E731
+    g2 = lambda i: torch.gather(paths.xy, 2, i[..., None].expand(*i.shape, 2))  # noqa: E731
     xy = g2(lo) + u[..., None] * (g2(hi) - g2(lo))
-    y0, y1 = torch.gather(paths.yaw, 2, lo[..., None])[..., 0], torch.gather(paths.yaw, 2, hi[..., None])[..., 0]
+    y0, y1 = torch.gather(paths.yaw, 2, lo), torch.gather(paths.yaw, 2, hi)
     yaw = wrap_angle(y0 + u * wrap_angle(y1 - y0))
     return xy + beyond[..., None] * torch.stack([torch.cos(yaw), torch.sin(yaw)], -1), yaw
 

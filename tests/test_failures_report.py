@@ -15,6 +15,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from clikit import report_error_line
 from typer.testing import CliRunner
 
 from cli import app
@@ -68,15 +69,6 @@ def _write_run(run_dir: Path, rows: list[dict]) -> str:
     record = {"capacity": None, "womd_version": None, "roadgraph_points": {"min": 100, "max": 900}}
     (run_dir / "config.json").write_text(json.dumps({"store_dataset": record}))
     return str(run_dir)
-
-
-def _error_line(args: list[str]) -> str:
-    """The one `error:` line of a refused `ecd report` (exit code 2, no traceback)."""
-    res = runner.invoke(app, ["report", *args])
-    lines = res.output.strip().splitlines()
-    assert res.exit_code == 2, res.output
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output, res.output
-    return lines[0]
 
 
 def test_the_reference_planners_are_the_simulators():
@@ -245,10 +237,10 @@ def two_runs(tmp_path) -> list[str]:
 
 def test_unknown_planner_names_are_one_line_naming_the_runs_planners(two_runs):
     for option in ("--baseline", "--reference"):
-        line = _error_line(["--mode", "failures", *two_runs, option, "magic", "--render", "0"])
+        line = report_error_line(["--mode", "failures", *two_runs, option, "magic", "--render", "0"])
         assert f"{option} 'magic' matches no planner" in line
         assert two_runs[0] in line and "il-bicycle:il, idm, constant-velocity" in line
-    line = _error_line([*two_runs, "--reference", "idm"])
+    line = report_error_line([*two_runs, "--reference", "idm"])
     assert "--reference applies to --mode failures" in line
     res = runner.invoke(app, ["report", "--mode", "failures", *two_runs, "--render", "-1"])
     assert res.exit_code == 2 and "Traceback" not in res.output

@@ -10,6 +10,7 @@ import math
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from clikit import report_error_line
 from typer.testing import CliRunner
 
 from cli import app
@@ -74,15 +75,6 @@ def _signed(d: tuple[float, float, float]) -> str:
     """A (mean, low, high) difference as the tables print it, ' n.s.' where the interval contains 0."""
     mark = "" if d[1] > 0 or d[2] < 0 else " n.s."
     return f"{d[0]:+.2f} [{d[1]:+.2f}, {d[2]:+.2f}]{mark}"
-
-
-def _error_line(args: list[str]) -> str:
-    """The one `error:` line of a refused `ecd report` (exit code 2, no traceback)."""
-    res = runner.invoke(app, ["report", *args])
-    lines = res.output.strip().splitlines()
-    assert res.exit_code == 2, res.output
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output, res.output
-    return lines[0]
 
 
 # ---------------------------------------------------------------------------------------- robustness
@@ -151,22 +143,24 @@ def test_robustness_reads_the_primary_metric_of_end_at_arrival_runs(tmp_path):
 def test_robustness_refuses_what_cannot_be_paired(robustness_runs, tmp_path):
     il_unshifted = robustness_runs[0].partition("#")[0]
     robust = ["--mode", "robustness"]
-    assert "in (unshifted, shifted) pairs" in _error_line([*robust, *robustness_runs[:3]])
-    line = _error_line([*robust, il_unshifted, *robustness_runs[1:]])
+    assert "in (unshifted, shifted) pairs" in report_error_line([*robust, *robustness_runs[:3]])
+    line = report_error_line([*robust, il_unshifted, *robustness_runs[1:]])
     assert "holds planners il-bicycle:il, expert; name one as RUN#PLANNER" in line
-    assert "no episodes of planner 'nobody'" in _error_line([*robust, f"{il_unshifted}#nobody", *robustness_runs[1:]])
+    assert "no episodes of planner 'nobody'" in report_error_line(
+        [*robust, f"{il_unshifted}#nobody", *robustness_runs[1:]]
+    )
     other = {sid: (v[0] + 0.5, *v[1:]) for sid, v in SHIFTS.items()}
     moved = _run(tmp_path / "ppo-moved", "ppo-bicycle:ppo", PPO[1], other)
-    line = _error_line([*robust, *robustness_runs[:3], moved])
+    line = report_error_line([*robust, *robustness_runs[:3], moved])
     assert "the shifted runs faced different shifts (scenario 's1')" in line
-    line = _error_line([*robust, *robustness_runs[:2], robustness_runs[2], robustness_runs[1]])
+    line = report_error_line([*robust, *robustness_runs[:2], robustness_runs[2], robustness_runs[1]])
     assert "a pair is one planner's unshifted and shifted runs" in line
-    assert "--baseline applies to --mode compare" in _error_line([*robust, *robustness_runs, "--baseline", "x"])
+    assert "--baseline applies to --mode compare" in report_error_line([*robust, *robustness_runs, "--baseline", "x"])
     arrival = _run(tmp_path / "arrival", "ppo-bicycle:ppo", PPO[1], SHIFTS, protocol="end-at-arrival")
-    assert "different protocols" in _error_line([*robust, *robustness_runs[:3], arrival])
+    assert "different protocols" in report_error_line([*robust, *robustness_runs[:3], arrival])
     known = _run(tmp_path / "known", "ppo-bicycle:ppo", PPO[1], SHIFTS, capacity=20_000)
-    assert "different roadgraph capacity" in _error_line([*robust, *robustness_runs[:3], known])
-    assert "no episodes.parquet" in _error_line([*robust, *robustness_runs[:3], str(tmp_path / "nothing")])
+    assert "different roadgraph capacity" in report_error_line([*robust, *robustness_runs[:3], known])
+    assert "no episodes.parquet" in report_error_line([*robust, *robustness_runs[:3], str(tmp_path / "nothing")])
 
 
 # ------------------------------------------------------------------------------------- sne-vs-random
@@ -288,12 +282,14 @@ def test_sne_vs_random_of_a_trainer_without_complete_pairs_writes_an_empty_table
 
 def test_sne_vs_random_refuses_what_it_cannot_read(subset_dir, tmp_path):
     mode = ["--mode", "sne-vs-random"]
-    assert "takes one directory of runs, got 2" in _error_line([*mode, str(subset_dir), str(subset_dir)])
+    assert "takes one directory of runs, got 2" in report_error_line([*mode, str(subset_dir), str(subset_dir)])
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert "no `ecd eval` runs named eval-ppo-{sne,random}-K-sSEED-{log,reactive}" in _error_line([*mode, str(empty)])
-    assert "not a directory" in _error_line([*mode, str(tmp_path / "absent")])
-    assert "error: " in _error_line([*mode, str(subset_dir), "--trainer", "sac"])  # not a trainer
+    assert "no `ecd eval` runs named eval-ppo-{sne,random}-K-sSEED-{log,reactive}" in report_error_line(
+        [*mode, str(empty)]
+    )
+    assert "not a directory" in report_error_line([*mode, str(tmp_path / "absent")])
+    assert "error: " in report_error_line([*mode, str(subset_dir), "--trainer", "sac"])  # not a trainer
 
 
 def test_the_default_mode_is_compare(robustness_runs):
