@@ -12,7 +12,10 @@
 #   path-stop  path-corr whose replays' clock runs 0-2 s ahead and whose tracker brakes to a stand at
 #              the route's end (ecd tokenise --replay-lead 20 --replay-stop 4): the after-arrival lever
 #   corr-stop  the same replays under the paper's layout
-# EPOCHS=N overrides the epochs (tiny: the same optimiser steps as base). A finished run is skipped, a stopped one resumes; runs/turns/ARM-DYN-PRESET-sSEED, evals beside it.
+#   path-stop-lead4  path-stop whose replays' clock runs 0-4 s ahead (--replay-lead 40): more states past the end
+# EPOCHS=N overrides the epochs; the run's name then ends in -eN (e.g. path-stop with EPOCHS=3: about
+# base's optimiser steps, the quickstart's recipe). A finished run is skipped, a stopped one resumes;
+# runs/turns/ARM-DYN-PRESET-sSEED[-eN], evals beside it.
 set -euo pipefail
 ECD=${ECD:-.venv/bin/ecd}
 S=data/bench-store
@@ -27,9 +30,10 @@ path) layout=path ;;
 path-corr) layout=path replays=2 ;;
 path-stop) layout=path replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
 corr-stop) replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
+path-stop-lead4) layout=path replays=2 extra="--replay-lead 40 --replay-stop 4" ;;
 *) echo "unknown arm $arm" >&2; exit 2 ;;
 esac
-run=$R/$arm-$dyn-$preset-s$seed
+run=$R/$arm-$dyn-$preset-s$seed${EPOCHS:+-e$EPOCHS}
 mkdir -p $R
 tokens=
 if [ -n "$extra" ]; then  # replays beyond train il's own --replays N: tokenised here

@@ -1,6 +1,6 @@
 """The tables of docs/results.md "Learned planners that take their turns" (issue 39) from the
 evaluations scripts/turns.sh writes: per arm, action space, preset, seed and agent setting,
-AR[95:75] with its Wilson interval, the paired difference to the `base` arm of the same seed
+AR[95:75] with its Wilson interval (a run with EPOCHS=N is the arm ARM-eN), the paired difference to the `base` arm of the same seed
 (95 % interval over the 200 scenarios), and the offroad rate of the turning classes.
 
     .venv/bin/python scripts/turns_table.py RUNS_DIR [ARM ...] [--vs ARM]   (default arms: every one found;
@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.util.stats import paired_difference, wilson
 
 NAME = re.compile(
-    r"^(?P<arm>.+)-(?P<dyn>bicycle|delta)-(?P<preset>[a-z]+)-s(?P<seed>\d+)-eval-(?P<agents>log|reactive)$"
+    r"^(?P<arm>.+)-(?P<dyn>bicycle|delta)-(?P<preset>[a-z]+)-s(?P<seed>\d+)(?P<epochs>-e\d+)?-eval-(?P<agents>log|reactive)$"
 )
 CLASSES = ("straight", "turning_right", "u_turn_left", "turning_left")
 
@@ -60,8 +60,9 @@ def main() -> None:
     runs = {}
     for d in sorted(root.iterdir()):
         m = NAME.match(d.name)
-        if m and (d / "episodes.parquet").is_file() and (not wanted or m["arm"] in wanted):
-            runs[(m["arm"], m["dyn"], m["preset"], int(m["seed"]), m["agents"])] = load(d)
+        if m and (d / "episodes.parquet").is_file() and (not wanted or m["arm"] + (m["epochs"] or "") in wanted):
+            arm = m["arm"] + (m["epochs"] or "")  # EPOCHS=N runs: the arm ARM-eN
+            runs[(arm, m["dyn"], m["preset"], int(m["seed"]), m["agents"])] = load(d)
     head = ["arm", "action space", "preset", "seed", "agents", "AR[95:75] [%]", f"Δ to {ref} (paired)", "OR [%]",
             *(f"OR {c} [%]" for c in CLASSES)]  # fmt: skip
     print("| " + " | ".join(head) + " |")
