@@ -38,7 +38,7 @@ from sim.config import SimConfig
 from sim.env import Simulator
 from sim.intention import INTENTIONS, sdc_intention
 from sim.planners import ExpertPlanner
-from sim.tracker import TrackerPlanner, lateral_error, sdc_path, tracker_action
+from sim.tracker import TrackerPlanner, lateral_error, tracker_action
 
 BATCH = 100
 
@@ -73,15 +73,14 @@ def drive(reader, split, ids, planner, label=None):
     rows = []
     for batch in reader.batches(split, BATCH, ids=ids):
         sim = Simulator(batch, cfg)
-        paths = sdc_path(sim)
         state = sim.reset()
         intent = [INTENTIONS[int(c)] for c in sdc_intention(batch)]
         lat, signed, err, alive = [], [], [], []
         for _ in range(sim.config.last_step - sim.config.first_step):
-            e, _ = lateral_error(sim, state, paths)
+            e, _ = lateral_error(sim, state)
             action = planner.act(sim, state)
             if label is not None:
-                err.append((action - tracker_action(sim, state, planner.dynamics, paths=paths)).abs())
+                err.append((action - tracker_action(sim, state, planner.dynamics)).abs())
             lat.append(e.abs())
             signed.append(e)
             alive.append(~state.offroad)  # lateral error counted until the first offroad

@@ -1,7 +1,8 @@
 """The tables of docs/results.md "Learned planners that take their turns" (issue 39) from the
-evaluations scripts/turns.sh writes: per arm, action space, preset, seed and agent setting,
-AR[95:75] with its Wilson interval (a run with EPOCHS=N is the arm ARM-eN), the paired difference to the `base` arm of the same seed
-(95 % interval over the 200 scenarios), and the offroad rate of the turning classes.
+evaluations scripts/turns.sh writes: per arm (a run with EPOCHS=N is the arm ARM-eN), action
+space, preset, seed and agent setting, AR[95:75] with its Wilson interval, the paired difference to
+the `base` arm of the same seed (95 % interval over the 200 scenarios), and the offroad rate of the
+turning classes.
 
     .venv/bin/python scripts/turns_table.py RUNS_DIR [ARM ...] [--vs ARM]   (default arms: every one found;
     --vs: pair against that arm instead of base)

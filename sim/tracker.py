@@ -26,7 +26,7 @@ travel ahead and the log's next speed, i.e. the logged next state up to the inte
 path between logged points (tests/test_tracker.py).
 
 `TrackerPlanner` drives the tracker as a planner; `pipeline/tokens/shards.py` uses
-`tracker_action` to label the states of perturbed replays (corrective labels, docs/model.md).
+`tracker_target` to label the states of perturbed replays (corrective labels, docs/model.md).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import torch
 from sim.choices import Dynamics
 from sim.dynamics import KinematicState, bicycle_inverse, delta_inverse, wrap_angle
 from sim.env import SimState, Simulator
-from sim.idm import Paths, path_pose
+from sim.idm import path_pose
 from sim.scenario import DT
 
 
@@ -54,25 +54,19 @@ class TrackerGains:
         return asdict(self)
 
 
-def sdc_path(sim: Simulator) -> Paths:
-    """The SDC's logged path as a one-object Paths (B, 1, T), built once per simulator."""
-    return sim.sdc_paths
-
-
-def lateral_error(sim: Simulator, state: SimState, paths: Paths | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def lateral_error(sim: Simulator, state: SimState) -> tuple[torch.Tensor, torch.Tensor]:
     """(e (B,), heading error (B,)): the SDC's signed distance left of its logged path at its arc
     length s [m], and its yaw minus the path's there [rad]."""
-    paths = sdc_path(sim) if paths is None else paths
     cur = sim.sdc_state(state)
-    xy, yaw = path_pose(paths, state.route_s[:, None])
+    xy, yaw = path_pose(sim.sdc_paths, state.route_s[:, None])
     xy, yaw = xy[:, 0], yaw[:, 0]
     e = -torch.sin(yaw) * (cur.x - xy[:, 0]) + torch.cos(yaw) * (cur.y - xy[:, 1])
     return e, wrap_angle(cur.yaw - yaw)
 
 
-def past_end(sim: Simulator, state: SimState, paths: Paths | None = None) -> torch.Tensor:
+def past_end(sim: Simulator, state: SimState) -> torch.Tensor:
     """(B,) how far the SDC is past its route's end along the route's last heading [m] (0 before it)."""
-    paths = sdc_path(sim) if paths is None else paths
+    paths = sim.sdc_paths
     end_xy, end_yaw = path_pose(paths, paths.length)
     cur = sim.sdc_state(state)
     ahead = torch.cos(end_yaw[:, 0]) * (cur.x - end_xy[:, 0, 0]) + torch.sin(end_yaw[:, 0]) * (cur.y - end_xy[:, 0, 1])
@@ -80,35 +74,53 @@ def past_end(sim: Simulator, state: SimState, paths: Paths | None = None) -> tor
     return torch.where(at_end, ahead.clamp(min=0.0), torch.zeros_like(ahead))
 
 
-def tracker_action(
-    sim: Simulator, state: SimState, dynamics: Dynamics | str, gains: TrackerGains = TrackerGains(),
-    paths: Paths | None = None, lead: torch.Tensor | None = None,
-) -> torch.Tensor:  # fmt: skip
-    """(B, d) the tracker's action in `dynamics` (module docstring) from the simulated state; lead
-    (B,) steps the speed target's clock runs ahead of the simulation's (None: 0)."""
-    paths = sdc_path(sim) if paths is None else paths
+@dataclass(frozen=True)
+class TrackerTarget:
+    """One step of the tracker: where it sends the SDC, before any action space."""
+
+    current: KinematicState  # the SDC now
+    target: KinematicState  # (p*, ψ*, v*) one step on (module docstring)
+    lateral_error: torch.Tensor  # (B,) e [m], left of the path positive
+
+    def action(self, dynamics: Dynamics | str) -> torch.Tensor:
+        """(B, d) the dynamics inverse from the current state to the target, clipped to the action range."""
+        ok = torch.ones_like(self.lateral_error, dtype=torch.bool)
+        inverse = bicycle_inverse if Dynamics.parse(dynamics) is Dynamics.BICYCLE else delta_inverse
+        return inverse(self.current, self.target, ok, ok)
+
+
+def tracker_target(
+    sim: Simulator, state: SimState, gains: TrackerGains = TrackerGains(), lead: torch.Tensor | None = None
+) -> TrackerTarget:
+    """The tracker's target from the simulated state (module docstring); lead (B,) steps the speed
+    target's clock runs ahead of the simulation's (None: 0)."""
     cur = sim.sdc_state(state)
     v = cur.speed
-    e, _ = lateral_error(sim, state, paths)
+    e, _ = lateral_error(sim, state)
     last = sim.config.last_step
     clock = state.t if lead is None else torch.clamp(state.t + lead, max=last)
     lag = sim.route.time_arc[sim.bidx, clock] - state.route_s  # m behind the log's clock
     v_target = torch.clamp(sim.sdc_speed[sim.bidx, torch.clamp(clock + 1, max=last)] + gains.speed_gain * lag, min=0.0)
     if gains.stop_decel > 0:
-        at_end = sim.route.length - state.route_s - past_end(sim, state, paths) <= gains.stop_margin
+        at_end = sim.route.length - state.route_s - past_end(sim, state) <= gains.stop_margin
         v_target = torch.where(at_end, torch.clamp(v - gains.stop_decel * DT, min=0.0), v_target)
     reach = torch.clamp(v * gains.horizon, min=gains.min_distance)  # L (B,)
     step = 0.5 * (v + v_target) * DT  # the arc of this step [m]
-    xy, yaw_path = path_pose(paths, (state.route_s + step)[:, None])
+    xy, yaw_path = path_pose(sim.sdc_paths, (state.route_s + step)[:, None])
     xy, yaw_path = xy[:, 0], yaw_path[:, 0]
     heading = wrap_angle(yaw_path - torch.atan(e / reach))
     keep = torch.clamp(1.0 - step / reach, min=0.0) * e  # the lateral error left after one step
     px, py = xy[:, 0] - torch.sin(yaw_path) * keep, xy[:, 1] + torch.cos(yaw_path) * keep
     target = KinematicState(px, py, heading, v_target * torch.cos(heading), v_target * torch.sin(heading))
-    ok = torch.ones_like(state.done)
-    if Dynamics.parse(dynamics) is Dynamics.BICYCLE:
-        return bicycle_inverse(cur, target, ok, ok)
-    return delta_inverse(cur, target, ok, ok)
+    return TrackerTarget(cur, target, e)
+
+
+def tracker_action(
+    sim: Simulator, state: SimState, dynamics: Dynamics | str, gains: TrackerGains = TrackerGains(),
+    lead: torch.Tensor | None = None,
+) -> torch.Tensor:  # fmt: skip
+    """(B, d) the tracker's action in `dynamics` from the simulated state (`tracker_target`)."""
+    return tracker_target(sim, state, gains, lead).action(dynamics)
 
 
 class TrackerPlanner:

@@ -63,7 +63,7 @@ def test_a_faster_ppo_spends_its_saving_on_env_steps():
     assert quick_ppo.ppo_boost == 2.0
     # the other sizes stay (within what PPO's halved start-up frees)
     assert quick_ppo.scale.train == pytest.approx(even.scale.train, rel=0.02)
-    assert quick_ppo.scale.k == pytest.approx(even.scale.k, rel=0.02) and quick_ppo.scale.il_epochs == 10
+    assert quick_ppo.scale.k == pytest.approx(even.scale.k, rel=0.02) and quick_ppo.scale.il_epochs == 3
     assert quick_ppo.scale.ppo_steps == pytest.approx(2 * even.scale.ppo_steps, rel=0.03)
     assert quick_ppo.estimates["ppo"] == pytest.approx(even.estimates["ppo"], rel=0.03)
     slow_ppo = plan_for_budget(20, measured(ppo=0.5))  # slower: no boost below 1, every size shrinks alike
@@ -214,3 +214,26 @@ def test_a_real_calibration_measures_every_rate():
     c.check()
     assert c.ppo_envs == 64 and 0 < c.seconds < 120
     assert all(v == float(f"{v:.4g}") for v in c.rates().values())  # recorded as planned with
+
+
+def test_a_folder_from_before_the_il_recipes_keeps_the_papers(tmp_path):
+    """A quickstart.json whose scale has no il_recipe (made before issue 39) resumes with the
+    paper's layout on the log alone, the recipe its IL runs were made with; a new one gets path-stop."""
+    lines: list[str] = []
+    new = Quickstart(QuickstartConfig(tmp_path / "new", budget_minutes=8), lines.append, measure=measured)
+    new.claim()
+    assert new.scale.il_recipe == "path-stop"
+    assert qs_module.IL_RECIPES[new.scale.il_recipe][1].count == 2
+    record = json.loads((tmp_path / "new" / "quickstart.json").read_text())
+    from pipeline.util.provenance import fingerprint
+
+    del record["scale"]["il_recipe"]
+    record["fingerprint"] = fingerprint({"budget_minutes": 8, "scale": record["scale"]})
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "quickstart.json").write_text(json.dumps(record))
+    again = Quickstart(QuickstartConfig(old, budget_minutes=8), lines.append, measure=lambda: 1 / 0)
+    again.claim()
+    assert again.scale.il_recipe == "paper" and again.scale.train == new.scale.train
+    # the paper's recipe costs IL less: no replays to tokenise and train on
+    assert again.plan.estimates["il-bicycle"] < new.plan.estimates["il-bicycle"]

@@ -27,7 +27,7 @@ def test_sizes_follow_the_budget_with_floors():
     assert (double.train, double.val, double.k, double.ppo_steps) == (640, 160, 128, 204_800)
     tiny = scale_for_budget(0.5)
     assert (tiny.train, tiny.val, tiny.k, tiny.ppo_steps) == (40, 10, 8, 2 * 64 * 20)
-    assert (ref.il_epochs, double.il_epochs, tiny.il_epochs, scale_for_budget(10).il_epochs) == (10, 10, 2, 5)
+    assert (ref.il_epochs, double.il_epochs, tiny.il_epochs, scale_for_budget(10).il_epochs) == (3, 3, 2, 2)
     with pytest.raises(InputError):
         scale_for_budget(0)
 

@@ -116,5 +116,9 @@ def test_the_cost_model_takes_the_nearest_measured_rate_and_knows_what_it_never_
     assert costs.il_seconds("tiny", "cpu", 53, epochs=5, processes=2) == pytest.approx(
         costs.IL_OVERHEAD_S + 53 * 80 * 5 / (2_440 * 2)
     )
+    # 2 corrective replays: three times the samples, and the replays' tokenising
+    assert costs.il_seconds("tiny", "cpu", 53, epochs=5, processes=2, replays=2) == pytest.approx(
+        costs.IL_OVERHEAD_S + 53 * 2 * costs.REPLAY_TOKENISE_S + 3 * 53 * 80 * 5 / (2_440 * 2)
+    )
     assert costs.il_seconds("paper", "cuda", 100, epochs=1) is None and costs.fmt_duration(None) == "no measured rate"
     assert costs.fmt_duration(3 * 86400) == "3.0 days" and costs.fmt_duration(90) == "90 s"

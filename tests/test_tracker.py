@@ -18,7 +18,7 @@ from sim.dynamics import wrap_angle
 from sim.env import Simulator
 from sim.expert import log_actions
 from sim.planners import ExpertPlanner
-from sim.tracker import TrackerGains, TrackerPlanner, lateral_error, past_end, sdc_path, tracker_action
+from sim.tracker import TrackerGains, TrackerPlanner, lateral_error, past_end, tracker_action
 
 
 def _scenarios(store):
@@ -33,13 +33,13 @@ def test_on_the_log_the_tracker_gives_the_log_labels(synth_store):
     sim = Simulator(sc, SimConfig(dynamics="delta", agents="log", end_on_arrival=False))
     labels, ok = log_actions(sc.log, "bicycle")
     labels, ok = labels[sim.bidx, sim.sdc], ok[sim.bidx, sim.sdc]  # (B, T-1, 2)
-    state, paths = sim.reset(), sdc_path(sim)
+    state = sim.reset()
     gaps, moving = [], []
     for t in range(10, 80):
-        got = tracker_action(sim, state, "bicycle", paths=paths)
+        got = tracker_action(sim, state, "bicycle")
         gaps.append((got - labels[:, t]).abs())
         moving.append(ok[:, t] & (sim.sdc_speed[:, t] > 2.0))
-        assert lateral_error(sim, state, paths)[0].abs().max() < 1e-3  # on the log: no lateral error
+        assert lateral_error(sim, state)[0].abs().max() < 1e-3  # on the log: no lateral error
         state, _ = sim.step(state, sim.expert_action(state))
     gap = torch.stack(gaps, 1)[torch.stack(moving, 1)]  # (M, 2)
     assert gap.shape[0] > 100

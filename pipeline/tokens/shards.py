@@ -45,7 +45,7 @@ from sim.choices import Dynamics
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.expert import log_actions
-from sim.tracker import TrackerGains, lateral_error, sdc_path, tracker_action
+from sim.tracker import TrackerGains, tracker_target
 
 FORMAT = "ecd-tokens"
 TOKEN_CHUNK = 32  # scenarios per shard (`ecd tokenise --chunk`)
@@ -97,7 +97,6 @@ def _corrective_replay(sc, dynamics: Dynamics, layout: TokenLayout, replays: Rep
     """Replay k (1-based) of the chunk: the tracker plus AR(1) noise drives the SDC (bicycle), each
     state labelled with the tracker's own action in `dynamics`."""
     sim = Simulator(sc, SimConfig(dynamics=Dynamics.BICYCLE, agents="log", end_on_arrival=False))
-    paths = sdc_path(sim)
     key = int(hashlib.sha256(f"{replays.seed}/{k}/{sc.scenario_id[0]}".encode()).hexdigest()[:15], 16)
     gen = torch.Generator().manual_seed(key)
     sigma = torch.tensor([replays.sigma_accel, replays.sigma_curvature])
@@ -106,14 +105,13 @@ def _corrective_replay(sc, dynamics: Dynamics, layout: TokenLayout, replays: Rep
     lead = torch.randint(0, replays.lead_max + 1, (sim.batch,), generator=gen) if replays.lead_max else None
     state = sim.reset()
     for t in range(sim.config.first_step, sim.config.last_step):
-        label = tracker_action(sim, state, dynamics, gains, paths, lead)
-        near = lateral_error(sim, state, paths)[0].abs() <= replays.max_error
+        aim = tracker_target(sim, state, gains, lead)
+        label = aim.action(dynamics)
+        near = aim.lateral_error.abs() <= replays.max_error
         _keep_rows(cols, sc.scenario_id, (sdc_ok[:, t] & near).cpu().numpy(), t, observe(sim, state, layout), label, k)
         draw = torch.randn(sim.batch, 2, generator=gen) * sigma
         noise = replays.rho * noise + (1.0 - replays.rho**2) ** 0.5 * draw
-        drive = (
-            label if dynamics is Dynamics.BICYCLE else tracker_action(sim, state, Dynamics.BICYCLE, gains, paths, lead)
-        )
+        drive = label if dynamics is Dynamics.BICYCLE else aim.action(Dynamics.BICYCLE)
         state, _ = sim.step(state, drive + noise.to(drive))
 
 

@@ -23,6 +23,25 @@ from dataclasses import dataclass
 from pathlib import Path
 
 SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps t = 10..89) per training scenario
+# A corrective replay (`ecd tokenise --replays`, pipeline/tokens/shards.py) adds about the log's samples again
+# (the rows off the logged path by more than max_error dropped: 2.95 x 80 rows per scenario with 2 replays on the
+# benchmark store), and its tracker's drive costs this much per scenario while tokenising (200 scenarios with 2
+# replays: 17.7 s against 7.7 s without, one thread, 2026-12-24)
+REPLAY_TOKENISE_S = 0.025
+
+
+@dataclass(frozen=True)
+class LayoutCost:
+    """A token layout's cost against the paper's, per kind of work (1: the same)."""
+
+    ppo: float = 1.0  # PPO end to end (its observation is made every step)
+    eval: float = 1.0  # closed-loop episodes of a learned planner
+
+
+# The path layout (model/tokens.py) samples each step's path at fixed arc lengths: `tiny` PPO at the quickstart's
+# 64 envs (1,616 against 1,635 env-steps/s) and its episodes (43.7 against 45.9 /s), measured against the paper's
+# layout, alternating, on an idle 2-core machine (docs/benchmarks.md, "The path layout's cost")
+LAYOUT_COST = {"paper": LayoutCost(), "path": LayoutCost(ppo=1.024, eval=1.05)}
 
 
 @dataclass(frozen=True)
@@ -84,12 +103,16 @@ def _rates(preset: str, device: str) -> Rates | None:
     return RATES.get((str(preset), str(device)))
 
 
-def il_seconds(preset: str, device: str, scenarios: int, epochs: int, processes: int = 1) -> float | None:
-    """Training `epochs` passes over `scenarios` scenarios' samples."""
+def il_seconds(
+    preset: str, device: str, scenarios: int, epochs: int, processes: int = 1, replays: int = 0
+) -> float | None:
+    """Training `epochs` passes over `scenarios` scenarios' samples, each scenario with `replays`
+    corrective replays (their tokenising included)."""
     r = _rates(preset, device)
     if r is None:
         return None
-    return IL_OVERHEAD_S + scenarios * SAMPLES_PER_SCENARIO * epochs / (r.il_samples * processes)
+    samples = scenarios * SAMPLES_PER_SCENARIO * (1 + replays) * epochs
+    return IL_OVERHEAD_S + scenarios * replays * REPLAY_TOKENISE_S + samples / (r.il_samples * processes)
 
 
 def ppo_seconds(preset: str, device: str, env_steps: int, envs: int, processes: int = 1) -> float | None:

@@ -6,8 +6,8 @@ one resumes through the stage's own resume):
 
     data          ecd synth: WOMD-format TFRecords (the embedded default data's generator)
     store         ecd ingest: both splits into OUT/store
-    il-bicycle    ecd train il --dynamics bicycle, `tiny`
-    il-waypoints  ecd train il --dynamics delta (the paper's waypoints), `tiny`
+    il-bicycle    ecd train il --dynamics bicycle, `tiny`, the IL recipe (IL_RECIPES)
+    il-waypoints  ecd train il --dynamics delta (the paper's waypoints), the same
     embed         ecd embed: il-bicycle's latents of the training split
     sample        ecd sample --method sne --k K
     ppo           ecd train ppo from il-bicycle on the K scenarios
@@ -48,10 +48,12 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+from model.presets import LayoutName
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.errors import InputError
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.replays import NO_REPLAYS, Replays
 from pipeline.workflows import costs
 from pipeline.workflows.calibrate import Calibration, calibrate
 from pipeline.workflows.replan import (
@@ -73,6 +75,19 @@ FLOOR_SLACK = 1.5  # a deadline leaves a stage at least this many times its floo
 PROGRESS_EVERY_S = 15.0  # a long stage's progress line at most this often: with callbacks < 15 s apart, one every 30 s
 ROLLOUT_STEPS = 20  # PPO steps per env per iteration (tiny's)
 SHIFTS = {"light": (1.0, 4.0), "heavy": (5.0, 20.0)}  # the paper's Ego-Shift settings: max xy [m], max yaw [deg]
+# IL's recipe by name (QuickScale.il_recipe): the token layout and corrective replays of both IL runs.
+# "path-stop" (docs/results.md, "Learned planners that take their turns"): the path layout and 2 replays per
+# scenario whose clock runs 0-2 s ahead of the log and whose tracker stands at the route's end; 3 epochs of it
+# are about the optimiser steps of 10 epochs of the log alone and drive as well as 10 (the arm path-stop-e3).
+# "paper": the paper's layout on the log alone, the recipe of every quickstart.json without an il_recipe.
+IL_RECIPES = {
+    "path-stop": (LayoutName.PATH, Replays(count=2, lead_max=20, stop_decel=4.0)),
+    "paper": (LayoutName.PAPER, NO_REPLAYS),
+}
+IL_RECIPE_TEXT = {  # as the report names them
+    "path-stop": "the path token layout, each scenario with 2 corrective replays that stand at the route's end",
+    "paper": "the paper's token layout, the logged states alone",
+}
 STAGE_NAMES = ("data", "store", "il-bicycle", "il-waypoints", "embed", "sample", "ppo", "eval", "render", "report")
 
 
@@ -82,11 +97,19 @@ class QuickScale:
 
     train: int = 320  # training scenarios generated
     val: int = 80  # validation scenarios generated (every evaluation uses all of them)
-    il_epochs: int = 10  # per IL run (320 scenarios: 200 optimiser steps of 128 samples per epoch)
+    il_epochs: int = 3  # per IL run (320 scenarios, 2 replays each: about 600 optimiser steps of 128 samples per epoch)
+    il_recipe: str = "path-stop"  # IL_RECIPES
     k: int = 64  # SNE-sampled training scenarios for PPO
     ppo_steps: int = 102_400  # env-steps (80 iterations of 64 envs x 20 steps)
     ppo_envs: int = 64
     seed: int = 0
+
+    def to_dict(self) -> dict:
+        """The fields, without il_recipe when it is "paper" (the records made before it existed stay the same)."""
+        out = asdict(self)
+        if out["il_recipe"] == "paper":
+            del out["il_recipe"]
+        return out
 
 
 def scale_at(f: float, ppo_boost: float = 1.0) -> QuickScale:
@@ -235,14 +258,20 @@ def _estimates(s: QuickScale, speed: costs.Speed | None = None, sizes: Sizes | N
     sp, z = speed or costs.Speed(), sizes or first_sizes(s)
     evaluations = z.eval_scenarios * (5 * 2 + 3 * len(z.shifts))  # 5 planners x 2 agent settings + 3 learned x shifts
     n = s.train + s.val
+    layout, replays = IL_RECIPES[s.il_recipe]
+    slower = costs.LAYOUT_COST[layout]  # the layout's PPO and evaluation against the paper's
+
+    def il(epochs: int) -> float:
+        return costs.il_seconds("tiny", "cpu", s.train, epochs, replays=replays.count) / sp.il
+
     return {
         "data": costs.synth_seconds(s.train, s.val) / sp.host, "store": costs.ingest_seconds(n) / sp.host,
-        "il-bicycle": costs.il_seconds("tiny", "cpu", s.train, z.il_bicycle_epochs) / sp.il,
-        "il-waypoints": costs.il_seconds("tiny", "cpu", s.train, z.il_waypoints_epochs) / sp.il,
+        "il-bicycle": il(z.il_bicycle_epochs), "il-waypoints": il(z.il_waypoints_epochs),
         "embed": costs.embed_seconds("tiny", "cpu", s.train) / sp.il,
         "sample": costs.sample_seconds("sne", s.train) / sp.host,
-        "ppo": costs.ppo_seconds("tiny", "cpu", z.ppo_steps, s.ppo_envs) / sp.ppo,
-        "eval": costs.eval_seconds("tiny", "cpu", evaluations) / sp.eval, "render": 5.0 / sp.eval,
+        "ppo": costs.ppo_seconds("tiny", "cpu", z.ppo_steps, s.ppo_envs) * slower.ppo / sp.ppo,
+        "eval": costs.eval_seconds("tiny", "cpu", evaluations) * slower.eval / sp.eval,
+        "render": 5.0 * slower.eval / sp.eval,
         "report": 1.0 / sp.host,
     }  # fmt: skip
 
@@ -331,7 +360,7 @@ class Quickstart:
             if old.get("budget_minutes") != budget:
                 raise _another_quickstart(self.out, old)
             try:
-                scale = QuickScale(**old["scale"])
+                scale = QuickScale(**{"il_recipe": "paper", **old["scale"]})  # one made before the recipes: paper
             except (KeyError, TypeError):
                 raise InputError(f"{path}: unreadable sizes ({old.get('scale')}); choose another --out") from None
             if "calibration" not in old:  # made before the calibration: the reference machine's sizes
@@ -447,8 +476,10 @@ class Quickstart:
         # validations as often per epoch as the plan had them, so that the stage's cost shrinks with its epochs
         cfg = ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
                                 seed=self.scale.seed, val_every=max(1, self.scale.il_epochs // 5))  # fmt: skip
+        layout, replays = IL_RECIPES[self.scale.il_recipe]
         control = RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
-                             device=self.cfg.device, max_minutes=self._minutes_left())  # fmt: skip
+                             device=self.cfg.device, max_minutes=self._minutes_left(), layout=layout,
+                             replays=replays)  # fmt: skip
         summary = train_il.run(cfg, control, self.tick)
         if summary.get("stopped_early"):
             self.cut.append(f"stopped at its deadline after {summary['steps']:,} optimiser steps")
@@ -555,7 +586,7 @@ class Quickstart:
         """Record the resolved configuration (the plan and the rates it was made from); refuse a
         folder made with another one."""
         plan = self.plan  # a new folder: calibrated now, refused if it holds anything else
-        record = {"budget_minutes": self.cfg.budget_minutes, "scale": asdict(plan.scale)}
+        record = {"budget_minutes": self.cfg.budget_minutes, "scale": plan.scale.to_dict()}
         key = fingerprint(record)
         path = self.out / "quickstart.json"
         if path.is_file():
