@@ -568,6 +568,17 @@ def tokenise(
         float,
         typer.Option(min=0.0, help="> 0: the replays' tracker stands at the route's end, braking at this [m/s²]."),
     ] = 0.0,
+    replay_driven: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="DAgger: more replays per scenario driven by --replay-driver (with the same noise), "
+            "labelled by the tracker.",
+        ),
+    ] = 0,
+    replay_driver: Annotated[
+        Path | None, typer.Option(help="The bicycle IL checkpoint that drives the --replay-driven replays.")
+    ] = None,
     layout: LayoutOpt = LayoutName.PAPER,
 ) -> None:
     """Replay logs and write tokenised Parquet shards (tokens, mask, expert action per scenario-step)."""
@@ -575,7 +586,8 @@ def tokenise(
     from pipeline.util.replays import Replays
 
     sigma_a, sigma_k = float_list(replay_noise, "--replay-noise", count=2)
-    plan = Replays(replays, sigma_a, sigma_k, replay_rho, replay_max_error, replay_seed, replay_lead, replay_stop)
+    plan = Replays(replays, sigma_a, sigma_k, replay_rho, replay_max_error, replay_seed, replay_lead, replay_stop,
+                   replay_driven, str(replay_driver or ""))  # fmt: skip
     cfg = stage.TokeniseConfig(store, split, dynamics, subset, out, chunk, ego_token, resolve_device(device), plan,
                                layout)  # fmt: skip
     with _Bars() as bars:

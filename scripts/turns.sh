@@ -13,6 +13,8 @@
 #              the route's end (ecd tokenise --replay-lead 20 --replay-stop 4): the after-arrival lever
 #   corr-stop  the same replays under the paper's layout
 #   path-stop-lead4  path-stop whose replays' clock runs 0-4 s ahead (--replay-lead 40): more states past the end
+#   path-stop-dagger path-stop + 2 replays per scenario driven by the bicycle path-stop checkpoint of the same
+#              preset and seed (DAgger, --replay-driven 2 --replay-driver ...), labelled by the tracker
 # EPOCHS=N overrides the epochs; the run's name then ends in -eN (e.g. path-stop with EPOCHS=3: about
 # base's optimiser steps, the quickstart's recipe). A finished run is skipped, a stopped one resumes;
 # runs/turns/ARM-DYN-PRESET-sSEED[-eN], evals beside it.
@@ -31,6 +33,8 @@ path-corr) layout=path replays=2 ;;
 path-stop) layout=path replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
 corr-stop) replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
 path-stop-lead4) layout=path replays=2 extra="--replay-lead 40 --replay-stop 4" ;;
+path-stop-dagger) layout=path replays=2
+  extra="--replay-lead 20 --replay-stop 4 --replay-driven 2 --replay-driver $R/path-stop-bicycle-$preset-s$seed/checkpoint" ;;
 *) echo "unknown arm $arm" >&2; exit 2 ;;
 esac
 run=$R/$arm-$dyn-$preset-s$seed${EPOCHS:+-e$EPOCHS}
@@ -38,6 +42,7 @@ mkdir -p $R
 tokens=
 if [ -n "$extra" ]; then  # replays beyond train il's own --replays N: tokenised here
   tokens=$S/tokens/train-$dyn-$arm
+  case $arm in *dagger*) tokens=$tokens-$preset-s$seed ;; esac  # its driver is the seed's own checkpoint
   [ -f $tokens/manifest.json ] || $ECD tokenise --store $S --split train --dynamics $dyn --layout $layout \
     --replays $replays $extra --out $tokens
   tokens="--tokens $tokens"

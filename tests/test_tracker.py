@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -12,6 +13,7 @@ from tokenkit import LAYOUT
 
 from pipeline.store.loader import ScenarioStore
 from pipeline.tokens.shards import tokenise_chunk, write_tokens
+from pipeline.util.errors import InputError
 from pipeline.util.replays import Replays
 from sim.config import SimConfig
 from sim.dynamics import wrap_angle
@@ -157,3 +159,53 @@ def test_train_il_refuses_tokens_of_another_layout(synth_store, tmp_path):
                                    "--preset", "tiny", "--out", str(tmp_path / "run")])  # fmt: skip
     assert res.exit_code == 2 and "paper layout, not --layout path" in res.output and "Traceback" not in res.output
     assert not (tmp_path / "run" / "checkpoint").exists()
+
+
+@pytest.mark.slow
+def test_driven_replays_are_the_drivers_states_labelled_by_the_tracker(synth_store, il_checkpoint, tmp_path):
+    """DAgger rows (Replays.driven): without noise, replay count+1 is the driver's own closed-loop
+    rollout (log agents), each state within max_error of the log labelled with the tracker's action
+    there, rebuilt here step by step; the tracker's replays before it are unchanged; the plan
+    records the driver's weights, and the resume command names every option."""
+    from model.planner import LearnedPlanner
+    from model.tokens import observe
+    from pipeline.tokens.shards import _tokenise_command
+
+    reader = ScenarioStore(synth_store)
+    ids = reader.ids("train")
+    quiet = Replays(count=1, sigma_accel=0.0, sigma_curvature=0.0, stop_decel=4.0, max_error=1.5)
+    dagger = replace(quiet, driven=1, driver=str(il_checkpoint))
+    driver = LearnedPlanner.load(il_checkpoint)
+    table = tokenise_chunk(reader, "train", ids, "bicycle", LAYOUT, "cpu", dagger, driver)
+    k = table.column("replay").to_numpy()
+    tracker_only = tokenise_chunk(reader, "train", ids, "bicycle", LAYOUT, "cpu", quiet)
+    assert table.filter(k <= 1).equals(tracker_only)  # the tracker's replays as without the driver
+
+    sc = reader.load("train", ids)
+    sim = Simulator(sc, SimConfig(dynamics="bicycle", agents="log", end_on_arrival=False))
+    _, ok = log_actions(sc.log, "bicycle")
+    sdc_ok = ok[sim.bidx, sim.sdc]
+    state, tokens, labels = sim.reset(), [], []
+    for t in range(sim.config.first_step, sim.config.last_step):
+        keep = sdc_ok[:, t] & (lateral_error(sim, state)[0].abs() <= quiet.max_error)
+        obs = observe(sim, state, LAYOUT)
+        tokens.append(obs.values[keep].reshape(int(keep.sum()), -1))
+        labels.append(tracker_action(sim, state, "bicycle", TrackerGains(stop_decel=4.0))[keep])
+        state, _ = sim.step(state, driver.act(sim, state))
+    driven = table.filter(k == 2)
+    got_tokens = np.stack(driven.column("tokens").to_numpy(zero_copy_only=False))
+    got_labels = np.stack(driven.column("action").to_numpy(zero_copy_only=False))
+    want_tokens, want_labels = torch.cat(tokens).numpy(), torch.cat(labels).numpy()
+    assert got_tokens.shape[0] == want_tokens.shape[0] > 0
+    # rows in (t, scenario) order in both
+    np.testing.assert_allclose(got_labels, want_labels, atol=1e-5)
+    np.testing.assert_allclose(got_tokens, want_tokens, atol=1e-4)
+    assert driven.num_rows < table.filter(k == 1).num_rows  # rows beyond max_error dropped
+
+    out = write_tokens(synth_store, "train", "bicycle", None, tmp_path / "tok", replays=dagger)
+    assert out["replays"]["driven"] == 1 and len(out["replays"]["driver_sha256"]) == 64
+    words = _tokenise_command(out, tmp_path / "tok")
+    assert f"--replay-driven 1 --replay-driver {Path(il_checkpoint).resolve()}" in words
+    assert "--replay-stop 4" in words and "--replays 1" in words
+    with pytest.raises(InputError, match="driver"):
+        Replays(count=1, driven=1)

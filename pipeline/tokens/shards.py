@@ -31,6 +31,7 @@ import pyarrow.parquet as pq
 import torch
 
 from model.checkpoint import load_layout
+from model.planner import LearnedPlanner
 from model.tokens import LAYOUTS, TOKEN_WIDTH, TokenLayout, observe
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.shard_writer import write_shards
@@ -57,8 +58,8 @@ def default_token_dir(
 ) -> Path:  # fmt: skip
     tag = f"-{hashlib.sha256(str(Path(subset).resolve()).encode()).hexdigest()[:8]}" if subset else ""
     tag += "" if layout == "paper" else f"-{layout}"
-    if replays is not None and replays.count:
-        tag += f"-replays{replays.count}-{fingerprint(replays.to_dict())[:8]}"
+    if replays is not None and replays.total:
+        tag += f"-replays{replays.total}-{fingerprint(replays.to_dict())[:8]}"
     return Path(store) / "tokens" / f"{split}-{dynamics}{'' if ego_token else '-noego'}{tag}"
 
 
@@ -93,9 +94,11 @@ def _keep_rows(cols: dict[str, list], ids, rows: np.ndarray, t: int, tok, action
     cols["replay"].append(np.full(int(rows.sum()), replay, np.int8))
 
 
-def _corrective_replay(sc, dynamics: Dynamics, layout: TokenLayout, replays: Replays, k: int, sdc_ok, cols) -> None:
-    """Replay k (1-based) of the chunk: the tracker plus AR(1) noise drives the SDC (bicycle), each
-    state labelled with the tracker's own action in `dynamics`."""
+def _corrective_replay(
+    sc, dynamics: Dynamics, layout: TokenLayout, replays: Replays, k: int, sdc_ok, cols, driver=None
+) -> None:
+    """Replay k (1-based) of the chunk: the tracker (or the `driver` planner, bicycle) plus AR(1)
+    noise drives the SDC, each state labelled with the tracker's own action in `dynamics`."""
     sim = Simulator(sc, SimConfig(dynamics=Dynamics.BICYCLE, agents="log", end_on_arrival=False))
     key = int(hashlib.sha256(f"{replays.seed}/{k}/{sc.scenario_id[0]}".encode()).hexdigest()[:15], 16)
     gen = torch.Generator().manual_seed(key)
@@ -111,15 +114,42 @@ def _corrective_replay(sc, dynamics: Dynamics, layout: TokenLayout, replays: Rep
         _keep_rows(cols, sc.scenario_id, (sdc_ok[:, t] & near).cpu().numpy(), t, observe(sim, state, layout), label, k)
         draw = torch.randn(sim.batch, 2, generator=gen) * sigma
         noise = replays.rho * noise + (1.0 - replays.rho**2) ** 0.5 * draw
-        drive = label if dynamics is Dynamics.BICYCLE else aim.action(Dynamics.BICYCLE)
+        if driver is not None:  # DAgger: the planner's own states
+            drive = driver.act(sim, state)
+        else:
+            drive = label if dynamics is Dynamics.BICYCLE else aim.action(Dynamics.BICYCLE)
         state, _ = sim.step(state, drive + noise.to(drive))
+
+
+def _replays_record(replays: Replays) -> dict:
+    """The replays as plan.json records them: with the driver checkpoint's weights hash, so that
+    other weights at the same path are another plan."""
+    out = replays.to_dict()
+    if replays.driver:
+        weights = Path(replays.driver) / "model.pt"
+        if not weights.is_file():
+            raise InputError(f"{replays.driver}: no checkpoint (model.pt) to drive the replays")
+        out["driver"] = str(Path(replays.driver).resolve())
+        out["driver_sha256"] = hashlib.sha256(weights.read_bytes()).hexdigest()
+    return out
+
+
+def _load_driver(replays: Replays, device):
+    """The replays' driver (a bicycle LearnedPlanner), or None."""
+    if not replays.driven:
+        return None
+    driver = LearnedPlanner.load(Path(replays.driver), device=device)
+    if driver.dynamics is not Dynamics.BICYCLE:
+        raise InputError(f"{replays.driver}: the replays' driver must act in bicycle dynamics, not {driver.dynamics}")
+    return driver
 
 
 def tokenise_chunk(
     reader: ScenarioStore, split: str, ids: list[str], dynamics: Dynamics, layout: TokenLayout, device,
-    replays: Replays = NO_REPLAYS,
+    replays: Replays = NO_REPLAYS, driver=None,
 ):  # fmt: skip
-    """pa.Table of every valid (scenario, t) row of the scenarios `ids` (and of their corrective replays)."""
+    """pa.Table of every valid (scenario, t) row of the scenarios `ids` (and of their corrective
+    replays: 1..count the tracker's, then `driven` more driven by `driver`, a LearnedPlanner)."""
     sc = reader.load(split, ids, device=device)
     sim = Simulator(sc, SimConfig(dynamics=Dynamics.DELTA, agents="log", end_on_arrival=False))
     actions, ok = log_actions(sc.log, dynamics)  # (B, A, T-1, d), (B, A, T-1)
@@ -131,15 +161,15 @@ def tokenise_chunk(
         rows = sdc_ok[:, t].cpu().numpy()
         _keep_rows(cols, sc.scenario_id, rows, t, observe(sim, state, layout), sdc_actions[:, t], 0)
         state, _ = sim.step(state, sim.expert_action(state))
-    for k in range(1, replays.count + 1):
-        _corrective_replay(sc, dynamics, layout, replays, k, sdc_ok, cols)
-    schema = _schema(layout, sdc_actions.shape[-1], replays.count > 0)
+    for k in range(1, replays.total + 1):
+        _corrective_replay(sc, dynamics, layout, replays, k, sdc_ok, cols, driver if k > replays.count else None)
+    schema = _schema(layout, sdc_actions.shape[-1], replays.total > 0)
 
     def fixed(arrays: list[np.ndarray], typ: pa.DataType) -> pa.Array:
         flat = np.concatenate(arrays).reshape(-1)
         return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=typ.value_type), typ.list_size)
 
-    replay = [pa.array(np.concatenate(cols["replay"]), pa.int8())] if replays.count else []
+    replay = [pa.array(np.concatenate(cols["replay"]), pa.int8())] if replays.total else []
     return pa.table(
         [
             pa.array(cols["scenario_id"], pa.string()), pa.array(np.concatenate(cols["t"]), pa.int16()),
@@ -180,7 +210,7 @@ def write_tokens(
         "dynamics": str(dynamics),
         "action_names": list(dynamics.action_names),
         "layout": layout.to_dict(), "chunks": chunks,
-        **({"replays": replays.to_dict()} if replays.count else {}),  # absent: the plans of before keep their key
+        **({"replays": _replays_record(replays)} if replays.total else {}),  # absent: the plans of before kept
     }  # fmt: skip
     key = fingerprint(plan)
     claim_output_dir(
@@ -189,8 +219,10 @@ def write_tokens(
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
 
+    driver = _load_driver(replays, device)
+
     def chunk_table(part: list[str]) -> pa.Table:
-        return tokenise_chunk(reader, split, part, dynamics, layout, device, replays)
+        return tokenise_chunk(reader, split, part, dynamics, layout, device, replays, driver)
 
     rows = write_shards(out, chunks, chunk_table, progress, f"tokenise {split} ({dynamics})")
     manifest = {
@@ -214,8 +246,8 @@ def _tokenise_command(plan: dict, out: Path) -> str:
         words.append("--layout path")
     if plan.get("chunks"):
         words.append(f"--chunk {len(plan['chunks'][0])}")
-    if (plan.get("replays") or {}).get("count"):
-        r = plan["replays"]
+    r = plan.get("replays") or {}
+    if r.get("count") or r.get("driven"):
         words += [
             f"--replays {r['count']}",
             f"--replay-noise {r['sigma_accel']},{r['sigma_curvature']}",
@@ -223,6 +255,9 @@ def _tokenise_command(plan: dict, out: Path) -> str:
             f"--replay-max-error {r['max_error']}",
             f"--replay-seed {r['seed']}",
         ]
+        words += [f"--replay-lead {r['lead_max']}"] if r.get("lead_max") else []
+        words += [f"--replay-stop {r['stop_decel']:g}"] if r.get("stop_decel") else []
+        words += [f"--replay-driven {r['driven']} --replay-driver {r['driver']}"] if r.get("driven") else []
     return " ".join([*words, f"--out {out}"])
 
 
