@@ -568,6 +568,9 @@ def tokenise(
         float,
         typer.Option(min=0.0, help="> 0: the replays' tracker stands at the route's end, braking at this [m/s²]."),
     ] = 0.0,
+    replay_stop_ahead: Annotated[
+        bool, typer.Option(help="With --replay-stop: brake before the end so as to stand there, not from it on.")
+    ] = False,
     replay_driven: Annotated[
         int,
         typer.Option(
@@ -587,7 +590,7 @@ def tokenise(
 
     sigma_a, sigma_k = float_list(replay_noise, "--replay-noise", count=2)
     plan = Replays(replays, sigma_a, sigma_k, replay_rho, replay_max_error, replay_seed, replay_lead, replay_stop,
-                   replay_driven, str(replay_driver or ""))  # fmt: skip
+                   replay_stop_ahead, replay_driven, str(replay_driver or ""))  # fmt: skip
     cfg = stage.TokeniseConfig(store, split, dynamics, subset, out, chunk, ego_token, resolve_device(device), plan,
                                layout)  # fmt: skip
     with _Bars() as bars:

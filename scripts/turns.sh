@@ -15,6 +15,8 @@
 #   path-stop-lead4  path-stop whose replays' clock runs 0-4 s ahead (--replay-lead 40): more states past the end
 #   path-stop-dagger path-stop + 2 replays per scenario driven by the bicycle path-stop checkpoint of the same
 #              preset and seed (DAgger, --replay-driven 2 --replay-driver ...), labelled by the tracker
+#   path-stop-dagger-ahead  path-stop-dagger whose tracker brakes before the end so as to stand at it
+#              (--replay-stop-ahead), not from the end on
 # EPOCHS=N overrides the epochs; the run's name then ends in -eN (e.g. path-stop with EPOCHS=3: about
 # base's optimiser steps, the quickstart's recipe). A finished run is skipped, a stopped one resumes;
 # runs/turns/ARM-DYN-PRESET-sSEED[-eN], evals beside it.
@@ -35,6 +37,8 @@ corr-stop) replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
 path-stop-lead4) layout=path replays=2 extra="--replay-lead 40 --replay-stop 4" ;;
 path-stop-dagger) layout=path replays=2
   extra="--replay-lead 20 --replay-stop 4 --replay-driven 2 --replay-driver $R/path-stop-bicycle-$preset-s$seed/checkpoint" ;;
+path-stop-dagger-ahead) layout=path replays=2
+  extra="--replay-lead 20 --replay-stop 4 --replay-stop-ahead --replay-driven 2 --replay-driver $R/path-stop-bicycle-$preset-s$seed/checkpoint" ;;
 *) echo "unknown arm $arm" >&2; exit 2 ;;
 esac
 run=$R/$arm-$dyn-$preset-s$seed${EPOCHS:+-e$EPOCHS}

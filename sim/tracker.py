@@ -16,7 +16,10 @@ the route's last heading), the speed target is max(0, v − b·dt): it brakes to
 instead of driving on. Only an SDC ahead of its log's clock gets there before the episode ends
 (the log itself reaches its end at the last step), so the rule never contradicts the log's own
 labels; `lead` (steps) runs the log's clock ahead for the speed target, so that a replay
-reaches the end early and shows such states.
+reaches the end early and shows such states. With stop_ahead as well, the speed target is capped
+before the end by sqrt(2·b·max(0, d − stop_margin)), d the path left: it brakes at b so as to
+stand at the end, rather than from the end on (v²/2b further, which in a curve is off the road).
+That cap can also slow a replay on the log's clock in its last steps, where the log drives on.
 
 The action is the dynamics inverse from the current state to (p*, ψ*, v*) (the same
 `bicycle_inverse` / `delta_inverse` the expert uses), clipped to the action range. The lateral
@@ -49,6 +52,7 @@ class TrackerGains:
     speed_gain: float = 0.5  # 1/s: speed added per metre of lag behind the log's clock
     stop_decel: float = 0.0  # m/s²: > 0 brakes to a stand at the route's end; 0 drives on past it
     stop_margin: float = 1.0  # m: braking starts this far before the end
+    stop_ahead: bool = False  # with stop_decel: brake before the end so as to stand there
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -102,7 +106,11 @@ def tracker_target(
     lag = sim.route.time_arc[sim.bidx, clock] - state.route_s  # m behind the log's clock
     v_target = torch.clamp(sim.sdc_speed[sim.bidx, torch.clamp(clock + 1, max=last)] + gains.speed_gain * lag, min=0.0)
     if gains.stop_decel > 0:
-        at_end = sim.route.length - state.route_s - past_end(sim, state) <= gains.stop_margin
+        left = sim.route.length - state.route_s - past_end(sim, state)  # (B,) path left [m], < 0 past the end
+        if gains.stop_ahead:
+            room = (left - gains.stop_margin).clamp(min=0.0)
+            v_target = torch.minimum(v_target, torch.sqrt(2 * gains.stop_decel * room))
+        at_end = left <= gains.stop_margin
         v_target = torch.where(at_end, torch.clamp(v - gains.stop_decel * DT, min=0.0), v_target)
     reach = torch.clamp(v * gains.horizon, min=gains.min_distance)  # L (B,)
     step = 0.5 * (v + v_target) * DT  # the arc of this step [m]

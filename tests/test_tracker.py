@@ -99,6 +99,14 @@ def test_with_stop_decel_the_tracker_stands_at_the_route_end(synth_store):
     reached = moving & (driven_on > braking + 5.0)  # past the end early enough to stop in time
     assert reached.any()
     assert (speed[reached] < 0.1).all() and (beyond[reached] < braking[reached] + 2.0).all()
+    assert (beyond[reached] > 1.0).any()  # braking from the end on: past it
+    # stop_ahead: braking before the end, so as to stand at it (not v²/2b beyond)
+    planner = TrackerPlanner(gains=TrackerGains(stop_decel=4.0, stop_ahead=True), lead=30)
+    state = sim.reset()
+    for _ in range(80):
+        state, _ = sim.step(state, planner.act(sim, state))
+    beyond, left, speed = past_end(sim, state), sim.route.length - state.route_s, sim.sdc_state(state).speed
+    assert (speed[reached] < 0.1).all() and (beyond[reached] < 0.5).all() and (left[reached] < 2.0).all()
 
 
 @pytest.mark.slow

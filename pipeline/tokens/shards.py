@@ -104,7 +104,7 @@ def _corrective_replay(
     gen = torch.Generator().manual_seed(key)
     sigma = torch.tensor([replays.sigma_accel, replays.sigma_curvature])
     noise = torch.zeros(sim.batch, 2)
-    gains = TrackerGains(stop_decel=replays.stop_decel)
+    gains = TrackerGains(stop_decel=replays.stop_decel, stop_ahead=replays.stop_ahead)
     lead = torch.randint(0, replays.lead_max + 1, (sim.batch,), generator=gen) if replays.lead_max else None
     state = sim.reset()
     for t in range(sim.config.first_step, sim.config.last_step):
@@ -257,6 +257,7 @@ def _tokenise_command(plan: dict, out: Path) -> str:
         ]
         words += [f"--replay-lead {r['lead_max']}"] if r.get("lead_max") else []
         words += [f"--replay-stop {r['stop_decel']:g}"] if r.get("stop_decel") else []
+        words += ["--replay-stop-ahead"] if r.get("stop_ahead") else []
         words += [f"--replay-driven {r['driven']} --replay-driver {r['driver']}"] if r.get("driven") else []
     return " ".join([*words, f"--out {out}"])
 
