@@ -17,6 +17,7 @@
 #              preset and seed (DAgger, --replay-driven 2 --replay-driver ...), labelled by the tracker
 #   path-stop-dagger-ahead  path-stop-dagger whose tracker brakes before the end so as to stand at it
 #              (--replay-stop-ahead), not from the end on
+#   path-stop-ahead  path-stop with --replay-stop-ahead (the same lever without the DAgger replays)
 # EPOCHS=N overrides the epochs; the run's name then ends in -eN (e.g. path-stop with EPOCHS=3: about
 # base's optimiser steps, the quickstart's recipe). A finished run is skipped, a stopped one resumes;
 # runs/turns/ARM-DYN-PRESET-sSEED[-eN], evals beside it.
@@ -35,6 +36,7 @@ path-corr) layout=path replays=2 ;;
 path-stop) layout=path replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
 corr-stop) replays=2 extra="--replay-lead 20 --replay-stop 4" ;;
 path-stop-lead4) layout=path replays=2 extra="--replay-lead 40 --replay-stop 4" ;;
+path-stop-ahead) layout=path replays=2 extra="--replay-lead 20 --replay-stop 4 --replay-stop-ahead" ;;
 path-stop-dagger) layout=path replays=2
   extra="--replay-lead 20 --replay-stop 4 --replay-driven 2 --replay-driver $R/path-stop-bicycle-$preset-s$seed/checkpoint" ;;
 path-stop-dagger-ahead) layout=path replays=2
