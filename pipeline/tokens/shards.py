@@ -213,13 +213,12 @@ def write_tokens(
         **({"replays": _replays_record(replays)} if replays.total else {}),  # absent: the plans of before kept
     }  # fmt: skip
     key = fingerprint(plan)
+    driver = _load_driver(replays, device)  # a driver that cannot drive is refused before the folder is claimed
     claim_output_dir(
         out, "plan.json", key, "tokens", complete="manifest.json", finish=lambda old: _tokenise_command(old, out)
     )
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
-
-    driver = _load_driver(replays, device)
 
     def chunk_table(part: list[str]) -> pa.Table:
         return tokenise_chunk(reader, split, part, dynamics, layout, device, replays, driver)
