@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# Issue 40: PPO past its anchor, from issue 39's best IL. Everything on the benchmark store (data/bench-store, as
+# scripts/il_synthetic.sh makes it), CPU, one torch thread per job, resumable (a finished step is skipped).
+#   bash scripts/ppo_anchor.sh STEP [ARM]      SEEDS (default "0 1"), STEPS (PPO env-steps, default 2 M),
+#                                              MAX_MINUTES (per PPO run and invocation, default 40)
+# Steps:
+#   start     runs/anchor/{held200,k400}.json from results/ppo-levers (disjoint), and pool1400.json: the 1,400
+#             training scenarios outside held200 (ecd sample --method random --k 1400 --exclude held200)
+#   il        per seed, issue 39's two-round IL-bicycle (`fast`) on pool1400 alone, so that held200 is held out
+#             from IL as well as from PPO: round 1 `path-stop` (path layout, 2 tracker replays 0-2 s ahead that
+#             stand at the route's end, 10 epochs) -> runs/anchor/il1-sS; round 2 the same tokens plus 2 replays
+#             driven by round 1's checkpoint, the tracker braking so as to stand at the end (6 epochs) -> il-sS
+#   il-eval   each round-2 IL on the 200 validation scenarios (log, reactive) and on held200 (log)
+#   ppo ARM   PPO-bicycle from il-sS on k400, validated on held200 (log replay) every 25 iterations; ARM names the
+#             options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
+#   eval ARM  each seed's ARM-sS/best on the validation scenarios, both agent settings
+set -euo pipefail
+source "$(dirname "$0")/runs.sh"
+ECD=${ECD:-.venv/bin/ecd}
+S=data/bench-store
+R=runs/anchor
+SEEDS=${SEEDS:-0 1}
+STEPS=${STEPS:-2000000}
+MAX_MINUTES=${MAX_MINUTES:-40}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+mkdir -p $R
+step=$1 arm=${2:-}
+il_train() {  # il_train TOKENS EPOCHS SEED OUT
+  finished $4 || $ECD train il --dynamics bicycle --store $S --preset fast --batch-size 128 --lr 5e-4 \
+    --lr-schedule cosine --epochs $2 --val-every 0 --seed $3 --layout path --tokens $1 --out $4 --device cpu \
+    $(resume_flag $4)
+}
+ev() {  # ev OUT [eval options...]
+  local out=$1; shift
+  [ -f $out/summary.json ] || $ECD eval --store $S --device cpu "$@" --out $out >/dev/null
+}
+case $step in
+start)
+  for m in held200 k400; do [ -f $R/$m.json ] || cp results/ppo-levers/$m.json $R/; done
+  [ -f $R/pool1400.json ] || $ECD sample --method random --k 1400 --store $S --split train --seed 0 \
+    --exclude $R/held200.json --out $R/pool1400.json ;;
+il)
+  t1=$S/tokens/train-bicycle-pool1400-path-stop
+  [ -f $t1/manifest.json ] || $ECD tokenise --store $S --split train --subset $R/pool1400.json --dynamics bicycle \
+    --layout path --replays 2 --replay-lead 20 --replay-stop 4 --out $t1
+  for s in $SEEDS; do
+    il_train $t1 10 $s $R/il1-s$s
+    t2=$S/tokens/train-bicycle-pool1400-dagger-ahead-s$s
+    [ -f $t2/manifest.json ] || $ECD tokenise --store $S --split train --subset $R/pool1400.json \
+      --dynamics bicycle --layout path --replays 2 --replay-lead 20 --replay-stop 4 --replay-stop-ahead \
+      --replay-driven 2 --replay-driver $R/il1-s$s/checkpoint --out $t2
+    il_train $t2 6 $s $R/il-s$s
+  done ;;
+il-eval)
+  for s in $SEEDS; do
+    for a in log reactive; do ev $R/il-s$s-eval-$a --split val --planner $R/il-s$s/checkpoint --agents $a; done
+    ev $R/il-s$s-held --split train --subset $R/held200.json --planner $R/il-s$s/checkpoint --agents log
+  done ;;
+ppo)
+  case $arm in
+  recipe) opts=() ;;  # ecd's defaults (issue 28's recipe: anchor 1, lr 3e-5, bounded reward)
+  *) echo "unknown arm $arm" >&2; exit 2 ;;
+  esac
+  for s in $SEEDS; do
+    out=$R/$arm-s$s
+    finished $out && continue
+    $ECD train ppo --preset fast --store $S --subset $R/k400.json --init $R/il-s$s/checkpoint --out $out --seed $s \
+      --total-steps $STEPS --val-split train --val-subset $R/held200.json --val-every 25 --max-minutes $MAX_MINUTES \
+      --device cpu $(resume_flag $out) "${opts[@]}"
+  done ;;
+eval)
+  for s in $SEEDS; do
+    for a in log reactive; do ev $R/$arm-s$s-eval-$a --split val --planner $R/$arm-s$s/best --agents $a; done
+  done ;;
+*) echo "unknown step $step" >&2; exit 2 ;;
+esac
