@@ -59,6 +59,8 @@ il-eval)
 ppo)
   case $arm in
   recipe) opts=() ;;  # ecd's defaults (issue 28's recipe: anchor 1, lr 3e-5, bounded reward)
+  noanchor) opts=(--anchor-coef 0) ;;  # one lever: the KL anchor off
+  lr3e-4) opts=(--lr 3e-4 --target-kl 0.01) ;;  # the paper's learning rate inside a trust region
   *) echo "unknown arm $arm" >&2; exit 2 ;;
   esac
   for s in $SEEDS; do

@@ -45,6 +45,9 @@ class ScenarioBank:
     def __init__(self, scenario: Scenario, config: SimConfig) -> None:
         self.source = Simulator(scenario, config)
         self.source.scenario = _strip_roadgraph(self.source.scenario)
+        # Derived lazily elsewhere (a cached property): made here, so that it is one of the per-scenario tensors
+        # that slots gather and `assign` reloads (else a slot keeps the path of the first scenario it observed)
+        _ = self.source.sdc_paths
         self.size = scenario.batch_size
         self.ids = tuple(scenario.scenario_id)
         self._initial: SimState | None = None  # (K, ...) reset states, rows valid where _have

@@ -193,7 +193,8 @@ class Simulator:
     @cached_property
     def sdc_paths(self) -> Paths:
         """The SDC's logged path as a one-object Paths (B, 1, T) (sim/idm.py): path tokens
-        (model/tokens.py) and the corrective tracker (sim/tracker.py) read it."""
+        (model/tokens.py) and the corrective tracker (sim/tracker.py) read it. Made once per
+        simulator; ScenarioBank makes it up front, so that reloaded slots (`assign`) get theirs."""
         return build_paths(self.sdc_xy[:, None], self.sdc_yaw[:, None], self.sdc_valid[:, None])
 
     # ------------------------------------------------------------------ helpers

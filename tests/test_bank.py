@@ -79,6 +79,29 @@ def test_assigned_slots_restart_on_their_new_scenarios(scenarios):
     _assert_same(again.reset(), Simulator(select(scenarios, torch.tensor([1, 3])), cfg).reset())
 
 
+def test_assigned_slots_observe_their_new_scenarios_in_both_layouts(scenarios):
+    """The observation tokens of reloaded slots equal those of a simulator built from their new
+    scenarios, in the paper's layout and in the path layout, whose samples come from the SDC's
+    logged path (`Simulator.sdc_paths`, cached once per simulator): a slot's path must follow its
+    scenario when it is reloaded, even after the slot simulator has observed its first one."""
+    from model.tokens import TokenLayout, observe
+
+    cfg = SimConfig(agents="log", end_on_arrival=False)
+    for layout in ("paper", "path"):
+        tokens = TokenLayout.for_dynamics("bicycle", layout=layout)
+        bank = ScenarioBank(scenarios, cfg)
+        sim = bank.simulator(torch.tensor([0, 1, 2, 3]))
+        state = sim.reset()
+        observe(sim, state, tokens)  # the slot simulator's own first observation
+        slots, new = torch.tensor([1, 3]), torch.tensor([9, 5])
+        bank.assign(sim, slots, new)
+        state = sim.reset(state, torch.tensor([False, True, False, True]))
+        ref = Simulator(select(scenarios, torch.tensor([0, 9, 2, 5])), cfg)
+        got, want = observe(sim, state, tokens), observe(ref, ref.reset(), tokens)
+        assert torch.equal(got.mask, want.mask), layout
+        assert torch.allclose(got.values, want.values, atol=1e-5), layout
+
+
 def test_the_bank_keeps_no_raw_roadgraph(scenarios):
     bank = ScenarioBank(scenarios, SimConfig())
     assert bank.source.scenario.roadgraph.xyz.shape[1] == 0
