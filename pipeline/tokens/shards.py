@@ -95,11 +95,12 @@ def _keep_rows(cols: dict[str, list], ids, rows: np.ndarray, t: int, tok, action
 
 
 def _corrective_replay(
-    sc, dynamics: Dynamics, layout: TokenLayout, replays: Replays, k: int, sdc_ok, cols, driver=None
+    sim: Simulator, dynamics: Dynamics, layout: TokenLayout, replays: Replays, k: int, sdc_ok, cols, driver=None
 ) -> None:
-    """Replay k (1-based) of the chunk: the tracker (or the `driver` planner, bicycle) plus AR(1)
-    noise drives the SDC, each state labelled with the tracker's own action in `dynamics`."""
-    sim = Simulator(sc, SimConfig(dynamics=Dynamics.BICYCLE, agents="log", end_on_arrival=False))
+    """Replay k (1-based) of the chunk in `sim` (bicycle, log agents): the tracker (or the `driver`
+    planner, bicycle) plus AR(1) noise drives the SDC, each state labelled with the tracker's own
+    action in `dynamics`."""
+    sc = sim.scenario
     key = int(hashlib.sha256(f"{replays.seed}/{k}/{sc.scenario_id[0]}".encode()).hexdigest()[:15], 16)
     gen = torch.Generator().manual_seed(key)
     sigma = torch.tensor([replays.sigma_accel, replays.sigma_curvature])
@@ -161,8 +162,12 @@ def tokenise_chunk(
         rows = sdc_ok[:, t].cpu().numpy()
         _keep_rows(cols, sc.scenario_id, rows, t, observe(sim, state, layout), sdc_actions[:, t], 0)
         state, _ = sim.step(state, sim.expert_action(state))
+    if replays.total:  # one simulator for every replay of the chunk (it holds no episode state)
+        replay_sim = Simulator(sc, SimConfig(dynamics=Dynamics.BICYCLE, agents="log", end_on_arrival=False))
     for k in range(1, replays.total + 1):
-        _corrective_replay(sc, dynamics, layout, replays, k, sdc_ok, cols, driver if k > replays.count else None)
+        _corrective_replay(
+            replay_sim, dynamics, layout, replays, k, sdc_ok, cols, driver if k > replays.count else None
+        )
     schema = _schema(layout, sdc_actions.shape[-1], replays.total > 0)
 
     def fixed(arrays: list[np.ndarray], typ: pa.DataType) -> pa.Array:
