@@ -223,7 +223,7 @@ def test_a_folder_from_before_the_il_recipes_keeps_the_papers(tmp_path):
     new = Quickstart(QuickstartConfig(tmp_path / "new", budget_minutes=8), lines.append, measure=measured)
     new.claim()
     assert new.scale.il_recipe == "path-stop"
-    assert qs_module.IL_RECIPES[new.scale.il_recipe][1].count == 2
+    assert qs_module.IL_RECIPES[new.scale.il_recipe].replays.count == 2
     record = json.loads((tmp_path / "new" / "quickstart.json").read_text())
     from pipeline.util.provenance import fingerprint
 

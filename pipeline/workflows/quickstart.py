@@ -75,18 +75,27 @@ FLOOR_SLACK = 1.5  # a deadline leaves a stage at least this many times its floo
 PROGRESS_EVERY_S = 15.0  # a long stage's progress line at most this often: with callbacks < 15 s apart, one every 30 s
 ROLLOUT_STEPS = 20  # PPO steps per env per iteration (tiny's)
 SHIFTS = {"light": (1.0, 4.0), "heavy": (5.0, 20.0)}  # the paper's Ego-Shift settings: max xy [m], max yaw [deg]
+
+
 # IL's recipe by name (QuickScale.il_recipe): the token layout and corrective replays of both IL runs.
 # "path-stop" (docs/results.md, "Learned planners that take their turns"): the path layout and 2 replays per
 # scenario whose clock runs 0-2 s ahead of the log and whose tracker stands at the route's end; 3 epochs of it
 # are about the optimiser steps of 10 epochs of the log alone and drive as well as 10 (the arm path-stop-e3).
 # "paper": the paper's layout on the log alone, the recipe of every quickstart.json without an il_recipe.
+@dataclass(frozen=True)
+class ILRecipe:
+    layout: LayoutName
+    replays: Replays
+    text: str  # as the report names it
+
+
 IL_RECIPES = {
-    "path-stop": (LayoutName.PATH, Replays(count=2, lead_max=20, stop_decel=4.0)),
-    "paper": (LayoutName.PAPER, NO_REPLAYS),
-}
-IL_RECIPE_TEXT = {  # as the report names them
-    "path-stop": "the path token layout, each scenario with 2 corrective replays that stand at the route's end",
-    "paper": "the paper's token layout, the logged states alone",
+    "path-stop": ILRecipe(
+        LayoutName.PATH,
+        Replays(count=2, lead_max=20, stop_decel=4.0),
+        "the path token layout, each scenario with 2 corrective replays that stand at the route's end",
+    ),
+    "paper": ILRecipe(LayoutName.PAPER, NO_REPLAYS, "the paper's token layout, the logged states alone"),
 }
 STAGE_NAMES = ("data", "store", "il-bicycle", "il-waypoints", "embed", "sample", "ppo", "eval", "render", "report")
 
@@ -258,11 +267,11 @@ def _estimates(s: QuickScale, speed: costs.Speed | None = None, sizes: Sizes | N
     sp, z = speed or costs.Speed(), sizes or first_sizes(s)
     evaluations = z.eval_scenarios * (5 * 2 + 3 * len(z.shifts))  # 5 planners x 2 agent settings + 3 learned x shifts
     n = s.train + s.val
-    layout, replays = IL_RECIPES[s.il_recipe]
-    slower = costs.LAYOUT_COST[layout]  # the layout's PPO and evaluation against the paper's
+    recipe = IL_RECIPES[s.il_recipe]
+    slower = costs.LAYOUT_COST[recipe.layout]  # the layout's PPO and evaluation against the paper's
 
     def il(epochs: int) -> float:
-        return costs.il_seconds("tiny", "cpu", s.train, epochs, replays=replays.count) / sp.il
+        return costs.il_seconds("tiny", "cpu", s.train, epochs, replays=recipe.replays.count) / sp.il
 
     return {
         "data": costs.synth_seconds(s.train, s.val) / sp.host, "store": costs.ingest_seconds(n) / sp.host,
@@ -476,10 +485,10 @@ class Quickstart:
         # validations as often per epoch as the plan had them, so that the stage's cost shrinks with its epochs
         cfg = ILConfig(dynamics, "tiny", lr=5e-4, lr_schedule="cosine", epochs=epochs, batch_size=128,
                                 seed=self.scale.seed, val_every=max(1, self.scale.il_epochs // 5))  # fmt: skip
-        layout, replays = IL_RECIPES[self.scale.il_recipe]
+        recipe = IL_RECIPES[self.scale.il_recipe]
         control = RunControl(self.store, out, resume=(out / "checkpoint" / "trainer.pt").is_file(),
-                             device=self.cfg.device, max_minutes=self._minutes_left(), layout=layout,
-                             replays=replays)  # fmt: skip
+                             device=self.cfg.device, max_minutes=self._minutes_left(), layout=recipe.layout,
+                             replays=recipe.replays)  # fmt: skip
         summary = train_il.run(cfg, control, self.tick)
         if summary.get("stopped_early"):
             self.cut.append(f"stopped at its deadline after {summary['steps']:,} optimiser steps")

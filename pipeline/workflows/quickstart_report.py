@@ -226,7 +226,7 @@ def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict) -> l
 
 
 def write_report(qs) -> tuple[Path, Path]:
-    from pipeline.workflows.quickstart import IL_RECIPE_TEXT
+    from pipeline.workflows.quickstart import IL_RECIPES
 
     out = Path(qs.out)
     rows, names = summary_rows(qs)
@@ -249,7 +249,7 @@ def write_report(qs) -> tuple[Path, Path]:
         Block(
             "p",
             f"Smoke scale, not a benchmark: {s.train} training and {s.val} validation scenarios from ecd "
-            f"synth, IL with the tiny preset for {epochs} ({IL_RECIPE_TEXT[s.il_recipe]}), "
+            f"synth, IL with the tiny preset for {epochs} ({IL_RECIPES[s.il_recipe].text}), "
             f"PPO for {ran['ppo'].ppo_steps:,} env-steps on K = {s.k} SNE-sampled scenarios, evaluated on "
             f"{min(ran['eval'].eval_scenarios, s.val)} validation scenarios{spread}. Budget {qs.cfg.budget_minutes:g} "
             f"minutes, planned {plan.total_s / 60:.1f} from the rates measured on this machine first, used "
