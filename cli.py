@@ -29,6 +29,7 @@ from pipeline.training.il_config import DEFAULT_WEIGHTS, ILConfig, RunControl
 from pipeline.training.ppo_config import PPOConfig, PPOControl, preset_config
 from pipeline.util.atomic import WriteError, describe_write_error, write_errno
 from pipeline.util.choices import (
+    AnchorKL,
     Critic,
     DataMode,
     Format,
@@ -829,6 +830,22 @@ def train_ppo(
             "policy (--beta-param il-mean, or --init-heads distill), else 0.",
         ),
     ] = PPOConfig.anchor_coef,
+    anchor_kl: Annotated[
+        AnchorKL,
+        typer.Option(help="The anchor's KL: full, or mean (the mean's shift at the start's spread; the spread free)."),
+    ] = PPOConfig.anchor_kl,
+    anchor_anneal_steps: Annotated[
+        int | None, typer.Option(min=1, help="The anchor's weight falls linearly to 0 over these env-steps.")
+    ] = PPOConfig.anchor_anneal_steps,
+    bc_coef: Annotated[
+        float,
+        typer.Option(min=0.0, help="Weight of a behaviour-cloning term (IL's L1 of the mean on --bc-tokens' rows)."),
+    ] = PPOConfig.bc_coef,
+    bc_tokens: Annotated[
+        Path | None,
+        typer.Option(help="Token shards (`ecd tokenise`) whose rows of the K scenarios the BC term fits."),
+    ] = None,
+    bc_batch_size: Annotated[int, typer.Option(min=1, help="BC rows per optimiser step.")] = PPOConfig.bc_batch_size,
     reward_scaling: Annotated[
         RewardScaling,
         typer.Option(help="return-std: rewards / running std of the discounted return.", rich_help_panel=Reward),
@@ -879,7 +896,9 @@ def train_ppo(
                         val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents,
                         val_idm=val_idm, val_subset=val_subset and str(val_subset), val_protocol=val_protocol,
                         checkpoint_every=checkpoint_every, reward_scaling=reward_scaling,
-                        anchor_coef=anchor_coef)  # fmt: skip
+                        anchor_coef=anchor_coef, anchor_kl=anchor_kl, anchor_anneal_steps=anchor_anneal_steps,
+                        bc_coef=bc_coef, bc_tokens=bc_tokens and str(bc_tokens),
+                        bc_batch_size=bc_batch_size)  # fmt: skip
     control = PPOControl(store, out, init, subset, split, resume, resolve_device(device), max_minutes,
                          stop_after_iterations)  # fmt: skip
     with _Bars() as bars:

@@ -81,7 +81,9 @@ from model.tokens import TOKEN_WIDTH
 from pipeline.episodes.run import validate
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.subset import subset_ids
+from pipeline.tokens.shards import read_manifest
 from pipeline.training.memory import check_env_memory
+from pipeline.training.ppo_bc import BCRows
 from pipeline.training.ppo_config import PPOConfig, PPOControl
 from pipeline.training.ppo_envs import TrainingEnvs
 from pipeline.training.ppo_loss import gae, ppo_loss
@@ -140,8 +142,11 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     reader = ScenarioStore(store)
     ids = subset_ids(reader.ids(control.split), control.subset, control.split, store)
     init_cfg = read_config(control.init)
-    key = fingerprint({"config": cfg.to_dict(), "store": store_hash(store), "ids": ids,
-                       "init": init_cfg.get("fingerprint") or str(Path(control.init).resolve())})  # fmt: skip
+    keyed = {"config": cfg.to_dict(), "store": store_hash(store), "ids": ids,
+             "init": init_cfg.get("fingerprint") or str(Path(control.init).resolve())}  # fmt: skip
+    if cfg.bc_tokens is not None:  # the BC rows by their content (a run without BC keeps its old fingerprint)
+        keyed["bc_tokens"] = read_manifest(Path(cfg.bc_tokens))["fingerprint"]
+    key = fingerprint(keyed)
     claim_output_dir(out, "config.json", key, "a training run", resume=control.resume, take_lock=dist.main)
     if control.resume and dist.main:  # a run killed while saving: its last good checkpoint back in place
         for name in ("checkpoint", "best"):
@@ -165,7 +170,10 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     memory = check_env_memory(bank, envs, cfg, layout, device)
     distill = distill_heads(model, bank, layout, cfg, device) if cfg.init_heads is HeadInit.DISTILL else None
     anchor = copy.deepcopy(model) if cfg.anchor_coef > 0 else None  # the start, before any training or resume
-    policy = ActorCritic(model, layout, cfg.critic, cfg.token_buckets, anchor).to(device)
+    policy = ActorCritic(model, layout, cfg.critic, cfg.token_buckets, anchor, cfg.anchor_kl).to(device)
+    bc = None  # the BC term's rows of the K scenarios
+    if cfg.bc_coef:
+        bc = BCRows(Path(cfg.bc_tokens), ids, layout, cfg.dynamics, cfg.seed * 7_919 + dist.rank, device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
     opt = torch.optim.Adam(param_groups(policy, cfg), eps=1e-5)
     clipped = clip_groups(policy, cfg.grad_clip)  # each group's gradient norm clipped on its own
@@ -264,7 +272,9 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         f_ret, f_val = returns.view(b), buf_value.view(b)
         n_mb = math.ceil(b / cfg.minibatch_size)
         policy_on = 0.0 if iteration < cfg.value_warmup else 1.0
+        anchor_coef = cfg.anchor_weight(env_steps)
         stats = dict.fromkeys(STATS, 0.0)
+        bc_sum = 0.0
         updates, kl_stop = 0, False
         for _epoch in range(cfg.epochs):
             perm = torch.randperm(b, device=device)
@@ -273,13 +283,18 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                 loss = ppo_loss(new_logp, f_logp[mb], f_adv[mb], new_value, f_val[mb], f_ret[mb], entropy,
                                 clip=cfg.clip, clip_value=cfg.clip_value, norm_adv=cfg.norm_adv,
                                 ent_coef=cfg.ent_coef, value_coef=cfg.value_coef, policy_on=policy_on,
-                                anchor_kl=kl[0] if kl else None, anchor_coef=cfg.anchor_coef)  # fmt: skip
+                                anchor_kl=kl[0] if kl else None, anchor_coef=anchor_coef)  # fmt: skip
+                total = loss.total
+                if bc is not None:
+                    bc_loss = bc.loss(model, iteration, updates, cfg.bc_batch_size)
+                    total = total + policy_on * cfg.bc_coef * bc_loss
+                    bc_sum += float(bc_loss.detach())
                 terms = loss.floats()
                 for name in ("value", "entropy", "policy", "total"):
                     if not math.isfinite(terms[name]):  # the value first: non-finite values make the advantages so
                         raise InputError(f"{out}: iteration {iteration}: non-finite {name} loss; {_last_good(out)}")
                 opt.zero_grad(set_to_none=True)
-                loss.total.backward()
+                total.backward()
                 clip_gradients(clipped, cfg.max_grad_norm)
                 opt.step()
                 updates += 1
@@ -313,6 +328,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                "episode_steps": round(float(ep[2]) / n_ep, 2) if n_ep else "",
                **{m.name: round(100 * float(ep[3 + i]) / n_ep, 3) if n_ep else "" for i, m in enumerate(train_metrics)},
                **{k2: round(v / max(updates, 1), 6) for k2, v in stats.items()},
+               **({"bc_loss": round(bc_sum / max(updates, 1), 6)} if bc is not None else {}),
                "explained_variance": round(explained, 4), "updates": updates, "lr": cfg.lr,
                "reward_scale": round(float(scale.std), 6) if scale is not None else 1.0,
                "sps_rollout": round(b * dist.world / t_rollout, 1), "sps_update": round(b * dist.world / t_update, 1),

@@ -57,13 +57,21 @@ il-eval)
     ev $R/il-s$s-held --split train --subset $R/held200.json --planner $R/il-s$s/checkpoint --agents log
   done ;;
 ppo)
-  case $arm in
-  recipe) opts=() ;;  # ecd's defaults (issue 28's recipe: anchor 1, lr 3e-5, bounded reward)
-  noanchor) opts=(--anchor-coef 0) ;;  # one lever: the KL anchor off
-  lr3e-4) opts=(--lr 3e-4 --target-kl 0.01) ;;  # the paper's learning rate inside a trust region
-  *) echo "unknown arm $arm" >&2; exit 2 ;;
-  esac
+  # the reward whose return is the episode's AR[95:75] score: the levels passed, forfeited at the first failure (-1)
+  levels=(--reward-weights 0,-1,-1,-1 --progress-weight 1 --progress-form levels)
   for s in $SEEDS; do
+    bc=(--bc-coef 1 --bc-tokens $S/tokens/train-bicycle-pool1400-dagger-ahead-s$s)  # IL round 2's rows of k400
+    case $arm in
+    recipe) opts=() ;;  # ecd's defaults (issue 28's recipe: anchor 1, lr 3e-5, bounded reward)
+    noanchor) opts=(--anchor-coef 0) ;;  # one lever: the KL anchor off
+    lr3e-4) opts=(--lr 3e-4 --target-kl 0.01) ;;  # the paper's learning rate inside a trust region
+    noanchor-ent0) opts=(--anchor-coef 0 --ent-coef 0) ;;  # the anchor off and no entropy bonus widening the spread
+    noanchor-levels) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") ;;  # ... and the metric as the reward
+    bc) opts=(--anchor-coef 0 --ent-coef 0 "${bc[@]}") ;;  # BC on the logged states of K in place of the anchor
+    meankl) opts=(--anchor-kl mean --ent-coef 0) ;;  # the anchor on the mean alone, the spread free
+    anneal) opts=(--anchor-anneal-steps 2000000) ;;  # the anchor annealed to 0 over 2 M env-steps
+    *) echo "unknown arm $arm" >&2; exit 2 ;;
+    esac
     out=$R/$arm-s$s
     finished $out && continue
     $ECD train ppo --preset fast --store $S --subset $R/k400.json --init $R/il-s$s/checkpoint --out $out --seed $s \

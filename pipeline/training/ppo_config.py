@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from model.presets import BETA_PARAMS, BetaParam, Preset
-from pipeline.util.choices import Critic, GradClip, HeadInit, RewardScaling
+from pipeline.util.choices import AnchorKL, Critic, GradClip, HeadInit, RewardScaling
 from pipeline.util.errors import InputError
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.reward import RewardConfig, ends_at_failure
@@ -47,7 +47,7 @@ class PPOConfig:
     total_steps: int = PRESETS["tiny"]["total_steps"]  # env-steps over all processes
     lr: float = 3e-5  # the policy's (encoder, heads); the paper's 3e-4 moves a precise policy too far (docs/ppo.md)
     value_lr: float | None = 1e-3  # the value head's and the separate critic's (None: lr)
-    spread_lr: float | None = 1e-3  # il-mean: the policy head's, which only sets the spread κ (None: lr)
+    spread_lr: float | None = 1e-3  # il-mean: the policy head's, which only sets the spread κ (None: lr; 0: frozen)
     epochs: int = 1  # passes over each rollout
     minibatch_size: int = PRESETS["tiny"]["minibatch_size"]  # samples per optimiser step per process (at most)
     gamma: float = 0.99
@@ -88,13 +88,20 @@ class PPOConfig:
     anchor_coef: float | None = None  # weight of KL(π ‖ π_start) on the update's states, a pull towards the start
     # (0: off). None: 1 where the start is the IL policy (il-mean, or heads distilled from it), 0 for fresh heads of
     # another parametrisation, whose start is untrained (issue 28, docs/ppo-experiments.md "E4")
+    # Issue 40's levers (in the fingerprint only when set: runs made before them keep theirs, `to_dict`):
+    anchor_kl: AnchorKL = AnchorKL.FULL  # the anchor's KL: full, or the mean's shift at the start's spread
+    anchor_anneal_steps: int | None = None  # the anchor's weight falls linearly to 0 over these env-steps (None: fixed)
+    bc_coef: float = 0.0  # weight of a behaviour-cloning term: IL's weighted L1 of the mean on logged states
+    bc_tokens: str | None = None  # the token shards (`ecd tokenise`) whose rows of the K scenarios the BC term uses
+    bc_batch_size: int = 256  # BC rows per optimiser step
 
     def __post_init__(self) -> None:
         for name, parse in (("dynamics", Dynamics.parse), ("train_agents", Agents.parse),
                             ("val_agents", Agents.parse), ("val_protocol", Protocol.parse)):  # fmt: skip
             object.__setattr__(self, name, parse(getattr(self, name)))
-        for name, kind in (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode), ("critic", Critic),
-                           ("grad_clip", GradClip), ("reward_scaling", RewardScaling)):  # fmt: skip
+        kinds = (("init_heads", HeadInit), ("train_idm", IdmMode), ("val_idm", IdmMode), ("critic", Critic),
+                 ("grad_clip", GradClip), ("reward_scaling", RewardScaling), ("anchor_kl", AnchorKL))  # fmt: skip
+        for name, kind in kinds:
             try:
                 object.__setattr__(self, name, kind(getattr(self, name)))
             except ValueError:
@@ -116,10 +123,8 @@ class PPOConfig:
             (self.num_envs >= 1, "--num-envs must be >= 1"),
             (self.rollout_steps >= 1, "--rollout-steps must be >= 1"),
             (self.total_steps >= 1, "--total-steps must be >= 1"),
-            (
-                self.lr > 0 and min(self.value_lr or 1, self.spread_lr or 1) > 0,
-                "--lr, --value-lr, --spread-lr must be > 0",
-            ),
+            (self.lr > 0 and (self.value_lr is None or self.value_lr > 0), "--lr and --value-lr must be > 0"),
+            (self.spread_lr is None or self.spread_lr >= 0, "--spread-lr must be >= 0 (0: the spread frozen)"),
             (self.epochs >= 1 and self.minibatch_size >= 1, "--epochs and --minibatch-size must be >= 1"),
             (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1, "--gamma and --gae-lambda must be in [0, 1]"),
             (self.clip > 0 and self.max_grad_norm > 0, "--clip and --max-grad-norm must be > 0"),
@@ -133,6 +138,9 @@ class PPOConfig:
             (self.beta_param in BETA_PARAMS, f"--beta-param must be one of {', '.join(BETA_PARAMS)}"),
             (self.val_every >= 0 and self.checkpoint_every >= 1, "--val-every >= 0, --checkpoint-every >= 1"),
             (self.token_buckets >= 1, "--token-buckets must be >= 1"),
+            (self.anchor_anneal_steps is None or self.anchor_anneal_steps >= 1, "--anchor-anneal-steps must be >= 1"),
+            (self.bc_coef >= 0 and self.bc_batch_size >= 1, "--bc-coef must be >= 0, --bc-batch-size >= 1"),
+            ((self.bc_coef > 0) == (self.bc_tokens is not None), "--bc-coef > 0 and --bc-tokens go together"),
         )
         for ok, message in checks:
             if not ok:
@@ -155,8 +163,26 @@ class PPOConfig:
             end_on_offroad=self.end_on_offroad,
         )  # fmt: skip
 
+    def anchor_weight(self, env_steps: int) -> float:
+        """The anchor's weight after `env_steps` env-steps: anchor_coef, annealed linearly to 0 over
+        anchor_anneal_steps when set."""
+        if self.anchor_anneal_steps is None:
+            return float(self.anchor_coef)
+        return float(self.anchor_coef) * max(0.0, 1.0 - env_steps / self.anchor_anneal_steps)
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        """Every field, less those of LATER_FIELDS at their default: a configuration that does not use
+        a lever added later has the fingerprint it had before the lever existed."""
+        d = asdict(self)
+        for name, default in LATER_FIELDS.items():
+            if d[name] == default:
+                del d[name]
+        return d
+
+
+# Fields added after PPO runs were first committed (issue 40), with their defaults.
+LATER_FIELDS = {"anchor_kl": AnchorKL.FULL, "anchor_anneal_steps": None, "bc_coef": 0.0, "bc_tokens": None,
+                "bc_batch_size": 256}  # fmt: skip
 
 
 def preset_config(preset: str, **overrides) -> PPOConfig:

@@ -20,7 +20,7 @@ from model.network import UNIT_EPS, EasyChauffeur, LateFusionEncoder, compact
 from model.presets import PRESETS, Preset
 from model.tokens import TokenLayout, observe
 from pipeline.training.ppo_config import PPOConfig
-from pipeline.util.choices import Critic, GradClip
+from pipeline.util.choices import AnchorKL, Critic, GradClip
 from pipeline.util.errors import InputError
 from sim.bank import ScenarioBank
 
@@ -57,12 +57,15 @@ class ActorCritic(nn.Module):
     transformer's cost)."""
 
     def __init__(self, model: EasyChauffeur, layout: TokenLayout, critic: Critic = Critic.SMALL,
-                 token_buckets: int = 1, anchor: EasyChauffeur | None = None) -> None:  # fmt: skip
+                 token_buckets: int = 1, anchor: EasyChauffeur | None = None,
+                 anchor_kl: AnchorKL = AnchorKL.FULL) -> None:  # fmt: skip
         super().__init__()
         self.model, self.layout, self.critic = model, layout, Critic(critic)
         self.token_buckets = max(int(token_buckets), 1)
-        # the starting policy, frozen: forward(..., with_kl=True) gives KL(π ‖ π_start) per sample (`anchor_coef`)
+        # the starting policy, frozen: forward(..., with_kl=True) gives KL(π ‖ π_start) per sample (`anchor_coef`),
+        # or with anchor_kl `mean` KL(π at π_start's spread ‖ π_start) (`at_spread`)
         self.anchor = anchor.requires_grad_(False).eval() if anchor is not None else None
+        self.anchor_kl = AnchorKL(anchor_kl)
         self.critic_encoder: nn.Module | None = None
         if self.critic is Critic.SEPARATE:
             self.critic_encoder = copy.deepcopy(model.encoder)
@@ -130,11 +133,22 @@ class ActorCritic(nn.Module):
             return out
         with torch.no_grad():
             start = self.anchor.policy(latents[2])
-        return (*out, beta_kl(dist, start).sum(-1))
+        moved = dist if self.anchor_kl is AnchorKL.FULL else at_spread(dist, start, self.model.beta_offset)
+        return (*out, beta_kl(moved, start).sum(-1))
 
     def critic_state(self) -> dict:
         """What the checkpoint's model.pt does not hold (the separate critic's encoder)."""
         return {} if self.critic_encoder is None else self.critic_encoder.state_dict()
+
+
+def at_spread(p: torch.distributions.Beta, q: torch.distributions.Beta, offset: float) -> torch.distributions.Beta:
+    """p's mean at q's spread, per dimension (..., d): with α = m·κ + o, β = (1 − m)·κ + o (the
+    mean parameterisations, model/presets.py), the Beta of p's m and q's κ. KL(it ‖ q) is the
+    distance of the means alone: 0 when p and q differ in their spread only."""
+    kappa_p = p.concentration1 + p.concentration0 - 2 * offset
+    m = (p.concentration1 - offset) / kappa_p
+    kappa_q = q.concentration1 + q.concentration0 - 2 * offset
+    return torch.distributions.Beta(m * kappa_q + offset, (1 - m) * kappa_q + offset, validate_args=False)
 
 
 def beta_kl(p: torch.distributions.Beta, q: torch.distributions.Beta) -> torch.Tensor:
@@ -175,7 +189,8 @@ def clip_gradients(groups: list[list[nn.Parameter]], max_norm: float) -> None:
 
 def param_groups(policy: ActorCritic, cfg: PPOConfig) -> list[dict]:
     """Adam groups: the policy's mean (encoder, IL head or policy head) at lr; the critic at
-    value_lr; with il-mean the policy head, which then only sets the spread, at spread_lr."""
+    value_lr; with il-mean the policy head, which then only sets the spread, at spread_lr (0: the
+    spread stays where it starts)."""
     model = policy.model
     critic = critic_parameters(policy)
     spread = list(model.policy_head.parameters()) if cfg.beta_param == "il-mean" else []
@@ -183,7 +198,7 @@ def param_groups(policy: ActorCritic, cfg: PPOConfig) -> list[dict]:
     mean = [p for p in policy.parameters() if p.requires_grad and id(p) not in taken]
     groups = [{"params": mean, "lr": cfg.lr}, {"params": critic, "lr": cfg.value_lr or cfg.lr}]
     if spread:
-        groups.append({"params": spread, "lr": cfg.spread_lr or cfg.lr})
+        groups.append({"params": spread, "lr": cfg.lr if cfg.spread_lr is None else cfg.spread_lr})
     return groups
 
 

@@ -45,6 +45,13 @@ class GradClip(StrEnum):
     SEPARATE = "separate"  # each at max_grad_norm on its own: a large value gradient does not shrink the policy's
 
 
+class AnchorKL(StrEnum):
+    """Which KL PPO's anchor measures (pipeline/training/ppo_policy.py ActorCritic, issue 40)."""
+
+    FULL = "full"  # KL(π ‖ π_start): the mean's shift and the spread's change
+    MEAN = "mean"  # KL(π at the start's spread ‖ π_start): the mean's shift alone, the spread free to move
+
+
 class RewardScaling(StrEnum):
     """How PPO scales rewards before GAE and the value targets (pipeline/training/reward_scale.py)."""
 
