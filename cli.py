@@ -837,6 +837,10 @@ def train_ppo(
     anchor_anneal_steps: Annotated[
         int | None, typer.Option(min=1, help="The anchor's weight falls linearly to 0 over these env-steps.")
     ] = PPOConfig.anchor_anneal_steps,
+    anchor_target: Annotated[
+        float | None,
+        typer.Option(help="A KL target [nats]: the anchor's weight doubles above 1.5x it and halves below it / 1.5."),
+    ] = PPOConfig.anchor_target,
     bc_coef: Annotated[
         float,
         typer.Option(min=0.0, help="Weight of a behaviour-cloning term (IL's L1 of the mean on --bc-tokens' rows)."),
@@ -897,6 +901,7 @@ def train_ppo(
                         val_idm=val_idm, val_subset=val_subset and str(val_subset), val_protocol=val_protocol,
                         checkpoint_every=checkpoint_every, reward_scaling=reward_scaling,
                         anchor_coef=anchor_coef, anchor_kl=anchor_kl, anchor_anneal_steps=anchor_anneal_steps,
+                        anchor_target=anchor_target,
                         bc_coef=bc_coef, bc_tokens=bc_tokens and str(bc_tokens),
                         bc_batch_size=bc_batch_size)  # fmt: skip
     control = PPOControl(store, out, init, subset, split, resume, resolve_device(device), max_minutes,

@@ -123,6 +123,16 @@ STATS = {"pg_loss": "policy", "value_loss": "value", "entropy": "entropy", "appr
          "clipfrac": "clipfrac", "anchor_kl": "anchor_kl"}  # fmt: skip
 
 
+def adapt_anchor(coef: float, kl: float, target: float) -> float:
+    """The anchor's next weight under --anchor-target (PPO's adaptive KL penalty, Schulman et al.
+    2017): doubled when the iteration's mean anchor KL exceeded 1.5·target, halved below target/1.5."""
+    if kl > 1.5 * target:
+        return coef * 2.0
+    if kl < target / 1.5:
+        return coef / 2.0
+    return coef
+
+
 def _last_good(out: Path) -> str:
     path = out / "checkpoint" / "config.json"
     if not path.is_file():
@@ -180,6 +190,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     env = TrainingEnvs(bank, envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
     scale = ReturnScale(envs, cfg.gamma, device) if cfg.reward_scaling is RewardScaling.RETURN_STD else None
     iteration, env_steps = 0, 0
+    adaptive_coef = float(cfg.anchor_coef)  # --anchor-target: the anchor's weight, adapted after every iteration
     if control.resume:
         loaded, _, _ = load_model(out / "checkpoint", device)
         model.load_state_dict(loaded.state_dict())
@@ -188,6 +199,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
             policy.critic_encoder.load_state_dict(trainer["critic"])
         opt.load_state_dict(trainer["optimizer"])
         iteration, env_steps = int(trainer["iteration"]), int(trainer["env_steps"])
+        adaptive_coef = float(trainer.get("anchor_coef", adaptive_coef))
         ranks = trainer["ranks"]
         if len(ranks) != dist.world:
             raise InputError(f"{out}: the run was made with {len(ranks)} processes, not {dist.world}")
@@ -272,7 +284,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
         f_ret, f_val = returns.view(b), buf_value.view(b)
         n_mb = math.ceil(b / cfg.minibatch_size)
         policy_on = 0.0 if iteration < cfg.value_warmup else 1.0
-        anchor_coef = cfg.anchor_weight(env_steps)
+        anchor_coef = adaptive_coef if cfg.anchor_target is not None else cfg.anchor_weight(env_steps)
         stats = dict.fromkeys(STATS, 0.0)
         bc_sum = 0.0
         updates, kl_stop = 0, False
@@ -306,6 +318,8 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
             if kl_stop:
                 break
         t_update = time.perf_counter() - t1
+        if cfg.anchor_target is not None and policy_on and updates:
+            adaptive_coef = adapt_anchor(adaptive_coef, stats["anchor_kl"] / updates, cfg.anchor_target)
         iteration += 1
         env_steps += b * dist.world
         iterations_this_run += 1
@@ -329,6 +343,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                **{m.name: round(100 * float(ep[3 + i]) / n_ep, 3) if n_ep else "" for i, m in enumerate(train_metrics)},
                **{k2: round(v / max(updates, 1), 6) for k2, v in stats.items()},
                **({"bc_loss": round(bc_sum / max(updates, 1), 6)} if bc is not None else {}),
+               **({"anchor_coef": round(anchor_coef, 6)} if cfg.anchor_target is not None else {}),
                "explained_variance": round(explained, 4), "updates": updates, "lr": cfg.lr,
                "reward_scale": round(float(scale.std), 6) if scale is not None else 1.0,
                "sps_rollout": round(b * dist.world / t_rollout, 1), "sps_update": round(b * dist.world / t_update, 1),
@@ -372,6 +387,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                 save_checkpoint(out / "best", model, layout, {**info, "validation": val})
             if save:
                 trainer = {"optimizer": opt.state_dict(), "iteration": iteration, "env_steps": env_steps,
+                           "anchor_coef": adaptive_coef,
                            "ranks": ranks, "critic": policy.critic_state()}  # fmt: skip
                 save_checkpoint(out / "checkpoint", model, layout, info, trainer)
             if save:

@@ -11,7 +11,7 @@
 #             stand at the route's end, 10 epochs) -> runs/anchor/il1-sS; round 2 the same tokens plus 2 replays
 #             driven by round 1's checkpoint, the tracker braking so as to stand at the end (6 epochs) -> il-sS
 #   il-eval   each round-2 IL on the 200 validation scenarios (log, reactive) and on held200 (log)
-#   ppo ARM   PPO-bicycle from il-sS on k400, validated on held200 (log replay) every 25 iterations; ARM names the
+#   ppo ARM   PPO-bicycle from il-sS on k400 (or the arm's K), validated on held200 (log replay) every 25 iterations; ARM names the
 #             options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
 #   eval ARM  each seed's ARM-sS/best on the validation scenarios, both agent settings
 set -euo pipefail
@@ -60,6 +60,7 @@ ppo)
   # the reward whose return is the episode's AR[95:75] score: the levels passed, forfeited at the first failure (-1)
   levels=(--reward-weights 0,-1,-1,-1 --progress-weight 1 --progress-form levels)
   for s in $SEEDS; do
+    k=k400  # the K training scenarios
     bc=(--bc-coef 1 --bc-tokens $S/tokens/train-bicycle-pool1400-dagger-ahead-s$s)  # IL round 2's rows of k400
     case $arm in
     recipe) opts=() ;;  # ecd's defaults (issue 28's recipe: anchor 1, lr 3e-5, bounded reward)
@@ -70,11 +71,18 @@ ppo)
     bc) opts=(--anchor-coef 0 --ent-coef 0 "${bc[@]}") ;;  # BC on the logged states of K in place of the anchor
     meankl) opts=(--anchor-kl mean --ent-coef 0) ;;  # the anchor on the mean alone, the spread free
     anneal) opts=(--anchor-anneal-steps 2000000) ;;  # the anchor annealed to 0 over 2 M env-steps
+    noanchor-levels-k1400) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") k=pool1400 ;;  # K = all 1,400
+    levels-narrow) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --init-std 0.1,0.001 --spread-lr 0) ;;  # the
+      # sampled policy close to its mean: a fifth of the spread, frozen
+    meankl-levels) opts=(--anchor-kl mean --ent-coef 0 "${levels[@]}") ;;  # the mean anchor with the levels reward
+    noanchor-carl) opts=(--anchor-coef 0 --ent-coef 0 --reward carl) ;;  # route progress gained, dense (CaRL)
+    noanchor-authors) opts=(--anchor-coef 0 --ent-coef 0 --reward authors) ;;  # -|v_log - v| per step, full episodes
+    kltarget) opts=(--anchor-target 0.05) ;;  # the recipe's anchor as a KL budget of 0.05 nats (its KL settles at ~0.011)
     *) echo "unknown arm $arm" >&2; exit 2 ;;
     esac
     out=$R/$arm-s$s
     finished $out && continue
-    $ECD train ppo --preset fast --store $S --subset $R/k400.json --init $R/il-s$s/checkpoint --out $out --seed $s \
+    $ECD train ppo --preset fast --store $S --subset $R/$k.json --init $R/il-s$s/checkpoint --out $out --seed $s \
       --total-steps $STEPS --val-split train --val-subset $R/held200.json --val-every 25 --max-minutes $MAX_MINUTES \
       --device cpu $(resume_flag $out) "${opts[@]}"
   done ;;

@@ -18,6 +18,7 @@ from model.checkpoint import load_model
 from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout
 from pipeline.tokens.shards import load_shards
+from pipeline.train_ppo import adapt_anchor
 from pipeline.training.il_config import ILConfig
 from pipeline.training.ppo_bc import BCRows
 from pipeline.training.ppo_config import PPOConfig
@@ -71,6 +72,14 @@ def test_the_mean_anchor_passes_no_gradient_to_the_spread(il_checkpoint):
     assert kls["mean"][0] < 1e-6 and kls["mean"][1] < 1e-9  # the same mean: no KL, no pull on the spread
 
 
+def test_the_kl_target_doubles_or_halves_the_anchor_weight():
+    assert [adapt_anchor(1.0, kl, 0.01) for kl in (0.016, 0.015, 0.01, 0.0067, 0.006)] == [2.0, 1.0, 1.0, 1.0, 0.5]
+    with pytest.raises(InputError, match="--anchor-target"):
+        PPOConfig(anchor_target=0.01, anchor_anneal_steps=10)
+    with pytest.raises(InputError, match="--anchor-target"):
+        PPOConfig(anchor_target=0.01, anchor_coef=0.0)
+
+
 def test_the_anchor_anneals_linearly_to_zero():
     cfg = PPOConfig(anchor_coef=2.0, anchor_anneal_steps=1000)
     assert [cfg.anchor_weight(s) for s in (0, 250, 1000, 5000)] == [2.0, 1.5, 0.0, 0.0]
@@ -122,7 +131,8 @@ def test_the_bc_term_is_ils_weighted_l1_on_the_k_scenarios_rows(bc_tokens):
     ref = 0.0
     for i in idx.tolist():  # a loop over the drawn rows
         v, m = compact(rows.values[i : i + 1], rows.mask[i : i + 1], layout)
-        pred = model(v, m)[0]
+        with torch.no_grad():
+            pred = model(v, m)[0]
         ref += sum(w[d] * abs(float(pred[d]) - float(rows.action[i, d])) for d in range(2))
     assert loss.item() == pytest.approx(ref / 7, rel=1e-5)
     assert rows.loss(model, 3, 1, 7).item() == loss.item()  # the same draw for the same (iteration, step)
@@ -161,3 +171,25 @@ def test_a_run_with_every_lever_logs_the_bc_loss_and_resumes_bit_for_bit(procedu
     start.load_state_dict(il.state_dict())
     start.init_spread(PPOConfig().init_std)
     assert all(torch.equal(trained.state_dict()[k], start.state_dict()[k]) for k in spread)
+
+
+@pytest.mark.slow
+def test_the_adapted_anchor_weight_is_logged_and_resumed(procedural_store, il_checkpoint, tmp_path):
+    def args(out, *extra):
+        return ["train", "--policy", "ppo", "--store", str(procedural_store), "--init", str(il_checkpoint), "--out",
+                str(out), "--num-envs", "6", "--rollout-steps", "8", "--minibatch-size", "16", "--total-steps", "240",
+                "--val-every", "0", "--checkpoint-every", "1", "--value-warmup", "1", "--device", "cpu",
+                "--anchor-target", "1e-9", *extra]  # fmt: skip
+
+    for out, extra in (("straight", ()), ("split", ("--stop-after-iterations", "3"))):
+        res = runner.invoke(app, args(tmp_path / out, *extra))
+        assert res.exit_code == 0, res.output
+    res = runner.invoke(app, args(tmp_path / "split", "--resume"))
+    assert res.exit_code == 0, res.output
+    rows = [list(csv.DictReader((tmp_path / d / "iterations.csv").open())) for d in ("straight", "split")]
+    coefs = [float(r["anchor_coef"]) for r in rows[0]]
+    # a target no KL stays under: the weight doubles after every policy iteration (the first is the value's)
+    assert coefs == [1.0, 1.0, 2.0, 4.0, 8.0]
+    assert coefs == [float(r["anchor_coef"]) for r in rows[1]]
+    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("straight", "split"))
+    assert a["weights_sha256"] == b["weights_sha256"]

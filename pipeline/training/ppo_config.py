@@ -91,6 +91,7 @@ class PPOConfig:
     # Issue 40's levers (in the fingerprint only when set: runs made before them keep theirs, `to_dict`):
     anchor_kl: AnchorKL = AnchorKL.FULL  # the anchor's KL: full, or the mean's shift at the start's spread
     anchor_anneal_steps: int | None = None  # the anchor's weight falls linearly to 0 over these env-steps (None: fixed)
+    anchor_target: float | None = None  # a KL target [nats]: the weight adapts to hold the anchor's KL near it
     bc_coef: float = 0.0  # weight of a behaviour-cloning term: IL's weighted L1 of the mean on logged states
     bc_tokens: str | None = None  # the token shards (`ecd tokenise`) whose rows of the K scenarios the BC term uses
     bc_batch_size: int = 256  # BC rows per optimiser step
@@ -139,6 +140,11 @@ class PPOConfig:
             (self.val_every >= 0 and self.checkpoint_every >= 1, "--val-every >= 0, --checkpoint-every >= 1"),
             (self.token_buckets >= 1, "--token-buckets must be >= 1"),
             (self.anchor_anneal_steps is None or self.anchor_anneal_steps >= 1, "--anchor-anneal-steps must be >= 1"),
+            (self.anchor_target is None or self.anchor_target > 0, "--anchor-target must be > 0"),
+            (
+                self.anchor_target is None or (self.anchor_anneal_steps is None and self.anchor_coef > 0),
+                "--anchor-target adapts a weight > 0 (--anchor-coef) and excludes --anchor-anneal-steps",
+            ),
             (self.bc_coef >= 0 and self.bc_batch_size >= 1, "--bc-coef must be >= 0, --bc-batch-size >= 1"),
             ((self.bc_coef > 0) == (self.bc_tokens is not None), "--bc-coef > 0 and --bc-tokens go together"),
         )
@@ -181,8 +187,8 @@ class PPOConfig:
 
 
 # Fields added after PPO runs were first committed (issue 40), with their defaults.
-LATER_FIELDS = {"anchor_kl": AnchorKL.FULL, "anchor_anneal_steps": None, "bc_coef": 0.0, "bc_tokens": None,
-                "bc_batch_size": 256}  # fmt: skip
+LATER_FIELDS = {"anchor_kl": AnchorKL.FULL, "anchor_anneal_steps": None, "anchor_target": None, "bc_coef": 0.0,
+                "bc_tokens": None, "bc_batch_size": 256}  # fmt: skip
 
 
 def preset_config(preset: str, **overrides) -> PPOConfig:
