@@ -846,9 +846,9 @@ def train_ppo(
         typer.Option(min=0.0, help="Weight of a behaviour-cloning term (IL's L1 of the mean on --bc-tokens' rows)."),
     ] = PPOConfig.bc_coef,
     bc_tokens: Annotated[
-        Path | None,
-        typer.Option(help="Token shards (`ecd tokenise`) whose rows of the K scenarios the BC term fits."),
-    ] = None,
+        str | None,
+        typer.Option(help="Token shards (`ecd tokenise`, a folder) whose rows of the K scenarios the BC term fits."),
+    ] = PPOConfig.bc_tokens,
     bc_batch_size: Annotated[int, typer.Option(min=1, help="BC rows per optimiser step.")] = PPOConfig.bc_batch_size,
     reward_scaling: Annotated[
         RewardScaling,
@@ -899,11 +899,9 @@ def train_ppo(
                         end_on_offroad=end_on_offroad, end_on_arrival=end_on_arrival, reward=reward, seed=seed,
                         val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents,
                         val_idm=val_idm, val_subset=val_subset and str(val_subset), val_protocol=val_protocol,
-                        checkpoint_every=checkpoint_every, reward_scaling=reward_scaling,
-                        anchor_coef=anchor_coef, anchor_kl=anchor_kl, anchor_anneal_steps=anchor_anneal_steps,
-                        anchor_target=anchor_target,
-                        bc_coef=bc_coef, bc_tokens=bc_tokens and str(bc_tokens),
-                        bc_batch_size=bc_batch_size)  # fmt: skip
+                        checkpoint_every=checkpoint_every, reward_scaling=reward_scaling, anchor_coef=anchor_coef,
+                        anchor_kl=anchor_kl, anchor_anneal_steps=anchor_anneal_steps, anchor_target=anchor_target,
+                        bc_coef=bc_coef, bc_tokens=bc_tokens, bc_batch_size=bc_batch_size)  # fmt: skip
     control = PPOControl(store, out, init, subset, split, resume, resolve_device(device), max_minutes,
                          stop_after_iterations)  # fmt: skip
     with _Bars() as bars:

@@ -81,7 +81,7 @@ from model.tokens import TOKEN_WIDTH
 from pipeline.episodes.run import validate
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.subset import subset_ids
-from pipeline.tokens.shards import read_manifest
+from pipeline.tokens.shards import load_shards, read_manifest
 from pipeline.training.memory import check_env_memory
 from pipeline.training.ppo_bc import BCRows
 from pipeline.training.ppo_config import PPOConfig, PPOControl
@@ -121,6 +121,21 @@ from sim.protocol import metrics, primary
 # iterations.csv's loss columns and the PPOLoss terms they average
 STATS = {"pg_loss": "policy", "value_loss": "value", "entropy": "entropy", "approx_kl": "approx_kl",
          "clipfrac": "clipfrac", "anchor_kl": "anchor_kl"}  # fmt: skip
+
+
+def bc_rows(tokens_dir: Path, ids: list[str], layout, dynamics, seed: int, device) -> BCRows:
+    """The BC term's rows: those of the K scenarios `ids` in the token shards at tokens_dir, which
+    must hold the init checkpoint's layout and PPO's action space."""
+    shards = load_shards(Path(tokens_dir), set(ids))
+    man = shards.manifest
+    if man["dynamics"] is not dynamics:
+        raise InputError(f"{tokens_dir}: --bc-tokens hold {man['dynamics']} actions; PPO acts in {dynamics}")
+    if man["layout"].to_dict() != layout.to_dict():
+        raise InputError(f"{tokens_dir}: --bc-tokens have another token layout than the init checkpoint's")
+    if shards.tokens.shape[0] == 0:
+        raise InputError(f"{tokens_dir}: --bc-tokens hold no row of the {len(ids)} training scenarios")
+    scenarios = len(set(shards.scenario_id))
+    return BCRows(shards.tokens, shards.mask, shards.action, scenarios, layout, dynamics, seed, device)
 
 
 def adapt_anchor(coef: float, kl: float, target: float) -> float:
@@ -183,7 +198,7 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
     policy = ActorCritic(model, layout, cfg.critic, cfg.token_buckets, anchor, cfg.anchor_kl).to(device)
     bc = None  # the BC term's rows of the K scenarios
     if cfg.bc_coef:
-        bc = BCRows(Path(cfg.bc_tokens), ids, layout, cfg.dynamics, cfg.seed * 7_919 + dist.rank, device)
+        bc = bc_rows(Path(cfg.bc_tokens), ids, layout, cfg.dynamics, cfg.seed * 7_919 + dist.rank, device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
     opt = torch.optim.Adam(param_groups(policy, cfg), eps=1e-5)
     clipped = clip_groups(policy, cfg.grad_clip)  # each group's gradient norm clipped on its own

@@ -14,6 +14,8 @@
 #   ppo ARM   PPO-bicycle from il-sS on k400 (or the arm's K), validated on held200 (log replay) every 25 iterations; ARM names the
 #             options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
 #   eval ARM  each seed's ARM-sS/best on the validation scenarios, both agent settings
+#   shift ARM HEAVY Ego-Shifting (5 m, 20 deg, reactive) of each seed's IL start and ARM-sS/best
+#   report ARM paired reports against the IL start (runs/anchor/report-ARM-sS-AGENTS.md) and robustness-ARM-sS.md
 set -euo pipefail
 source "$(dirname "$0")/runs.sh"
 ECD=${ECD:-.venv/bin/ecd}
@@ -89,6 +91,21 @@ ppo)
 eval)
   for s in $SEEDS; do
     for a in log reactive; do ev $R/$arm-s$s-eval-$a --split val --planner $R/$arm-s$s/best --agents $a; done
+  done ;;
+shift)  # HEAVY Ego-Shifting (5 m, 20 deg; reactive agents) of the IL start and of each seed's ARM-sS/best
+  for s in $SEEDS; do
+    ev $R/il-s$s-shift-heavy --split val --planner $R/il-s$s/checkpoint --agents reactive --shift both --max-xy 5 \
+      --max-yaw 20
+    ev $R/$arm-s$s-shift-heavy --split val --planner $R/$arm-s$s/best --agents reactive --shift both --max-xy 5 \
+      --max-yaw 20
+  done ;;
+report)  # per seed: ARM-sS/best paired against its IL start in each agent setting, and the HEAVY robustness comparison
+  for s in $SEEDS; do
+    for a in log reactive; do
+      $ECD report $R/il-s$s-eval-$a $R/$arm-s$s-eval-$a --baseline il-bicycle:il-s$s --out $R/report-$arm-s$s-$a
+    done
+    $ECD report --mode robustness $R/il-s$s-eval-reactive $R/il-s$s-shift-heavy $R/$arm-s$s-eval-reactive \
+      $R/$arm-s$s-shift-heavy --out $R/robustness-$arm-s$s
   done ;;
 *) echo "unknown step $step" >&2; exit 2 ;;
 esac

@@ -18,9 +18,8 @@ from model.checkpoint import load_model
 from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout
 from pipeline.tokens.shards import load_shards
-from pipeline.train_ppo import adapt_anchor
+from pipeline.train_ppo import adapt_anchor, bc_rows
 from pipeline.training.il_config import ILConfig
-from pipeline.training.ppo_bc import BCRows
 from pipeline.training.ppo_config import PPOConfig
 from pipeline.training.ppo_policy import ActorCritic, at_spread, param_groups
 from pipeline.util.errors import InputError
@@ -119,7 +118,7 @@ def test_the_bc_term_is_ils_weighted_l1_on_the_k_scenarios_rows(bc_tokens):
     shards = load_shards(bc_tokens)
     ids = sorted(set(shards.scenario_id))[:3]
     layout = shards.manifest["layout"]
-    rows = BCRows(bc_tokens, ids, layout, Dynamics.BICYCLE, seed=5, device="cpu")
+    rows = bc_rows(bc_tokens, ids, layout, Dynamics.BICYCLE, seed=5, device="cpu")
     mine = [i for i, s in enumerate(shards.scenario_id) if s in ids]
     assert rows.rows == len(mine) and rows.scenarios == 3 and 0 < rows.rows < len(shards.scenario_id)
     torch.manual_seed(0)
@@ -137,9 +136,9 @@ def test_the_bc_term_is_ils_weighted_l1_on_the_k_scenarios_rows(bc_tokens):
     assert loss.item() == pytest.approx(ref / 7, rel=1e-5)
     assert rows.loss(model, 3, 1, 7).item() == loss.item()  # the same draw for the same (iteration, step)
     with pytest.raises(InputError, match="no row"):
-        BCRows(bc_tokens, ["not-a-scenario"], layout, Dynamics.BICYCLE, 0, "cpu")
+        bc_rows(bc_tokens, ["not-a-scenario"], layout, Dynamics.BICYCLE, 0, "cpu")
     with pytest.raises(InputError, match="token layout"):
-        BCRows(bc_tokens, ids, TokenLayout(max_route=3, max_road=4, max_agents=5), Dynamics.BICYCLE, 0, "cpu")
+        bc_rows(bc_tokens, ids, TokenLayout(max_route=3, max_road=4, max_agents=5), Dynamics.BICYCLE, 0, "cpu")
 
 
 @pytest.mark.slow

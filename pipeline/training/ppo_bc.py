@@ -10,35 +10,24 @@ a resumed run draws the rows the uninterrupted one would have."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import torch
 
 from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout
-from pipeline.tokens.shards import load_shards
 from pipeline.training.il_config import ILConfig
-from pipeline.util.errors import InputError
 from sim.choices import Dynamics
 
 
 class BCRows:
-    """The labelled rows (M of them) of the K scenarios, in memory on `device`."""
+    """The labelled rows (M of them) of the K scenarios, in memory on `device` (pipeline/train_ppo.py
+    `bc_rows` reads them from the shards)."""
 
-    def __init__(self, tokens_dir: Path, ids: list[str], layout: TokenLayout, dynamics: Dynamics, seed: int,
-                 device) -> None:  # fmt: skip
-        shards = load_shards(Path(tokens_dir), set(ids))
-        man = shards.manifest
-        if man["dynamics"] is not dynamics:
-            raise InputError(f"{tokens_dir}: --bc-tokens hold {man['dynamics']} actions; PPO acts in {dynamics}")
-        if man["layout"].to_dict() != layout.to_dict():
-            raise InputError(f"{tokens_dir}: --bc-tokens have another token layout than the init checkpoint's")
-        if shards.tokens.shape[0] == 0:
-            raise InputError(f"{tokens_dir}: --bc-tokens hold no row of the {len(ids)} training scenarios")
-        self.values = shards.tokens.to(device)  # (M, N, 7)
-        self.mask = shards.mask.to(device)  # (M, N)
-        self.action = shards.action.to(device)  # (M, d) in action units
-        self.scenarios = len(set(shards.scenario_id))
+    def __init__(self, values: torch.Tensor, mask: torch.Tensor, action: torch.Tensor, scenarios: int,
+                 layout: TokenLayout, dynamics: Dynamics, seed: int, device) -> None:  # fmt: skip
+        self.values = values.to(device)  # (M, N, 7) in the layout's slots
+        self.mask = mask.to(device)  # (M, N)
+        self.action = action.to(device)  # (M, d) in action units
+        self.scenarios = int(scenarios)
         self.layout, self.seed = layout, int(seed)
         self.weights = torch.tensor(ILConfig(dynamics=dynamics).raw_loss_weights, device=device)  # (d,)
 
