@@ -2,9 +2,11 @@
 plot), and a markdown table of where each run stands (held200 at 0, 0.5, 1, 2 M env-steps and at
 its end, the entropy, the anchor's KL and the sampled training AR over its last 20 iterations).
 
-    python scripts/anchor_curves.py RUNS_DIR ARM... [--plot PNG]
+    python scripts/anchor_curves.py RUNS_DIR ARM... [--plot PNG] [--val]
 
-RUNS_DIR holds ARM-s0, ARM-s1, ... (scripts/ppo_anchor.sh's runs/anchor, or results/anchor)."""
+RUNS_DIR holds ARM-s0, ARM-s1, ... (scripts/ppo_anchor.sh's runs/anchor, or results/anchor). --val:
+instead, each seed's RUN/best on the validation scenarios against its IL start, per agent setting,
+from report-ARM-sS-AGENTS.csv (`bash scripts/ppo_anchor.sh report ARM`)."""
 
 from __future__ import annotations
 
@@ -51,6 +53,32 @@ def table(root: Path, arms: list[str]) -> str:
     return "\n".join(lines)
 
 
+def val_table(root: Path, arms: list[str]) -> str:
+    """Per arm and seed: RUN/best's AR[95:75] on the validation scenarios and its paired difference
+    to the IL start (95 % interval), log replay and reactive agents, and ΔPR."""
+    head = "| arm | seed | log AR | Δ vs IL, log | reactive AR | Δ vs IL, reactive | ΔPR log / reactive |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for arm in arms:
+        for seed in (0, 1):
+            cells, dpr = [], []
+            for agents in ("log", "reactive"):
+                rows = _rows(root / f"report-{arm}-s{seed}-{agents}.csv")
+                row = next((r for r in rows if r["planner"].startswith("ppo-")), None)
+                if row is None:
+                    cells += ["–", "–"]
+                    continue
+                f = lambda k, r=row: float(r[k])  # noqa: E731
+                sig = "" if row["dAR[95:75]_significant"] == "true" else " n.s."
+                cells += [
+                    f"{f('AR[95:75]'):.1f}",
+                    f"{f('dAR[95:75]'):+.1f} [{f('dAR[95:75]_low'):+.1f}, {f('dAR[95:75]_high'):+.1f}]{sig}",
+                ]
+                dpr.append(f"{f('dPR'):+.2f}")
+            if any(c != "–" for c in cells):
+                lines.append(f"| {arm} | {seed} | " + " | ".join(cells) + f" | {' / '.join(dpr) or '–'} |")
+    return "\n".join(lines)
+
+
 def plot(root: Path, arms: list[str], out: Path) -> None:
     import matplotlib
 
@@ -59,6 +87,8 @@ def plot(root: Path, arms: list[str], out: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    if len(arms) > len(colours):  # one colour per arm
+        colours = [plt.get_cmap("tab20")(i) for i in range(20)]
     for k, arm in enumerate(arms):
         for run in sorted(root.glob(f"{arm}-s[0-9]")):
             val = _rows(run / "validation.csv")
@@ -84,8 +114,9 @@ def main() -> None:
     ap.add_argument("root", type=Path)
     ap.add_argument("arms", nargs="+")
     ap.add_argument("--plot", type=Path)
+    ap.add_argument("--val", action="store_true")
     args = ap.parse_args()
-    print(table(args.root, args.arms))
+    print(val_table(args.root, args.arms) if args.val else table(args.root, args.arms))
     if args.plot:
         plot(args.root, args.arms, args.plot)
 

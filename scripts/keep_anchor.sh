@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Copy what issue 40's rows rest on from runs/anchor (scripts/ppo_anchor.sh) into results/anchor: each
 # training run's config, logs (iterations.csv, validation.csv), summary (when it has one), curves and
-# weights (best/ and checkpoint/: model.pt + config.json, no trainer state); each evaluation's config,
-# summaries and episodes (runs/anchor/diag's too); the predictions file.
+# the weights the rows rest on (best/: model.pt + config.json); each evaluation's config,
+# summaries and episodes (runs/anchor/diag's too); the paired reports; the predictions file.
 #   bash scripts/keep_anchor.sh [RUNS_DIR] [DEST]
 set -euo pipefail
 src=${1:-runs/anchor} dest=${2:-results/anchor}
@@ -16,11 +16,11 @@ for run in "$src"/*/ "$src"/diag/*/; do
     for f in config.json summary.json curves.png iterations.csv validation.csv losses.csv; do
       [ -f "$run/$f" ] && cp "$run/$f" "$out"/
     done
-    for w in best checkpoint; do
-      [ -d "$run/$w" ] && mkdir -p "$out/$w" && cp "$run/$w"/{config.json,model.pt} "$out/$w"/
-    done
+    [ -d "$run/best" ] && mkdir -p "$out/best" && cp "$run"/best/{config.json,model.pt} "$out/best"/
   elif [ -f "$run/summary.json" ]; then  # an evaluation
     cp "$run"/{config.json,summary.json,summary.md,summary_intention.csv,episodes.parquet} "$out"/
   fi
 done
+cp "$src"/report-*.md "$src"/report-*.csv "$src"/robustness-*.md "$src"/robustness-*.csv "$dest"/ 2>/dev/null || true
+[ -d "$src/diag" ] && cp "$src"/diag/failures-* -r "$dest/diag"/ 2>/dev/null || true
 mkdir -p "$dest/diagnosis" && cp runs/diag/predictions.md "$dest/diagnosis"/

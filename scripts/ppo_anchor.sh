@@ -104,6 +104,7 @@ report)  # per seed: ARM-sS/best paired against its IL start in each agent setti
     for a in log reactive; do
       $ECD report $R/il-s$s-eval-$a $R/$arm-s$s-eval-$a --baseline il-bicycle:il-s$s --out $R/report-$arm-s$s-$a
     done
+    [ -f $R/$arm-s$s-shift-heavy/summary.json ] || continue  # no HEAVY run of this arm (`shift ARM`)
     $ECD report --mode robustness $R/il-s$s-eval-reactive $R/il-s$s-shift-heavy $R/$arm-s$s-eval-reactive \
       $R/$arm-s$s-shift-heavy --out $R/robustness-$arm-s$s
   done ;;
