@@ -30,7 +30,9 @@ The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5); `run` reads in t
    `minibatch_size`: clipped surrogate, value loss (optionally clipped), entropy bonus,
    loss = L_pg + ent_coef·(−entropy) + value_coef·L_value (`ppo_loss`, pipeline/training/ppo_loss.py;
    the paper's table gives w_ent, w_value = 1, 0.01; SPEC §5; optionally + anchor_coef·KL(π ‖ π_start),
-   a pull towards the starting policy), global gradient-norm clipping, Adam
+   a pull towards the starting policy, its weight fixed, annealed or adapted to a KL target and its KL
+   full or of the mean alone; optionally + bc_coef·IL's L1 on the K scenarios' token rows,
+   pipeline/training/ppo_bc.py), global gradient-norm clipping, Adam
    (the policy's mean at lr, the critic at value_lr, il-mean's spread at spread_lr); an optional
    target-KL stop. The first `value_warmup` iterations train the value only.
 6. Logging: a row of iterations.csv (and TensorBoard), validation every val_every iterations,
@@ -316,6 +318,8 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
                     bc_loss = bc.loss(model, iteration, updates, cfg.bc_batch_size)
                     total = total + policy_on * cfg.bc_coef * bc_loss
                     bc_sum += float(bc_loss.detach())
+                    if not math.isfinite(bc_sum):
+                        raise InputError(f"{out}: iteration {iteration}: non-finite BC loss; {_last_good(out)}")
                 terms = loss.floats()
                 for name in ("value", "entropy", "policy", "total"):
                     if not math.isfinite(terms[name]):  # the value first: non-finite values make the advantages so
