@@ -11,8 +11,8 @@
 #             stand at the route's end, 10 epochs) -> runs/anchor/il1-sS; round 2 the same tokens plus 2 replays
 #             driven by round 1's checkpoint, the tracker braking so as to stand at the end (6 epochs) -> il-sS
 #   il-eval   each round-2 IL on the 200 validation scenarios (log, reactive) and on held200 (log)
-#   ppo ARM   PPO-bicycle from il-sS on k400 (or the arm's K), validated on held200 (log replay) every 25 iterations; ARM names the
-#             options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
+#   ppo ARM   PPO-bicycle from il-sS on k400 (or the arm's K), validated on held200 (log replay) every 25
+#             iterations; ARM names the options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
 #   eval ARM  each seed's ARM-sS/best on the validation scenarios, both agent settings
 #   shift ARM HEAVY Ego-Shifting (5 m, 20 deg, reactive) of each seed's IL start and ARM-sS/best
 #   report ARM paired reports against the IL start (runs/anchor/report-ARM-sS-AGENTS.md) and robustness-ARM-sS.md
@@ -74,12 +74,12 @@ ppo)
     meankl) opts=(--anchor-kl mean --ent-coef 0) ;;  # the anchor on the mean alone, the spread free
     anneal) opts=(--anchor-anneal-steps 2000000) ;;  # the anchor annealed to 0 over 2 M env-steps
     noanchor-levels-k1400) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") k=pool1400 ;;  # K = all 1,400
-    levels-narrow) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --init-std 0.1,0.001 --spread-lr 0) ;;  # the
-      # sampled policy close to its mean: a fifth of the spread, frozen
+    # the sampled policy close to its mean: a fifth of the spread, frozen
+    levels-narrow) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --init-std 0.1,0.001 --spread-lr 0) ;;
     meankl-levels) opts=(--anchor-kl mean --ent-coef 0 "${levels[@]}") ;;  # the mean anchor with the levels reward
     noanchor-carl) opts=(--anchor-coef 0 --ent-coef 0 --reward carl) ;;  # route progress gained, dense (CaRL)
     noanchor-authors) opts=(--anchor-coef 0 --ent-coef 0 --reward authors) ;;  # -|v_log - v| per step, full episodes
-    kltarget) opts=(--anchor-target 0.05) ;;  # the recipe's anchor as a KL budget of 0.05 nats (its KL settles at ~0.011)
+    kltarget) opts=(--anchor-target 0.05) ;;  # the recipe's anchor as a KL budget (its KL settles at ~0.011 nats)
     *) echo "unknown arm $arm" >&2; exit 2 ;;
     esac
     out=$R/$arm-s$s
