@@ -41,6 +41,7 @@ from pipeline.store.loader import store_hash
 from pipeline.tokens.shards import default_token_dir, load_shards, read_manifest, write_tokens
 from pipeline.tokens.stream import StreamPlan, TokenStream
 from pipeline.training.il_config import ILConfig, RunControl
+from pipeline.training.il_loss import weighted_l1
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.choices import DataMode
 from pipeline.util.errors import InputError
@@ -70,12 +71,6 @@ def lr_at(cfg: ILConfig, step: int, total_steps: int) -> float:
         return cfg.lr * warm
     frac = min(1.0, step / max(1, total_steps - 1))
     return cfg.lr * warm * 0.5 * (1.0 + math.cos(math.pi * frac))
-
-
-def weighted_l1(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(loss, per-dimension mean |error| (d,)): mean over the batch of Σ_d w_d·|pred_d − target_d|."""
-    err = (pred - target).abs()
-    return (err * weights).sum(-1).mean(), err.mean(0).detach()
 
 
 def _epoch_batches(data, plan: StreamPlan | None, cfg: ILConfig, dist, epoch: int, first: int, tokens_dir: Path,

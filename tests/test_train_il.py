@@ -18,8 +18,9 @@ from model.network import EasyChauffeur, compact
 from model.planner import LearnedPlanner
 from model.tokens import TokenLayout
 from pipeline.tokens.shards import load_shards
-from pipeline.train_il import lr_at, weighted_l1
+from pipeline.train_il import lr_at
 from pipeline.training.il_config import ILConfig
+from pipeline.training.il_loss import weighted_l1
 from sim.errors import UserError
 
 runner = CliRunner()

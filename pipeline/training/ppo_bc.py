@@ -15,6 +15,7 @@ import torch
 from model.network import EasyChauffeur, compact
 from model.tokens import TokenLayout
 from pipeline.training.il_config import ILConfig
+from pipeline.training.il_loss import weighted_l1
 from sim.choices import Dynamics
 
 
@@ -41,4 +42,4 @@ class BCRows:
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + iteration * 1_009 + step)
         idx = torch.randint(self.rows, (batch_size,), generator=g).to(self.action.device)
         values, mask = compact(self.values[idx], self.mask[idx], self.layout)
-        return ((model(values, mask) - self.action[idx]).abs() * self.weights).sum(-1).mean()
+        return weighted_l1(model(values, mask), self.action[idx], self.weights)[0]

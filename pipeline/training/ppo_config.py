@@ -6,7 +6,7 @@ trainer. docs/ppo.md gives the reasons for the defaults."""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from model.presets import BETA_PARAMS, BetaParam, Preset
@@ -180,15 +180,14 @@ class PPOConfig:
         """Every field, less those of LATER_FIELDS at their default: a configuration that does not use
         a lever added later has the fingerprint it had before the lever existed."""
         d = asdict(self)
-        for name, default in LATER_FIELDS.items():
-            if d[name] == default:
-                del d[name]
+        for f in fields(self):
+            if f.name in LATER_FIELDS and d[f.name] == f.default:
+                del d[f.name]
         return d
 
 
-# Fields added after PPO runs were first committed (issue 40), with their defaults.
-LATER_FIELDS = {"anchor_kl": AnchorKL.FULL, "anchor_anneal_steps": None, "anchor_target": None, "bc_coef": 0.0,
-                "bc_tokens": None, "bc_batch_size": 256}  # fmt: skip
+# Fields added after PPO runs were first committed (issue 40): in `to_dict` only when not at their defaults.
+LATER_FIELDS = ("anchor_kl", "anchor_anneal_steps", "anchor_target", "bc_coef", "bc_tokens", "bc_batch_size")
 
 
 def preset_config(preset: str, **overrides) -> PPOConfig:

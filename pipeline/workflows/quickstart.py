@@ -77,18 +77,20 @@ ROLLOUT_STEPS = 20  # PPO steps per env per iteration (tiny's)
 SHIFTS = {"light": (1.0, 4.0), "heavy": (5.0, 20.0)}  # the paper's Ego-Shift settings: max xy [m], max yaw [deg]
 
 
-# IL's recipe by name (QuickScale.il_recipe): the token layout and corrective replays of both IL runs.
-# "path-stop" (docs/results.md, "Learned planners that take their turns"): the path layout and 2 replays per
-# scenario whose clock runs 0-2 s ahead of the log and whose tracker stands at the route's end; 3 epochs of it
-# are about the optimiser steps of 10 epochs of the log alone and drive as well as 10 (the arm path-stop-e3).
-# "paper": the paper's layout on the log alone, the recipe of every quickstart.json without an il_recipe.
 @dataclass(frozen=True)
 class ILRecipe:
+    """The token layout and corrective replays of both IL runs, and how the report names them."""
+
     layout: LayoutName
     replays: Replays
     text: str  # as the report names it
 
 
+# IL's recipe by name (QuickScale.il_recipe).
+# "path-stop" (docs/results.md, "Learned planners that take their turns"): the path layout and 2 replays per
+# scenario whose clock runs 0-2 s ahead of the log and whose tracker stands at the route's end; 3 epochs of it
+# are about the optimiser steps of 10 epochs of the log alone and drive as well as 10 (the arm path-stop-e3).
+# "paper": the paper's layout on the log alone, the recipe of every quickstart.json without an il_recipe.
 IL_RECIPES = {
     "path-stop": ILRecipe(
         LayoutName.PATH,
