@@ -532,8 +532,9 @@ def report(
 
 
 LayoutOpt = Annotated[
-    LayoutName, typer.Option(help="Token layout: paper (the route as RDP rectangles) or path (the logged path "
-                             "sampled at fixed arc lengths; docs/model.md).")
+    LayoutName, typer.Option(help="Token layout: paper (the route as RDP rectangles), path (the logged path "
+                             "sampled at fixed arc lengths) or path-clock (path, and the time left with the pace "
+                             "it needs in the ego token; docs/model.md).")
 ]  # fmt: skip
 
 

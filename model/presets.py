@@ -30,6 +30,7 @@ class LayoutName(StrEnum):
 
     PAPER = "paper"  # the SPEC's: the route as the store's RDP rectangles
     PATH = "path"  # the route slots hold the logged path sampled at fixed arc lengths (issue 39)
+    PATH_CLOCK = "path-clock"  # `path` and the time left with the pace it needs in the ego token (issue 40)
 
 
 class Preset(StrEnum):

@@ -29,6 +29,12 @@ route's end the samples continue straight along its last heading, so the planner
 where the end is once it has driven past. The slots' count and the token's width stay those of
 `paper`, so every encoder takes either.
 
+`clock` (layout `path-clock`, issue 40) puts the episode's clock in the ego token's x and y,
+which are zero otherwise: x = the time left to the episode's last step [s], y = the pace that
+reaches the route's end in that time, (route length - the SDC's arc on it) / time left [m/s],
+clipped to [0, CLOCK_PACE_CLIP]. Without it the log's pace is unobservable: a planner sees how
+far the end is but not how long it has to get there (docs/results.md, issue 40).
+
 Empty slots are zeros with mask False; the mask, never the values, says what is padding.
 `tokenise` is the one batched function behind both `ecd tokenise` (offline shards) and online
 observations in the simulator (`observe`); ties in distance keep slot order (stable sorts).
@@ -45,7 +51,7 @@ import torch
 from model.presets import LayoutName
 from sim.dynamics import wrap_angle
 from sim.idm import path_poses
-from sim.scenario import RectSegments, _TensorTree
+from sim.scenario import DT, RectSegments, _TensorTree
 from sim.tree import tree_map
 
 TOKEN_TYPES = {"route": 0, "road": 1, "agent": 2, "ego": 3}
@@ -54,6 +60,7 @@ LAYOUT_VERSION = 1
 PATH_OFFSETS = (-2.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 14.0, 17.0, 20.0, 24.0, 28.0, 33.0, 40.0,
                 50.0, 60.0)  # fmt: skip  # m of arc from the SDC's projection on its logged path
 PATH_REMAINING_CLIP = 100.0  # m: the path-left attribute is clipped to ±this
+CLOCK_PACE_CLIP = 30.0  # m/s: the clock's pace attribute is clipped to [0, this]
 
 
 class RouteMode(StrEnum):
@@ -63,7 +70,11 @@ class RouteMode(StrEnum):
     PATH = "path"  # the logged path sampled at fixed arc lengths from the SDC
 
 
-LAYOUTS = {LayoutName.PAPER: {}, LayoutName.PATH: {"route": RouteMode.PATH}}  # --layout NAME: TokenLayout fields
+LAYOUTS = {  # --layout NAME: TokenLayout fields
+    LayoutName.PAPER: {},
+    LayoutName.PATH: {"route": RouteMode.PATH},
+    LayoutName.PATH_CLOCK: {"route": RouteMode.PATH, "clock": True},
+}
 
 
 @dataclass(frozen=True)
@@ -78,6 +89,7 @@ class TokenLayout:
     version: int = LAYOUT_VERSION
     route: RouteMode = RouteMode.RDP
     path_offsets: tuple[float, ...] = field(default=PATH_OFFSETS)  # route = path: the samples' arc offsets [m]
+    clock: bool = False  # the time left and the pace it needs in the ego token (module docstring)
 
     def __post_init__(self) -> None:
         try:
@@ -88,6 +100,8 @@ class TokenLayout:
         if self.route is RouteMode.PATH and (len(offsets) < 2 or list(offsets) != sorted(set(offsets))):
             raise ValueError(f"path_offsets must be at least two increasing numbers, got {offsets}")
         object.__setattr__(self, "path_offsets", offsets)
+        if self.clock and not self.ego:
+            raise ValueError("the clock rides on the ego token: a clock layout needs ego=True")
 
     @classmethod
     def for_dynamics(cls, dynamics: str, ego_token: bool = True, layout: str = LayoutName.PAPER, **kw) -> TokenLayout:
@@ -99,8 +113,10 @@ class TokenLayout:
 
     @property
     def name(self) -> LayoutName:
-        """The LAYOUTS name of this layout's route mode."""
-        return LayoutName.PATH if self.route is RouteMode.PATH else LayoutName.PAPER
+        """The LAYOUTS name of this layout's route mode and clock."""
+        if self.route is RouteMode.RDP:
+            return LayoutName.PAPER
+        return LayoutName.PATH_CLOCK if self.clock else LayoutName.PATH
 
     @property
     def counts(self) -> dict[str, int]:
@@ -119,9 +135,11 @@ class TokenLayout:
         return out
 
     def to_dict(self) -> dict:
-        """The fields, without the path ones under the paper's RDP route: the records made before
-        they existed stay the same (and so do their fingerprints)."""
+        """The fields, without the path ones under the paper's RDP route and without `clock` when
+        off: the records made before they existed stay the same (and so do their fingerprints)."""
         out = asdict(self)
+        if not self.clock:
+            del out["clock"]
         if self.route is RouteMode.RDP:
             del out["route"], out["path_offsets"]
         else:
@@ -205,6 +223,7 @@ def tokenise(
     obj_speed: torch.Tensor,
     obj_valid: torch.Tensor,
     path: PathSamples | None = None,
+    clock: torch.Tensor | None = None,
 ) -> Tokens:
     """Tokens of B scenes.
 
@@ -212,14 +231,21 @@ def tokenise(
     route, road_edges: world-frame rectangles (B, S|E, 5) (x, y, width, length, yaw);
     obj_pose (B, A, 3), obj_size (B, A, 2) length, width, obj_speed (B, A), obj_valid (B, A)
     (the SDC itself must be marked invalid here); path: the logged path's samples, which the
-    route slots hold under RouteMode.PATH (`path_samples`; route is then unused).
+    route slots hold under RouteMode.PATH (`path_samples`; route is then unused); clock (B, 2)
+    the time left [s] and the pace it needs [m/s] (`clock_features`), which a clock layout needs.
     """
     ex, ey, eyaw = ego_pose.unbind(-1)
     parts: list[tuple[torch.Tensor, torch.Tensor]] = []  # (tokens (B, K, 7), valid (B, K)) per type
     if layout.ego:
         b = ego_pose.shape[0]
         zero = torch.zeros(b, 1, dtype=ego_pose.dtype, device=ego_pose.device)
-        ego = [zero, zero, ego_size[:, 1:2], ego_size[:, 0:1], zero, ego_speed[:, None]]
+        x, y = zero, zero
+        if layout.clock:
+            if clock is None:
+                raise ValueError("a clock layout needs the clock's features (clock_features)")
+            x, y = clock.to(ego_pose.dtype).unbind(-1)
+            x, y = x[:, None], y[:, None]
+        ego = [x, y, ego_size[:, 1:2], ego_size[:, 0:1], zero, ego_speed[:, None]]
         on = torch.ones(b, 1, dtype=torch.bool, device=ego_pose.device)
         parts.append((_pack("ego", ego, on), on))
 
@@ -293,6 +319,14 @@ def _fit(order: torch.Tensor, keep: torch.Tensor, k: int) -> tuple[torch.Tensor,
     return order, ok
 
 
+def clock_features(t: torch.Tensor, last_step: int, route_left: torch.Tensor) -> torch.Tensor:
+    """(B, 2) the clock attributes of the ego token: the time left from step t (B,) to `last_step`
+    [s] and the pace that covers route_left (B,) [m] in it, clipped to [0, CLOCK_PACE_CLIP] [m/s]."""
+    time_left = (last_step - t).to(route_left.dtype) * DT
+    pace = route_left.clamp(min=0.0) / time_left.clamp(min=DT)
+    return torch.stack([time_left, pace.clamp(max=CLOCK_PACE_CLIP)], dim=-1)
+
+
 def observe(sim, state, layout: TokenLayout, rows: torch.Tensor | None = None) -> Tokens:
     """Online observation of the simulator state (sim.env.Simulator, sim.env.SimState); with
     `rows` (M,) only those scenarios' (M, ...) tokens: the same rows `observe(...)` gives, at the
@@ -315,7 +349,12 @@ def observe(sim, state, layout: TokenLayout, rows: torch.Tensor | None = None) -
     if layout.route is RouteMode.PATH:
         path = path_samples(sim.sdc_paths, state.route_s, layout.path_offsets)
         path = tree_map(pick, path) if rows is not None else path
-    return tokenise(layout, ego_pose, ego_size, speed[b, s], route, edges, obj_pose, obj_size, speed, valid, path)
+    clock = None
+    if layout.clock:
+        clock = clock_features(state.t, sim.config.last_step, sim.route.length - state.route_s)
+        clock = clock.index_select(0, rows) if rows is not None else clock
+    return tokenise(layout, ego_pose, ego_size, speed[b, s], route, edges, obj_pose, obj_size, speed, valid, path,
+                    clock)  # fmt: skip
 
 
 def layout_matches(a: dict, b: dict) -> bool:

@@ -46,9 +46,10 @@ from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.scenario_ids import family_of
+from sim.config import SimConfig
 from sim.idm import Paths, build_paths
 from sim.intention import INTENTIONS, sdc_intention
-from sim.progress import build_route, project
+from sim.progress import Route, build_route, project
 from sim.scenario import CURRENT_STEP
 
 
@@ -113,11 +114,26 @@ class _LogState:
         return build_paths(log.xyz[b, s, :, :2][:, None], log.yaw[b, s][:, None], log.valid[b, s][:, None])
 
     @property
+    def route(self) -> Route:
+        """The SDC's logged route, as Simulator.route."""
+        log, b, s = self.scenario.log, self.bidx, self.sdc
+        return build_route(log.xyz[b, s, :, :2], log.valid[b, s])
+
+    @property
     def route_s(self) -> torch.Tensor:
         """(B,) the SDC's arc length on its route at t = 10, as Simulator.reset() projects it."""
-        log, b, s = self.scenario.log, self.bidx, self.sdc
-        route = build_route(log.xyz[b, s, :, :2], log.valid[b, s])
-        return project(route, self.xyz[b, s, :2], route.time_arc[:, CURRENT_STEP])
+        route = self.route
+        return project(route, self.xyz[self.bidx, self.sdc, :2], route.time_arc[:, CURRENT_STEP])
+
+    @property
+    def t(self) -> torch.Tensor:
+        """(B,) the step, t = 10 (the clock layout reads it)."""
+        return torch.full_like(self.bidx, CURRENT_STEP)
+
+    @property
+    def config(self) -> SimConfig:
+        """The simulator's default config: the clock layout reads its last step."""
+        return SimConfig()
 
 
 @torch.no_grad()

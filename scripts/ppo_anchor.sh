@@ -10,6 +10,8 @@
 #             from IL as well as from PPO: round 1 `path-stop` (path layout, 2 tracker replays 0-2 s ahead that
 #             stand at the route's end, 10 epochs) -> runs/anchor/il1-sS; round 2 the same tokens plus 2 replays
 #             driven by round 1's checkpoint, the tracker braking so as to stand at the end (6 epochs) -> il-sS
+#             CLOCK=1 (il, il-eval): the same in the path-clock layout (the time left and the pace it needs in the
+#             ego token) -> runs/anchor/il1c-sS, ilc-sS
 #   il-eval   each round-2 IL on the 200 validation scenarios (log, reactive) and on held200 (log)
 #   ppo ARM   PPO-bicycle from il-sS on k400 (or the arm's K), validated on held200 (log replay) every 25
 #             iterations; ARM names the options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
@@ -27,9 +29,13 @@ MAX_MINUTES=${MAX_MINUTES:-40}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 mkdir -p $R
 step=$1 arm=${2:-}
+start=il  # the IL start of ARM: il-sS, or ilc-sS (CLOCK=1 il, the path-clock layout) for the clock-* arms
+[[ $arm == clock-* ]] && start=ilc
+layout=path c=  # CLOCK=1: the path-clock layout, its tokens and IL runs suffixed -clock and c
+[ "${CLOCK:-0}" = 1 ] && layout=path-clock c=c
 il_train() {  # il_train TOKENS EPOCHS SEED OUT
   finished $4 || $ECD train il --dynamics bicycle --store $S --preset fast --batch-size 128 --lr 5e-4 \
-    --lr-schedule cosine --epochs $2 --val-every 0 --seed $3 --layout path --tokens $1 --out $4 --device cpu \
+    --lr-schedule cosine --epochs $2 --val-every 0 --seed $3 --layout $layout --tokens $1 --out $4 --device cpu \
     $(resume_flag $4)
 }
 ev() {  # ev OUT [eval options...]
@@ -42,21 +48,21 @@ start)
   [ -f $R/pool1400.json ] || $ECD sample --method random --k 1400 --store $S --split train --seed 0 \
     --exclude $R/held200.json --out $R/pool1400.json ;;
 il)
-  t1=$S/tokens/train-bicycle-pool1400-path-stop
+  t1=$S/tokens/train-bicycle-pool1400-path-stop${c:+-clock}
   [ -f $t1/manifest.json ] || $ECD tokenise --store $S --split train --subset $R/pool1400.json --dynamics bicycle \
-    --layout path --replays 2 --replay-lead 20 --replay-stop 4 --out $t1
+    --layout $layout --replays 2 --replay-lead 20 --replay-stop 4 --out $t1
   for s in $SEEDS; do
-    il_train $t1 10 $s $R/il1-s$s
-    t2=$S/tokens/train-bicycle-pool1400-dagger-ahead-s$s
+    il_train $t1 10 $s $R/il1$c-s$s
+    t2=$S/tokens/train-bicycle-pool1400-dagger-ahead${c:+-clock}-s$s
     [ -f $t2/manifest.json ] || $ECD tokenise --store $S --split train --subset $R/pool1400.json \
-      --dynamics bicycle --layout path --replays 2 --replay-lead 20 --replay-stop 4 --replay-stop-ahead \
-      --replay-driven 2 --replay-driver $R/il1-s$s/checkpoint --out $t2
-    il_train $t2 6 $s $R/il-s$s
+      --dynamics bicycle --layout $layout --replays 2 --replay-lead 20 --replay-stop 4 --replay-stop-ahead \
+      --replay-driven 2 --replay-driver $R/il1$c-s$s/checkpoint --out $t2
+    il_train $t2 6 $s $R/il$c-s$s
   done ;;
 il-eval)
   for s in $SEEDS; do
-    for a in log reactive; do ev $R/il-s$s-eval-$a --split val --planner $R/il-s$s/checkpoint --agents $a; done
-    ev $R/il-s$s-held --split train --subset $R/held200.json --planner $R/il-s$s/checkpoint --agents log
+    for a in log reactive; do ev $R/il$c-s$s-eval-$a --split val --planner $R/il$c-s$s/checkpoint --agents $a; done
+    ev $R/il$c-s$s-held --split train --subset $R/held200.json --planner $R/il$c-s$s/checkpoint --agents log
   done ;;
 ppo)
   # the reward whose return is the episode's AR[95:75] score: the levels passed, forfeited at the first failure (-1)
@@ -80,11 +86,25 @@ ppo)
     noanchor-carl) opts=(--anchor-coef 0 --ent-coef 0 --reward carl) ;;  # route progress gained, dense (CaRL)
     noanchor-authors) opts=(--anchor-coef 0 --ent-coef 0 --reward authors) ;;  # -|v_log - v| per step, full episodes
     kltarget) opts=(--anchor-target 0.05) ;;  # the recipe's anchor as a KL budget (its KL settles at ~0.011 nats)
+    # from the path-clock IL start (CLOCK=1 il): the time left and the pace it needs observed
+    clock-recipe) opts=() ;;
+    clock-noanchor-levels) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") ;;
+    clock-noanchor) opts=(--anchor-coef 0) ;;
+    clock-lr3e-4) opts=(--lr 3e-4 --target-kl 0.01) ;;  # the paper's learning rate inside a trust region
+    # the spread frozen at its start (the unanchored runs' spread collapses, approx_kl rising as it does)
+    clock-noanchor-levels-frozen) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --spread-lr 0) ;;
+    # 4x the samples per update at the same minibatch count: a quarter of the gradient noise (a drift by diffusion?)
+    clock-noanchor-levels-big) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --num-envs 1024 \
+      --minibatch-size 5120) ;;
+    # trained and selected with reactive agents, the setting with room above IL (collisions 10-11 %)
+    clock-reactive) opts=(--train-agents reactive --val-agents reactive) ;;
+    clock-reactive-meankl-levels) opts=(--train-agents reactive --val-agents reactive --anchor-kl mean --ent-coef 0 \
+      "${levels[@]}") ;;
     *) echo "unknown arm $arm" >&2; exit 2 ;;
     esac
     out=$R/$arm-s$s
     finished $out && continue
-    $ECD train ppo --preset fast --store $S --subset $R/$k.json --init $R/il-s$s/checkpoint --out $out --seed $s \
+    $ECD train ppo --preset fast --store $S --subset $R/$k.json --init $R/$start-s$s/checkpoint --out $out --seed $s \
       --total-steps $STEPS --val-split train --val-subset $R/held200.json --val-every 25 --max-minutes $MAX_MINUTES \
       --device cpu $(resume_flag $out) "${opts[@]}"
   done ;;
@@ -94,7 +114,7 @@ eval)
   done ;;
 shift)  # HEAVY Ego-Shifting (5 m, 20 deg; reactive agents) of the IL start and of each seed's ARM-sS/best
   for s in $SEEDS; do
-    ev $R/il-s$s-shift-heavy --split val --planner $R/il-s$s/checkpoint --agents reactive --shift both --max-xy 5 \
+    ev $R/$start-s$s-shift-heavy --split val --planner $R/$start-s$s/checkpoint --agents reactive --shift both --max-xy 5 \
       --max-yaw 20
     ev $R/$arm-s$s-shift-heavy --split val --planner $R/$arm-s$s/best --agents reactive --shift both --max-xy 5 \
       --max-yaw 20
@@ -102,10 +122,10 @@ shift)  # HEAVY Ego-Shifting (5 m, 20 deg; reactive agents) of the IL start and 
 report)  # per seed: ARM-sS/best paired against its IL start in each agent setting, and the HEAVY robustness comparison
   for s in $SEEDS; do
     for a in log reactive; do
-      $ECD report $R/il-s$s-eval-$a $R/$arm-s$s-eval-$a --baseline il-bicycle:il-s$s --out $R/report-$arm-s$s-$a
+      $ECD report $R/$start-s$s-eval-$a $R/$arm-s$s-eval-$a --baseline il-bicycle:$start-s$s --out $R/report-$arm-s$s-$a
     done
     [ -f $R/$arm-s$s-shift-heavy/summary.json ] || continue  # no HEAVY run of this arm (`shift ARM`)
-    $ECD report --mode robustness $R/il-s$s-eval-reactive $R/il-s$s-shift-heavy $R/$arm-s$s-eval-reactive \
+    $ECD report --mode robustness $R/$start-s$s-eval-reactive $R/$start-s$s-shift-heavy $R/$arm-s$s-eval-reactive \
       $R/$arm-s$s-shift-heavy --out $R/robustness-$arm-s$s
   done ;;
 *) echo "unknown step $step" >&2; exit 2 ;;

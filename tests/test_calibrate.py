@@ -218,11 +218,11 @@ def test_a_real_calibration_measures_every_rate():
 
 def test_a_folder_from_before_the_il_recipes_keeps_the_papers(tmp_path):
     """A quickstart.json whose scale has no il_recipe (made before issue 39) resumes with the
-    paper's layout on the log alone, the recipe its IL runs were made with; a new one gets path-stop."""
+    paper's layout on the log alone, the recipe its IL runs were made with; a new one gets path-clock-stop."""
     lines: list[str] = []
     new = Quickstart(QuickstartConfig(tmp_path / "new", budget_minutes=8), lines.append, measure=measured)
     new.claim()
-    assert new.scale.il_recipe == "path-stop"
+    assert new.scale.il_recipe == "path-clock-stop"
     assert qs_module.IL_RECIPES[new.scale.il_recipe].replays.count == 2
     record = json.loads((tmp_path / "new" / "quickstart.json").read_text())
     from pipeline.util.provenance import fingerprint

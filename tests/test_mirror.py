@@ -47,7 +47,8 @@ def mirror(sc: Scenario) -> Scenario:
 
 def _mirrored_tokens(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     out = values.clone()
-    out[..., Y] = -out[..., Y]
+    side = values[..., 0] != TOKEN_TYPES["ego"]  # the ego token's y is 0, or the clock's pace (not a side)
+    out[..., Y] = torch.where(side, -out[..., Y], out[..., Y])
     out[..., YAW] = wrap_angle(-out[..., YAW])
     return torch.where(mask[..., None], out, values)
 
@@ -81,7 +82,7 @@ def scenario(request, womd_store, synth_store) -> Scenario:
     return _scenarios(womd_store if request.param == "womd" else synth_store)
 
 
-@pytest.mark.parametrize("name", ["paper", "path"])
+@pytest.mark.parametrize("name", ["paper", "path", "path-clock"])
 def test_tokens_mirror(scenario, name):
     layout = TokenLayout.for_dynamics("bicycle", layout=name)
     # Episodes must not end: the offroad metric reads which side of a road-edge polyline the road is on

@@ -43,6 +43,35 @@ def test_layout_records_and_defaults():
         TokenLayout(route="spline")
     with pytest.raises(ValueError, match="increasing"):
         TokenLayout(route="path", path_offsets=(0.0, 2.0, 1.0))
+    clock = TokenLayout.for_dynamics("bicycle", layout="path-clock")
+    assert "clock" not in path.to_dict() and clock.to_dict()["clock"] is True  # older records unchanged
+    assert TokenLayout(**clock.to_dict()) == clock and clock.name == "path-clock" and path.name == "path"
+    with pytest.raises(ValueError, match="ego token"):
+        TokenLayout(ego=False, clock=True)
+
+
+def test_the_clock_reads_the_time_left_and_the_pace_to_the_routes_end(synth_store):
+    """A standing SDC: the ego token's x is the time left to t = 90 and its y the route left over
+    it, the route's length and the SDC's arc summed here from the logged points (a loop)."""
+    sim = _sim(synth_store)
+    layout = TokenLayout.for_dynamics("bicycle", layout="path-clock")
+    ego = layout.slices()["ego"].start
+    left = []  # route left from the SDC's logged point at t = 10 to the route's end [m], per scenario
+    for b in range(sim.batch):
+        valid = sim.sdc_valid[b].numpy()
+        pts = sim.sdc_xy[b].numpy().astype(np.float64)[valid]
+        seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        left.append(seg[int(valid[:11].sum()) - 1 :].sum())
+    left = torch.tensor(left, dtype=torch.float32)
+    state = sim.reset()
+    for k in range(25):
+        tok = observe(sim, state, layout).values[:, ego]
+        time_left = (90 - 10 - k) * 0.1
+        torch.testing.assert_close(tok[:, 1], torch.full_like(tok[:, 1], time_left))
+        torch.testing.assert_close(tok[:, 2], (left / time_left).clamp(max=30.0), atol=2e-2, rtol=1e-3)
+        state, _ = sim.step(state, torch.zeros(sim.batch, 3))  # delta dynamics: stand still
+    plain = observe(sim, state, TokenLayout.for_dynamics("bicycle", layout="path")).values[:, ego]
+    assert (plain[:, 1:3] == 0).all()  # without the clock x and y stay zero
 
 
 def test_samples_lie_on_the_logged_path(synth_store):
@@ -103,14 +132,15 @@ def test_past_the_end_the_path_continues_straight(synth_store):
     assert (cross.abs() < 1e-2 * d1.norm(dim=-1) * d2.norm(dim=-1)).all()
 
 
-def test_embedding_in_the_path_layout_is_the_planners_observation_at_t10(synth_store):
-    """`ecd embed` observes the log at t = 10 without a simulator; under the path layout its tokens are
-    still those of the simulator's own reset."""
+@pytest.mark.parametrize("name", ["path", "path-clock"])
+def test_embedding_in_the_path_layout_is_the_planners_observation_at_t10(synth_store, name):
+    """`ecd embed` observes the log at t = 10 without a simulator; under the path layouts its tokens
+    are still those of the simulator's own reset."""
     from pipeline.embed import _LogState
 
     reader = ScenarioStore(synth_store)
     sc = reader.load("train", reader.ids("train"))
-    layout = TokenLayout.for_dynamics("bicycle", layout="path")
+    layout = TokenLayout.for_dynamics("bicycle", layout=name)
     sim = Simulator(sc, SimConfig())
     want = observe(sim, sim.reset(), layout)
     view = _LogState.at_current_step(sc)

@@ -90,12 +90,20 @@ class ILRecipe:
 # "path-stop" (docs/results.md, "Learned planners that take their turns"): the path layout and 2 replays per
 # scenario whose clock runs 0-2 s ahead of the log and whose tracker stands at the route's end; 3 epochs of it
 # are about the optimiser steps of 10 epochs of the log alone and drive as well as 10 (the arm path-stop-e3).
+# "path-clock-stop" (docs/results.md, "The clock in the observation"): path-stop in the path-clock layout, where the
+# ego token holds the time left and the pace it needs.
 # "paper": the paper's layout on the log alone, the recipe of every quickstart.json without an il_recipe.
 IL_RECIPES = {
     "path-stop": ILRecipe(
         LayoutName.PATH,
         Replays(count=2, lead_max=20, stop_decel=4.0),
         "the path token layout, each scenario with 2 corrective replays that stand at the route's end",
+    ),
+    "path-clock-stop": ILRecipe(
+        LayoutName.PATH_CLOCK,
+        Replays(count=2, lead_max=20, stop_decel=4.0),
+        "the path-clock token layout (the time left and the pace it needs observed), each scenario with 2 "
+        "corrective replays that stand at the route's end",
     ),
     "paper": ILRecipe(LayoutName.PAPER, NO_REPLAYS, "the paper's token layout, the logged states alone"),
 }
@@ -109,7 +117,7 @@ class QuickScale:
     train: int = 320  # training scenarios generated
     val: int = 80  # validation scenarios generated (every evaluation uses all of them)
     il_epochs: int = 3  # per IL run (320 scenarios, 2 replays each: about 600 optimiser steps of 128 samples per epoch)
-    il_recipe: str = "path-stop"  # IL_RECIPES
+    il_recipe: str = "path-clock-stop"  # IL_RECIPES
     k: int = 64  # SNE-sampled training scenarios for PPO
     ppo_steps: int = 102_400  # env-steps (80 iterations of 64 envs x 20 steps)
     ppo_envs: int = 64
