@@ -41,7 +41,8 @@ class LayoutCost:
 # The path layout (model/tokens.py) samples each step's path at fixed arc lengths: `tiny` PPO at the quickstart's
 # 64 envs (1,616 against 1,635 env-steps/s) and its episodes (43.7 against 45.9 /s), measured against the paper's
 # layout, alternating, on an idle 2-core machine (docs/benchmarks.md, "The path layout's cost"). path-clock adds two
-# numbers per scene to it (a subtraction and a division, model/tokens.py clock_features): costed as path.
+# numbers per scene to it (model/tokens.py clock_features): costed as path, its difference below what two
+# alternating pairs resolve (docs/benchmarks.md, "The path-clock layout's cost").
 LAYOUT_COST = {"paper": LayoutCost(), "path": LayoutCost(ppo=1.024, eval=1.05)}
 LAYOUT_COST["path-clock"] = LAYOUT_COST["path"]
 
