@@ -12,8 +12,10 @@
 #             driven by round 1's checkpoint, the tracker braking so as to stand at the end (6 epochs) -> il-sS
 #             CLOCK=1 (il, il-eval): the same in the path-clock layout (the time left and the pace it needs in the
 #             ego token) -> runs/anchor/il1c-sS, ilc-sS
-#   il-eval   each round-2 IL on the 200 validation scenarios (log, reactive) and on held200 (log)
-#   ppo ARM   PPO-bicycle from il-sS on k400 (or the arm's K), validated on held200 (log replay) every 25
+#   il-eval   each round-2 IL on the 200 validation scenarios (log, reactive) and on held200 (log); the expert
+#             (the log replayed) on the validation scenarios, both settings
+#   il-report CLOCK=1 ilc-sS paired against il-sS (runs/anchor/report-ilc-vs-il-sS-AGENTS.md)
+#   ppo ARM   PPO-bicycle from il-sS (ilc-sS for clock-*) on k400 (or the arm's K), validated on held200 every 25
 #             iterations; ARM names the options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
 #   eval ARM  each seed's ARM-sS/best on the validation scenarios, both agent settings
 #   shift ARM HEAVY Ego-Shifting (5 m, 20 deg, reactive) of each seed's IL start and ARM-sS/best
@@ -63,6 +65,13 @@ il-eval)
   for s in $SEEDS; do
     for a in log reactive; do ev $R/il$c-s$s-eval-$a --split val --planner $R/il$c-s$s/checkpoint --agents $a; done
     ev $R/il$c-s$s-held --split train --subset $R/held200.json --planner $R/il$c-s$s/checkpoint --agents log
+  done
+  for a in log reactive; do ev $R/expert-eval-$a --split val --planner expert --agents $a; done ;;
+il-report)
+  for s in $SEEDS; do
+    for a in log reactive; do
+      $ECD report $R/il-s$s-eval-$a $R/ilc-s$s-eval-$a --baseline il-bicycle:il-s$s --out $R/report-ilc-vs-il-s$s-$a
+    done
   done ;;
 ppo)
   # the reward whose return is the episode's AR[95:75] score: the levels passed, forfeited at the first failure (-1)
@@ -89,7 +98,6 @@ ppo)
     # from the path-clock IL start (CLOCK=1 il): the time left and the pace it needs observed
     clock-recipe) opts=() ;;
     clock-noanchor-levels) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") ;;
-    clock-noanchor) opts=(--anchor-coef 0) ;;
     clock-lr3e-4) opts=(--lr 3e-4 --target-kl 0.01) ;;  # the paper's learning rate inside a trust region
     # the spread frozen at its start (the unanchored runs' spread collapses, approx_kl rising as it does)
     clock-noanchor-levels-frozen) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --spread-lr 0) ;;
@@ -114,8 +122,8 @@ eval)
   done ;;
 shift)  # HEAVY Ego-Shifting (5 m, 20 deg; reactive agents) of the IL start and of each seed's ARM-sS/best
   for s in $SEEDS; do
-    ev $R/$start-s$s-shift-heavy --split val --planner $R/$start-s$s/checkpoint --agents reactive --shift both --max-xy 5 \
-      --max-yaw 20
+    ev $R/$start-s$s-shift-heavy --split val --planner $R/$start-s$s/checkpoint --agents reactive --shift both \
+      --max-xy 5 --max-yaw 20
     ev $R/$arm-s$s-shift-heavy --split val --planner $R/$arm-s$s/best --agents reactive --shift both --max-xy 5 \
       --max-yaw 20
   done ;;
