@@ -28,7 +28,19 @@ from model.presets import BetaParam, LayoutName, Preset
 from pipeline.training.il_config import DEFAULT_WEIGHTS, ILConfig, RunControl
 from pipeline.training.ppo_config import PPOConfig, PPOControl, preset_config
 from pipeline.util.atomic import WriteError, describe_write_error, write_errno
-from pipeline.util.choices import (
+from pipeline.util.defaults import (
+    DEFAULT_COUNTS,
+    DEFAULT_DATA,
+    DEFAULT_SEED,
+    DEFAULT_STORE,
+    DEFAULT_SWEEP_XY,
+    DEFAULT_SWEEP_YAW,
+    SYNTH_MAX_RUNS,
+)  # fmt: skip
+from pipeline.util.device import Device, resolve_device
+from pipeline.util.lock import release_all
+from pipeline.util.parse import choice_list, float_list, int_list, split_list
+from pipeline.util.stage_choices import (
     AnchorKL,
     Critic,
     DataMode,
@@ -45,18 +57,6 @@ from pipeline.util.choices import (
     RewardScaling,
     Trainer,
 )
-from pipeline.util.defaults import (
-    DEFAULT_COUNTS,
-    DEFAULT_DATA,
-    DEFAULT_SEED,
-    DEFAULT_STORE,
-    DEFAULT_SWEEP_XY,
-    DEFAULT_SWEEP_YAW,
-    SYNTH_MAX_RUNS,
-)  # fmt: skip
-from pipeline.util.device import Device, resolve_device
-from pipeline.util.lock import release_all
-from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.womd.tfrecord import Compression
 from sim.choices import Agents, Dynamics, IdmMode, ProgressForm, Protocol, RewardForm, ShiftMode
 from sim.errors import UserError
@@ -323,7 +323,7 @@ def ingest(
     """Convert WOMD TFRecords (tf.Examples or Scenario protos, told apart by content) into the Parquet
     scenario store (resumable)."""
     from pipeline import ingest as stage
-    from pipeline.store.ingest import IngestConfig
+    from pipeline.store.ingest_jobs import IngestConfig
     from pipeline.store.segments import SegmentConfig
 
     segments = SegmentConfig(route_epsilon, edge_epsilon, max_segment_length)

@@ -41,7 +41,7 @@ from pipeline.store.shard_writer import write_shards
 from pipeline.store.sharding import WHOLE, Shard
 from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import write_json_atomic
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
@@ -49,7 +49,7 @@ from pipeline.util.scenario_ids import family_of
 from sim.config import SimConfig
 from sim.idm import Paths, build_paths
 from sim.intention import INTENTIONS, sdc_intention
-from sim.progress import Route, build_route, project
+from sim.route_progress import Route, build_route, project
 from sim.scenario import CURRENT_STEP
 
 

@@ -52,7 +52,7 @@ from pipeline.store.sharding import WHOLE, Shard
 from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir, release_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
@@ -264,5 +264,5 @@ def _finish_eval(config: dict) -> str:
 
 def store_dataset(reader: ScenarioStore, split: str) -> dict | None:
     """The split's dataset record in the store manifest (formats, roadgraph points, capacity, WOMD version;
-    pipeline.store.ingest.dataset_info); None for stores made before it was recorded."""
+    pipeline.store.ingest_jobs.dataset_info); None for stores made before it was recorded."""
     return reader.manifest["splits"][split].get("dataset")

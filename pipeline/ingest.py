@@ -1,6 +1,6 @@
 """`ecd ingest`: WOMD TFRecords (or, given no source, the embedded default data) -> the store.
 
-The work itself is pipeline/store/ingest.py (resumable units, atomic shards, manifest last);
+The work itself is pipeline/store/ingest_jobs.py (resumable units, atomic shards, manifest last);
 this stage chooses the jobs: the given sources into one split, or the default data's train and
 val splits.
 """
@@ -10,11 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from pipeline.store.ingest import IngestConfig, IngestResult
-from pipeline.store.ingest import run as ingest_split
+from pipeline.store.ingest_jobs import IngestConfig, IngestResult
+from pipeline.store.ingest_jobs import run as ingest_split
 from pipeline.synth.default_data import ensure_default_data
 from pipeline.util.defaults import DEFAULT_DATA, DEFAULT_STORE
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.progress import Progress
 
 

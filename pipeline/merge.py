@@ -31,7 +31,7 @@ import pyarrow.parquet as pq
 from pipeline.episodes.tables import evaluation_report, summarize, summary_row, write_evaluation
 from pipeline.store.sharding import Part, Shard, order_parts
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.provenance import fingerprint
 from sim.choices import Protocol

@@ -1,6 +1,6 @@
 """`ecd render scenes|grid|episodes`: pictures of stored scenarios and of evaluated episodes.
 
-- scenes: one PNG per chosen scenario (roadgraph by type, agent boxes, SDC path; pipeline/viz/render.py)
+- scenes: one PNG per chosen scenario (roadgraph by type, agent boxes, SDC path; pipeline/viz/scene_picture.py)
 - grid: one PNG with a panel per group of scenario ids (default: the first scenario of each
   synthetic network family)
 - episodes: re-simulate chosen episodes of an `ecd eval` output and animate them (GIF) or draw
@@ -18,10 +18,10 @@ from pathlib import Path
 
 from pipeline.episodes.resimulate import read_run, resimulate
 from pipeline.store.loader import ScenarioStore
-from pipeline.util.choices import Format, Mode
-from pipeline.util.errors import InputError
-from pipeline.viz.render import png_name, render_grid_png, render_store
+from pipeline.util.input_error import InputError
+from pipeline.util.stage_choices import Format, Mode
 from pipeline.viz.rollout_frames import render_rollout
+from pipeline.viz.scene_picture import png_name, render_grid_png, render_store
 from sim.scenario import CURRENT_STEP
 
 DEFAULT_GROUP = r"^synth-[a-z]+-([a-z]+)-"  # synthetic ids: synth-<split>-<family>-...

@@ -68,9 +68,9 @@ from pipeline.episodes.paired import (
 )
 from pipeline.episodes.tables import estimate_fields, interval_note, summarize, table_protocol
 from pipeline.util.atomic import atomic_path
-from pipeline.util.choices import ReportMode, Trainer
 from pipeline.util.document import Block, to_html, to_markdown
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
+from pipeline.util.stage_choices import ReportMode, Trainer
 from pipeline.util.stats import paired_difference
 from sim.choices import Protocol
 from sim.errors import UserError

@@ -40,9 +40,9 @@ import pyarrow.parquet as pq
 from pipeline.store.subset import subset_ids
 from pipeline.util import lock
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.choices import Method
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.provenance import code_version
+from pipeline.util.stage_choices import Method
 
 DEFAULT_POOL = 20_000
 MIN_POOL = 8  # fewer points do not make a t-SNE map (openTSNE needs 3·perplexity < M)

@@ -21,7 +21,7 @@ from pathlib import Path
 from pipeline.synth.run import SPLIT_CODES, SUMMARY, SynthConfig, summary_table, synth, synth_fingerprint
 from pipeline.synth.sumo import sumo_binary
 from pipeline.util.atomic import write_json_atomic
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import fingerprint

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.tokens.shards import TOKEN_CHUNK, default_token_dir, write_tokens
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.progress import Progress
 from pipeline.util.replays import Replays
 from sim.choices import Dynamics

@@ -43,12 +43,12 @@ from pipeline.tokens.stream import StreamPlan, TokenStream
 from pipeline.training.il_config import ILConfig, RunControl
 from pipeline.training.il_loss import weighted_l1
 from pipeline.util.atomic import write_json_atomic
-from pipeline.util.choices import DataMode
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
-from pipeline.util.training import (
+from pipeline.util.stage_choices import DataMode
+from pipeline.util.trainer_shared import (
     append_csv,
     best_validation,
     finish_run,

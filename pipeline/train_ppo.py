@@ -37,7 +37,7 @@ The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5); `run` reads in t
    target-KL stop. The first `value_warmup` iterations train the value only.
 6. Logging: a row of iterations.csv (and TensorBoard), validation every val_every iterations,
    checkpoints, the curves (pipeline/viz/training_curves.py); at the end each rank's weight digest
-   and the summary (pipeline/util/training.py finish_run).
+   and the summary (pipeline/util/trainer_shared.py finish_run).
 
 Everything runs on the simulator's device as batched tensors: no per-environment Python, no
 numpy round trips (one host sync per step: did any episode end; one per iteration: is every
@@ -99,13 +99,13 @@ from pipeline.training.ppo_policy import (
 )
 from pipeline.training.reward_scale import ReturnScale
 from pipeline.util.atomic import write_json_atomic
-from pipeline.util.choices import HeadInit, RewardScaling
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
+from pipeline.util.stage_choices import HeadInit, RewardScaling
 from pipeline.util.tensorboard import Board
-from pipeline.util.training import (
+from pipeline.util.trainer_shared import (
     append_csv,
     best_validation,
     finish_run,

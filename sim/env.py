@@ -44,8 +44,8 @@ from sim.idm import (
 from sim.metrics import kinematic_infeasibility, log_divergence, wrong_way
 from sim.offroad import Z_WEIGHT
 from sim.overlap import box_corners, boxes_overlap
-from sim.progress import build_route, log_progress, progress_ratio, project
 from sim.protocol import ARRIVAL_THRESHOLDS
+from sim.route_progress import build_route, log_progress, progress_ratio, project
 from sim.scenario import DT, Scenario, _TensorTree
 from sim.shift import apply_shift, candidate_shifts
 from sim.tree import tree_map
@@ -67,7 +67,7 @@ class SimState(_TensorTree):
     route_s: torch.Tensor  # (B,) SDC's arc length on its route [m]
     route_s0: torch.Tensor  # (B,) the same at the first step [m]
     progress: torch.Tensor  # (B,) progress ratio in [0, 1] on the route (end-at-arrival protocol)
-    log_progress: torch.Tensor  # (B,) full-episode protocol progress in [0, 1] (sim/progress.py)
+    log_progress: torch.Tensor  # (B,) full-episode protocol progress in [0, 1] (sim/route_progress.py)
     log_progress_max: torch.Tensor  # (B,) its maximum over the steps taken (0 before the first)
     done: torch.Tensor  # (B,) bool, the episode has ended
     arrived: torch.Tensor  # (B,) bool

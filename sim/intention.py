@@ -24,7 +24,7 @@ from enum import IntEnum
 
 import torch
 
-from sim.progress import build_route
+from sim.route_progress import build_route
 
 STATIONARY_LENGTH = 3.0  # m
 STRAIGHT_CURVATURE = 0.03  # 1/m: above it (with a heading change) a path may be turning

@@ -1,7 +1,7 @@
 """Per-step metrics that need no map search (SPEC §2): kinematic infeasibility, log divergence,
 wrong-way. Pure batched functions over any leading shape (...).
 
-Overlap is in sim/overlap.py, offroad in sim/offroad.py, progress in sim/progress.py.
+Overlap is in sim/overlap.py, offroad in sim/offroad.py, progress in sim/route_progress.py.
 """
 
 from __future__ import annotations

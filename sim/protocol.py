@@ -7,7 +7,7 @@ Two protocols (`sim.choices.Protocol`):
   whole episode, for τ in ARRIVAL_THRESHOLDS; AR[95:75] is the mean of the five AR@τ (per episode a
   value in {0, 0.2, ..., 1}, so its mean over episodes is the mean of the five rates); AR90 is
   AR@0.9; OR / CR: offroad / overlap at any step; PR: the full-episode progress at the last step
-  (sim/progress.py `log_progress`).
+  (sim/route_progress.py `log_progress`).
 - `end-at-arrival` (the paper's text): an episode ends at arrival (route progress > 0.9 with no
   collision or offroad so far); AR is that flag, OR / CR count the steps before the end, PR is
   the route progress at the end.

@@ -46,7 +46,7 @@ def procedural_file(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def procedural_store(tmp_path_factory) -> Path:
     """A store of procedural scenarios (no SUMO): 12 train (the procedural_file's) and 6 val."""
-    from pipeline.store.ingest import IngestConfig, run
+    from pipeline.store.ingest_jobs import IngestConfig, run
 
     root = tmp_path_factory.mktemp("pstore")
     train = write_scenarios(root / "train.tfrecord", 12, seed=7, prefix="proc")

@@ -10,7 +10,7 @@ from tokenkit import LAYOUT, random_tokens
 from model.network import EasyChauffeur, LateFusionEncoder
 from pipeline.training import ppo_policy
 from pipeline.training.ppo_policy import ActorCritic
-from pipeline.util.choices import Critic
+from pipeline.util.stage_choices import Critic
 
 
 @pytest.mark.parametrize("preset", ["tiny", "fast"])

@@ -195,20 +195,20 @@ def _dying_unit(unit, cfg):
     import os
     import signal
 
-    from pipeline.store import ingest
+    from pipeline.store import ingest_jobs
 
     if unit.chunk == 2:
         os.kill(os.getpid(), signal.SIGKILL)
-    return ingest.process_unit(unit, cfg)
+    return ingest_jobs.process_unit(unit, cfg)
 
 
 @pytest.mark.slow
 def test_a_killed_worker_is_one_line_and_the_run_resumes(tmp_path, monkeypatch):
-    from pipeline.store import ingest
+    from pipeline.store import ingest_jobs
 
     src = write_scenarios(tmp_path / "w.tfrecord", 12, seed=2, prefix="w")
     out = tmp_path / "store"
-    monkeypatch.setattr(ingest, "process_unit", _dying_unit)
+    monkeypatch.setattr(ingest_jobs, "process_unit", _dying_unit)
     res = runner.invoke(app, ["ingest", str(src), "--out", str(out), "--workers", "2", "--records-per-shard", "2"])
     assert res.exit_code == 2 and "worker process died" in res.stderr and "re-run the same command" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.workflows import calibrate as cal_module
 from pipeline.workflows import quickstart as qs_module
 from pipeline.workflows.calibrate import Calibration, CalibrationError, calibrate

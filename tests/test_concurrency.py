@@ -113,7 +113,7 @@ def test_the_lock_refuses_a_second_holder_and_is_free_once_released(tmp_path):
 def test_two_ingests_of_different_sources_into_one_split_one_wins(sources, tmp_path):
     a, b = sources
     out = tmp_path / "store"
-    proc, go = _paused(tmp_path, "pipeline.store.ingest:process_unit", _ingest_args(a, out))
+    proc, go = _paused(tmp_path, "pipeline.store.ingest_jobs:process_unit", _ingest_args(a, out))
     before = _files(out)
     res = runner.invoke(app, _ingest_args(b, out))
     assert res.exit_code == 2, res.output
@@ -133,7 +133,7 @@ def test_two_ingests_of_different_sources_into_one_split_one_wins(sources, tmp_p
 def test_two_identical_ingests_do_the_work_once(sources, tmp_path):
     a, _ = sources
     out = tmp_path / "store"
-    proc, go = _paused(tmp_path, "pipeline.store.ingest:process_unit", _ingest_args(a, out))
+    proc, go = _paused(tmp_path, "pipeline.store.ingest_jobs:process_unit", _ingest_args(a, out))
     res = runner.invoke(app, _ingest_args(a, out))
     assert res.exit_code == 2 and "is being written by" in res.output, res.output
     code, _, err = _finish(proc, go)
@@ -148,7 +148,7 @@ def test_two_jobs_of_one_array_write_side_by_side(sources, tmp_path):
     out = tmp_path / "store"
     args = [*_ingest_args(a, out), str(b)]  # two input files: job 0 takes a, job 1 takes b
     proc, go = _paused(
-        tmp_path, "pipeline.store.ingest:process_unit", [*args, "--shard-index", "0", "--num-shards", "2"]
+        tmp_path, "pipeline.store.ingest_jobs:process_unit", [*args, "--shard-index", "0", "--num-shards", "2"]
     )
     res = runner.invoke(app, [*args, "--shard-index", "1", "--num-shards", "2"])
     assert res.exit_code == 0, res.output  # another job of the array: not refused
@@ -163,7 +163,7 @@ def test_two_jobs_of_one_array_write_side_by_side(sources, tmp_path):
 def test_a_lock_left_by_a_killed_ingest_is_taken_over_and_the_work_resumed(sources, tmp_path):
     a, _ = sources
     out = tmp_path / "store"
-    proc, _ = _paused(tmp_path, "pipeline.store.ingest:process_unit", _ingest_args(a, out))
+    proc, _ = _paused(tmp_path, "pipeline.store.ingest_jobs:process_unit", _ingest_args(a, out))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     res = subprocess.run([sys.executable, "-m", "cli", *_ingest_args(a, out)], capture_output=True, text=True,

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 
 from cli import app
 from pipeline.episodes import failures
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.protocol import primary
 
 runner = CliRunner()

@@ -26,7 +26,7 @@ from procedural import write_scenarios
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 from pipeline.util.atomic import WriteError, atomic_path, write_errno
 

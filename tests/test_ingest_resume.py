@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from procedural import write_scenarios
 
-from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 
 RECORDS, PER_SHARD = 150, 3
@@ -51,7 +51,7 @@ def _cmd(big_file: Path, out: Path) -> list[str]:
 KILL_AT = 3
 _KILLING = """
 import os, signal, sys
-import pipeline.store.ingest as ingest
+import pipeline.store.ingest_jobs as ingest
 done = [0]
 real = ingest.pq.write_table
 def write_table(table, where, **kw):

@@ -124,7 +124,7 @@ def test_batched_classifier_equals_the_loop_reference_on_random_paths():
 
 
 def test_the_real_womd_sample(womd_sample, tmp_path):
-    from pipeline.store.ingest import IngestConfig, run
+    from pipeline.store.ingest_jobs import IngestConfig, run
     from pipeline.store.loader import ScenarioStore
 
     run(IngestConfig(sources=(str(womd_sample),), out=tmp_path / "s", split="val"))

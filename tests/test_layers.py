@@ -109,13 +109,13 @@ def test_every_import_runs_down_the_layers():
 @pytest.mark.parametrize(
     ("module", "source", "why"),
     [
-        ("sim.env", "from pipeline.util.errors import InputError", "up the layers"),
+        ("sim.env", "from pipeline.util.input_error import InputError", "up the layers"),
         ("sim.env", "def f():\n    import model.network\n", "up the layers"),
         ("model.network", "from pipeline.store.loader import ScenarioStore", "up the layers"),
         ("cli", "from sim.env import Simulator\nfrom sim.rollout import rollout", "only classes"),
         ("cli", "import sim.config", "only classes"),
         ("pipeline.store.loader", "from pipeline.evaluate import summarize", "may not import pipeline/stage"),
-        ("pipeline.viz.render", "from pipeline.synth.run import synth", "across"),
+        ("pipeline.viz.scene_picture", "from pipeline.synth.run import synth", "across"),
         ("pipeline.evaluate", "from pipeline.bench.sim import run", "may not import pipeline/bench"),
         ("pipeline.util.atomic", "from pipeline import tokenise", "may not import pipeline/stage"),
         ("pipeline.train_il", "from pipeline.evaluate import EvalConfig", "stage to stage"),

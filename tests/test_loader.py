@@ -9,7 +9,7 @@ import pytest
 import torch
 from procedural import make_scenario
 
-from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 from pipeline.store.segments import SegmentConfig, road_edge_segments, route_segments
 from pipeline.womd.features import WomdScenario, encode_scenario

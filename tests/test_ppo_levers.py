@@ -22,7 +22,7 @@ from pipeline.train_ppo import adapt_anchor, bc_rows
 from pipeline.training.il_config import ILConfig
 from pipeline.training.ppo_config import PPOConfig
 from pipeline.training.ppo_policy import ActorCritic, at_spread, param_groups
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.choices import Dynamics
 from sim.reward import RewardConfig
 

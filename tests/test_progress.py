@@ -10,7 +10,7 @@ import torch
 
 from pipeline.womd.features import decode_scenario
 from pipeline.womd.tfrecord import iter_records
-from sim.progress import SEARCH_AHEAD, SEARCH_BEHIND, build_route, progress_ratio, project
+from sim.route_progress import SEARCH_AHEAD, SEARCH_BEHIND, build_route, progress_ratio, project
 from sim.scenario import CURRENT_STEP
 
 

@@ -14,9 +14,9 @@ from sim.choices import Protocol
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
-from sim.progress import build_route, log_progress
 from sim.protocol import ARRIVAL_THRESHOLDS, metrics, primary
 from sim.rollout import episode_flags, rates, rollout
+from sim.route_progress import build_route, log_progress
 
 
 def _arrive_then_collide():

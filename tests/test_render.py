@@ -17,9 +17,9 @@ from procedural import make_scenario, write_scenarios
 from shapely import affinity
 from shapely.geometry import Polygon, box
 
-from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
-from pipeline.viz.render import (
+from pipeline.viz.scene_picture import (
     OBJECT_STYLE,
     ROADGRAPH_STYLE,
     SDC_COLOR,

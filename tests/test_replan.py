@@ -13,7 +13,7 @@ from typing import ClassVar
 
 import pytest
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.workflows import quickstart as qs_module
 from pipeline.workflows.calibrate import Calibration
 from pipeline.workflows.costs import CALIBRATION_REFERENCE

@@ -13,9 +13,9 @@ import scenariokit as sk
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.womd.capacity import fit_roadgraph
 from pipeline.womd.example_proto import Feature
 from pipeline.womd.features import encode_scenario, parse_features, scenario_to_features
@@ -383,7 +383,7 @@ def test_a_30000_point_store_works_through_every_stage(womd_scenario_sample, tmp
 
 
 def test_a_damaged_scenario_is_reported_as_one(sample_bytes):
-    from pipeline.store.ingest import decode_record
+    from pipeline.store.ingest_jobs import decode_record
 
     with pytest.raises(InputError, match="not a well-formed Scenario proto"):
         decode_record(sample_bytes[:5000], "x", None)

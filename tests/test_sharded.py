@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.store.embeddings import read_embeddings
 from pipeline.store.sharding import Shard, resolve_shard
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import LOCK_NAME
 
 runner = CliRunner()

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from pipeline.store.blob import decode_blob
-from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 from pipeline.store.schema import BLOB_DTYPES
 from pipeline.womd.example_proto import decode_example

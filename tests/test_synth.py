@@ -22,7 +22,7 @@ from pipeline.synth.run import network_seed, synth
 from pipeline.synth.scenarios import WindowConfig, _gate, box_corners, boxes_overlap, cut_scenarios
 from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, TrafficLog, simulate, sumo_to_womd_pose
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.womd.features import decode_scenario
 from pipeline.womd.tfrecord import iter_records
 from sim.errors import UserError

@@ -15,7 +15,7 @@ from cli import app
 from pipeline.synth.mix import NAMED, admit, family_schedule, parse_mix
 from pipeline.synth.networks import FAMILIES
 from pipeline.synth.run import SynthConfig, synth, synth_fingerprint
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.womd.features import decode_scenario
 from pipeline.womd.tfrecord import iter_records
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.util.errors import InputError, RecordLocation
+from pipeline.util.input_error import InputError, RecordLocation
 from pipeline.womd.tfrecord import (
     Compression,
     RecordSpan,

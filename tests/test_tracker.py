@@ -13,7 +13,7 @@ from tokenkit import LAYOUT
 
 from pipeline.store.loader import ScenarioStore
 from pipeline.tokens.shards import tokenise_chunk, write_tokens
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.replays import Replays
 from sim.config import SimConfig
 from sim.dynamics import wrap_angle

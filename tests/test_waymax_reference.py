@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.store.ingest import IngestConfig, run
+from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 from sim.choices import IdmMode
 from sim.config import SimConfig

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.store.ingest import IngestConfig
-from pipeline.store.ingest import run as ingest_split
+from pipeline.store.ingest_jobs import IngestConfig
+from pipeline.store.ingest_jobs import run as ingest_split
 from pipeline.store.loader import ScenarioStore
-from pipeline.util.choices import RecordFormat
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
+from pipeline.util.stage_choices import RecordFormat
 from pipeline.womd.example_proto import ExampleDecodeError, _len_field, read_varint
 from pipeline.womd.features import WomdScenario, decode_scenario, encode_scenario, fallback_scenario_id
 from pipeline.womd.scenario_proto import is_scenario_proto

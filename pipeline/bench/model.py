@@ -115,7 +115,7 @@ class BenchModelConfig:
 
     def __post_init__(self) -> None:
         from model.network import PRESETS
-        from pipeline.util.errors import InputError
+        from pipeline.util.input_error import InputError
 
         bad = [p for p in self.presets if p not in PRESETS]
         if bad or not self.presets:

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.bench import in_subprocess
-from pipeline.util.choices import PcaMode
+from pipeline.util.stage_choices import PcaMode
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ import numpy as np
 
 from pipeline.bench.ingest import DEFAULT_SOURCE, moved
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.womd.features import decode_scenario, encode_scenario, fallback_scenario_id
 from pipeline.womd.tfrecord import TFRecordWriter, iter_records
 

@@ -41,7 +41,7 @@ import polars as pl
 import pyarrow as pa
 
 from pipeline.util.document import Block
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.scenario_ids import FAMILY_PATTERN
 from pipeline.util.stats import paired_difference
 from sim.protocol import Metric

@@ -35,7 +35,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from pipeline.episodes.tables import estimate, table_protocol
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.scenario_ids import family_of
 from pipeline.util.stats import Z95, PairedDifference, paired_difference
 from sim.choices import Protocol

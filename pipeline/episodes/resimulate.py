@@ -22,7 +22,7 @@ from model.checkpoint import is_checkpoint, read_config
 from model.planner import checkpoint_planner_name
 from pipeline.episodes.settings import Setting, make_setting, resolve_planner
 from pipeline.store.loader import ScenarioStore, store_hash
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.choices import Protocol
 from sim.config import SimConfig
 from sim.env import Simulator

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from model.checkpoint import is_checkpoint
 from model.planner import LearnedPlanner
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.choices import Agents, Dynamics, Protocol, ShiftMode
 from sim.planners import REFERENCE_PLANNERS, Planner, make_planner
 from sim.shift import ShiftConfig

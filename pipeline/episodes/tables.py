@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 
 from pipeline.episodes.settings import RUN_IDENTITY
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.stats import Estimate, class_mean_interval, mean_interval, wilson
 from pipeline.viz.sweep import plot_sweep
 from sim.choices import Protocol

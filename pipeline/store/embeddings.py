@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 FORMAT = "ecd-embeddings"
 

@@ -11,7 +11,7 @@ import pyarrow as pa
 from pipeline.store.blob import decode_blob_column
 from pipeline.store.loader import padded_list, read_shard, read_store_manifest
 from pipeline.store.schema import SCHEMA
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.progress import Progress, report
 from sim.scenario import ObjectType
 
@@ -125,7 +125,7 @@ def describe(store: Path) -> str:
 
 
 def dataset_line(dataset: dict) -> str:
-    """`ecd inspect`'s line on what a split was made from (pipeline.store.ingest.dataset_info)."""
+    """`ecd inspect`'s line on what a split was made from (pipeline.store.ingest_jobs.dataset_info)."""
     formats = ", ".join(f"{n} {kind}" for kind, n in dataset["formats"].items()) or "no records"
     points = dataset["roadgraph_points"]
     if dataset["capacity"]:

@@ -22,9 +22,9 @@ import pyarrow.parquet as pq
 import torch
 
 from pipeline.store.blob import decode_blob_column
-from pipeline.store.ingest import read_manifest
+from pipeline.store.ingest_jobs import read_manifest
 from pipeline.store.schema import BLOB_DTYPES, SCHEMA, SCHEMA_VERSION
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.dynamics import wrap_angle
 from sim.scenario import ObjectMeta, RectSegments, RoadGraph, Scenario, TrafficLights, Trajectory
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 
 def read_subset(path: Path) -> list[str]:

@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.synth.networks import CITY_FAMILIES, FAMILIES, Network, check_family
 from pipeline.synth.sumo import Scratch, finalize, run_parallel, sumo_home
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 
 def _r(x: float, nd: int = 2) -> float:

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 from pipeline.synth.networks import FAMILIES
 from pipeline.synth.scenarios import MANOEUVRES
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.intention import INTENTIONS
 
 LABEL_KINDS = {"intention": INTENTIONS, "manoeuvre": MANOEUVRES}  # the labels a cap can name (the synth summary's)

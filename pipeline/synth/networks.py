@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.synth.sumo import Scratch, finalize, run_tool, sumo_binary
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 FAMILIES = ("grid", "roundabout", "rural", "highway", "tjunction")
 CITY_FAMILIES = frozenset({"grid", "roundabout", "tjunction"})  # sidewalks, bicycles, pedestrians

@@ -48,7 +48,7 @@ import sumolib
 from shapely.geometry import LineString, MultiLineString, MultiPolygon, Point, Polygon
 from shapely.geometry.polygon import orient
 
-from pipeline.util.errors import InputError, RecordLocation
+from pipeline.util.input_error import InputError, RecordLocation
 from sim.scenario import RoadType
 
 # SUMO vehicle classes that make a lane a motor-vehicle lane (anything a car-like object drives on).

@@ -34,7 +34,7 @@ from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, simulate
 from pipeline.util.atomic import atomic_path, write_bytes_atomic, write_json_atomic
 from pipeline.util.defaults import SYNTH_MAX_RUNS
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.workers import worker_context, worker_init
 from pipeline.womd.features import encode_scenario

@@ -25,7 +25,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 _TOOL_TIMEOUT_S = 120
 _HEADER_RE = re.compile(rb"<!-- generated on .*?-->\s*", re.DOTALL)

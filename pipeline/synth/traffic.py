@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.synth.roadgraph import SignalLane, womd_signal_state
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.scenario import DT, ObjectType
 
 # WOMD object types (SPEC §1).

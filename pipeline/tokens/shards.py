@@ -37,7 +37,7 @@ from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.shard_writer import write_shards
 from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import write_json_atomic
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint

@@ -26,7 +26,7 @@ import pyarrow.parquet as pq
 import torch
 
 from model.tokens import TOKEN_WIDTH
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 READ_ROWS = 1024  # rows per Parquet record batch read
 

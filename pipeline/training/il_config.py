@@ -8,9 +8,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from model.presets import PRESETS, LayoutName, Preset
-from pipeline.util.choices import DataMode, LossUnits, LrSchedule
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.replays import Replays
+from pipeline.util.stage_choices import DataMode, LossUnits, LrSchedule
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}

@@ -12,7 +12,7 @@ import torch
 
 from model.tokens import TokenLayout
 from pipeline.training.ppo_config import PPOConfig
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.bank import ScenarioBank
 
 

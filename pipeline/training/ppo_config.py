@@ -10,8 +10,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from model.presets import BETA_PARAMS, BetaParam, Preset
-from pipeline.util.choices import AnchorKL, Critic, GradClip, HeadInit, RewardScaling
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
+from pipeline.util.stage_choices import AnchorKL, Critic, GradClip, HeadInit, RewardScaling
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.reward import RewardConfig, ends_at_failure
 

@@ -20,8 +20,8 @@ from model.network import UNIT_EPS, EasyChauffeur, LateFusionEncoder, compact
 from model.presets import PRESETS, Preset
 from model.tokens import TokenLayout, observe
 from pipeline.training.ppo_config import PPOConfig
-from pipeline.util.choices import AnchorKL, Critic, GradClip
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
+from pipeline.util.stage_choices import AnchorKL, Critic, GradClip
 from sim.bank import ScenarioBank
 
 MIN_RUN = 128  # samples per run of ActorCritic.encode at least (a rollout of 256 envs: 2 runs; a minibatch of 1,280: 4)

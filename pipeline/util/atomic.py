@@ -19,7 +19,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 TMP_MARKER = ".tmp-"
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from enum import StrEnum
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 
 class Device(StrEnum):

@@ -27,7 +27,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 try:
     import fcntl

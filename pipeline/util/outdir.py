@@ -20,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from pipeline.util import lock
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 LOCK_NAME = ".ecd-writer.lock"  # inside the output folder; not part of its contents
 

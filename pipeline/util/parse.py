@@ -6,7 +6,7 @@ import math
 import re
 from collections.abc import Iterable
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 
 def split_list(text: str) -> list[str]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 
 @dataclass(frozen=True)

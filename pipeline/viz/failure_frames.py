@@ -29,8 +29,8 @@ from PIL import Image
 
 from model.tokens import TOKEN_TYPES, TokenLayout, observe
 from pipeline.util.atomic import atomic_path
-from pipeline.viz.render import SDC_PATH_LABEL, _draw, _sorted, png_name
 from pipeline.viz.rollout_frames import FLAG_COLOR, _on_cpu, simulated_scenario
+from pipeline.viz.scene_picture import SDC_PATH_LABEL, _draw, _sorted, png_name
 from sim.env import SimState, Simulator
 from sim.overlap import box_corners
 from sim.planners import Planner

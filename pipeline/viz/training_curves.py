@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.util.atomic import atomic_path
-from pipeline.util.training import arrival_key, read_rows
+from pipeline.util.trainer_shared import arrival_key, read_rows
 
 
 def plot_il_curves(run: Path) -> None:

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.womd.features import WomdScenario
 from sim.scenario import CURRENT_STEP
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.womd.example_proto import ExampleDecodeError, Feature, decode_example, encode_example
 from sim.scenario import CURRENT_STEP, NUM_FUTURE, NUM_PAST
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.womd.example_proto import ExampleDecodeError, decode_varints, iter_fields, read_varint
 from pipeline.womd.features import WomdScenario
 from sim.scenario import CURRENT_STEP, NUM_STEPS, RoadType

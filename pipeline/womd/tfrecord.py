@@ -24,7 +24,7 @@ from typing import BinaryIO
 
 import google_crc32c
 
-from pipeline.util.errors import InputError, RecordLocation
+from pipeline.util.input_error import InputError, RecordLocation
 
 _HEADER_BYTES = 12  # uint64 length + uint32 crc
 _FOOTER_BYTES = 4  # uint32 crc of the data

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 
 CAL_TRAIN, CAL_VAL = 16, 8  # procedural scenarios (16 x 80 IL samples: 10 batches of 128, all in the first epoch)
 IL_STEPS = 8  # optimiser steps; the first is not timed
@@ -122,8 +122,8 @@ class _Clock:
 
 
 def _ingest(root: Path) -> tuple[Path, float]:
-    from pipeline.store.ingest import IngestConfig
-    from pipeline.store.ingest import run as ingest
+    from pipeline.store.ingest_jobs import IngestConfig
+    from pipeline.store.ingest_jobs import run as ingest
     from pipeline.synth.procedural import RoadShape, write_scenarios
 
     data, road = root / "data", RoadShape(**CAL_ROAD)

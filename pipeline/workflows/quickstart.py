@@ -50,7 +50,7 @@ from pathlib import Path
 
 from model.presets import LayoutName
 from pipeline.util.atomic import write_json_atomic
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.replays import NO_REPLAYS, Replays
@@ -476,8 +476,8 @@ class Quickstart:
             synth(cfg, workers=self.cfg.workers, progress=self.tick)
 
     def _store(self) -> None:
-        from pipeline.store.ingest import IngestConfig
-        from pipeline.store.ingest import run as ingest
+        from pipeline.store.ingest_jobs import IngestConfig
+        from pipeline.store.ingest_jobs import run as ingest
 
         for split in ("train", "val"):
             tick = (lambda done, total, _s=split: self.tick(f"ingest {_s}", done, total)) if self.tick else None
@@ -511,7 +511,7 @@ class Quickstart:
 
     def _sample(self) -> None:
         from pipeline import sample
-        from pipeline.util.choices import Method
+        from pipeline.util.stage_choices import Method
 
         cfg = sample.SampleConfig(self.store, self.subset, Method.SNE, self.scale.k, "train", self.scale.seed,
                                   self.run_dir("embed"))  # fmt: skip

@@ -38,9 +38,9 @@ from pipeline.store.loader import ScenarioStore
 from pipeline.training.il_config import ILConfig, RunControl
 from pipeline.training.ppo_config import PPOControl, preset_config
 from pipeline.util.atomic import write_json_atomic
-from pipeline.util.choices import Method, ReportMode, Trainer
 from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
+from pipeline.util.stage_choices import Method, ReportMode, Trainer
 from pipeline.workflows import costs
 from pipeline.workflows.commands import ecd_executable, options
 from sim.choices import Agents, Dynamics

@@ -43,7 +43,7 @@ from matplotlib.patches import Patch
 
 from pipeline.store.loader import ScenarioStore
 from pipeline.util.atomic import atomic_path
-from pipeline.util.errors import InputError
+from pipeline.util.input_error import InputError
 from sim.overlap import box_corners
 from sim.scenario import CURRENT_STEP, DT, Scenario
 

@@ -31,7 +31,7 @@ from pipeline.store.schema import SCHEMA, SCHEMA_VERSION, rows_to_table, scenari
 from pipeline.store.segments import SegmentConfig
 from pipeline.util import lock
 from pipeline.util.atomic import WriteError, atomic_path, remove_stale_temps, write_json_atomic
-from pipeline.util.errors import InputError, RecordLocation
+from pipeline.util.input_error import InputError, RecordLocation
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.workers import worker_context, worker_init
 from pipeline.womd.capacity import SCENARIO_DEFAULT_CAPACITY, WOMD_CAPACITIES, check_capacity, fit_roadgraph
