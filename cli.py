@@ -281,8 +281,8 @@ def synth_command(
 ) -> None:
     """Generate WOMD-format scenarios from SUMO traffic on generated road networks."""
     from pipeline import synthesize
+    from pipeline.synth.generate import SynthConfig
     from pipeline.synth.mix import parse_mix
-    from pipeline.synth.run import SynthConfig
 
     train_mix, valid_mix = parse_mix(mix).spec(), parse_mix(mix if val_mix is None else val_mix).spec()
     cfg = SynthConfig(out=out, train=train, val=val, families=tuple(split_list(families)), seed=seed,
@@ -1103,7 +1103,7 @@ def bench_ingest(
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Time ingest (scenarios/s per core) and the loader (scenarios/s) on a replicated real record."""
-    from pipeline.bench import ingest as stage
+    from pipeline.bench import ingest_bench as stage
 
     cfg = stage.BenchIngestConfig(source, records, tuple(int_list(workers, "--workers")), batch, resolve_device(device),
                                   record_format)  # fmt: skip
@@ -1117,7 +1117,7 @@ def bench_synth(
     workers: Annotated[str, typer.Option(help="Comma-separated worker counts to time.")] = "1,2",
 ) -> None:
     """Time `ecd synth` end to end (scenarios/s, bytes per scenario) and per stage for each family."""
-    from pipeline.bench import synth as stage
+    from pipeline.bench import synth_bench as stage
 
     typer.echo(stage.run(stage.BenchSynthConfig(scenarios, tuple(int_list(workers, "--workers")))))
 
@@ -1135,7 +1135,7 @@ def bench_sim(
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Simulator throughput (scenario-steps/s, object-steps/s) and peak memory per configuration."""
-    from pipeline.bench import sim as stage
+    from pipeline.bench import sim_bench as stage
 
     cfg = stage.BenchSimConfig(store, split, tuple(int_list(batch, "--batch")),
                                tuple(choice_list(agents, "--agents", [a.value for a in Agents])),
@@ -1159,7 +1159,7 @@ def bench_sample(
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """`ecd embed` scenarios/s per preset next to the loader, and SNE-Sampling time and memory per pool size."""
-    from pipeline.bench import sample as stage
+    from pipeline.bench import sample_bench as stage
 
     cfg = stage.BenchSampleConfig(store, split, tuple(split_list(preset)), tuple(int_list(pools, "--pools")), k, dims,
                                   str(resolve_device(device)), pca)  # fmt: skip
@@ -1185,7 +1185,7 @@ def bench_ppo(
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """PPO env-steps/s end to end (rollout + update) next to the simulator alone, per preset and env count."""
-    from pipeline.bench import ppo as stage
+    from pipeline.bench import ppo_bench as stage
     from pipeline.training.ppo_config import PRESETS
 
     presets = tuple(split_list(preset))
@@ -1209,7 +1209,7 @@ def bench_model(
     device: DeviceOpt = Device.AUTO,
 ) -> None:
     """Tokeniser (online, offline) and IL training throughput."""
-    from pipeline.bench import model as stage
+    from pipeline.bench import model_bench as stage
 
     cfg = stage.BenchModelConfig(store, split, batch, tuple(split_list(preset)),
                                  tuple(int_list(train_batch, "--train-batch")), resolve_device(device))  # fmt: skip
@@ -1230,7 +1230,7 @@ def bench_scale(
     keep_input: Annotated[bool, typer.Option(help="Keep the replicated TFRecords.")] = False,
 ) -> None:
     """Ingest, tokenise, one streaming IL epoch and evaluation at growing store sizes: time and peak memory."""
-    from pipeline.bench import scale as stage
+    from pipeline.bench import scale_bench as stage
 
     cfg = stage.BenchScaleConfig(out, tuple(int_list(sizes, "--sizes")), tuple(int_list(workers, "--workers")),
                                  preset=preset, batch_size=batch_size, agents=agents,

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from pipeline.episodes.run import run_episodes
+from pipeline.episodes.episode_runner import run_episodes
 from pipeline.episodes.settings import (
     PlannerSpec,
     Setting,

@@ -9,10 +9,10 @@ from pipeline.episodes.settings import resolve_planner
 from pipeline.store.loader import ScenarioStore
 from pipeline.viz.rollout_frames import render_rollout
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
+from sim.closed_loop import episode_flags, rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import IdmParams
-from sim.rollout import episode_flags, rollout
 
 
 @dataclass(frozen=True)

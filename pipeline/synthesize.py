@@ -18,7 +18,7 @@ import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from pipeline.synth.run import SPLIT_CODES, SUMMARY, SynthConfig, summary_table, synth, synth_fingerprint
+from pipeline.synth.generate import SPLIT_CODES, SUMMARY, SynthConfig, summary_table, synth, synth_fingerprint
 from pipeline.synth.sumo import sumo_binary
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.input_error import InputError

@@ -36,7 +36,7 @@ from torch import nn
 
 from model.checkpoint import load_model, load_trainer, recover_checkpoint, save_checkpoint
 from model.network import EasyChauffeur, compact
-from pipeline.episodes.run import validate
+from pipeline.episodes.episode_runner import validate
 from pipeline.store.loader import store_hash
 from pipeline.tokens.shards import default_token_dir, load_shards, read_manifest, write_tokens
 from pipeline.tokens.stream import StreamPlan, TokenStream

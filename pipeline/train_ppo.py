@@ -80,7 +80,7 @@ from torch import nn
 
 from model.checkpoint import load_model, load_trainer, read_config, recover_checkpoint, save_checkpoint
 from model.tokens import TOKEN_WIDTH
-from pipeline.episodes.run import validate
+from pipeline.episodes.episode_runner import validate
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.subset import subset_ids
 from pipeline.tokens.shards import load_shards, read_manifest

@@ -26,7 +26,7 @@ if [[ -z "${STORE:-}" ]]; then
     STORE="$OUT/store"
     SPLIT=val
     if [[ ! -f "$STORE/manifest.json" ]]; then
-        "$PY" -c "from pathlib import Path; from pipeline.bench.ingest import replicate; \
+        "$PY" -c "from pathlib import Path; from pipeline.bench.ingest_bench import replicate; \
 replicate(Path('$SOURCE'), $N, Path('$OUT/copies.tfrecord'))"
         "$ECD" ingest "$OUT/copies.tfrecord" --out "$STORE" --split val --workers "$(nproc)"
         rm -f "$OUT/copies.tfrecord"

@@ -12,7 +12,7 @@ import time
 import numpy as np
 from openTSNE import TSNE, affinity, initialization
 
-from pipeline.bench.sample import synthetic_latents
+from pipeline.bench.sample_bench import synthetic_latents
 from pipeline.sample import SneSettings, kmeans_centres, nearest_unique, principal_components
 
 

@@ -4,7 +4,7 @@ A planner sees the simulator (scenario tensors, configuration) and the current s
 and returns one action per scenario, (B, d) on the state's device, in its own action space
 (`dynamics`, a `Dynamics`: bicycle (a, κ) or delta (Δx, Δy, Δyaw)); the simulator must be built
 with the same dynamics. Learned planners (model/planner.py) implement the same members and
-tokenise the state. `sim.rollout.rollout` drives any of them.
+tokenise the state. `sim.closed_loop.rollout` drives any of them.
 
 - `expert`: inverse dynamics from the simulated SDC state at t to the log at t + 1 (SPEC); with
   delta dynamics it reproduces the log exactly.

@@ -62,7 +62,7 @@ def synth_dir(tmp_path_factory) -> Path:
     """The small synthetic data set (tests/synthkit.py): 5 train + 2 val scenarios, every family."""
     from synthkit import small_synth_config
 
-    from pipeline.synth.run import synth
+    from pipeline.synth.generate import synth
 
     out = tmp_path_factory.mktemp("synth")
     synth(small_synth_config(out), workers=2)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.synth.run import SynthConfig
+from pipeline.synth.generate import SynthConfig
 from pipeline.synth.scenarios import WindowConfig
 
 SMALL_WINDOWS = WindowConfig(warmup_s=30.0, windows_per_run=1, sdcs_per_window=1)

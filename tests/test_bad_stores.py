@@ -126,10 +126,10 @@ def test_a_png_of_an_episode_shorter_than_three_steps(tmp_path):
     from simkit import make_scenario as hand_scenario
 
     from pipeline.viz.rollout_frames import render_rollout
+    from sim.closed_loop import rollout
     from sim.config import SimConfig
     from sim.env import Simulator
     from sim.planners import ExpertPlanner
-    from sim.rollout import rollout
 
     parked = constant_speed_track(0.0, 0.0, 0.0, 0.0)  # a zero-length route: arrives at the first step
     sc = hand_scenario([parked], [(4.5, 2.0)], edges=[edge_line(-20.0, 20.0, 5.0, False)])

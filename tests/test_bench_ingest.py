@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.bench.ingest import replicate, run_bench, scenario_id_template, with_scenario_id
+from pipeline.bench.ingest_bench import replicate, run_bench, scenario_id_template, with_scenario_id
 from pipeline.util.input_error import InputError
 from pipeline.womd.example_proto import _len_field
 from pipeline.womd.scenario_proto import decode_scenario_proto

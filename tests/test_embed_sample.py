@@ -252,7 +252,7 @@ def test_bench_sample_prints_rates_and_a_row_per_pool(procedural_store):
 
 
 def test_the_pca_label_follows_the_rule_tsne_map_applies():
-    from pipeline.bench.sample import pca_label
+    from pipeline.bench.sample_bench import pca_label
 
     assert pca_label(True, 100_000, 256) == "50 of 256 dims" and pca_label(False, 100_000, 256) == "off"
     assert pca_label(True, 20_000, 256) == "none" and pca_label(True, 100_000, 50) == "none"  # at or under the bounds

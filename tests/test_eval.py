@@ -17,12 +17,12 @@ from cli import app
 from pipeline.episodes.tables import estimate
 from pipeline.store.loader import ScenarioStore
 from pipeline.util.stats import class_mean_interval, mean_interval, paired_difference, wilson
+from sim.closed_loop import rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import find_leads
 from sim.planners import IdmPlanner, make_planner
 from sim.protocol import Metric
-from sim.rollout import rollout
 
 runner = CliRunner()
 

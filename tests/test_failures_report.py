@@ -327,10 +327,10 @@ def test_the_observing_planner_keeps_what_observe_gives_and_acts_the_same(proced
     from model.tokens import TokenLayout, observe
     from pipeline.store.loader import ScenarioStore
     from pipeline.viz.failure_frames import ObservingPlanner
+    from sim.closed_loop import rollout
     from sim.config import SimConfig
     from sim.env import Simulator
     from sim.planners import ConstantVelocityPlanner
-    from sim.rollout import rollout
 
     store = ScenarioStore(procedural_store)
     sc = store.load("val", store.ids("val")[:3])

@@ -7,12 +7,12 @@ import pytest
 import torch
 from simkit import constant_speed_track, make_scenario
 
+from sim.closed_loop import rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import IdmParams, build_paths, find_leads, idm_acceleration, path_pose
 from sim.overlap import box_corners, boxes_overlap
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
-from sim.rollout import rollout
 
 
 def _reactive(sc, lookahead=10.0):

@@ -112,18 +112,18 @@ def test_every_import_runs_down_the_layers():
         ("sim.env", "from pipeline.util.input_error import InputError", "up the layers"),
         ("sim.env", "def f():\n    import model.network\n", "up the layers"),
         ("model.network", "from pipeline.store.loader import ScenarioStore", "up the layers"),
-        ("cli", "from sim.env import Simulator\nfrom sim.rollout import rollout", "only classes"),
+        ("cli", "from sim.env import Simulator\nfrom sim.closed_loop import rollout", "only classes"),
         ("cli", "import sim.config", "only classes"),
         ("pipeline.store.loader", "from pipeline.evaluate import summarize", "may not import pipeline/stage"),
-        ("pipeline.viz.scene_picture", "from pipeline.synth.run import synth", "across"),
-        ("pipeline.evaluate", "from pipeline.bench.sim import run", "may not import pipeline/bench"),
+        ("pipeline.viz.scene_picture", "from pipeline.synth.generate import synth", "across"),
+        ("pipeline.evaluate", "from pipeline.bench.sim_bench import run", "may not import pipeline/bench"),
         ("pipeline.util.atomic", "from pipeline import tokenise", "may not import pipeline/stage"),
         ("pipeline.train_il", "from pipeline.evaluate import EvalConfig", "stage to stage"),
         ("pipeline.merge", "from pipeline import evaluate", "stage to stage"),
         ("pipeline.ingest", "def f():\n    from pipeline.synthesize import run\n", "stage to stage"),
-        ("pipeline.episodes.run", "from pipeline.tokens.shards import load_shards", "across"),
+        ("pipeline.episodes.episode_runner", "from pipeline.tokens.shards import load_shards", "across"),
         ("pipeline.tokens.shards", "from pipeline.evaluate import run", "may not import pipeline/stage"),
-        ("pipeline.workflows.quickstart", "from pipeline.bench.ppo import run", "across"),
+        ("pipeline.workflows.quickstart", "from pipeline.bench.ppo_bench import run", "across"),
     ],
 )
 def test_the_check_catches_each_kind_of_bad_edge(module, source, why):
@@ -134,9 +134,9 @@ def test_the_check_catches_each_kind_of_bad_edge(module, source, why):
 def test_the_check_allows_the_intended_edges():
     assert not violations("from sim.choices import Dynamics\nfrom sim.errors import UserError", "cli")
     assert not violations("from pipeline.store.loader import ScenarioStore\nimport torch", "pipeline.evaluate")
-    assert not violations("from pipeline.tokenise import TokeniseConfig", "pipeline.bench.model")
+    assert not violations("from pipeline.tokenise import TokeniseConfig", "pipeline.bench.model_bench")
     assert not violations("from pipeline import evaluate, train_il", "pipeline.workflows.quickstart")
-    assert not violations("from pipeline.episodes.run import validate", "pipeline.train_ppo")
+    assert not violations("from pipeline.episodes.episode_runner import validate", "pipeline.train_ppo")
     assert not violations("from pipeline.viz.sweep import plot_sweep", "pipeline.episodes.tables")
     assert not violations("from sim.scenario import Scenario", "model.tokens")
 

@@ -127,7 +127,7 @@ def test_the_cli_builds_the_reward_form_its_episode_ends_and_the_clipping(monkey
 
 
 def test_validation_on_a_subset_manifest_runs_exactly_its_scenarios(procedural_store, il_checkpoint, tmp_path):
-    from pipeline.episodes.run import validate
+    from pipeline.episodes.episode_runner import validate
     from sim.choices import Agents, IdmMode, Protocol
 
     model, layout, _ = load_model(il_checkpoint)

@@ -11,11 +11,11 @@ import torch
 from simkit import constant_speed_track, edge_line, make_scenario
 
 from sim.choices import Protocol
+from sim.closed_loop import episode_flags, rates, rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
 from sim.protocol import ARRIVAL_THRESHOLDS, metrics, primary
-from sim.rollout import episode_flags, rates, rollout
 from sim.route_progress import build_route, log_progress
 
 

@@ -12,11 +12,11 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.store.loader import ScenarioStore
 from pipeline.viz.rollout_frames import render_rollout, simulated_scenario
+from sim.closed_loop import rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.errors import UserError
 from sim.planners import ConstantVelocityPlanner
-from sim.rollout import rollout
 
 runner = CliRunner()
 

@@ -21,7 +21,7 @@ NO_SHIFT = (0.0, 0.0, 0.0)
 
 
 def _episode(sid: str, planner: str, ar: float, shift: tuple[float, float, float], protocol: str) -> dict:
-    """One row of an `ecd eval` episodes table (the columns pipeline/episodes/run.py writes)."""
+    """One row of an `ecd eval` episodes table (the columns pipeline/episodes/episode_runner.py writes)."""
     mode = "none" if shift == NO_SHIFT else "both"
     row = {
         "scenario_id": sid, "protocol": protocol, "intention": "straight", "planner": planner,

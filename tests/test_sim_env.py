@@ -11,6 +11,7 @@ import torch
 from simkit import FixedActionPlanner, constant_speed_track, edge_line, make_scenario
 
 from pipeline.store.loader import ScenarioStore
+from sim.closed_loop import episode_flags, rates, rollout
 from sim.config import RewardConfig, SimConfig
 from sim.env import NO_STEP, Simulator
 from sim.errors import UserError
@@ -18,7 +19,6 @@ from sim.offroad import offroad as exhaustive_offroad
 from sim.offroad import road_edge_mask
 from sim.overlap import box_corners
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
-from sim.rollout import episode_flags, rates, rollout
 
 
 def _load(store, split):

@@ -16,9 +16,9 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.store.loader import ScenarioStore
 from pipeline.synth.demand import build_demand
+from pipeline.synth.generate import network_seed, synth
 from pipeline.synth.networks import FAMILIES, build_network
 from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
-from pipeline.synth.run import network_seed, synth
 from pipeline.synth.scenarios import WindowConfig, _gate, box_corners, boxes_overlap, cut_scenarios
 from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, TrafficLog, simulate, sumo_to_womd_pose
@@ -182,7 +182,7 @@ def test_scenarios_pass_the_gate_by_independent_check(tmp_path):
 def test_same_seed_same_bytes_workers_do_not_matter_and_an_interrupted_synth_resumes(synth_dir, tmp_path, monkeypatch):
     # synth_dir was made in one go with 2 workers; this one runs on 1, is interrupted in its 4th
     # simulation run, and resumes: only the runs not finished are simulated again, to the same bytes.
-    from pipeline.synth import run as run_module
+    from pipeline.synth import generate as run_module
 
     again, real, calls = tmp_path / "again", run_module.simulate, []
 
@@ -206,7 +206,7 @@ def test_same_seed_same_bytes_workers_do_not_matter_and_an_interrupted_synth_res
 
 
 def test_the_scratch_of_another_config_starts_afresh_and_a_short_run_file_is_simulated_again(tmp_path):
-    from pipeline.synth.run import RunJob, WindowConfig, _job_record, _open_scratch, finished_run
+    from pipeline.synth.generate import RunJob, WindowConfig, _job_record, _open_scratch, finished_run
 
     scratch = tmp_path / ".runs"
     _open_scratch(scratch, "key-a")
@@ -258,6 +258,6 @@ def test_missing_sumo_is_a_clear_error(monkeypatch, tmp_path):
     def gone(name: str) -> str:
         raise InputError(f"SUMO binary {name!r} not found: install eclipse-sumo")
 
-    monkeypatch.setattr("pipeline.synth.run.sumo_binary", gone)
+    monkeypatch.setattr("pipeline.synth.generate.sumo_binary", gone)
     with pytest.raises(UserError, match="not found"):
         synth(replace(_small_cfg(tmp_path / "x")))

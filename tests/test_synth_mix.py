@@ -12,9 +12,9 @@ from synthkit import small_synth_config
 from typer.testing import CliRunner
 
 from cli import app
+from pipeline.synth.generate import SynthConfig, synth, synth_fingerprint
 from pipeline.synth.mix import NAMED, admit, family_schedule, parse_mix
 from pipeline.synth.networks import FAMILIES
-from pipeline.synth.run import SynthConfig, synth, synth_fingerprint
 from pipeline.util.input_error import InputError
 from pipeline.womd.features import decode_scenario
 from pipeline.womd.tfrecord import iter_records

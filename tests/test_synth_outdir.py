@@ -18,8 +18,8 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline import synthesize
 from pipeline.synth import default_data
-from pipeline.synth import run as synth_run
-from pipeline.synth.run import SynthConfig
+from pipeline.synth import generate as synth_run
+from pipeline.synth.generate import SynthConfig
 
 runner = CliRunner()
 SMALL = ["--train", "5", "--val", "2", "--seed", "3"]

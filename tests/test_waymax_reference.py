@@ -14,12 +14,12 @@ import torch
 from pipeline.store.ingest_jobs import IngestConfig, run
 from pipeline.store.loader import ScenarioStore
 from sim.choices import IdmMode
+from sim.closed_loop import rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import IdmParams, PathEnd
 from sim.overlap import box_corners, boxes_overlap
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
-from sim.rollout import rollout
 
 REFERENCE = "waymax_reference_a3bb37c25ce56418.json"
 # run key -> (SDC planner, dynamics, agents), as the reference file describes each run

@@ -24,12 +24,12 @@ from pipeline.episodes.settings import Setting, make_setting, resolve_planner
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.util.input_error import InputError
 from sim.choices import Protocol
+from sim.closed_loop import Rollout, rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.errors import UserError
 from sim.idm import IdmParams, legacy_params
 from sim.planners import REFERENCE_PLANNERS, Planner
-from sim.rollout import Rollout, rollout
 from sim.scenario import Scenario
 from sim.shift import ShiftConfig
 

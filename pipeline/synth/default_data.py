@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.synth.run import SynthConfig, summary_table, synth, synth_is_current
+from pipeline.synth.generate import SynthConfig, summary_table, synth, synth_is_current
 from pipeline.util.defaults import DEFAULT_COUNTS, DEFAULT_SEED
 from pipeline.util.progress import Progress
 

@@ -17,8 +17,8 @@ import torch
 from model.tokens import TokenLayout, observe
 from pipeline.training.ppo_config import PPOConfig
 from sim.bank import ScenarioBank
+from sim.closed_loop import episode_flags
 from sim.env import SimState, Simulator
-from sim.rollout import episode_flags
 from sim.tree import tree_items, tree_map
 
 

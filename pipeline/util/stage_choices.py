@@ -98,7 +98,7 @@ class Trainer(StrEnum):
 
 
 class PcaMode(StrEnum):
-    """`ecd bench sample --pca`: which settings each pool's SNE-Sampling runs with (pipeline/bench/sample.py)."""
+    """`ecd bench sample --pca`: which settings each pool's SNE-Sampling runs with (pipeline/bench/sample_bench.py)."""
 
     DEFAULT = "default"  # as `ecd sample` runs it: pools above SneSettings.pca_above on their principal components
     OFF = "off"  # the neighbour search on the full latents at any pool size

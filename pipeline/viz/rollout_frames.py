@@ -1,6 +1,6 @@
 """Rendered closed-loop rollouts: an animated GIF or a PNG strip of simulated steps.
 
-The simulated poses of a `sim.rollout.Trace` replace the logged ones from the first controlled
+The simulated poses of a `sim.closed_loop.Trace` replace the logged ones from the first controlled
 step on, so the scenario renderer (pipeline/viz/scene_picture.py) draws the simulated world: roadgraph by
 type, every object's box, trails. On top: the SDC's *logged* path (grey dashes, the route), the
 SDC box outlined in red at steps flagged overlap or offroad, and a line of metric flags.
@@ -22,8 +22,8 @@ from PIL import Image
 from pipeline.util.atomic import atomic_path
 from pipeline.util.input_error import InputError
 from pipeline.viz.scene_picture import SDC_PATH_LABEL, _draw, _sorted
+from sim.closed_loop import Rollout
 from sim.overlap import box_corners
-from sim.rollout import Rollout
 from sim.scenario import Scenario
 
 FLAG_COLOR = "#9400d3"  # violet: distinct from the SDC red

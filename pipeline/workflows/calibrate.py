@@ -165,7 +165,7 @@ def _ppo(store: Path, init: Path, root: Path, device: str, envs: int) -> float:
 
 def _eval(store: Path, checkpoint: Path, device: str) -> float:
     from model.checkpoint import load_model
-    from pipeline.episodes.run import validate
+    from pipeline.episodes.episode_runner import validate
     from sim.choices import Agents, IdmMode, Protocol
 
     model, layout, _ = load_model(checkpoint, device)

@@ -63,7 +63,7 @@ RATES = {
     ("paper", "cpu"): Rates(il_samples=40.0, ppo_env_steps={64: 19.0}, embed_scenarios=190.0, eval_episodes=10.0),
 }  # fmt: skip
 # `ecd synth` (SUMO and the encoder of WOMD records) costs by the simulated seconds of its runs (a network's
-# warm-up and its windows, pipeline/synth/run.py), not by the scenarios they are cut into: make run's 679
+# warm-up and its windows, pipeline/synth/generate.py), not by the scenarios they are cut into: make run's 679
 # scenarios (3,102 simulated s) took 53 s on 2 workers
 SYNTH_WALL_S_PER_RUN_S = 53.1 * 2 / 3101.7  # one worker's seconds per simulated second
 INGEST_SCENARIOS_PER_S = 80.0
@@ -145,7 +145,7 @@ def sample_seconds(method: str, pool: int) -> float:
 def synth_seconds(train: int, val: int, workers: int = 2) -> float:
     """`ecd synth` of both splits: the runs a drop-free split needs (at least one per worker), each
     its warm-up and windows long."""
-    from pipeline.synth.run import SynthConfig, duration_s
+    from pipeline.synth.generate import SynthConfig, duration_s
 
     cfg = SynthConfig(out=Path("."), train=train, val=val)
     simulated = 0.0

@@ -469,7 +469,7 @@ class Quickstart:
         return [Stage(name, est[name], fn) for name, fn in steps]
 
     def _data(self) -> None:
-        from pipeline.synth.run import SynthConfig, synth, synth_is_current
+        from pipeline.synth.generate import SynthConfig, synth, synth_is_current
 
         cfg = SynthConfig(out=self.data, train=self.scale.train, val=self.scale.val, seed=self.scale.seed)
         if not synth_is_current(cfg):

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.bench.ingest import DEFAULT_SOURCE, moved
+from pipeline.bench.ingest_bench import DEFAULT_SOURCE, moved
 from pipeline.util.atomic import atomic_path, write_json_atomic
 from pipeline.util.input_error import InputError
 from pipeline.womd.features import decode_scenario, encode_scenario, fallback_scenario_id

@@ -43,10 +43,10 @@ def _peak_mb(device: str) -> float:
 def run_case(case: Case) -> dict:
     from pipeline.store.loader import ScenarioStore
     from sim.batching import fit_objects, tile
+    from sim.closed_loop import rollout
     from sim.config import SimConfig
     from sim.env import Simulator
     from sim.planners import ExpertPlanner
-    from sim.rollout import rollout
 
     store = ScenarioStore(case.store)
     base = store.load(case.split, store.ids(case.split))
@@ -103,7 +103,7 @@ def run_bench(
             for k in edge_caches:
                 for b in batches:
                     rows.append(
-                        in_subprocess("pipeline.bench.sim", Case(str(store), split, b, a, s, k, device, idm=idm))
+                        in_subprocess("pipeline.bench.sim_bench", Case(str(store), split, b, a, s, k, device, idm=idm))
                     )
     cpu = platform.processor() or platform.machine()
     lines = [

@@ -51,9 +51,9 @@ def run_case(case: Case) -> dict:
     from model.checkpoint import save_checkpoint
     from model.network import EasyChauffeur
     from model.tokens import TokenLayout
-    from pipeline.bench.sim import Case as SimCase
-    from pipeline.bench.sim import _peak_mb
-    from pipeline.bench.sim import run_case as sim_case
+    from pipeline.bench.sim_bench import Case as SimCase
+    from pipeline.bench.sim_bench import _peak_mb
+    from pipeline.bench.sim_bench import run_case as sim_case
     from pipeline.train_ppo import run as train
     from pipeline.training.ppo_config import PRESETS, PPOControl, preset_config
 
@@ -134,7 +134,7 @@ def run(cfg: BenchPPOConfig) -> str:
     init = str(cfg.init) if cfg.init else None
     cases = [Case(str(cfg.store), cfg.split, n, p, cfg.agents, cfg.device, cfg.iterations, init, cfg.critic,
                   cfg.epochs, cfg.minibatch_size) for p in cfg.presets for n in cfg.envs]  # fmt: skip
-    rows = [in_subprocess("pipeline.bench.ppo", case) for case in cases]
+    rows = [in_subprocess("pipeline.bench.ppo_bench", case) for case in cases]
     cpu = platform.processor() or platform.machine()
     r0 = rows[0]
     lines = [

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.synth.demand import build_demand
+from pipeline.synth.generate import SynthConfig, duration_s, network_seed, synth
 from pipeline.synth.networks import FAMILIES, build_network
 from pipeline.synth.roadgraph import build_roadgraph, signal_lanes
-from pipeline.synth.run import SynthConfig, duration_s, network_seed, synth
 from pipeline.synth.scenarios import cut_scenarios
 from pipeline.synth.sumo import sumo_binary
 from pipeline.synth.traffic import SimulationConfig, simulate

@@ -139,7 +139,7 @@ def run(cfg: BenchSampleConfig) -> str:
               "|---|---|---|---|---|"]  # fmt: skip
     for m in cfg.pools:
         for pca in PCA_RUNS[cfg.pca]:
-            r = in_subprocess("pipeline.bench.sample", Case(m, cfg.k, cfg.dims, 0, pca))
+            r = in_subprocess("pipeline.bench.sample_bench", Case(m, cfg.k, cfg.dims, 0, pca))
             lines.append(f"| {m:,} | {pca_label(pca, m, cfg.dims)} | {r['seconds']:,.1f} | {r['peak_mb']:,.0f} "
                          f"| {r['above_input_mb']:,.0f} |")  # fmt: skip
     return "\n".join(lines)

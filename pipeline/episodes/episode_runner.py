@@ -15,13 +15,13 @@ from pipeline.episodes.tables import summarize
 from pipeline.store.loader import ScenarioStore
 from pipeline.store.subset import subset_ids
 from sim.choices import Agents, IdmMode, Protocol, RewardForm
+from sim.closed_loop import episode_flags, rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.idm import IdmParams
 from sim.intention import INTENTIONS, sdc_intention
 from sim.planners import Planner
 from sim.reward import RewardConfig, ends_at_failure
-from sim.rollout import episode_flags, rollout
 from sim.shift import ShiftConfig
 
 
