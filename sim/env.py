@@ -21,7 +21,6 @@ from functools import cached_property
 
 import torch
 
-from sim.choices import ProgressForm, RewardForm
 from sim.config import SimConfig
 from sim.dynamics import KinematicState, bicycle_forward, bicycle_inverse, delta_forward, delta_inverse
 from sim.edges import EdgeCache, RoadEdges, build_cache, cached_signed_distance
@@ -44,7 +43,7 @@ from sim.idm import (
 from sim.metrics import kinematic_infeasibility, log_divergence, wrong_way
 from sim.offroad import Z_WEIGHT
 from sim.overlap import box_corners, boxes_overlap
-from sim.protocol import ARRIVAL_THRESHOLDS
+from sim.reward_terms import StepFacts, step_reward
 from sim.route_progress import build_route, log_progress, progress_ratio, project
 from sim.scenario import DT, Scenario, _TensorTree
 from sim.shift import apply_shift, candidate_shifts
@@ -345,12 +344,13 @@ class Simulator:
         log_prog = log_progress(self.route, sdc_xy)
         collision_any = state.collision | overlap
         offroad_any = state.offroad | offroad
-        if cfg.reward.form is RewardForm.CARL:
-            reward = self._carl_reward(state, log_prog, nxt.speed, t_next, log_ok, offroad, overlap, wrong)
-        else:
-            reward = self._reward(nxt.speed, t_next, log_ok, offroad, overlap, wrong)
-        if cfg.reward.w_progress:
-            reward = reward + cfg.reward.w_progress * self._progress_reward(state, log_prog, offroad | overlap)
+        before, after = _max_progress(state, log_prog)
+        facts = StepFacts(
+            speed=nxt.speed, log_speed=self.sdc_speed[self.bidx, t_next], log_ok=log_ok, offroad=offroad,
+            overlap=overlap, wrong=wrong, failed_before=state.offroad | state.collision, progress_before=before,
+            progress_after=after,
+        )  # fmt: skip
+        reward = step_reward(cfg.reward, facts)
         arrived = state.arrived | ((progress > cfg.arrival_progress) & ~collision_any & ~offroad_any)
         done = t_next >= cfg.last_step
         if cfg.end_on_arrival:
@@ -422,52 +422,6 @@ class Simulator:
         idm_s = torch.where(ctrl, s_new, torch.where(injected, s_log, state.idm_s))
         idm_v = torch.where(ctrl, v_new, torch.where(injected, v_log, state.idm_v))
         return xyz, yaw, vel, valid, idm_s, idm_v
-
-    def _reward(self, speed, t, log_ok, offroad, overlap, wrong) -> torch.Tensor:
-        r = self.config.reward
-        v_log = self.sdc_speed[self.bidx, t]
-        if r.form is RewardForm.AUTHORS:
-            speed_term = -(v_log - speed).abs()  # m/s
-        else:
-            speed_term = 1.0 - ((v_log - speed).abs() / r.speed_scale).clamp(max=1.0)
-        speed_term = torch.where(log_ok, speed_term, torch.zeros_like(speed_term))
-        return (
-            r.w_speed * speed_term
-            + r.w_offroad * offroad.to(speed.dtype)
-            + r.w_collision * overlap.to(speed.dtype)
-            + r.w_wrongway * wrong.to(speed.dtype)
-        )
-
-    def _carl_reward(self, state: SimState, log_prog, speed, t, log_ok, offroad, overlap, wrong) -> torch.Tensor:
-        """(B,) the `carl` reward (RewardConfig): the gain in maximum route progress, scaled down by
-        speed in excess of the log's and by wrong-way driving, plus the failure penalties."""
-        r = self.config.reward
-        before, after = _max_progress(state, log_prog)
-        gain = after - before
-        failed = state.offroad | state.collision | offroad | overlap
-        gain = torch.where(failed, torch.zeros_like(gain), gain)
-        excess = (speed - self.sdc_speed[self.bidx, t]).clamp(min=0.0)
-        f_speed = torch.where(log_ok, 1.0 - (excess / r.speed_scale).clamp(max=1.0), torch.ones_like(excess))
-        f_wrong = torch.where(wrong, torch.full_like(gain, r.wrongway_factor), torch.ones_like(gain))
-        return (
-            gain * f_speed * f_wrong + r.w_offroad * offroad.to(speed.dtype) + r.w_collision * overlap.to(speed.dtype)
-        )
-
-    def _progress_reward(self, state: SimState, log_prog: torch.Tensor, fails: torch.Tensor) -> torch.Tensor:
-        """(B,) R_progress (RewardConfig): the gain in f(maximum full-episode progress); what was earned
-        is forfeited at the first offroad or collision, nothing is earned after it."""
-        r = self.config.reward
-        before, after = _max_progress(state, log_prog)
-        if r.progress_form is ProgressForm.LEVELS:  # f(p): the fraction of AR[95:75]'s levels passed
-            levels = before.new_tensor(ARRIVAL_THRESHOLDS)
-            before, after = ((p[:, None] > levels).to(p.dtype).mean(-1) for p in (before, after))
-        else:  # f(p) = min(p, cap)
-            before, after = before.clamp(max=r.progress_cap), after.clamp(max=r.progress_cap)
-        failed = state.offroad | state.collision
-        gain = torch.where(failed | fails, torch.zeros_like(after), after - before)
-        if r.progress_forfeit:
-            gain = torch.where(fails & ~failed, -before, gain)
-        return gain
 
     # ------------------------------------------------------------------ expert
 

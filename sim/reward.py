@@ -1,5 +1,6 @@
 """The training reward's weights and forms (no torch here: configurations and the CLI name them).
-The reward itself is computed in sim/env.py."""
+The reward itself is the pure function `step_reward` of sim/reward_terms.py, on the facts that
+sim/env.py gathers at each step."""
 
 from __future__ import annotations
 

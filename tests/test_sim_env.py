@@ -19,6 +19,7 @@ from sim.offroad import offroad as exhaustive_offroad
 from sim.offroad import road_edge_mask
 from sim.overlap import box_corners
 from sim.planners import ConstantVelocityPlanner, ExpertPlanner
+from sim.reward_terms import StepFacts, carl_reward
 
 
 def _load(store, split):
@@ -242,12 +243,11 @@ def test_carl_reward_pays_route_progress_scaled_by_speed_excess_and_wrong_way():
     assert float(state.vel[0, 0].norm()) < 1e-4 and float(out.reward[0]) == 0.0  # standing still earns nothing
     state, out = sim.step(state, torch.tensor([[-6.0, 0.0]]))
     assert float(state.vel[0, 0, 0]) < 0 and float(out.reward[0]) == 0.0  # nor does reversing
-    state = sim.reset()
-    no, yes = torch.tensor([False]), torch.tensor([True])
-    ahead, t, speed = state.log_progress + 0.1, state.t + 1, torch.tensor([10.0])  # at the log's speed
-    wrong = sim._carl_reward(state, ahead, speed, t, log_ok=yes, offroad=no, overlap=no, wrong=yes)
-    assert float(wrong[0]) == pytest.approx(0.1 * 0.5, abs=1e-6)  # wrong way: half the increment
-    crash = sim._carl_reward(state, ahead, speed, t, log_ok=yes, offroad=no, overlap=yes, wrong=no)
+    no, yes, p0 = torch.tensor([False]), torch.tensor([True]), torch.tensor([0.2])
+    facts = StepFacts(speed=torch.tensor([10.0]), log_speed=torch.tensor([10.0]), log_ok=yes, offroad=no,
+                      overlap=no, wrong=yes, failed_before=no, progress_before=p0, progress_after=p0 + 0.1)  # fmt: skip
+    assert float(carl_reward(carl, facts)[0]) == pytest.approx(0.1 * 0.5, abs=1e-6)  # wrong way: half the increment
+    crash = carl_reward(carl, replace(facts, wrong=no, overlap=yes))
     assert float(crash[0]) == pytest.approx(-1.0, abs=1e-6)  # nothing earned at a collision: its penalty only
     blocker = constant_speed_track(15.0, 0.0, 0.0, 0.0)  # parked ahead: the first overlap at t = 11
     sim = Simulator(_lane_scenario(10.0, blocker), SimConfig(reward=carl, end_on_arrival=False, end_on_collision=True))
