@@ -335,11 +335,13 @@ def observe(sim, state, layout: TokenLayout, rows: torch.Tensor | None = None) -
     xyz, yaw, vel, valid = state.xyz, state.yaw, state.vel, state.valid & ~sim.sdc_onehot
     length, width, sc = sim.length, sim.width, sim.scenario
     route, edges = sc.route, sc.road_edges
+    route_s, t = state.route_s, state.t
     if rows is not None:
         pick = lambda t: t.index_select(0, rows)  # noqa: E731
         b, s = torch.arange(rows.numel(), device=rows.device), pick(s)
         xyz, yaw, vel, valid, length, width = map(pick, (xyz, yaw, vel, valid, length, width))
         route, edges = tree_map(pick, route), tree_map(pick, edges)
+        route_s, t = pick(route_s), pick(t)
     ego_pose = torch.stack([xyz[b, s, 0], xyz[b, s, 1], yaw[b, s]], dim=-1)
     ego_size = torch.stack([length[b, s], width[b, s]], dim=-1)
     speed = torch.linalg.vector_norm(vel, dim=-1)  # (B, A)
@@ -347,12 +349,12 @@ def observe(sim, state, layout: TokenLayout, rows: torch.Tensor | None = None) -
     obj_size = torch.stack([length, width], dim=-1)
     path = None
     if layout.route is RouteMode.PATH:
-        path = path_samples(sim.sdc_paths, state.route_s, layout.path_offsets)
-        path = tree_map(pick, path) if rows is not None else path
+        paths = sim.sdc_paths if rows is None else tree_map(pick, sim.sdc_paths)
+        path = path_samples(paths, route_s, layout.path_offsets)
     clock = None
     if layout.clock:
-        clock = clock_features(state.t, sim.config.last_step, sim.route.length - state.route_s)
-        clock = clock.index_select(0, rows) if rows is not None else clock
+        route_length = sim.route.length if rows is None else pick(sim.route.length)
+        clock = clock_features(t, sim.config.last_step, route_length - route_s)
     return tokenise(layout, ego_pose, ego_size, speed[b, s], route, edges, obj_pose, obj_size, speed, valid, path,
                     clock)  # fmt: skip
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -113,9 +114,9 @@ class _LogState:
         log, b, s = self.scenario.log, self.bidx, self.sdc
         return build_paths(log.xyz[b, s, :, :2][:, None], log.yaw[b, s][:, None], log.valid[b, s][:, None])
 
-    @property
+    @cached_property
     def route(self) -> Route:
-        """The SDC's logged route, as Simulator.route."""
+        """The SDC's logged route, as Simulator.route (made once: route_s and the clock read it)."""
         log, b, s = self.scenario.log, self.bidx, self.sdc
         return build_route(log.xyz[b, s, :, :2], log.valid[b, s])
 

@@ -147,3 +147,17 @@ def test_embedding_in_the_path_layout_is_the_planners_observation_at_t10(synth_s
     got = observe(view, view, layout)
     assert torch.equal(got.mask, want.mask)
     torch.testing.assert_close(got.values, want.values, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["path", "path-clock"])
+def test_some_rows_alone_are_those_rows_of_the_whole_observation(synth_store, name):
+    """`observe(..., rows)` (a truncated slot's last observation in PPO) samples the path and reads
+    the clock of those rows alone, and gives exactly the rows of the whole batch's observation."""
+    sim = _sim(synth_store)
+    layout = TokenLayout.for_dynamics("bicycle", layout=name)
+    state = sim.reset()
+    for _ in range(15):
+        state, _ = sim.step(state, torch.tensor([[0.4, 0.1, 0.01]]).expand(sim.batch, 3))
+    rows = torch.tensor([sim.batch - 1, 0, sim.batch - 1])  # in any order, repeated
+    whole, some = observe(sim, state, layout), observe(sim, state, layout, rows)
+    assert torch.equal(some.values, whole.values[rows]) and torch.equal(some.mask, whole.mask[rows])

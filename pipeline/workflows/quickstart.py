@@ -93,15 +93,16 @@ class ILRecipe:
 # "path-clock-stop" (docs/results.md, "The clock in the observation"): path-stop in the path-clock layout, where the
 # ego token holds the time left and the pace it needs.
 # "paper": the paper's layout on the log alone, the recipe of every quickstart.json without an il_recipe.
+STOP_REPLAYS = Replays(count=2, lead_max=20, stop_decel=4.0)  # path-stop's corrective replays
 IL_RECIPES = {
     "path-stop": ILRecipe(
         LayoutName.PATH,
-        Replays(count=2, lead_max=20, stop_decel=4.0),
+        STOP_REPLAYS,
         "the path token layout, each scenario with 2 corrective replays that stand at the route's end",
     ),
     "path-clock-stop": ILRecipe(
         LayoutName.PATH_CLOCK,
-        Replays(count=2, lead_max=20, stop_decel=4.0),
+        STOP_REPLAYS,
         "the path-clock token layout (the time left and the pace it needs observed), each scenario with 2 "
         "corrective replays that stand at the route's end",
     ),
