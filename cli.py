@@ -9,6 +9,7 @@ every case the finished parts are kept and the same command resumes (docs/store.
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import functools
 import sys
@@ -24,43 +25,41 @@ except ImportError:
     from typer._click.globals import get_current_context
 from typer.exceptions import TyperException
 
-from model.presets import BetaParam, LayoutName, Preset
-from pipeline.training.il_config import DEFAULT_WEIGHTS, ILConfig, RunControl
-from pipeline.training.ppo_config import PPOConfig, PPOControl, preset_config
+from pipeline.episodes.eval_config import EvalConfig
+from pipeline.episodes.eval_config import run_record_options as eval_run_options
+from pipeline.sample import SampleConfig
+from pipeline.store.embed_config import EmbedConfig
+from pipeline.store.embed_config import plan_record_options as embed_plan_options
+from pipeline.tokens.tokenise_config import TokeniseConfig
+from pipeline.tokens.tokenise_config import plan_record_options as token_plan_options
+from pipeline.training.il_config import ILConfig, RunControl
+from pipeline.training.il_config import run_record_options as il_run_options
+from pipeline.training.ppo_config import PPOConfig, PPOControl
+from pipeline.training.ppo_config import run_record_options as ppo_run_options
 from pipeline.util.atomic import WriteError, describe_write_error, write_errno
+from pipeline.util.config_cli import config_command
 from pipeline.util.defaults import (
     DEFAULT_COUNTS,
     DEFAULT_DATA,
     DEFAULT_SEED,
     DEFAULT_STORE,
-    DEFAULT_SWEEP_XY,
-    DEFAULT_SWEEP_YAW,
     SYNTH_MAX_RUNS,
 )  # fmt: skip
 from pipeline.util.device import Device, resolve_device
 from pipeline.util.lock import release_all
 from pipeline.util.parse import choice_list, float_list, int_list, split_list
 from pipeline.util.stage_choices import (
-    AnchorKL,
     Critic,
-    DataMode,
     Format,
-    GradClip,
-    HeadInit,
-    LossUnits,
-    LrSchedule,
-    Method,
     Mode,
     PcaMode,
     RecordFormat,
     ReportMode,
-    RewardScaling,
     Trainer,
 )
 from pipeline.womd.tfrecord import Compression
-from sim.choices import Agents, Dynamics, IdmMode, ProgressForm, Protocol, RewardForm, ShiftMode
+from sim.choices import Agents, Dynamics, IdmMode, Protocol
 from sim.errors import UserError
-from sim.reward import RewardConfig
 
 
 def _policy_alias(args: list[str]) -> list[str]:
@@ -434,47 +433,8 @@ NumShardsOpt = Annotated[
 
 @app.command("eval")
 @user_errors
-def eval_command(
-    store: StoreOpt = DEFAULT_STORE,
-    split: SplitOpt = "val",
-    planner: Annotated[str, typer.Option(help="Comma-separated: expert, constant-velocity, idm, checkpoints.")] = (
-        "expert"
-    ),
-    dynamics: Annotated[Dynamics | None, typer.Option(help="SDC dynamics (default: each planner's own).")] = None,
-    agents: AgentsOpt = Agents.LOG,
-    idm: IdmOpt = IdmMode.WAYMAX,
-    protocol: ProtocolOpt = Protocol.FULL_EPISODE,
-    shift: Annotated[ShiftMode, typer.Option(help="Ego-Shifting mode.")] = ShiftMode.NONE,
-    max_xy: Annotated[float, typer.Option(help="Largest xy shift [m] (default: the paper's LIGHT).")] = 1.0,
-    max_yaw: Annotated[float, typer.Option(help="Largest yaw shift [deg] (default: LIGHT).")] = 4.0,
-    seed: Annotated[int, typer.Option(help="Shift seed: the same seed gives every planner the same shifts.")] = 0,
-    sweep: Annotated[bool, typer.Option(help="Run the paper's grid of max yaw x max xy; draw sweep.png.")] = False,
-    sweep_xy: Annotated[str, typer.Option(help="--sweep: max xy values [m].")] = ",".join(map(str, DEFAULT_SWEEP_XY)),
-    sweep_yaw: Annotated[str, typer.Option(help="--sweep: max yaw [deg].")] = ",".join(map(str, DEFAULT_SWEEP_YAW)),
-    limit: Annotated[int | None, typer.Option(min=1, help="Only the split's first N scenarios.")] = None,
-    subset: Annotated[
-        Path | None, typer.Option(help="A subset manifest: only its scenarios (e.g. PPO's training K).")
-    ] = None,
-    sample: Annotated[
-        bool, typer.Option(help="Checkpoints act with a draw of their Beta policy (seeded by --seed), not its mean.")
-    ] = False,
-    sample_std: Annotated[
-        str | None, typer.Option(help="--sample: IL checkpoints as PPO's il-mean start at this spread (a, k).")
-    ] = None,
-    reward_form: Annotated[
-        RewardForm | None,
-        typer.Option(
-            "--reward",
-            help="Episodes' reward column: the return under this PPO reward form, with its training episode ends "
-            "(a failure ends bounded's and carl's).",
-        ),
-    ] = None,
-    batch: Annotated[int, typer.Option(min=1, help="Scenarios simulated together.")] = 64,
-    device: DeviceOpt = Device.AUTO,
-    out: Annotated[Path, typer.Option(help="Output directory (resumes with the same arguments).")] = Path("runs/eval"),
-    shard_index: ShardIndexOpt = None,
-    num_shards: NumShardsOpt = None,
-) -> None:
+@config_command(records=eval_run_options)
+def eval_command(cfg: EvalConfig, shard_index: ShardIndexOpt = None, num_shards: NumShardsOpt = None) -> None:
     """Closed-loop evaluation: episodes.parquet and AR/OR/CR/PR with 95 % intervals per planner and setting.
 
     With --num-shards N: only shard --shard-index's block of the scenarios, into OUT/shard-IIIII-of-NNNNN/
@@ -482,14 +442,8 @@ def eval_command(
     from pipeline import evaluate as stage
     from pipeline.store.sharding import resolve_shard, use_local_gpu
 
-    shard, device = resolve_shard(shard_index, num_shards), resolve_device(device)
-    use_local_gpu(device)
-    cfg = stage.EvalConfig(
-        store, out, split, tuple(split_list(planner)), dynamics, agents, shift, max_xy, max_yaw, seed, sweep,
-        tuple(float_list(sweep_xy, "--sweep-xy")), tuple(float_list(sweep_yaw, "--sweep-yaw")), limit, batch,
-        device, idm, protocol, subset, shard, sample,
-        tuple(float_list(sample_std, "--sample-std")) if sample_std is not None else None, reward_form,
-    )  # fmt: skip
+    cfg = dataclasses.replace(cfg, shard=resolve_shard(shard_index, num_shards))
+    use_local_gpu(cfg.device)
     with _Bars() as bars:
         rows = stage.run(cfg, bars)
     typer.echo(stage.report(rows, cfg.out_dir))
@@ -531,73 +485,16 @@ def report(
     typer.echo(stage.run(stage.ReportConfig(tuple(runs), mode, trainer, baseline, out, reference, render)))
 
 
-LayoutOpt = Annotated[
-    LayoutName, typer.Option(help="Token layout: paper (the route as RDP rectangles), path (the logged path "
-                             "sampled at fixed arc lengths) or path-clock (path, and the time left with the pace "
-                             "it needs in the ego token; docs/model.md).")
-]  # fmt: skip
-
-
 @app.command()
 @user_errors
-def tokenise(
-    store: StoreOpt = DEFAULT_STORE,
-    split: SplitOpt = "train",
-    dynamics: ModelDynamicsOpt = Dynamics.BICYCLE,
-    subset: SubsetOpt = None,
-    out: Annotated[Path | None, typer.Option(help="Output (default STORE/tokens/SPLIT-DYNAMICS).")] = None,
-    chunk: Annotated[int, typer.Option(min=1, help="Scenarios per shard.")] = 32,
-    ego_token: Annotated[bool, typer.Option(help="delta: include the ego token (docs/model.md).")] = True,
-    device: DeviceOpt = Device.AUTO,
-    replays: Annotated[
-        int,
-        typer.Option(
-            min=0,
-            help="Corrective replays per scenario: the tracker with noise, "
-            "labelled by the tracker (pipeline/tokens/shards.py).",
-        ),
-    ] = 0,
-    replay_noise: Annotated[str, typer.Option(help="The replays' noise: sigma of a [m/s²],κ [1/m].")] = "0.5,0.02",
-    replay_rho: Annotated[float, typer.Option(min=0.0, max=0.999, help="The noise's step-to-step correlation.")] = 0.9,
-    replay_max_error: Annotated[float, typer.Option(help="Replay rows kept within this distance of the log [m].")] = (
-        2.5
-    ),
-    replay_seed: Annotated[int, typer.Option(help="Seed of the replays' noise.")] = 0,
-    replay_lead: Annotated[
-        int, typer.Option(min=0, help="The replays' clock runs 0..N steps ahead of the log's (an early arrival).")
-    ] = 0,
-    replay_stop: Annotated[
-        float,
-        typer.Option(min=0.0, help="> 0: the replays' tracker stands at the route's end, braking at this [m/s²]."),
-    ] = 0.0,
-    replay_stop_ahead: Annotated[
-        bool, typer.Option(help="With --replay-stop: brake before the end so as to stand there, not from it on.")
-    ] = False,
-    replay_driven: Annotated[
-        int,
-        typer.Option(
-            min=0,
-            help="DAgger: more replays per scenario driven by --replay-driver (with the same noise), "
-            "labelled by the tracker.",
-        ),
-    ] = 0,
-    replay_driver: Annotated[
-        Path | None, typer.Option(help="The bicycle IL checkpoint that drives the --replay-driven replays.")
-    ] = None,
-    layout: LayoutOpt = LayoutName.PAPER,
-) -> None:
+@config_command(records=token_plan_options)
+def tokenise(cfg: TokeniseConfig) -> None:
     """Replay logs and write tokenised Parquet shards (tokens, mask, expert action per scenario-step)."""
     from pipeline import tokenise as stage
-    from pipeline.util.replays import Replays
 
-    sigma_a, sigma_k = float_list(replay_noise, "--replay-noise", count=2)
-    plan = Replays(replays, sigma_a, sigma_k, replay_rho, replay_max_error, replay_seed, replay_lead, replay_stop,
-                   replay_stop_ahead, replay_driven, str(replay_driver or ""))  # fmt: skip
-    cfg = stage.TokeniseConfig(store, split, dynamics, subset, out, chunk, ego_token, resolve_device(device), plan,
-                               layout)  # fmt: skip
     with _Bars() as bars:
         man = stage.run(cfg, bars)
-    typer.echo(f"{cfg.target}: {man['total_rows']} samples from {man['scenarios']} scenarios in "
+    typer.echo(f"{stage.target(cfg)}: {man['total_rows']} samples from {man['scenarios']} scenarios in "
                f"{len(man['shards'])} shards")  # fmt: skip
 
 
@@ -607,325 +504,35 @@ train_app = typer.Typer(
 )  # fmt: skip
 app.add_typer(train_app, name="train")
 
-ValOptions = "Closed-loop validation"
-RunOptions = "Run control (not part of the configuration)"
-PpoScale = "Training scale (default: the preset's)"
-Reward = "Reward (SPEC §2)"
-
-
-# Options both trainers take (each default from its own trainer's config)
-ValSplitOpt = Annotated[str, typer.Option(help="Validation split.", rich_help_panel=ValOptions)]
-ValLimitOpt = Annotated[int | None, typer.Option(min=1, help="Only the first N scenarios.", rich_help_panel=ValOptions)]
-ValAgentsOpt = Annotated[Agents, typer.Option(help="log or reactive.", rich_help_panel=ValOptions)]
-ValIdmOpt = Annotated[IdmMode, typer.Option(help="Reactive agents' conventions.", rich_help_panel=ValOptions)]
-ValProtocolOpt = Annotated[Protocol, typer.Option(help="full-episode or end-at-arrival.", rich_help_panel=ValOptions)]
-MaxMinutesOpt = Annotated[
-    float | None, typer.Option(help="Stop (and save) after this many minutes.", rich_help_panel=RunOptions)
-]
-ResumeOpt = Annotated[
-    bool, typer.Option(help="Continue the run in --out (same configuration).", rich_help_panel=RunOptions)
-]
-
-
-def _numbers(values: tuple[float, ...]) -> str:
-    """A tuple default as the comma-separated text its option takes."""
-    return ",".join(f"{v:g}" for v in values)
-
-
-_IL_WEIGHTS = "; ".join(f"{d} {_numbers(w)}" for d, w in DEFAULT_WEIGHTS.items())
-
 
 @train_app.command("il")
 @user_errors
-def train_il(
-    dynamics: ModelDynamicsOpt = ILConfig.dynamics,
-    store: StoreOpt = DEFAULT_STORE,
-    split: SplitOpt = RunControl.split,
-    subset: SubsetOpt = None,
-    tokens: Annotated[Path | None, typer.Option(help="Tokenised shards (default: made in STORE/tokens).")] = None,
-    layout: LayoutOpt = RunControl.layout,
-    replays: Annotated[
-        int, typer.Option(min=0, help="Corrective replays per scenario in the tokens made (ecd tokenise --replays).")
-    ] = 0,
-    replay_lead: Annotated[
-        int, typer.Option(min=0, help="Their clock runs 0..N steps ahead of the log's (ecd tokenise --replay-lead).")
-    ] = 0,
-    replay_stop: Annotated[
-        float, typer.Option(min=0.0, help="> 0: their tracker stands at the route's end (ecd tokenise --replay-stop).")
-    ] = 0.0,
-    out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/il"),
-    preset: Annotated[Preset, typer.Option(help="Model size.")] = ILConfig.preset,
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = ILConfig.lr,
-    lr_schedule: Annotated[LrSchedule, typer.Option(help="constant (paper) or cosine.")] = ILConfig.lr_schedule,
-    warmup_steps: Annotated[
-        int, typer.Option(min=0, help="Linear learning-rate warm-up steps.")
-    ] = ILConfig.warmup_steps,
-    epochs: Annotated[int, typer.Option(min=1, help="Passes over the samples.")] = ILConfig.epochs,
-    batch_size: Annotated[
-        int, typer.Option(min=1, help="Samples per step per process (paper: 6 x 500).")
-    ] = ILConfig.batch_size,
-    weights: Annotated[
-        str | None, typer.Option(help=f"L1 weights per action dimension (default: {_IL_WEIGHTS}).")
-    ] = None,
-    loss_units: Annotated[LossUnits, typer.Option(help="Weights on normalized or raw actions.")] = ILConfig.loss_units,
-    dropout: Annotated[float | None, typer.Option(help="Override the preset's dropout.")] = ILConfig.dropout,
-    ego_token: Annotated[bool, typer.Option(help="delta: tokens with the ego token (SPEC omits it).")] = (
-        ILConfig.ego_token
-    ),
-    data: Annotated[
-        DataMode,
-        typer.Option(
-            help="memory: every sample in RAM; stream: shards read lazily, memory bounded by "
-            "--shuffle-buffer (docs/model.md)."
-        ),
-    ] = ILConfig.data,
-    shuffle_buffer: Annotated[
-        int, typer.Option(min=0, help="stream: samples in the shuffle buffer (0: 10 batches).")
-    ] = ILConfig.shuffle_buffer,
-    seed: Annotated[int, typer.Option(help="Seed of initialisation and sample order.")] = ILConfig.seed,
-    val_every: Annotated[
-        int, typer.Option(min=0, help="Validation every n epochs (0: never).", rich_help_panel=ValOptions)
-    ] = ILConfig.val_every,
-    val_split: ValSplitOpt = ILConfig.val_split,
-    val_limit: ValLimitOpt = ILConfig.val_limit,
-    val_agents: ValAgentsOpt = ILConfig.val_agents,
-    val_idm: ValIdmOpt = ILConfig.val_idm,
-    val_protocol: ValProtocolOpt = ILConfig.val_protocol,
-    max_minutes: MaxMinutesOpt = RunControl.max_minutes,
-    stop_after_steps: Annotated[
-        int | None, typer.Option(min=1, help="Stop (and save) after N steps.", rich_help_panel=RunOptions)
-    ] = RunControl.stop_after_steps,
-    resume: ResumeOpt = RunControl.resume,
-    device: DeviceOpt = Device.AUTO,
-) -> None:
+@config_command(records=il_run_options)
+def train_il(cfg: ILConfig, control: RunControl) -> None:
     """Behaviour cloning: weighted L1 on the expert's actions over tokenised log replays (docs/model.md)."""
     from pipeline import train_il as stage
-    from pipeline.util.replays import Replays
 
-    loss_weights = tuple(float_list(weights, "--weights")) if weights else ()
-    cfg = ILConfig(dynamics=dynamics, preset=preset, lr=lr, lr_schedule=lr_schedule, warmup_steps=warmup_steps,
-                   epochs=epochs, batch_size=batch_size, weights=loss_weights, loss_units=loss_units, seed=seed,
-                   val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents,
-                   val_idm=val_idm, val_protocol=val_protocol, ego_token=ego_token, dropout=dropout, data=data,
-                   shuffle_buffer=shuffle_buffer)  # fmt: skip
-    plan = Replays(replays, lead_max=replay_lead, stop_decel=replay_stop)
-    control = RunControl(store, out, split, subset, tokens, resume, resolve_device(device), max_minutes,
-                         stop_after_steps, layout, plan)  # fmt: skip
     with _Bars() as bars:
         summary = stage.run(cfg, control, bars)
-    typer.echo(stage.report(out, summary))
+    typer.echo(stage.report(control.out, summary))
 
 
 @train_app.command("ppo")
 @user_errors
-def train_ppo(
-    init: Annotated[Path, typer.Option(help="The IL checkpoint PPO starts from (IL_RUN/checkpoint).")],
-    store: StoreOpt = DEFAULT_STORE,
-    split: SplitOpt = PPOControl.split,
-    subset: Annotated[
-        Path | None, typer.Option(help="The K training scenarios (a subset manifest; default: the whole split).")
-    ] = PPOControl.subset,
-    out: Annotated[Path, typer.Option(help="Run directory.")] = Path("runs/ppo"),
-    preset: Annotated[
-        Preset, typer.Option(help="Training scale; the init checkpoint's model must be this size.")
-    ] = PPOConfig.preset,
-    num_envs: Annotated[
-        int | None, typer.Option(min=1, help="Parallel episodes, all processes.", rich_help_panel=PpoScale)
-    ] = None,
-    rollout_steps: Annotated[
-        int | None, typer.Option(min=1, help="Steps per env per iteration.", rich_help_panel=PpoScale)
-    ] = None,
-    total_steps: Annotated[
-        int | None, typer.Option(min=1, help="Env-steps in all (tiny 2M, paper 16M).", rich_help_panel=PpoScale)
-    ] = None,
-    minibatch_size: Annotated[
-        int | None, typer.Option(min=1, help="Samples per optimiser step per process.", rich_help_panel=PpoScale)
-    ] = None,
-    lr: Annotated[float, typer.Option(help="The policy's Adam learning rate (the paper: 3e-4).")] = PPOConfig.lr,
-    value_lr: Annotated[float, typer.Option(help="The value's learning rate.")] = PPOConfig.value_lr,
-    spread_lr: Annotated[float, typer.Option(help="il-mean: the spread's learning rate.")] = PPOConfig.spread_lr,
-    epochs: Annotated[int, typer.Option(min=1, help="Passes over each rollout.")] = PPOConfig.epochs,
-    gamma: Annotated[float, typer.Option(help="Discount.")] = PPOConfig.gamma,
-    gae_lambda: Annotated[float, typer.Option(help="GAE lambda.")] = PPOConfig.gae_lambda,
-    clip: Annotated[float, typer.Option(help="PPO ratio clipping range.")] = PPOConfig.clip,
-    max_grad_norm: Annotated[float, typer.Option(help="Gradient-norm clip.")] = PPOConfig.max_grad_norm,
-    grad_clip: Annotated[
-        GradClip, typer.Option(help="joint: one norm over policy and critic; separate: each its own.")
-    ] = PPOConfig.grad_clip,
-    ent_coef: Annotated[float, typer.Option(help="w_ent (the paper's table: 1).")] = PPOConfig.ent_coef,
-    value_coef: Annotated[float, typer.Option(help="w_value (the paper's table: 0.01).")] = PPOConfig.value_coef,
-    norm_adv: Annotated[bool, typer.Option(help="Normalise advantages per minibatch.")] = PPOConfig.norm_adv,
-    clip_value: Annotated[float | None, typer.Option(help="Value-loss clipping range (off).")] = PPOConfig.clip_value,
-    target_kl: Annotated[
-        float | None, typer.Option(help="Stop an update's epochs above this KL.")
-    ] = PPOConfig.target_kl,
-    beta_param: Annotated[
-        BetaParam, typer.Option(help="Beta outputs: alpha-beta (paper), mean-concentration, il-mean.")
-    ] = PPOConfig.beta_param,
-    beta_offset: Annotated[
-        float, typer.Option(help="alpha, beta = softplus + this (1 CaRL, 0 Roach).")
-    ] = PPOConfig.beta_offset,
-    init_heads: Annotated[
-        HeadInit, typer.Option(help="Policy/value heads: fresh or distilled from IL.")
-    ] = PPOConfig.init_heads,
-    distill_steps: Annotated[int, typer.Option(min=0, help="distill: optimiser steps.")] = PPOConfig.distill_steps,
-    init_std: Annotated[
-        str, typer.Option(help="Initial spread (a [m/s²], κ [1/m]) of non-alpha-beta policies.")
-    ] = _numbers(PPOConfig.init_std),
-    value_warmup: Annotated[
-        int, typer.Option(min=0, help="Iterations training the value only.")
-    ] = PPOConfig.value_warmup,
-    critic: Annotated[
-        Critic, typer.Option(help="The value's encoder: a separate copy, shared, detached, or a small one of its own.")
-    ] = PPOConfig.critic,
-    token_buckets: Annotated[
-        int, typer.Option(min=1, help="Encode each batch in this many runs of similar token counts (speed).")
-    ] = PPOConfig.token_buckets,
-    train_agents: Annotated[Agents, typer.Option(help="Other objects while training.")] = PPOConfig.train_agents,
-    train_idm: Annotated[IdmMode, typer.Option(help="Reactive training agents' conventions.")] = PPOConfig.train_idm,
-    end_on_collision: Annotated[
-        bool | None, typer.Option(help="A collision ends a training episode (default: the reward form's).")
-    ] = PPOConfig.end_on_collision,
-    end_on_offroad: Annotated[
-        bool | None, typer.Option(help="Offroad ends a training episode (default: the reward form's).")
-    ] = PPOConfig.end_on_offroad,
-    end_on_arrival: Annotated[bool, typer.Option(help="Arrival ends a training episode.")] = PPOConfig.end_on_arrival,
-    reward_form: Annotated[
-        RewardForm,
-        typer.Option(
-            "--reward",
-            help="bounded: 1 - min(|dv| / scale, 1), episodes end at a failure; authors: "
-            "-|dv| m/s, full-length episodes; carl: route-progress gains x penalty factors, "
-            "episodes end at a failure (docs/ppo.md).",
-            rich_help_panel=Reward,
-        ),
-    ] = RewardConfig.form,
-    reward_weights: Annotated[str, typer.Option(help="w_s, w_o, w_c, w_w.", rich_help_panel=Reward)] = _numbers(
-        (RewardConfig.w_speed, RewardConfig.w_offroad, RewardConfig.w_collision, RewardConfig.w_wrongway)
-    ),
-    speed_scale: Annotated[
-        float, typer.Option(help="R_speed = 1 - min(|dv| / this, 1) [m/s].", rich_help_panel=Reward)
-    ] = RewardConfig.speed_scale,
-    wrongway_factor: Annotated[
-        float,
-        typer.Option(min=0.0, max=1.0, help="carl: progress factor while wrong-way.", rich_help_panel=Reward),
-    ] = RewardConfig.wrongway_factor,
-    progress_weight: Annotated[
-        float, typer.Option(help="w_progress, arrival-aligned progress term (0: off).", rich_help_panel=Reward)
-    ] = RewardConfig.w_progress,
-    progress_cap: Annotated[
-        float, typer.Option(min=0.0, max=1.0, help="Progress beyond this earns nothing.", rich_help_panel=Reward)
-    ] = RewardConfig.progress_cap,
-    progress_form: Annotated[
-        ProgressForm,
-        typer.Option(help="linear: capped progress; levels: the AR[95:75] levels passed.", rich_help_panel=Reward),
-    ] = RewardConfig.progress_form,
-    progress_forfeit: Annotated[
-        bool, typer.Option(help="The first offroad or collision forfeits the progress.", rich_help_panel=Reward)
-    ] = RewardConfig.progress_forfeit,
-    anchor_coef: Annotated[
-        float | None,
-        typer.Option(
-            min=0.0,
-            help="Weight of KL(policy || the start) in the loss (0: off). Default: 1 where the start is the IL "
-            "policy (--beta-param il-mean, or --init-heads distill), else 0.",
-        ),
-    ] = PPOConfig.anchor_coef,
-    anchor_kl: Annotated[
-        AnchorKL,
-        typer.Option(help="The anchor's KL: full, or mean (the mean's shift at the start's spread; the spread free)."),
-    ] = PPOConfig.anchor_kl,
-    anchor_anneal_steps: Annotated[
-        int | None, typer.Option(min=1, help="The anchor's weight falls linearly to 0 over these env-steps.")
-    ] = PPOConfig.anchor_anneal_steps,
-    anchor_target: Annotated[
-        float | None,
-        typer.Option(help="A KL target [nats]: the anchor's weight doubles above 1.5x it and halves below it / 1.5."),
-    ] = PPOConfig.anchor_target,
-    bc_coef: Annotated[
-        float,
-        typer.Option(min=0.0, help="Weight of a behaviour-cloning term (IL's L1 of the mean on --bc-tokens' rows)."),
-    ] = PPOConfig.bc_coef,
-    bc_tokens: Annotated[
-        str | None,
-        typer.Option(help="Token shards (`ecd tokenise`, a folder) whose rows of the K scenarios the BC term fits."),
-    ] = PPOConfig.bc_tokens,
-    bc_batch_size: Annotated[int, typer.Option(min=1, help="BC rows per optimiser step.")] = PPOConfig.bc_batch_size,
-    reward_scaling: Annotated[
-        RewardScaling,
-        typer.Option(help="return-std: rewards / running std of the discounted return.", rich_help_panel=Reward),
-    ] = PPOConfig.reward_scaling,
-    seed: Annotated[int, typer.Option(help="Seed of initialisation, scenario streams and actions.")] = PPOConfig.seed,
-    val_every: Annotated[
-        int, typer.Option(min=0, help="Validation every n iterations (0: never).", rich_help_panel=ValOptions)
-    ] = PPOConfig.val_every,
-    val_split: ValSplitOpt = PPOConfig.val_split,
-    val_limit: ValLimitOpt = PPOConfig.val_limit,
-    val_subset: Annotated[
-        Path | None,
-        typer.Option(
-            help="Validate on a subset manifest of --val-split (held-out training scenarios: "
-            "`ecd sample --exclude K`).",
-            rich_help_panel=ValOptions,
-        ),
-    ] = None,
-    val_agents: ValAgentsOpt = PPOConfig.val_agents,
-    val_idm: ValIdmOpt = PPOConfig.val_idm,
-    val_protocol: ValProtocolOpt = PPOConfig.val_protocol,
-    checkpoint_every: Annotated[
-        int, typer.Option(min=1, help="Iterations between checkpoints.", rich_help_panel=RunOptions)
-    ] = PPOConfig.checkpoint_every,
-    max_minutes: MaxMinutesOpt = PPOControl.max_minutes,
-    stop_after_iterations: Annotated[
-        int | None, typer.Option(min=1, help="Stop (and save) after N iterations.", rich_help_panel=RunOptions)
-    ] = PPOControl.stop_after_iterations,
-    resume: ResumeOpt = PPOControl.resume,
-    device: DeviceOpt = Device.AUTO,
-) -> None:
+@config_command(records=ppo_run_options)
+def train_ppo(cfg: PPOConfig, control: PPOControl) -> None:
     """PPO with a Beta policy in the batched simulator, from an IL checkpoint (docs/ppo.md)."""
     from pipeline import train_ppo as stage
 
-    reward = RewardConfig(*float_list(reward_weights, "--reward-weights", signed=True, count=4),
-                          speed_scale=speed_scale, w_progress=progress_weight, progress_cap=progress_cap,
-                          progress_forfeit=progress_forfeit, progress_form=progress_form, form=reward_form,
-                          wrongway_factor=wrongway_factor)  # fmt: skip
-    cfg = preset_config(preset, num_envs=num_envs, rollout_steps=rollout_steps, total_steps=total_steps,
-                        minibatch_size=minibatch_size, lr=lr, value_lr=value_lr, spread_lr=spread_lr, epochs=epochs,
-                        gamma=gamma, gae_lambda=gae_lambda, clip=clip, max_grad_norm=max_grad_norm, grad_clip=grad_clip,
-                        ent_coef=ent_coef, value_coef=value_coef, norm_adv=norm_adv, clip_value=clip_value,
-                        target_kl=target_kl, beta_offset=beta_offset, beta_param=beta_param, init_heads=init_heads,
-                        distill_steps=distill_steps, init_std=tuple(float_list(init_std, "--init-std")),
-                        value_warmup=value_warmup, critic=critic, token_buckets=token_buckets,
-                        train_agents=train_agents, train_idm=train_idm, end_on_collision=end_on_collision,
-                        end_on_offroad=end_on_offroad, end_on_arrival=end_on_arrival, reward=reward, seed=seed,
-                        val_every=val_every, val_split=val_split, val_limit=val_limit, val_agents=val_agents,
-                        val_idm=val_idm, val_subset=val_subset and str(val_subset), val_protocol=val_protocol,
-                        checkpoint_every=checkpoint_every, reward_scaling=reward_scaling, anchor_coef=anchor_coef,
-                        anchor_kl=anchor_kl, anchor_anneal_steps=anchor_anneal_steps, anchor_target=anchor_target,
-                        bc_coef=bc_coef, bc_tokens=bc_tokens, bc_batch_size=bc_batch_size)  # fmt: skip
-    control = PPOControl(store, out, init, subset, split, resume, resolve_device(device), max_minutes,
-                         stop_after_iterations)  # fmt: skip
     with _Bars() as bars:
         summary = stage.run(cfg, control, bars)
-    typer.echo(stage.report(out, summary))
+    typer.echo(stage.report(control.out, summary))
 
 
 @app.command()
 @user_errors
-def embed(
-    checkpoint: Annotated[Path, typer.Option(help="IL (or PPO) checkpoint whose encoder embeds.")],
-    store: StoreOpt = DEFAULT_STORE,
-    split: SplitOpt = "train",
-    subset: Annotated[Path | None, typer.Option(help="Only the scenarios of a subset manifest.")] = None,
-    chunk: Annotated[int, typer.Option(min=1, help="Scenarios per shard.")] = 512,
-    batch: Annotated[int, typer.Option(min=1, help="Scenarios per encoder pass.")] = 128,
-    device: DeviceOpt = Device.AUTO,
-    out: Annotated[Path, typer.Option(help="Output directory (resumes with the same arguments).")] = Path(
-        "runs/embeddings"
-    ),
-    shard_index: ShardIndexOpt = None,
-    num_shards: NumShardsOpt = None,
-) -> None:
+@config_command(records=embed_plan_options)
+def embed(cfg: EmbedConfig, shard_index: ShardIndexOpt = None, num_shards: NumShardsOpt = None) -> None:
     """Encoder scene latents (the CLS output at t = 10) of every scenario, as Parquet shards (for SNE-Sampling).
 
     With --num-shards N: only shard --shard-index's block of the chunks, into OUT/shard-IIIII-of-NNNNN/
@@ -933,9 +540,8 @@ def embed(
     from pipeline import embed as stage
     from pipeline.store.sharding import resolve_shard, use_local_gpu
 
-    shard, device = resolve_shard(shard_index, num_shards), str(resolve_device(device))
-    use_local_gpu(device)
-    cfg = stage.EmbedConfig(store, checkpoint, out, split, subset, chunk, batch, device, shard)
+    cfg = dataclasses.replace(cfg, shard=resolve_shard(shard_index, num_shards))
+    use_local_gpu(cfg.device)
     with _Bars() as bars:
         manifest = stage.run(cfg, bars)
     typer.echo(stage.report_line(cfg, manifest))
@@ -970,28 +576,11 @@ def merge_embed(
 
 @app.command()
 @user_errors
-def sample(
-    method: Annotated[Method, typer.Option(help="Sampling method.")] = Method.RANDOM,
-    k: Annotated[int, typer.Option(min=1, help="Scenarios to choose.")] = 400,
-    store: StoreOpt = DEFAULT_STORE,
-    split: SplitOpt = "train",
-    seed: Annotated[int, typer.Option(help="Seed (pool, t-SNE, k-means; random: the draw).")] = 0,
-    embeddings: Annotated[Path | None, typer.Option(help="sne: `ecd embed` output.")] = None,
-    pool: Annotated[int | None, typer.Option(min=1, help="sne: pool size M (default min(N, 20000)).")] = None,
-    perplexity: Annotated[float, typer.Option(min=1.0, help="sne: t-SNE perplexity.")] = 30.0,
-    n_iter: Annotated[int, typer.Option(min=1, help="sne: t-SNE iterations after early exaggeration.")] = 500,
-    kmeans_n_init: Annotated[int, typer.Option(min=1, help="sne: k-means restarts.")] = 4,
-    jobs: Annotated[int, typer.Option(help="sne: t-SNE threads (-1: all cores; results do not depend on it).")] = -1,
-    exclude: Annotated[
-        Path | None, typer.Option(help="A subset manifest whose scenarios are not drawn (a held-out set).")
-    ] = None,
-    out: Annotated[Path, typer.Option(help="Subset manifest to write (JSON).")] = Path("runs/subset.json"),
-) -> None:
+@config_command()
+def sample(cfg: SampleConfig) -> None:
     """Write a subset manifest of K training scenarios (for --subset): random, or SNE-Sampling over embeddings."""
     from pipeline import sample as stage
 
-    sne = stage.SneSettings(perplexity=perplexity, n_iter=n_iter, kmeans_n_init=kmeans_n_init, n_jobs=jobs)
-    cfg = stage.SampleConfig(store, out, method, k, split, seed, embeddings, pool, sne, exclude)
     typer.echo(stage.report(cfg, stage.run(cfg)))
 
 

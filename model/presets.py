@@ -32,6 +32,18 @@ class LayoutName(StrEnum):
     PATH = "path"  # the route slots hold the logged path sampled at fixed arc lengths (issue 39)
     PATH_CLOCK = "path-clock"  # `path` and the time left with the pace it needs in the ego token (issue 40)
 
+    @classmethod
+    def of_record(cls, layout: dict) -> LayoutName:
+        """The name of a TokenLayout's record (its to_dict: `route` absent or rdp is the paper's)."""
+        if layout.get("route", "rdp") == "rdp":
+            return cls.PAPER
+        return cls.PATH_CLOCK if layout.get("clock") else cls.PATH
+
+
+LAYOUT_HELP = ("Token layout: paper (the route as RDP rectangles), path (the logged path sampled at fixed arc "
+               "lengths) or path-clock (path, and the time left with the pace it needs in the ego token; "
+               "docs/model.md).")  # fmt: skip
+
 
 class Preset(StrEnum):
     """Model sizes by name (`--preset`)."""

@@ -114,9 +114,7 @@ class TokenLayout:
     @property
     def name(self) -> LayoutName:
         """The LAYOUTS name of this layout's route mode and clock."""
-        if self.route is RouteMode.RDP:
-            return LayoutName.PAPER
-        return LayoutName.PATH_CLOCK if self.clock else LayoutName.PATH
+        return LayoutName.of_record(self.to_dict())
 
     @property
     def counts(self) -> dict[str, int]:

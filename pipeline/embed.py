@@ -36,10 +36,10 @@ import torch
 from model.checkpoint import load_model, read_config
 from model.network import compact
 from model.tokens import TokenLayout, observe
+from pipeline.store.embed_config import EmbedConfig
 from pipeline.store.embeddings import FORMAT, embedding_schema, shard_dims
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.shard_writer import write_shards
-from pipeline.store.sharding import WHOLE, Shard
 from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.input_error import InputError
@@ -52,24 +52,6 @@ from sim.idm import Paths, build_paths
 from sim.intention import INTENTIONS, sdc_intention
 from sim.route_progress import Route, build_route, project
 from sim.scenario import CURRENT_STEP
-
-
-@dataclass(frozen=True)
-class EmbedConfig:
-    store: Path
-    checkpoint: Path  # an IL (or PPO) checkpoint: its encoder is used
-    out: Path
-    split: str = "train"
-    subset: Path | None = None  # only the scenarios of a subset manifest
-    chunk: int = 512  # scenarios per shard (the streaming unit)
-    batch: int = 128  # scenarios per encoder pass
-    device: str = "cpu"
-    shard: Shard = WHOLE  # this process's part of the chunks (pipeline/store/sharding.py); default: all
-
-    @property
-    def out_dir(self) -> Path:
-        """Where this process writes: out, or out/shard-IIIII-of-NNNNN/ for one shard of several."""
-        return self.shard.out_dir(self.out)
 
 
 def checkpoint_sha256(path: Path) -> str:
@@ -211,17 +193,11 @@ def run(cfg: EmbedConfig, progress: Progress | None = None) -> dict:
 
 
 def _embed_command(plan: dict, out: Path) -> str:
-    """The `ecd embed` command that resumes the folder whose plan.json is `plan`."""
-    words = ["ecd embed", f"--checkpoint {plan.get('checkpoint')}", f"--store {plan.get('store')}",
-             f"--split {plan.get('split')}"]  # fmt: skip
-    if plan.get("subset"):
-        words.append(f"--subset {plan['subset']}")
-    if plan.get("chunks"):
-        words.append(f"--chunk {len(plan['chunks'][0])}")
+    """The `ecd embed` command that resumes the folder `out` (its plan.json holds the options)."""
     if plan.get("shard"):  # out is the shard's folder OUT/shard-IIIII-of-NNNNN
-        words.append(f"--shard-index {plan['shard'].get('index')} --num-shards {plan['shard'].get('count')}")
-        out = out.parent
-    return " ".join([*words, f"--out {out}"])
+        shard = f"--shard-index {plan['shard'].get('index')} --num-shards {plan['shard'].get('count')} "
+        return f"ecd embed --config {out / 'plan.json'} {shard}--out {out.parent}"
+    return f"ecd embed --config {out / 'plan.json'} --out {out}"
 
 
 def report_line(cfg: EmbedConfig, manifest: dict) -> str:

@@ -37,6 +37,7 @@ from pathlib import Path
 import pyarrow.parquet as pq
 
 from pipeline.episodes.episode_runner import run_episodes
+from pipeline.episodes.eval_config import EvalConfig
 from pipeline.episodes.settings import (
     PlannerSpec,
     Setting,
@@ -51,12 +52,11 @@ from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.sharding import WHOLE, Shard
 from pipeline.store.subset import subset_ids
 from pipeline.util.atomic import atomic_path, write_json_atomic
-from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
 from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir, release_output_dir
 from pipeline.util.progress import Progress
 from pipeline.util.provenance import code_version, fingerprint
-from sim.choices import Agents, Dynamics, IdmMode, Protocol, RewardForm, ShiftMode
+from sim.choices import Protocol, RewardForm
 from sim.idm import IdmParams
 from sim.shift import ShiftConfig
 
@@ -97,61 +97,29 @@ class EvalPlan:
         }  # fmt: skip
 
 
-@dataclass(frozen=True)
-class EvalConfig:
-    """`ecd eval`: what to evaluate (planners x settings) on which data, and where to write it."""
-
-    store: Path
-    out: Path
-    split: str = "val"
-    planners: tuple[str, ...] = ("expert",)  # reference planner names or checkpoint directories
-    dynamics: Dynamics | None = None  # default: each planner's own (expert: delta, others: bicycle)
-    agents: Agents = Agents.LOG
-    shift: ShiftMode = ShiftMode.NONE
-    max_xy: float = 1.0  # m (the paper's LIGHT)
-    max_yaw_deg: float = 4.0  # deg (LIGHT)
-    seed: int = 0  # the same seed gives every planner the same shifts
-    sweep: bool = False  # the grid sweep_yaw x sweep_xy instead of one shift
-    sweep_xy: tuple[float, ...] = field(default=DEFAULT_SWEEP_XY)
-    sweep_yaw: tuple[float, ...] = field(default=DEFAULT_SWEEP_YAW)
-    limit: int | None = None  # only the split's first N scenarios
-    batch: int = 64  # scenarios simulated together (does not change results)
-    device: str = "cpu"
-    idm: IdmMode = IdmMode.WAYMAX  # reactive agents: Waymax's IDM conventions or ecd's (sim/idm.py)
-    protocol: Protocol = Protocol.FULL_EPISODE  # full-episode (published numbers) or end-at-arrival (sim/protocol.py)
-    subset: Path | None = None  # a subset manifest (`ecd sample`): only its scenarios, e.g. PPO's training K
-    shard: Shard = WHOLE  # this process's part of the scenarios (pipeline/store/sharding.py); default: all
-    sample: bool = False  # checkpoints act with a draw of their Beta policy (seeded by `seed`), not its mean
-    sample_std: tuple[float, ...] | None = None  # sample: IL checkpoints as PPO's il-mean start at this spread
-    reward: RewardForm | None = None  # episodes' `reward`: the return under this form, with its training episode ends
-
-    @property
-    def out_dir(self) -> Path:
-        """Where this process writes: out, or out/shard-IIIII-of-NNNNN/ for one shard of several."""
-        return self.shard.out_dir(self.out)
-
-    def plan(self) -> EvalPlan:
-        if not self.planners:
-            raise InputError("--planner: name at least one planner")
-        specs = []
-        seed = self.seed if self.sample else None
-        if self.sample_std is not None and not self.sample:
-            raise InputError("--sample-std is the spread of a sampled IL policy: it needs --sample")
-        for name in self.planners:
-            p = resolve_planner(name, self.dynamics, seed, self.sample_std)
-            specs.append(PlannerSpec(name, p.dynamics, p.name, seed, getattr(p, "sample_std", None)))
-        if self.sweep:
-            for y in self.sweep_yaw:  # validate every magnitude before running anything
-                ShiftConfig(mode="yaw", max_yaw=math.radians(y))
-            for x in self.sweep_xy:
-                ShiftConfig(mode="axis", max_xy=x)
-            settings = tuple(sweep_settings(self.agents, self.sweep_xy, self.sweep_yaw, self.seed))
-        else:
-            settings = (make_setting(self.agents, self.shift, self.max_xy, self.max_yaw_deg, self.seed),)
-        idm = IdmParams.for_mode(self.idm)
-        protocol = Protocol.parse(self.protocol)
-        return EvalPlan(self.store, self.split, tuple(specs), settings, self.limit, self.batch, self.sweep, idm,
-                        protocol, self.subset, RewardForm.parse(self.reward) if self.reward else None)  # fmt: skip
+def plan(cfg: EvalConfig) -> EvalPlan:
+    """The planners and settings an EvalConfig names, resolved and checked."""
+    if not cfg.planners:
+        raise InputError("--planners: name at least one planner")
+    specs = []
+    seed = cfg.seed if cfg.sample else None
+    if cfg.sample_std is not None and not cfg.sample:
+        raise InputError("--sample-std is the spread of a sampled IL policy: it needs --sample")
+    for name in cfg.planners:
+        p = resolve_planner(name, cfg.dynamics, seed, cfg.sample_std)
+        specs.append(PlannerSpec(name, p.dynamics, p.name, seed, getattr(p, "sample_std", None)))
+    if cfg.sweep:
+        for y in cfg.sweep_yaw:  # validate every magnitude before running anything
+            ShiftConfig(mode="yaw", max_yaw=math.radians(y))
+        for x in cfg.sweep_xy:
+            ShiftConfig(mode="axis", max_xy=x)
+        settings = tuple(sweep_settings(cfg.agents, cfg.sweep_xy, cfg.sweep_yaw, cfg.seed))
+    else:
+        settings = (make_setting(cfg.agents, cfg.shift, cfg.max_xy, cfg.max_yaw_deg, cfg.seed),)
+    idm = IdmParams.for_mode(cfg.idm)
+    protocol = Protocol.parse(cfg.protocol)
+    return EvalPlan(cfg.store, cfg.split, tuple(specs), settings, cfg.limit, cfg.batch, cfg.sweep, idm,
+                    protocol, cfg.subset, RewardForm.parse(cfg.reward) if cfg.reward else None)  # fmt: skip
 
 
 def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
@@ -162,7 +130,7 @@ def run(cfg: EvalConfig, progress: Progress | None = None) -> list[dict]:
     out = cfg.out_dir
     existed = out.exists()
     try:
-        return evaluate(cfg.plan(), out, cfg.device, progress, cfg.shard)
+        return evaluate(plan(cfg), out, cfg.device, progress, cfg.shard)
     except BaseException:
         if not existed and out.is_dir() and not any(out.glob("runs/*/summary.json")):
             release_output_dir(out)
@@ -200,7 +168,8 @@ def evaluate(
         ids, sharded = ids[span.start : span.stop], {"shard": record}
         key = fingerprint({"run": key, "shard": record})
     out = Path(out)
-    claim_output_dir(out, "config.json", key, "an evaluation", complete="timing.json", finish=_finish_eval)
+    claim_output_dir(out, "config.json", key, "an evaluation", complete="timing.json",
+                     finish=lambda _old: _finish_eval(out))  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     # store_dataset (what the split was made from, its roadgraph capacity: `ecd report` compares it) is a function
     # of the manifest, already fingerprinted: recorded, never fingerprinted, so earlier eval folders still resume.
@@ -255,11 +224,9 @@ def evaluate(
     return rows
 
 
-def _finish_eval(config: dict) -> str:
-    """How to finish an evaluation folder that stopped half way: its own command, whose arguments config.json keeps."""
-    planners = ",".join(p["name"] for p in config.get("planners", []))
-    head = f"ecd eval --store {config.get('store')} --split {config.get('split')} --planner {planners}"
-    return f"{head} ... (the rest of the arguments config.json records)"
+def _finish_eval(out: Path) -> str:
+    """How to finish an evaluation folder that stopped half way: its own options, from its config.json."""
+    return f"ecd eval --config {out / 'config.json'} --out {out}"
 
 
 def store_dataset(reader: ScenarioStore, split: str) -> dict | None:

@@ -17,41 +17,20 @@ same directory are refused. The format and its reader: pipeline/tokens/shards.py
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.tokens.shards import TOKEN_CHUNK, default_token_dir, write_tokens
-from pipeline.util.input_error import InputError
+from pipeline.tokens.shards import default_token_dir, write_tokens
+from pipeline.tokens.tokenise_config import TokeniseConfig
 from pipeline.util.progress import Progress
-from pipeline.util.replays import Replays
-from sim.choices import Dynamics
 
 
-@dataclass(frozen=True)
-class TokeniseConfig:
-    store: Path
-    split: str = "train"
-    dynamics: Dynamics = Dynamics.BICYCLE  # action space of the expert labels
-    subset: Path | None = None  # subset manifest (JSON with "ids", or one id per line)
-    out: Path | None = None  # default: STORE/tokens/SPLIT-DYNAMICS[-noego][-SUBSETHASH]
-    chunk: int = TOKEN_CHUNK  # scenarios per shard
-    ego_token: bool = True  # delta: include the ego token (SPEC omits it; docs/model.md)
-    device: str = "cpu"
-    replays: Replays = field(default_factory=Replays)  # corrective replays per scenario (pipeline/tokens/shards.py)
-    layout: str = "paper"  # the token layout by name (model/tokens.py LAYOUTS)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
-        if self.dynamics is Dynamics.BICYCLE and not self.ego_token:
-            raise InputError("--no-ego-token is for delta only (the bicycle model always has the ego token)")
-
-    @property
-    def target(self) -> Path:
-        return self.out or default_token_dir(self.store, self.split, self.dynamics, self.subset, self.ego_token,
-                                             self.replays, self.layout)  # fmt: skip
+def target(cfg: TokeniseConfig) -> Path:
+    """Where the shards go: --out, or the default folder of the store's tokens for these options."""
+    return cfg.out or default_token_dir(cfg.store, cfg.split, cfg.dynamics, cfg.subset, cfg.ego_token, cfg.replays,
+                                        cfg.layout)  # fmt: skip
 
 
 def run(cfg: TokeniseConfig, progress: Progress | None = None) -> dict:
-    """Write the shards and manifest into cfg.target (resuming finished shards); returns the manifest."""
-    return write_tokens(cfg.store, cfg.split, cfg.dynamics, cfg.subset, cfg.target, cfg.chunk, cfg.ego_token,
+    """Write the shards and manifest into target(cfg) (resuming finished shards); returns the manifest."""
+    return write_tokens(cfg.store, cfg.split, cfg.dynamics, cfg.subset, target(cfg), cfg.chunk, cfg.ego_token,
                         cfg.device, progress, cfg.replays, cfg.layout)  # fmt: skip

@@ -15,7 +15,7 @@ of it (the same number on every rank), and gradients are averaged. Rank 0 writes
     RUN/losses.csv               epoch, step, samples seen, lr, loss and per-dimension L1
     RUN/validation.csv           epoch, step, AR, OR, CR, PR of closed-loop validation
     RUN/curves.png               training loss and validation AR
-    RUN/checkpoint/              the latest checkpoint (atomic; `ecd eval --planner RUN/checkpoint`)
+    RUN/checkpoint/              the latest checkpoint (atomic; `ecd eval --planners RUN/checkpoint`)
     RUN/best/                    the checkpoint with the best closed-loop validation AR so far
     RUN/ranks/rank-K.json        each rank's final weight digest (identical across ranks)
 

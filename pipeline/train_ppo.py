@@ -55,7 +55,7 @@ Rank 0 writes:
     RUN/validation.csv        closed-loop validation through the evaluator every val_every iterations, on
                               val_split (or its val_subset manifest: held-out training scenarios)
     RUN/curves.png            return, training and validation AR against env-steps
-    RUN/checkpoint/           the latest checkpoint (atomic; `ecd eval --planner RUN/checkpoint`)
+    RUN/checkpoint/           the latest checkpoint (atomic; `ecd eval --planners RUN/checkpoint`)
     RUN/best/                 the checkpoint with the best validation AR so far
     RUN/tensorboard/          the same scalars, when TensorBoard is installed
     RUN/ranks/rank-K.json     each rank's final weight digest (identical across ranks)

@@ -23,7 +23,7 @@ for pair in $(seq 1 "$pairs"); do
       --init $R/$arm-bicycle-tiny-s0/checkpoint | grep '^| tiny'
     echo "== $pair $arm eval"
     rm -rf $OUT/eval-$arm
-    $ECD eval --store $S --split val --device cpu --planner $R/$arm-bicycle-tiny-s0/checkpoint --agents reactive \
+    $ECD eval --store $S --split val --device cpu --planners $R/$arm-bicycle-tiny-s0/checkpoint --agents reactive \
       --out $OUT/eval-$arm | grep 'episodes simulated'
   done
 done 2>&1 | tee $OUT/layout.log

@@ -58,7 +58,7 @@ report="$OUT/gpu_eval_womd.md"
 for B in $BATCHES; do
     run="$OUT/eval-b$B"
     rm -rf "$run"
-    "$ECD" eval --store "$STORE" --split "$SPLIT" --planner "$CHECKPOINT" --agents reactive --limit "$N" \
+    "$ECD" eval --store "$STORE" --split "$SPLIT" --planners "$CHECKPOINT" --agents reactive --limit "$N" \
         --batch "$B" --device "$DEVICE" --out "$run" > "$run.log" 2>&1 || { tail -5 "$run.log"; exit 1; }
     "$PY" - "$run/timing.json" "$B" "$TOTAL" >> "$report" <<'EOF'
 import json, sys

@@ -29,13 +29,13 @@ il() {  # il OUT DYNAMICS EPOCHS VAL_EVERY [extra train options...]
   local out=$1
   train "$@" --max-minutes 20
   for a in log reactive; do
-    ev eval-$out-$a --planner $R/$out/checkpoint --agents $a
+    ev eval-$out-$a --planners $R/$out/checkpoint --agents $a
   done
 }
 for step in $STEPS; do case $step in
 refs)  # reference planners
   for a in log reactive; do
-    ev ref-$a --planner expert,constant-velocity,idm --agents $a
+    ev ref-$a --planners expert,constant-velocity,idm --agents $a
   done ;;
 il)  # both action spaces, the default loss (the paper's weights on normalised actions), 10 epochs (~16 CPU min each)
   il il-bicycle bicycle 10 1
@@ -46,7 +46,7 @@ il-fast)  # the same two runs with the fast preset (late-fusion encoder, model/n
     set -- $spec
     resume=; [ -f $R/$1/config.json ] && resume=--resume  # a stopped run continues
     [ -f $R/$1/summary.json ] || PRESET=fast train $1 $2 10 1 $resume
-    for a in log reactive; do ev eval-$1-$a --planner $R/$1/checkpoint --agents $a; done
+    for a in log reactive; do ev eval-$1-$a --planners $R/$1/checkpoint --agents $a; done
   done ;;
 ablation)  # the paper's weights on raw actions
   il il-bicycle-raw bicycle 10 1 --loss-units raw
@@ -56,20 +56,20 @@ fractions)  # AR against the fraction of training data (waypoints; 320,000-384,0
     set -- $spec
     $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json
     train frac-$1 delta $2 0 --subset $R/subset-$1.json
-    ev eval-frac-$1 --planner $R/frac-$1/checkpoint --agents log
+    ev eval-frac-$1 --planners $R/frac-$1/checkpoint --agents log
   done ;;
 fractions-long)  # the same subsets at the main runs' 10,000 optimiser steps (1,600: il-waypoints itself)
   for k in ${FRACTIONS_LONG:-160 400 800}; do  # epochs = 10 x 1600 / K
     set -- $k $((16000 / k))
     [ -f $R/subset-$1.json ] || $ECD sample --store $S --k $1 --seed 0 --out $R/subset-$1.json  # as in fractions
     train frac-long-$1 delta $2 0 --subset $R/subset-$1.json
-    ev eval-frac-long-$1 --planner $R/frac-long-$1/checkpoint --agents log
+    ev eval-frac-long-$1 --planners $R/frac-long-$1/checkpoint --agents log
   done ;;
 shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents
   for m in "light 1 4" "heavy 5 20"; do
     set -- $m
-    ev shift-$1 --planner expert,constant-velocity,idm,$R/il-bicycle/checkpoint,$R/il-waypoints/checkpoint \
-        --agents reactive --shift both --max-xy $2 --max-yaw $3
+    ev shift-$1 --planners expert,constant-velocity,idm,$R/il-bicycle/checkpoint,$R/il-waypoints/checkpoint \
+        --agents reactive --shift both --max-xy $2 --max-yaw-deg $3
   done ;;
 report)  # the tables of docs/results.md, under both protocols, from the runs made so far (the plot: scripts/plot_fractions.py)
   have() { for d in "$@"; do [ -f $d/summary.json ] && echo $d; done; true; }

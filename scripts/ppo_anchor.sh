@@ -52,21 +52,21 @@ start)
 il)
   t1=$S/tokens/train-bicycle-pool1400-path-stop${c:+-clock}
   [ -f $t1/manifest.json ] || $ECD tokenise --store $S --split train --subset $R/pool1400.json --dynamics bicycle \
-    --layout $layout --replays 2 --replay-lead 20 --replay-stop 4 --out $t1
+    --layout $layout --replays.count 2 --replays.lead-max 20 --replays.stop-decel 4 --out $t1
   for s in $SEEDS; do
     il_train $t1 10 $s $R/il1$c-s$s
     t2=$S/tokens/train-bicycle-pool1400-dagger-ahead${c:+-clock}-s$s
     [ -f $t2/manifest.json ] || $ECD tokenise --store $S --split train --subset $R/pool1400.json \
-      --dynamics bicycle --layout $layout --replays 2 --replay-lead 20 --replay-stop 4 --replay-stop-ahead \
-      --replay-driven 2 --replay-driver $R/il1$c-s$s/checkpoint --out $t2
+      --dynamics bicycle --layout $layout --replays.count 2 --replays.lead-max 20 --replays.stop-decel 4 --replays.stop-ahead \
+      --replays.driven 2 --replays.driver $R/il1$c-s$s/checkpoint --out $t2
     il_train $t2 6 $s $R/il$c-s$s
   done ;;
 il-eval)
   for s in $SEEDS; do
-    for a in log reactive; do ev $R/il$c-s$s-eval-$a --split val --planner $R/il$c-s$s/checkpoint --agents $a; done
-    ev $R/il$c-s$s-held --split train --subset $R/held200.json --planner $R/il$c-s$s/checkpoint --agents log
+    for a in log reactive; do ev $R/il$c-s$s-eval-$a --split val --planners $R/il$c-s$s/checkpoint --agents $a; done
+    ev $R/il$c-s$s-held --split train --subset $R/held200.json --planners $R/il$c-s$s/checkpoint --agents log
   done
-  for a in log reactive; do ev $R/expert-eval-$a --split val --planner expert --agents $a; done ;;
+  for a in log reactive; do ev $R/expert-eval-$a --split val --planners expert --agents $a; done ;;
 il-report)
   for s in $SEEDS; do
     for a in log reactive; do
@@ -75,7 +75,7 @@ il-report)
   done ;;
 ppo)
   # the reward whose return is the episode's AR[95:75] score: the levels passed, forfeited at the first failure (-1)
-  levels=(--reward-weights 0,-1,-1,-1 --progress-weight 1 --progress-form levels)
+  levels=(--reward.w-speed 0 --reward.w-offroad -1 --reward.w-collision -1 --reward.w-wrongway -1 --reward.w-progress 1 --reward.progress-form levels)
   for s in $SEEDS; do
     k=k400  # the K training scenarios
     bc=(--bc-coef 1 --bc-tokens $S/tokens/train-bicycle-pool1400-dagger-ahead-s$s)  # IL round 2's rows of k400
@@ -92,8 +92,8 @@ ppo)
     # the sampled policy close to its mean: a fifth of the spread, frozen
     levels-narrow) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --init-std 0.1,0.001 --spread-lr 0) ;;
     meankl-levels) opts=(--anchor-kl mean --ent-coef 0 "${levels[@]}") ;;  # the mean anchor with the levels reward
-    noanchor-carl) opts=(--anchor-coef 0 --ent-coef 0 --reward carl) ;;  # route progress gained, dense (CaRL)
-    noanchor-authors) opts=(--anchor-coef 0 --ent-coef 0 --reward authors) ;;  # -|v_log - v| per step, full episodes
+    noanchor-carl) opts=(--anchor-coef 0 --ent-coef 0 --reward.form carl) ;;  # route progress gained, dense (CaRL)
+    noanchor-authors) opts=(--anchor-coef 0 --ent-coef 0 --reward.form authors) ;;  # -|v_log - v| per step, full episodes
     kltarget) opts=(--anchor-target 0.05) ;;  # the recipe's anchor as a KL budget (its KL settles at ~0.011 nats)
     # from the path-clock IL start (CLOCK=1 il): the time left and the pace it needs observed
     clock-recipe) opts=() ;;
@@ -118,14 +118,14 @@ ppo)
   done ;;
 eval)
   for s in $SEEDS; do
-    for a in log reactive; do ev $R/$arm-s$s-eval-$a --split val --planner $R/$arm-s$s/best --agents $a; done
+    for a in log reactive; do ev $R/$arm-s$s-eval-$a --split val --planners $R/$arm-s$s/best --agents $a; done
   done ;;
 shift)  # HEAVY Ego-Shifting (5 m, 20 deg; reactive agents) of the IL start and of each seed's ARM-sS/best
   for s in $SEEDS; do
-    ev $R/$start-s$s-shift-heavy --split val --planner $R/$start-s$s/checkpoint --agents reactive --shift both \
-      --max-xy 5 --max-yaw 20
-    ev $R/$arm-s$s-shift-heavy --split val --planner $R/$arm-s$s/best --agents reactive --shift both --max-xy 5 \
-      --max-yaw 20
+    ev $R/$start-s$s-shift-heavy --split val --planners $R/$start-s$s/checkpoint --agents reactive --shift both \
+      --max-xy 5 --max-yaw-deg 20
+    ev $R/$arm-s$s-shift-heavy --split val --planners $R/$arm-s$s/best --agents reactive --shift both --max-xy 5 \
+      --max-yaw-deg 20
   done ;;
 report)  # per seed: ARM-sS/best paired against its IL start in each agent setting, and the HEAVY robustness comparison
   for s in $SEEDS; do

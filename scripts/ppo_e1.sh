@@ -14,15 +14,15 @@ ev() {  # ev NAME [planner options]: the three reward forms
   local name=$1; shift
   for form in authors bounded carl; do
     [ -f $O/$name-$form/summary.json ] || $ECD eval --store $S --split train --subset runs/recipe/k400.json \
-        --device cpu --reward $form "$@" --out $O/$name-$form >/dev/null
+        --device cpu --reward.form $form "$@" --out $O/$name-$form >/dev/null
   done
 }
-ev il --planner $IL
-ev il-sampled --planner $IL --sample --sample-std 0.5,0.005
-ev il-sampled-narrow --planner $IL --sample --sample-std 0.5,0.00075
+ev il --planners $IL
+ev il-sampled --planners $IL --sample --sample-std 0.5,0.005
+ev il-sampled-narrow --planners $IL --sample --sample-std 0.5,0.00075
 for s in ${*:-0 1}; do
   ck=runs/levers/base-s$s/checkpoint
   [ -f $ck/config.json ] || continue
-  ev ppo-base-s$s --planner $ck
-  ev ppo-base-s$s-sampled --planner $ck --sample
+  ev ppo-base-s$s --planners $ck
+  ev ppo-base-s$s-sampled --planners $ck --sample
 done

@@ -24,15 +24,15 @@ case $arm in
   base) opts=(--anchor-coef 0) ;;
   noise) opts=(--anchor-coef 0 --init-std 0.5,0.00075) ;;
   trust) opts=(--anchor-coef 0 --epochs 4 --target-kl 0.01 --grad-clip separate --reward-scaling return-std) ;;
-  authors) opts=(--anchor-coef 0 --reward authors) ;;
-  carl) opts=(--anchor-coef 0 --reward carl) ;;
+  authors) opts=(--anchor-coef 0 --reward.form authors) ;;
+  carl) opts=(--anchor-coef 0 --reward.form carl) ;;
   anchor1) opts=(--anchor-coef 1) ;;
   nt) opts=(--anchor-coef 0 --init-std 0.5,0.00075 --epochs 4 --target-kl 0.01 --grad-clip separate --reward-scaling return-std) ;;
   ta) opts=(--epochs 4 --target-kl 0.01 --grad-clip separate --reward-scaling return-std --anchor-coef 1) ;;
   nta) opts=(--init-std 0.5,0.00075 --epochs 4 --target-kl 0.01 --grad-clip separate --reward-scaling return-std
              --anchor-coef 1) ;;
   ntc) opts=(--anchor-coef 0 --init-std 0.5,0.00075 --epochs 4 --target-kl 0.01 --grad-clip separate --reward-scaling return-std
-             --reward carl) ;;
+             --reward.form carl) ;;
   *) opts=($EXTRA) ;;  # any other name: the options in EXTRA (on ecd's defaults, the anchor included)
 esac
 mkdir -p $E

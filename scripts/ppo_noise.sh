@@ -12,10 +12,10 @@ H=runs/recipe/held200.json
                $ECD sample --store $S --k 200 --seed 1 --exclude runs/recipe/k400.json --out $H; }
 mkdir -p $O
 ev() { local out=$1; shift; [ -f $out/summary.json ] || $ECD eval --store $S --split train --subset $H --device cpu "$@" --out $out >/dev/null; }
-ev $O/mean --planner $CK
+ev $O/mean --planners $CK
 for seed in ${SEEDS:-0 1}; do
   for std in 0.5,0.005 0.5,0.001 0.1,0.005 0.25,0.0025 0.1,0.001 0.05,0.0005 0.5,0.0005 0.5,0.0002 1,0.0005; do
-    ev $O/std-$std-s$seed --planner $CK --sample --sample-std $std --seed $seed
+    ev $O/std-$std-s$seed --planners $CK --sample --sample-std $std --seed $seed
   done
 done
 for f in $O/*/summary.csv; do tail -n +2 "$f" | cut -d, -f1,7-13 | sed "s|^|$(basename "$(dirname "$f")"),|"; done

@@ -56,12 +56,12 @@ train)
         --max-minutes $MAX_MINUTES --device cpu $resume "${RECIPE[@]}"
   done ;;
 eval)  # the IL start and each seed's RUN/best: both agent settings, HEAVY Ego-Shifting (5 m, 20 deg) with reactive agents
-  for a in log reactive; do ev $P/eval-il-$a --planner $IL/checkpoint --agents $a; done
-  ev $P/shift-il-heavy --planner $IL/checkpoint --agents reactive --shift both --max-xy 5 --max-yaw 20
+  for a in log reactive; do ev $P/eval-il-$a --planners $IL/checkpoint --agents $a; done
+  ev $P/shift-il-heavy --planners $IL/checkpoint --agents reactive --shift both --max-xy 5 --max-yaw-deg 20
   for s in $SEEDS; do
     finished $P/ppo-s$s || continue
-    for a in log reactive; do ev $P/eval-ppo-s$s-$a --planner $P/ppo-s$s/best --agents $a; done
-    ev $P/shift-ppo-s$s-heavy --planner $P/ppo-s$s/best --agents reactive --shift both --max-xy 5 --max-yaw 20
+    for a in log reactive; do ev $P/eval-ppo-s$s-$a --planners $P/ppo-s$s/best --agents $a; done
+    ev $P/shift-ppo-s$s-heavy --planners $P/ppo-s$s/best --agents reactive --shift both --max-xy 5 --max-yaw-deg 20
   done ;;
 report)  # paired against the IL start, per agent setting and protocol; the HEAVY robustness comparison
   for tail in "" -arrival; do

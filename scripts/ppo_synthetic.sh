@@ -36,11 +36,11 @@ for step in $STEPS; do case $step in
 train)
   for s in $SEEDS; do train ppo-s$s $s; done ;;
 eval)  # RUN/checkpoint (the last), both agent settings
-  for s in $SEEDS; do for a in log reactive; do ev eval-ppo-s$s-$a --planner $P/ppo-s$s/checkpoint --agents $a; done; done ;;
+  for s in $SEEDS; do for a in log reactive; do ev eval-ppo-s$s-$a --planners $P/ppo-s$s/checkpoint --agents $a; done; done ;;
 shift)  # Ego-Shifting LIGHT (1 m, 4 deg) and HEAVY (5 m, 20 deg), reactive agents: the same shifts as the IL runs'
   for s in $SEEDS; do for m in "light 1 4" "heavy 5 20"; do
     set -- $m
-    ev shift-ppo-s$s-$1 --planner $P/ppo-s$s/checkpoint --agents reactive --shift both --max-xy $2 --max-yaw $3
+    ev shift-ppo-s$s-$1 --planners $P/ppo-s$s/checkpoint --agents reactive --shift both --max-xy $2 --max-yaw-deg $3
   done; done ;;
 report)  # the tables of docs/results.md (both protocols), the robustness comparison and the curves
   for tail in "" -arrival; do
@@ -64,7 +64,7 @@ report)  # the tables of docs/results.md (both protocols), the robustness compar
 why)  # why PPO does not beat IL here (docs/results.md): the deterministic policies on their own K = 400 training
   # scenarios, then reward and exploration-noise pilots (seed 0, 409,600 env-steps, against ppo-s0's own curve)
   $ECD eval --store $S --split train --subset $R/subset-400.json --agents log --device cpu \
-      --planner $R/il-bicycle/checkpoint,$P/ppo-s0/checkpoint,$P/pilots/w-prog50/checkpoint --out $P/diag/train-k400-log
+      --planners $R/il-bicycle/checkpoint,$P/ppo-s0/checkpoint,$P/pilots/w-prog50/checkpoint --out $P/diag/train-k400-log
   $ECD report $P/diag/train-k400-log --baseline il-bicycle:il-bicycle --out $P/diag/report-train-k400
   while read -r name opts; do
     [ -n "$name" ] || continue
@@ -75,12 +75,12 @@ why)  # why PPO does not beat IL here (docs/results.md): the deterministic polic
     $ECD train ppo --store $S --subset $R/subset-400.json --init $R/il-bicycle/checkpoint --out $P/$pilot \
         --seed 0 --total-steps 409600 --val-every 10 --val-limit 100 --max-minutes $MAX_MINUTES --device cpu --anchor-coef 0 $resume $opts
   done <<'LIST'
-w-prog50 --progress-weight 50
-w-prog100 --progress-weight 100
-lv-a --progress-weight 50 --progress-form levels
-lv-b --progress-weight 50 --progress-form levels --reward-weights 0,-1,-1,-1
+w-prog50 --reward.w-progress 50
+w-prog100 --reward.w-progress 100
+lv-a --reward.w-progress 50 --reward.progress-form levels
+lv-b --reward.w-progress 50 --reward.progress-form levels --reward.w-speed 0 --reward.w-offroad -1 --reward.w-collision -1 --reward.w-wrongway -1
 std-a --init-std 0.3,0.002
-std-b --init-std 0.3,0.002 --progress-weight 50
+std-b --init-std 0.3,0.002 --reward.w-progress 50
 LIST
   .venv/bin/python scripts/plot_ppo.py $P/ppo-s0 $P/pilots/{w-prog50,w-prog100,lv-a,lv-b,std-a} --out docs/img/ppo_why.png ;;
 ablation)  # each option the paper leaves open, one at a time against ecd's defaults, 300 K env-steps (seed 0);

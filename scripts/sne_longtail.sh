@@ -69,7 +69,7 @@ ppo)  # PPO-bicycle from the pool's IL on each subset, ecd's defaults (the ancho
 eval)  # every final checkpoint and the pool IL, both agent settings, the 640 balanced validation scenarios
   for run in $IL $P/il-*-s* $P/ppo-*-s*; do [ -d $run/checkpoint ] || continue; for a in log reactive; do
     e=$P/eval-$(basename $run)-$a
-    [ -f $e/summary.json ] || $ECD eval --store $S --split val --planner $run/checkpoint --agents $a --device cpu \
+    [ -f $e/summary.json ] || $ECD eval --store $S --split val --planners $run/checkpoint --agents $a --device cpu \
         --out $e >/dev/null
   done; done ;;
 report)  # SNE - random per trainer (overall, per class, class mean), every run against the pool IL, coverage

@@ -54,15 +54,15 @@ il)  # the cheaper question: IL-bicycle trained on each subset alone, the IL iss
 eval)  # both agent settings, all 200 validation scenarios, the last checkpoints
   for run in $P/ppo-* $P/il-*; do [ -d $run/checkpoint ] || continue; for a in log reactive; do
     e=$P/eval-$(basename $run)-$a
-    [ -f $e/summary.json ] || $ECD eval --store $S --split val --planner $run/checkpoint --agents $a --device cpu --out $e
+    [ -f $e/summary.json ] || $ECD eval --store $S --split val --planners $run/checkpoint --agents $a --device cpu --out $e
   done; done ;;
 shift)  # the paper's finding (4): IL-bicycle and the K = 400 PPO runs with reactive agents under a position-only
   # (5 m), a yaw-only (20 deg) and the HEAVY (5 m, 20 deg) Ego-Shift; the same draws for every planner
   for run in $R/il-bicycle $P/ppo-*-400-s*; do [ -d $run/checkpoint ] || continue
     for m in "axis 5 0" "yaw 0 20" "both 5 20"; do set -- $m
       e=$P/shift-$(basename $run)-$1
-      [ -f $e/summary.json ] || $ECD eval --store $S --split val --planner $run/checkpoint --agents reactive \
-          --shift $1 --max-xy $2 --max-yaw $3 --device cpu --out $e
+      [ -f $e/summary.json ] || $ECD eval --store $S --split val --planners $run/checkpoint --agents reactive \
+          --shift $1 --max-xy $2 --max-yaw-deg $3 --device cpu --out $e
     done
   done ;;
 report)  # every run against IL-bicycle (both settings), then SNE against random, paired per seed and K

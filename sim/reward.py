@@ -8,6 +8,9 @@ from dataclasses import dataclass
 
 from sim.choices import ProgressForm, RewardForm
 from sim.errors import UserError
+from sim.option_field import opt
+
+PANEL = "Reward (SPEC §2)"
 
 
 @dataclass(frozen=True)
@@ -46,23 +49,30 @@ class RewardConfig:
     τ ∈ {0.75, …, 0.95} with p > τ, so the return is the episode's AR[95:75] score (sparse).
     """
 
-    w_speed: float = 1.0
-    w_offroad: float = -1.0
-    w_collision: float = -1.0
-    w_wrongway: float = -1.0
-    speed_scale: float = 5.0  # m/s
-    w_progress: float = 0.0
-    progress_cap: float = 0.95  # the arrival metric's top threshold: no reward for progress beyond it
-    progress_forfeit: bool = True
-    progress_form: ProgressForm = ProgressForm.LINEAR
-    form: RewardForm = RewardForm.BOUNDED  # R_speed's form (and, in PPOConfig, whether failures end episodes)
-    wrongway_factor: float = 0.5  # carl: the progress increment's factor while driving the wrong way
+    w_speed: float = opt(1.0, "w_s, the speed term's weight (bounded, authors).", panel=PANEL)
+    w_offroad: float = opt(-1.0, "w_o, per offroad step (carl: once, the terminal penalty).", panel=PANEL)
+    w_collision: float = opt(-1.0, "w_c, per colliding step (carl: once, the terminal penalty).", panel=PANEL)
+    w_wrongway: float = opt(-1.0, "w_w, per wrong-way step (bounded, authors).", panel=PANEL)
+    speed_scale: float = opt(5.0, "bounded: R_speed = 1 - min(|dv| / this, 1) [m/s]; carl: f_speed's scale.",
+                             panel=PANEL)  # fmt: skip
+    w_progress: float = opt(0.0, "w_progress, the arrival-aligned progress term's weight (0: off).", panel=PANEL)
+    # the arrival metric's top threshold: no reward for progress beyond it
+    progress_cap: float = opt(0.95, "linear: progress beyond this earns nothing.", min=0.0, max=1.0, panel=PANEL)
+    progress_forfeit: bool = opt(True, "The first offroad or collision forfeits the progress.", panel=PANEL)
+    progress_form: ProgressForm = opt(ProgressForm.LINEAR, "linear: capped progress; levels: the AR[95:75] levels "
+                                      "passed.", panel=PANEL)  # fmt: skip
+    # R_speed's form (and, in PPOConfig, whether failures end episodes)
+    form: RewardForm = opt(RewardForm.BOUNDED, "bounded: 1 - min(|dv| / scale, 1), episodes end at a failure; "
+                           "authors: -|dv| m/s, full-length episodes; carl: route-progress gains x penalty factors, "
+                           "episodes end at a failure (docs/ppo.md).", panel=PANEL)  # fmt: skip
+    wrongway_factor: float = opt(0.5, "carl: the progress increment's factor while driving the wrong way.", min=0.0,
+                                 max=1.0, panel=PANEL)  # fmt: skip
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "progress_form", ProgressForm.parse(self.progress_form))
         object.__setattr__(self, "form", RewardForm.parse(self.form))
         if not 0.0 <= self.wrongway_factor <= 1.0:
-            raise UserError(f"--wrongway-factor must be in [0, 1], got {self.wrongway_factor}")
+            raise UserError(f"--reward.wrongway-factor must be in [0, 1], got {self.wrongway_factor}")
 
 
 def ends_at_failure(form: RewardForm | str) -> bool:

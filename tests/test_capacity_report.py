@@ -27,7 +27,7 @@ def stores(womd_scenario_sample, tmp_path_factory):
 
 
 def _eval(store, out, *args):
-    res = runner.invoke(app, ["eval", "--store", str(store), "--planner", "expert", "--out", str(out),
+    res = runner.invoke(app, ["eval", "--store", str(store), "--planners", "expert", "--out", str(out),
                               "--device", "cpu", *args])  # fmt: skip
     assert res.exit_code == 0, res.output
     return out

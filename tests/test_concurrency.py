@@ -180,7 +180,7 @@ def test_a_lock_left_by_a_killed_ingest_is_taken_over_and_the_work_resumed(sourc
 @pytest.mark.slow  # subprocesses
 def test_two_evaluations_into_one_folder(procedural_store, tmp_path):
     out = tmp_path / "eval"
-    args = ["eval", "--store", str(procedural_store), "--split", "val", "--planner", "expert,constant-velocity",
+    args = ["eval", "--store", str(procedural_store), "--split", "val", "--planners", "expert,constant-velocity",
             "--limit", "4", "--device", "cpu", "--out", str(out)]  # fmt: skip
     proc, go = _paused(tmp_path, "pipeline.evaluate:run_episodes", args)
     res = runner.invoke(app, args)
@@ -207,7 +207,7 @@ def test_a_killed_tokenise_folder_is_refused_as_incomplete_with_the_command_that
                               str(tokens), "--out", str(tmp_path / "run")])  # fmt: skip
     assert res.exit_code == 2, res.output
     line = res.output.strip()
-    assert "incomplete" in line and "ecd tokenise" in line and "--chunk 2" in line and f"--out {tokens}" in line
-    resumed = runner.invoke(app, ["tokenise", "--store", str(procedural_store), "--split", "train", "--chunk", "2",
-                                  "--device", "cpu", "--out", str(tokens)])  # fmt: skip
+    assert "incomplete" in line and f"ecd tokenise --config {tokens / 'plan.json'} --out {tokens}" in line
+    command = line.split("`")[1].split()  # the command the error names finishes the folder
+    resumed = runner.invoke(app, [*command[1:], "--device", "cpu"])
     assert resumed.exit_code == 0 and (tokens / "manifest.json").is_file(), resumed.output

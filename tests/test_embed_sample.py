@@ -160,7 +160,7 @@ def test_sample_sne_writes_manifest_map_picture_and_spread(procedural_store, il_
          "--out", str(emb)])  # fmt: skip
     out = tmp_path / "sne.json"
     args = ["sample", "--method", "sne", "--k", "4", "--store", str(procedural_store), "--embeddings", str(emb),
-            "--n-iter", "100", "--seed", "2"]  # fmt: skip
+            "--sne.n-iter", "100", "--seed", "2"]  # fmt: skip
     _ok([*args, "--out", str(out)])
     manifest = json.loads(out.read_text())
     ids = ScenarioStore(procedural_store).ids("train")

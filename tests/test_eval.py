@@ -61,7 +61,7 @@ def test_wilson_and_intervals_against_hand_values():
 
 def test_eval_outputs_and_summary_match_the_episodes(synth_store, tmp_path):
     out = tmp_path / "ev"
-    res = _eval(synth_store, out, "--split", "train", "--planner", "expert,constant-velocity,idm")
+    res = _eval(synth_store, out, "--split", "train", "--planners", "expert,constant-velocity,idm")
     assert "| expert | delta | log | none |" in res.output
     for name in ("episodes.parquet", "summary.md", "summary.csv", "summary.json", "config.json"):
         assert (out / name).is_file()
@@ -93,8 +93,8 @@ def test_eval_outputs_and_summary_match_the_episodes(synth_store, tmp_path):
 
 def test_shifts_are_identical_across_planners(synth_store, tmp_path):
     out = tmp_path / "ev"
-    _eval(synth_store, out, "--split", "train", "--planner", "expert,constant-velocity,idm", "--shift", "both",
-          "--max-xy", "2", "--max-yaw", "8", "--seed", "3")  # fmt: skip
+    _eval(synth_store, out, "--split", "train", "--planners", "expert,constant-velocity,idm", "--shift", "both",
+          "--max-xy", "2", "--max-yaw-deg", "8", "--seed", "3")  # fmt: skip
     ep = pl.read_parquet(out / "episodes.parquet")
     cols = ["scenario_id", "shift_dx", "shift_dy", "shift_dyaw"]
     shifts = {p: ep.filter(pl.col("planner") == p).select(cols).sort("scenario_id") for p in ep["planner"].unique()}
@@ -111,7 +111,7 @@ def test_sweep_resumes_and_refuses_other_arguments(synth_store, tmp_path):
     args = [
         "--split",
         "val",
-        "--planner",
+        "--planners",
         "expert,constant-velocity",
         "--sweep",
         "--sweep-xy",
@@ -136,8 +136,8 @@ def test_sweep_resumes_and_refuses_other_arguments(synth_store, tmp_path):
 
 def test_report_pairs_runs(synth_store, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    _eval(synth_store, a, "--split", "train", "--planner", "expert")
-    _eval(synth_store, b, "--split", "train", "--planner", "constant-velocity")
+    _eval(synth_store, a, "--split", "train", "--planners", "expert")
+    _eval(synth_store, b, "--split", "train", "--planners", "constant-velocity")
     res = runner.invoke(app, ["report", str(a), str(b), "--out", str(tmp_path / "rep")])
     assert res.exit_code == 0, res.output
     ea = pl.read_parquet(a / "episodes.parquet").sort("scenario_id")
@@ -148,7 +148,7 @@ def test_report_pairs_runs(synth_store, tmp_path):
     assert (tmp_path / "rep.md").is_file() and (tmp_path / "rep.csv").is_file()
     # Runs whose shifts differ cannot be paired.
     c = tmp_path / "c"
-    _eval(synth_store, c, "--split", "train", "--planner", "constant-velocity")
+    _eval(synth_store, c, "--split", "train", "--planners", "constant-velocity")
     table = pl.read_parquet(c / "episodes.parquet").with_columns(pl.lit(0.5).alias("shift_dx"))
     table.write_parquet(c / "episodes.parquet")
     res = runner.invoke(app, ["report", str(a), str(c)])
@@ -159,7 +159,7 @@ def test_report_pairs_runs(synth_store, tmp_path):
 
 def test_render_episodes_of_a_run(synth_store, tmp_path):
     out = tmp_path / "ev"
-    _eval(synth_store, out, "--split", "train", "--planner", "constant-velocity")
+    _eval(synth_store, out, "--split", "train", "--planners", "constant-velocity")
     failed = pl.read_parquet(out / "episodes.parquet")
     n_failed = int((failed["collision"] | failed["offroad"]).sum())
     res = runner.invoke(
@@ -175,10 +175,10 @@ def test_render_episodes_of_a_run(synth_store, tmp_path):
     ("args", "message"),
     [
         (["--split", "test"], "no split 'test'"),
-        (["--planner", "oracle"], "unknown planner"),
+        (["--planners", "oracle"], "unknown planner"),
         (["--shift", "sideways"], "Invalid value for '--shift'"),
         (["--shift", "axis", "--max-xy", "50"], "outside"),
-        (["--shift", "yaw", "--max-yaw", "120"], "outside"),
+        (["--shift", "yaw", "--max-yaw-deg", "120"], "outside"),
         (["--agents", "polite"], "Invalid value for '--agents'"),
         (["--dynamics", "waypoints"], "Invalid value for '--dynamics'"),
         (["--sweep", "--sweep-xy", "1,x"], "--sweep-xy"),
@@ -202,7 +202,7 @@ def test_missing_store_is_one_line(tmp_path):
 def test_real_sample_rows_in_both_agent_settings(womd_store, tmp_path):
     for agents in ("log", "reactive"):
         out = tmp_path / agents
-        _eval(womd_store, out, "--planner", "expert,constant-velocity", "--agents", agents)
+        _eval(womd_store, out, "--planners", "expert,constant-velocity", "--agents", agents)
         ep = pl.read_parquet(out / "episodes.parquet")
         assert ep.height == 2 and set(ep["agents"]) == {agents}
         expert = ep.filter(pl.col("planner") == "expert").row(0, named=True)

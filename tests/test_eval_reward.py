@@ -20,7 +20,7 @@ def test_eval_reward_is_the_forms_return_with_its_episode_ends(procedural_store,
     tables = {}
     for form in ("bounded", "authors", "carl"):
         out = tmp_path / form
-        res = runner.invoke(app, ["eval", "--store", str(procedural_store), "--planner", "constant-velocity",
+        res = runner.invoke(app, ["eval", "--store", str(procedural_store), "--planners", "constant-velocity",
                                   "--reward", form, "--device", "cpu", "--out", str(out)])  # fmt: skip
         assert res.exit_code == 0, res.output
         assert json.loads((out / "config.json").read_text())["reward"] == form

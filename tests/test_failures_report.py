@@ -354,7 +354,7 @@ def test_the_observing_planner_keeps_what_observe_gives_and_acts_the_same(proced
 @pytest.mark.slow  # an evaluation and its re-simulation: seconds
 def test_frames_of_a_small_evaluation(procedural_store, il_checkpoint, tmp_path):
     ev = tmp_path / "ev"
-    res = runner.invoke(app, ["eval", "--store", str(procedural_store), "--split", "val", "--planner",
+    res = runner.invoke(app, ["eval", "--store", str(procedural_store), "--split", "val", "--planners",
                               f"{il_checkpoint},idm", "--out", str(ev), "--device", "cpu"])  # fmt: skip
     assert res.exit_code == 0, res.output
     out = tmp_path / "rep" / "fail"

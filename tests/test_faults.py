@@ -180,7 +180,7 @@ def test_tokenise_on_a_full_disk_resumes_to_the_same_tokens(procedural_store, tm
 
 @pytest.mark.slow  # about a second: evaluates twice
 def test_eval_on_a_full_disk_resumes_to_the_same_episodes(procedural_store, tmp_path, monkeypatch):
-    args = ["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--limit", "2", "--device",
+    args = ["eval", "--store", str(procedural_store), "--planners", "constant-velocity", "--limit", "2", "--device",
             "cpu", "--out"]  # fmt: skip
     assert runner.invoke(app, [*args, str(tmp_path / "ref")]).exit_code == 0
     out = tmp_path / "ev"

@@ -88,7 +88,7 @@ def test_a_real_process_prints_one_line_on_stderr(tmp_path):
     """The path the issue found: `ecd eval --out FILE` in a process of its own, no traceback."""
     a_file = tmp_path / "a-file"
     a_file.write_text("x")
-    res = subprocess.run([sys.executable, str(ROOT / "cli.py"), "eval", "--planner", "expert", "--out", str(a_file)],
+    res = subprocess.run([sys.executable, str(ROOT / "cli.py"), "eval", "--planners", "expert", "--out", str(a_file)],
                          capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
     assert res.returncode == 2, res.stderr
     assert res.stderr.strip().splitlines() == [f"error: --out {a_file}: is a file; ecd eval writes a folder there; "

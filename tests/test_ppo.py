@@ -109,11 +109,11 @@ def test_the_cli_builds_the_reward_form_its_episode_ends_and_the_clipping(monkey
     monkeypatch.setattr(stage, "run", lambda cfg, control, bars=None: seen.append(cfg) or {})
     monkeypatch.setattr(stage, "report", lambda out, summary: "")
     base = ["train", "ppo", "--init", str(tmp_path), "--out", str(tmp_path / "run"), "--device", "cpu"]
-    _ok([*base, "--reward", "authors"])
-    _ok([*base, "--reward", "authors", "--end-on-collision"])
+    _ok([*base, "--reward.form", "authors"])
+    _ok([*base, "--reward.form", "authors", "--end-on-collision"])
     _ok(base)
     _ok([*base, "--grad-clip", "separate", "--val-split", "train", "--val-subset", str(tmp_path / "held.json")])
-    _ok([*base, "--reward", "carl", "--wrongway-factor", "0.25"])
+    _ok([*base, "--reward.form", "carl", "--reward.wrongway-factor", "0.25"])
     _ok([*base, "--beta-param", "alpha-beta"])
     _ok([*base, "--beta-param", "alpha-beta", "--anchor-coef", "0.5"])
     authors, authors_ends, bounded, separate, carl, fresh, fresh_anchored = seen
@@ -142,7 +142,7 @@ def test_validation_on_a_subset_manifest_runs_exactly_its_scenarios(procedural_s
 
 
 def test_an_unknown_reward_form_is_one_line():
-    res = runner.invoke(app, ["train", "ppo", "--reward", "carrot", "--init", "x"])
+    res = runner.invoke(app, ["train", "ppo", "--reward.form", "carrot", "--init", "x"])
     assert res.exit_code == 2 and "carrot" in res.output
 
 
@@ -292,7 +292,7 @@ def test_a_ppo_run_writes_its_logs_and_plugs_into_the_evaluator(procedural_store
     assert not torch.equal(trained["encoder.query"], init["encoder.query"])  # the encoder trains
     assert not torch.equal(trained["il_head.0.weight"], init["il_head.0.weight"])  # il-mean: the IL head is the mean
     assert (out / "best" / "config.json").is_file() and (out / "curves.png").is_file()
-    res = _ok(["eval", "--store", str(procedural_store), "--planner", str(out / "checkpoint"), "--device", "cpu",
+    res = _ok(["eval", "--store", str(procedural_store), "--planners", str(out / "checkpoint"), "--device", "cpu",
                "--agents", "reactive", "--out", str(tmp_path / "ev")])  # fmt: skip
     assert "| ppo-bicycle:ppo | bicycle |" in res.output
 
@@ -338,8 +338,8 @@ def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, 
         (il_checkpoint, ["--num-envs", "1000000000"], "GiB"),
         (il_checkpoint, ["--beta-param", "gauss"], "--beta-param"),
         (il_checkpoint, ["--beta-param", "il-mean", "--init-heads", "distill"], "nothing to distill"),
-        (il_checkpoint, ["--reward-weights", "1,-1"], "expected 4 numbers"),
-        (il_checkpoint, ["--progress-cap", "2"], "--progress-cap"),
+        (il_checkpoint, ["--reward.w-speed", "fast"], "--reward.w-speed"),
+        (il_checkpoint, ["--reward.progress-cap", "2"], "--reward.progress-cap"),
         (nan, [], "iteration 0: non-finite value loss"),
     )
     for init, extra, needle in cases:
@@ -348,7 +348,7 @@ def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, 
         assert res.exit_code == 2 and needle in res.output and "Traceback" not in res.output, (extra, res.output)
         assert len(res.output.strip().splitlines()) == 1, res.output
     res = runner.invoke(app, ["train", "ppo", "--store", str(procedural_store), "--out", str(tmp_path)])
-    assert res.exit_code == 2 and "Missing option '--init'" in res.output
+    assert res.exit_code == 2 and "--init is required" in res.output
 
 
 @pytest.mark.slow

@@ -85,7 +85,7 @@ def test_an_eval_made_with_relative_paths_renders_from_anywhere(procedural_store
     elsewhere.mkdir()
     _tree(work / "runs" / "qs", procedural_store, il_checkpoint)
     monkeypatch.chdir(work)
-    _ok(["eval", "--store", "runs/qs/store", "--planner", "runs/qs/il-bicycle/checkpoint", "--planner", "idm",
+    _ok(["eval", "--store", "runs/qs/store", "--planners", "runs/qs/il-bicycle/checkpoint", "--planners", "idm",
          "--out", "runs/qs/eval/log", "--limit", "2", "--device", "cpu"])  # fmt: skip
     assert json.loads((work / "runs/qs/eval/log/config.json").read_text())["store"] == "runs/qs/store"
     monkeypatch.chdir(elsewhere)

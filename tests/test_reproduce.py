@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
-from pipeline.workflows.reproduce import ReproduceConfig, command, plan
+from pipeline.workflows.reproduce import ReproduceConfig, command, plan, write_configs
 
 runner = CliRunner()
 
@@ -30,13 +30,12 @@ def test_plan_covers_the_papers_experiments_and_caps_k(procedural_store, tmp_pat
     ]  # fmt: skip
     assert any("K = 100 > 12" in n for n in notes)
     by = {s.name: s for s in steps}
-    assert "--subset" in by["frac-0.5"].argv and by["subset-frac-0.5"].configs[0].k == 6  # half of 12
-    assert by["frac-0.5"].argv[:2] == ("train", "il") and by["ppo-sne-4"].argv[:2] == ("train", "ppo")
-    assert by["subset-sne-4"].argv[-2:] == ("--embeddings", str(tmp_path / "r" / "emb-train"))
-    ev = by["eval-reactive"].argv
-    planners = ev[ev.index("--planner") + 1].split(",")
-    assert len(planners) == 1 + 2 + 4  # IDM, both ILs, four PPO runs
-    assert "--sweep" in by["sweep"].argv
+    assert by["frac-0.5"].configs[1].subset is not None and by["subset-frac-0.5"].configs[0].k == 6  # half of 12
+    assert by["frac-0.5"].argv == ("train", "il", "--config", str(tmp_path / "r" / "configs" / "frac-0.5.yaml"))
+    assert by["ppo-sne-4"].argv[:2] == ("train", "ppo")
+    assert by["subset-sne-4"].configs[0].embeddings == tmp_path / "r" / "emb-train"
+    assert len(by["eval-reactive"].configs[0].planners) == 1 + 2 + 4  # IDM, both ILs, four PPO runs
+    assert by["sweep"].configs[0].sweep
 
 
 def test_training_resumes_and_goes_distributed(procedural_store, tmp_path):
@@ -89,8 +88,8 @@ class _Captured(Exception):
 
 @pytest.mark.parametrize("limit", [None, 8])
 def test_every_step_command_builds_the_steps_own_configs(procedural_store, tmp_path, monkeypatch, limit):
-    """The plan is made of stage configurations; each step's command line, parsed by the real CLI,
-    must give back exactly those objects (so no option is lost or mistyped on the way)."""
+    """The plan is made of stage configurations; each step's command line (its config file), parsed by
+    the real CLI, must give back exactly those objects (so no option is lost or mistyped on the way)."""
     from pipeline import embed, evaluate, report, sample, train_il, train_ppo
 
     def stub(*args, **kwargs):
@@ -101,6 +100,8 @@ def test_every_step_command_builds_the_steps_own_configs(procedural_store, tmp_p
     cfg = ReproduceConfig(procedural_store, tmp_path / "r", preset="tiny", ks=(4,), fractions=(0.5,), limit=limit)
     steps, _ = plan(cfg)
     assert len(steps) >= 13
+    write_configs(steps)
+    assert sum(s.config_file is not None for s in steps) == len(steps) - 1  # all but the report
     for step in steps:
         res = runner.invoke(app, list(step.argv))
         assert isinstance(res.exception, _Captured), (step.name, res.output)

@@ -75,7 +75,7 @@ def test_sampling_is_seeded_its_own_stream_and_leaves_the_global_one_alone(proce
 
 @pytest.mark.slow  # seconds: left out of the quick tier
 def test_eval_sample_records_the_draw_and_refuses_what_has_no_distribution(procedural_store, il_checkpoint, tmp_path):
-    base = ["eval", "--store", str(procedural_store), "--planner", str(il_checkpoint), "--device", "cpu",
+    base = ["eval", "--store", str(procedural_store), "--planners", str(il_checkpoint), "--device", "cpu",
             "--limit", "4"]  # fmt: skip
     res = runner.invoke(app, [*base, "--sample", "--sample-std", "0.5,0.005", "--seed", "3", "--out",
                               str(tmp_path / "s")])  # fmt: skip
@@ -99,7 +99,7 @@ def test_eval_sample_records_the_draw_and_refuses_what_has_no_distribution(proce
     ):
         res = runner.invoke(app, [*base, *args, "--out", str(tmp_path / "bad")])
         assert res.exit_code == 2 and needle in res.output and len(res.output.strip().splitlines()) == 1, res.output
-    res = runner.invoke(app, ["eval", "--store", str(procedural_store), "--planner", "expert", "--sample", "--out",
+    res = runner.invoke(app, ["eval", "--store", str(procedural_store), "--planners", "expert", "--sample", "--out",
                               str(tmp_path / "bad")])  # fmt: skip
     assert res.exit_code == 2 and "expert is deterministic" in res.output
 

@@ -369,7 +369,7 @@ def test_a_30000_point_store_works_through_every_stage(womd_scenario_sample, tmp
     steps = [
         ["train", "--store", str(store), "--out", str(run), "--preset", "tiny", "--batch-size", "16", "--epochs", "1",
          "--stop-after-steps", "1", "--val-every", "0", "--device", "cpu"],
-        ["eval", "--store", str(store), "--planner", str(run / "checkpoint"), "--agents", "reactive", "--out",
+        ["eval", "--store", str(store), "--planners", str(run / "checkpoint"), "--agents", "reactive", "--out",
          str(tmp_path / "eval"), "--device", "cpu"],
         ["embed", "--checkpoint", str(run / "checkpoint"), "--store", str(store), "--out", str(tmp_path / "emb"),
          "--device", "cpu"],

@@ -79,7 +79,8 @@ def test_shard_options_and_torchrun(monkeypatch):
 
 # --------------------------------------------------------------------------- eval
 
-EVAL = ["--split", "val", "--planner", "expert,constant-velocity", "--shift", "both", "--batch", "2", "--device", "cpu"]
+EVAL = ["--split", "val", "--planners", "expert,constant-velocity", "--shift", "both", "--batch", "2",
+        "--device", "cpu"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +195,7 @@ def test_sharded_embed_merges_into_the_single_run(procedural_store, il_checkpoin
 @pytest.mark.slow
 def test_sharded_reactive_sweep_merges_into_the_single_run(procedural_store, tmp_path):
     # reactive IDM agents and the sweep figure; sweep.svg differs between any two runs (matplotlib's date and ids)
-    args = ["eval", "--store", str(procedural_store), "--split", "val", "--planner", "idm", "--agents", "reactive",
+    args = ["eval", "--store", str(procedural_store), "--split", "val", "--planners", "idm", "--agents", "reactive",
             "--sweep", "--sweep-xy", "0,1", "--sweep-yaw", "4", "--batch", "2", "--limit", "4", "--device",
             "cpu"]  # fmt: skip
     _ok([*args, "--out", str(tmp_path / "single")])

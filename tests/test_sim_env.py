@@ -204,7 +204,7 @@ def test_reward_terms():
 
 
 def test_authors_reward_is_the_raw_speed_divergence_and_the_penalties():
-    """`--reward authors`: R = −|v_log − v| (m/s) − offroad − overlap − wrong-way per step."""
+    """`--reward.form authors`: R = −|v_log − v| (m/s) − offroad − overlap − wrong-way per step."""
     authors = RewardConfig(form="authors")
     sim = Simulator(_lane_scenario(10.0), SimConfig(reward=authors))
     state = sim.reset()
@@ -224,7 +224,7 @@ def test_authors_reward_is_the_raw_speed_divergence_and_the_penalties():
 
 
 def test_carl_reward_pays_route_progress_scaled_by_speed_excess_and_wrong_way():
-    """`--reward carl`: R = ΔP·f_speed·f_wrong − offroad − overlap. Route: the log at 10 m/s over
+    """`--reward.form carl`: R = ΔP·f_speed·f_wrong − offroad − overlap. Route: the log at 10 m/s over
     t = 0..90, 90 m; the SDC starts 10 m along it at t = 10; progress is 1 within 3 m of its end."""
     carl = RewardConfig(form="carl", speed_scale=5.0, wrongway_factor=0.5)
     sim = Simulator(_lane_scenario(10.0), SimConfig(reward=carl, end_on_arrival=False))
@@ -255,7 +255,7 @@ def test_carl_reward_pays_route_progress_scaled_by_speed_excess_and_wrong_way():
     k = int(r.steps["overlap"][0].nonzero()[0])
     assert float(r.steps["reward"][0, :k].sum()) == pytest.approx(k / 90.0, abs=1e-5)
     assert float(r.steps["reward"][0, k]) == pytest.approx(-1.0) and int(r.steps["active"][0].sum()) == k + 1
-    with pytest.raises(UserError, match="--wrongway-factor"):
+    with pytest.raises(UserError, match=r"--reward\.wrongway-factor"):
         RewardConfig(form="carl", wrongway_factor=2.0)
 
 

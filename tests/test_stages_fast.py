@@ -26,7 +26,7 @@ def _ok(args):
 @pytest.mark.slow  # seconds: left out of the quick tier
 def test_eval_reference_planners_and_resume(procedural_store, tmp_path):
     out = tmp_path / "ev"
-    base = ["eval", "--store", str(procedural_store), "--planner", "expert,idm", "--device", "cpu", "--out", str(out)]
+    base = ["eval", "--store", str(procedural_store), "--planners", "expert,idm", "--device", "cpu", "--out", str(out)]
     _ok(base)
     episodes = pq.read_table(out / "episodes.parquet").to_pylist()
     expert = [e for e in episodes if e["planner"] == "expert"]
@@ -59,7 +59,7 @@ def test_eval_reference_planners_and_resume(procedural_store, tmp_path):
 @pytest.mark.slow  # seconds: left out of the quick tier
 def test_constant_velocity_runs_under_both_dynamics(procedural_store, tmp_path):
     for dyn in ("bicycle", "delta"):
-        _ok(["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--dynamics", dyn,
+        _ok(["eval", "--store", str(procedural_store), "--planners", "constant-velocity", "--dynamics", dyn,
              "--device", "cpu", "--out", str(tmp_path / dyn)])  # fmt: skip
     a, b = (pq.read_table(tmp_path / d / "episodes.parquet") for d in ("bicycle", "delta"))
     assert a.column("scenario_id").to_pylist() == b.column("scenario_id").to_pylist()
@@ -79,7 +79,7 @@ def test_sample_tokenise_train_and_evaluate_the_checkpoint(procedural_store, tmp
     assert config["dynamics"] == "delta" and model.dynamics == "delta" and config["epoch"] == 2
     tokens = json.loads((run / "config.json").read_text())["token_manifest"]
     assert tokens["scenarios"] == 4 and tokens["subset"] == str(subset)
-    res = _ok(["eval", "--store", str(procedural_store), "--planner", str(run / "checkpoint"), "--device", "cpu",
+    res = _ok(["eval", "--store", str(procedural_store), "--planners", str(run / "checkpoint"), "--device", "cpu",
                "--out", str(tmp_path / "ev")])  # fmt: skip
     assert "| il-delta:run | delta |" in res.output
     torch.manual_seed(0)  # the run's initialisation: training moved the encoder, not the frozen PPO heads
@@ -98,7 +98,7 @@ def test_rollout_and_render_modes(procedural_store, tmp_path):
     _ok(["render", "grid", str(procedural_store), "--group", r"^(p)val", "--out", str(tmp_path / "grid.png")])
     assert (tmp_path / "grid.png").is_file()
     ev = tmp_path / "ev"
-    _ok(["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--limit", "2", "--device", "cpu",
+    _ok(["eval", "--store", str(procedural_store), "--planners", "constant-velocity", "--limit", "2", "--device", "cpu",
          "--out", str(ev)])  # fmt: skip
     _ok(["render", "episodes", str(ev), "--format", "png", "--out", str(tmp_path / "eps")])
     assert len(list((tmp_path / "eps").glob("*.png"))) == 2
@@ -111,7 +111,7 @@ def test_rollout_and_render_modes(procedural_store, tmp_path):
         (["bench", "sim", "--agents", "log,ghosts"], "--agents: unknown value 'ghosts'"),
         (["eval", "--dynamics", "waypoints"], "Invalid value for '--dynamics'"),
         (["train", "--policy", "rl"], "No such command 'rl'"),
-        (["train", "--policy", "ppo"], "Missing option '--init'"),
+        (["train", "--policy", "ppo"], "--init is required"),
         (["train", "ppo", "--batch-size", "8"], "No such option: --batch-size"),
         (["train", "il", "--num-envs", "8"], "No such option: --num-envs"),
         (["eval", "--device", "tpu"], "Invalid value for '--device'"),
@@ -128,7 +128,7 @@ def test_bad_options_are_one_line_with_exit_2(args, needle):
 
 @pytest.mark.slow  # seconds: left out of the quick tier
 def test_reactive_evaluations_record_their_idm_conventions(procedural_store, tmp_path):
-    base = ["eval", "--store", str(procedural_store), "--planner", "idm", "--agents", "reactive", "--limit", "2",
+    base = ["eval", "--store", str(procedural_store), "--planners", "idm", "--agents", "reactive", "--limit", "2",
             "--device", "cpu"]  # fmt: skip
     following = {}
     for mode in ("waymax", "ecd"):
@@ -165,7 +165,7 @@ def test_eval_subset_keeps_only_the_manifests_scenarios(procedural_store, tmp_pa
     manifest = tmp_path / "subset.json"
     manifest.write_text(json.dumps({"ids": [ids[3], ids[1]]}))
     out = tmp_path / "ev"
-    _ok(["eval", "--store", str(procedural_store), "--planner", "constant-velocity", "--subset", str(manifest),
+    _ok(["eval", "--store", str(procedural_store), "--planners", "constant-velocity", "--subset", str(manifest),
          "--device", "cpu", "--out", str(out)])  # fmt: skip
     episodes = pq.read_table(out / "episodes.parquet").column("scenario_id").to_pylist()
     assert episodes == [ids[1], ids[3]]  # store order
@@ -187,7 +187,7 @@ def test_train_il_and_train_ppo_each_list_only_their_own_options():
     ppo = runner.invoke(app, ["train", "ppo", "--help"], env={"COLUMNS": "250"}).output
     for name in ("--tokens", "--batch-size", "--lr-schedule", "--data", "--ego-token"):
         assert name in il and name not in ppo, name
-    for name in ("--init", "--num-envs", "--clip", "--reward-weights", "--beta-param", "--train-agents"):
+    for name in ("--init", "--num-envs", "--clip", "--reward.w-speed", "--beta-param", "--train-agents"):
         assert name in ppo and name not in il, name
     assert f"[default: {ILConfig.lr}]" in il and f"[default: {PPOConfig.lr}]" in ppo
-    assert f"[default: {PPOConfig.value_warmup}]" in ppo and "[default: 1,-1,-1,-1]" in ppo
+    assert f"[default: {PPOConfig.value_warmup}]" in ppo and "[default: -1.0]" in ppo

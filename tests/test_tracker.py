@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -135,8 +136,8 @@ def test_replays_rows_labels_and_determinism(synth_store, tmp_path):
 
 
 def test_tokenise_cli_records_layout_and_replays(synth_store, tmp_path):
-    """`ecd tokenise --layout path --replays 1 --replay-lead 5 --replay-stop 4` writes path tokens with
-    a replay column and records both in its manifest; a bad noise option is one line, exit 2."""
+    """`ecd tokenise --layout path --replays.count 1 --replays.lead-max 5 --replays.stop-decel 4` writes path
+    tokens with a replay column and records both in its manifest; a bad noise option is one line, exit 2."""
     import json
 
     from typer.testing import CliRunner
@@ -145,15 +146,16 @@ def test_tokenise_cli_records_layout_and_replays(synth_store, tmp_path):
 
     out = tmp_path / "tok"
     args = ["tokenise", "--store", str(synth_store), "--split", "train", "--dynamics", "bicycle", "--layout", "path",
-            "--replays", "1", "--replay-lead", "5", "--replay-stop", "4", "--out", str(out)]  # fmt: skip
+            "--replays.count", "1", "--replays.lead-max", "5", "--replays.stop-decel", "4",
+            "--out", str(out)]  # fmt: skip
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["layout"]["route"] == "path"
     assert manifest["replays"] == {**Replays(count=1, lead_max=5, stop_decel=4.0).to_dict()}
     assert "replay" in pq.read_schema(out / manifest["shards"][0]).names
-    bad = CliRunner().invoke(app, [*args[:-2], "--replay-noise", "0.5", "--out", str(tmp_path / "bad")])
-    assert bad.exit_code == 2 and "--replay-noise" in bad.output and "Traceback" not in bad.output
+    bad = CliRunner().invoke(app, [*args[:-2], "--replays.rho", "1.5", "--out", str(tmp_path / "bad")])
+    assert bad.exit_code == 2 and "--replays.rho" in bad.output and "Traceback" not in bad.output
 
 
 def test_train_il_refuses_tokens_of_another_layout(synth_store, tmp_path):
@@ -174,10 +176,10 @@ def test_driven_replays_are_the_drivers_states_labelled_by_the_tracker(synth_sto
     """DAgger rows (Replays.driven): without noise, replay count+1 is the driver's own closed-loop
     rollout (log agents), each state within max_error of the log labelled with the tracker's action
     there, rebuilt here step by step; the tracker's replays before it are unchanged; the plan
-    records the driver's weights, and the resume command names every option."""
+    records the driver's weights, and reads back as the options that made it."""
     from model.planner import LearnedPlanner
     from model.tokens import observe
-    from pipeline.tokens.shards import _tokenise_command
+    from pipeline.tokens.tokenise_config import plan_record_options
 
     reader = ScenarioStore(synth_store)
     ids = reader.ids("train")
@@ -212,8 +214,8 @@ def test_driven_replays_are_the_drivers_states_labelled_by_the_tracker(synth_sto
 
     out = write_tokens(synth_store, "train", "bicycle", None, tmp_path / "tok", replays=dagger)
     assert out["replays"]["driven"] == 1 and len(out["replays"]["driver_sha256"]) == 64
-    words = _tokenise_command(out, tmp_path / "tok")
-    assert f"--replay-driven 1 --replay-driver {Path(il_checkpoint).resolve()}" in words
-    assert "--replay-stop 4" in words and "--replays 1" in words
+    plan = json.loads((tmp_path / "tok" / "plan.json").read_text())  # what `ecd tokenise --config` reads back
+    options = plan_record_options(plan, tmp_path / "tok" / "plan.json")
+    assert Replays(**options["replays"]) == replace(dagger, driver=str(Path(il_checkpoint).resolve()))
     with pytest.raises(InputError, match="driver"):
         Replays(count=1, driven=1)

@@ -131,7 +131,7 @@ def test_training_learns_and_writes_a_run(synth_store, waypoint_tokens, tmp_path
     assert sum(losses[-7:]) / 7 < 0.5 * constant
     assert len((run / "validation.csv").read_text().splitlines()) == 3  # header + epochs 6 and 12
     ckpt = str(run / "checkpoint")
-    res = runner.invoke(app, ["eval", "--store", str(synth_store), "--split", "val", "--planner", ckpt,
+    res = runner.invoke(app, ["eval", "--store", str(synth_store), "--split", "val", "--planners", ckpt,
                               "--out", str(tmp_path / "ev"), "--device", "cpu"])  # fmt: skip
     assert res.exit_code == 0, res.output
     assert "| il-delta:run | delta |" in res.output, res.output

@@ -152,7 +152,7 @@ def run_size(cfg: BenchScaleConfig, size: int, files: list[Path]) -> list[dict]:
         lambda: {"steps": json.loads((run / "summary.json").read_text())["steps"]}, run))  # fmt: skip
     evaluation = work / "eval"
     rows.append(_stage(cfg, size, f"eval-{cfg.agents}", [
-        "eval", "--store", str(store), "--split", "train", "--planner", str(run / "checkpoint"), "--agents",
+        "eval", "--store", str(store), "--split", "train", "--planners", str(run / "checkpoint"), "--agents",
         cfg.agents, "--batch", str(cfg.eval_batch), "--out", str(evaluation), "--device", "cpu"],
         lambda: {"episodes": json.loads((evaluation / "timing.json").read_text())["episodes"]},
         evaluation))  # fmt: skip

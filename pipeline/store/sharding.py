@@ -18,8 +18,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from pipeline.util.device import torchrun_rank
 from pipeline.util.input_error import InputError
-from pipeline.util.trainer_shared import torchrun_rank
 
 
 def _ceil_div(a: int, b: int) -> int:

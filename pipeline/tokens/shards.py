@@ -8,7 +8,7 @@ Parquet shards (tokens, mask, expert action), and read them back.
 `write_tokens` resumes (finished shards are kept) and refuses other arguments into the same
 directory; `load_shards` reads every row into memory, pipeline/tokens/stream.py streams them.
 
-Corrective replays (`Replays`, `ecd tokenise --replays N`): besides the log, every scenario is
+Corrective replays (`Replays`, `ecd tokenise --replays.count N`): besides the log, every scenario is
 driven N more times by the corrective tracker (sim/tracker.py) with AR(1) noise added to its
 bicycle action, n_t = rho·n_(t-1) + sqrt(1 − rho²)·sigma·N(0, 1), so that the SDC wanders off
 its log as a planner's own errors would take it (DART, Laskey et al. 2017). Each state of a
@@ -36,6 +36,7 @@ from model.tokens import LAYOUTS, TOKEN_WIDTH, TokenLayout, observe
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.shard_writer import write_shards
 from pipeline.store.subset import subset_ids
+from pipeline.tokens.tokenise_config import TOKEN_CHUNK
 from pipeline.util.atomic import write_json_atomic
 from pipeline.util.input_error import InputError
 from pipeline.util.outdir import claim_output_dir
@@ -49,7 +50,6 @@ from sim.expert import log_actions
 from sim.tracker import TrackerGains, tracker_target
 
 FORMAT = "ecd-tokens"
-TOKEN_CHUNK = 32  # scenarios per shard (`ecd tokenise --chunk`)
 
 
 def default_token_dir(
@@ -220,7 +220,7 @@ def write_tokens(
     key = fingerprint(plan)
     driver = _load_driver(replays, device)  # a driver that cannot drive is refused before the folder is claimed
     claim_output_dir(
-        out, "plan.json", key, "tokens", complete="manifest.json", finish=lambda old: _tokenise_command(old, out)
+        out, "plan.json", key, "tokens", complete="manifest.json", finish=lambda _old: _tokenise_command(out)
     )
     out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "plan.json", {**plan, "fingerprint": key})
@@ -238,32 +238,9 @@ def write_tokens(
     return manifest
 
 
-def _tokenise_command(plan: dict, out: Path) -> str:
-    """The `ecd tokenise` command that resumes the folder whose plan.json is `plan`."""
-    words = ["ecd tokenise", f"--store {plan.get('store')}", f"--split {plan.get('split')}",
-             f"--dynamics {plan.get('dynamics')}"]  # fmt: skip
-    if plan.get("subset"):
-        words.append(f"--subset {plan['subset']}")
-    if not (plan.get("layout") or {}).get("ego", True):
-        words.append("--no-ego-token")
-    if (plan.get("layout") or {}).get("route", "rdp") != "rdp":
-        words.append("--layout path")
-    if plan.get("chunks"):
-        words.append(f"--chunk {len(plan['chunks'][0])}")
-    r = plan.get("replays") or {}
-    if r.get("count") or r.get("driven"):
-        words += [
-            f"--replays {r['count']}",
-            f"--replay-noise {r['sigma_accel']},{r['sigma_curvature']}",
-            f"--replay-rho {r['rho']}",
-            f"--replay-max-error {r['max_error']}",
-            f"--replay-seed {r['seed']}",
-        ]
-        words += [f"--replay-lead {r['lead_max']}"] if r.get("lead_max") else []
-        words += [f"--replay-stop {r['stop_decel']:g}"] if r.get("stop_decel") else []
-        words += ["--replay-stop-ahead"] if r.get("stop_ahead") else []
-        words += [f"--replay-driven {r['driven']} --replay-driver {r['driver']}"] if r.get("driven") else []
-    return " ".join([*words, f"--out {out}"])
+def _tokenise_command(out: Path) -> str:
+    """The `ecd tokenise` command that resumes the folder `out` (its plan.json holds the options)."""
+    return f"ecd tokenise --config {out / 'plan.json'} --out {out}"
 
 
 def read_manifest(path: Path) -> dict:

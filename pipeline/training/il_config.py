@@ -4,10 +4,13 @@ CLI shows these defaults without loading the trainer."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from model.presets import PRESETS, LayoutName, Preset
+from model.presets import LAYOUT_HELP, PRESETS, LayoutName, Preset
+from pipeline.util.config_cli import RUN_CONTROL, VALIDATION, opt
+from pipeline.util.defaults import DEFAULT_STORE
+from pipeline.util.device import Device, resolve_device
 from pipeline.util.input_error import InputError
 from pipeline.util.replays import Replays
 from pipeline.util.stage_choices import DataMode, LossUnits, LrSchedule
@@ -16,47 +19,59 @@ from sim.choices import Agents, Dynamics, IdmMode, Protocol
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
 
 
+_IL_WEIGHTS = "; ".join(f"{d} {','.join(f'{w:g}' for w in ws)}" for d, ws in DEFAULT_WEIGHTS.items())
+
+
 @dataclass(frozen=True)
 class RunControl:
     """Where the data and run live and how long this invocation may go: not part of the training
     configuration's fingerprint (a resumed run may change them)."""
 
-    store: Path
-    out: Path
-    split: str = "train"
-    subset: Path | None = None
-    tokens: Path | None = None  # default STORE/tokens/SPLIT-DYNAMICS[-LAYOUT][-replaysN-HASH] (made if missing)
-    resume: bool = False
-    device: str = "cpu"
-    max_minutes: float | None = None  # stop (and save) after this much training time
-    stop_after_steps: int | None = None  # stop (and save) after this many optimiser steps in this invocation
-    layout: LayoutName = LayoutName.PAPER  # the layout of the tokens made when missing (model/tokens.py LAYOUTS)
-    replays: Replays = field(default_factory=Replays)  # their corrective replays (pipeline/tokens/shards.py)
+    store: Path = opt(help="Scenario store.", cli_default=DEFAULT_STORE)
+    out: Path = opt(help="Run directory.", cli_default=Path("runs/il"))
+    split: str = opt("train", "Split: train, val or test.")
+    subset: Path | None = opt(None, "Subset manifest (JSON with 'ids', or one id per line).")
+    # default STORE/tokens/SPLIT-DYNAMICS[-LAYOUT][-replaysN-HASH] (made if missing)
+    tokens: Path | None = opt(None, "Tokenised shards (default: made in STORE/tokens).")
+    resume: bool = opt(False, "Continue the run in --out (same configuration).", panel=RUN_CONTROL)
+    device: str = opt("cpu", "auto (cuda when available), cpu or cuda.", cli_type=Device, cli_default=Device.AUTO,
+                      convert=resolve_device)  # fmt: skip
+    max_minutes: float | None = opt(None, "Stop (and save) after this many minutes of training.", panel=RUN_CONTROL)
+    stop_after_steps: int | None = opt(None, "Stop (and save) after N optimiser steps in this invocation.", min=1,
+                                       panel=RUN_CONTROL)  # fmt: skip
+    # the layout of the tokens made when missing (model/tokens.py LAYOUTS)
+    layout: LayoutName = opt(LayoutName.PAPER, LAYOUT_HELP)
+    # their corrective replays (pipeline/tokens/shards.py; ecd tokenise --replays.*)
+    replays: Replays = opt(factory=Replays)
 
 
 @dataclass(frozen=True)
 class ILConfig:
-    dynamics: Dynamics = Dynamics.BICYCLE
-    preset: Preset = Preset.PAPER
-    lr: float = 1e-4
-    lr_schedule: LrSchedule = LrSchedule.CONSTANT
-    warmup_steps: int = 0  # linear warm-up from 0 to lr over this many optimiser steps
-    epochs: int = 5
-    batch_size: int = 3000  # samples per optimiser step per process
-    weights: tuple[float, ...] = ()  # empty: the paper's for the action space
-    loss_units: LossUnits = LossUnits.NORMALIZED
-    seed: int = 0
-    val_every: int = 1  # closed-loop validation every n epochs (0: never)
-    val_split: str = "val"
-    val_limit: int | None = None
-    val_agents: Agents = Agents.LOG
-    val_idm: IdmMode = IdmMode.WAYMAX  # reactive validation agents' conventions
-    val_protocol: Protocol = Protocol.FULL_EPISODE  # validation metrics (sim/protocol.py); RUN/best maximises its AR
-    ego_token: bool = True  # tokens with the ego token (always for bicycle; model/tokens.py)
-    dropout: float | None = None  # override the preset's dropout (None: the preset's)
-    extra: dict = field(default_factory=dict)
-    data: DataMode = DataMode.MEMORY  # memory: all samples in RAM; stream: read lazily (pipeline/tokens/stream.py)
-    shuffle_buffer: int = 0  # stream: samples in the shuffle buffer (0: 10 batches)
+    dynamics: Dynamics = opt(Dynamics.BICYCLE, "Action space: bicycle or delta (the paper's waypoints).")
+    preset: Preset = opt(Preset.PAPER, "Model size.")
+    lr: float = opt(1e-4, "Adam learning rate.")
+    lr_schedule: LrSchedule = opt(LrSchedule.CONSTANT, "constant (paper) or cosine.")
+    warmup_steps: int = opt(0, "Linear learning-rate warm-up from 0 over this many optimiser steps.", min=0)
+    epochs: int = opt(5, "Passes over the samples.", min=1)
+    batch_size: int = opt(3000, "Samples per optimiser step per process (paper: 6 x 500).", min=1)
+    weights: tuple[float, ...] = opt((), f"L1 weights per action dimension (default: {_IL_WEIGHTS}).",
+                                     show_default=False)  # fmt: skip
+    loss_units: LossUnits = opt(LossUnits.NORMALIZED, "Weights on normalized or raw actions.")
+    seed: int = opt(0, "Seed of initialisation and sample order.")
+    val_every: int = opt(1, "Closed-loop validation every n epochs (0: never).", min=0, panel=VALIDATION)
+    val_split: str = opt("val", "Validation split.", panel=VALIDATION)
+    val_limit: int | None = opt(None, "Only the first N scenarios.", min=1, panel=VALIDATION)
+    val_agents: Agents = opt(Agents.LOG, "log or reactive.", panel=VALIDATION)
+    val_idm: IdmMode = opt(IdmMode.WAYMAX, "Reactive agents' conventions.", panel=VALIDATION)
+    # validation metrics (sim/protocol.py); RUN/best maximises its AR
+    val_protocol: Protocol = opt(Protocol.FULL_EPISODE, "full-episode or end-at-arrival.", panel=VALIDATION)
+    # tokens with the ego token (always for bicycle; model/tokens.py)
+    ego_token: bool = opt(True, "delta: tokens with the ego token (SPEC omits it).")
+    dropout: float | None = opt(None, "Override the preset's dropout.")
+    extra: dict = opt(factory=dict, option=False)
+    data: DataMode = opt(DataMode.MEMORY, "memory: every sample in RAM; stream: shards read lazily, memory bounded "
+                         "by --shuffle-buffer (pipeline/tokens/stream.py, docs/model.md).")  # fmt: skip
+    shuffle_buffer: int = opt(0, "stream: samples in the shuffle buffer (0: 10 batches).", min=0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dynamics", Dynamics.parse(self.dynamics))
@@ -113,3 +128,19 @@ class ILConfig:
         else:
             d["data"], d["shuffle_buffer"] = str(self.data), self.buffer_samples
         return d
+
+
+IL_RECORD_INPUTS = ("store", "tokens")
+
+
+def run_record_options(record: dict, path: Path) -> dict:
+    """An IL run's config.json as `ecd train il`'s options: its configuration, its store and the
+    tokens it trained on (with their layout); not its run folder (--out names the new one)."""
+    if record.get("policy") != "il":
+        kind = record.get("policy", "non-training")
+        raise InputError(f"--config {path}: the record of a {kind} run, not of an IL run")
+    config = {k: v for k, v in record["config"].items() if k not in ("raw_weights", "extra")}
+    if record["config"].get("extra"):
+        raise InputError(f"--config {path}: the run has extra settings ({record['config']['extra']}) no option sets")
+    return {**config, **{k: record[k] for k in IL_RECORD_INPUTS if k in record},
+            "layout": LayoutName.of_record(record.get("layout", {}))}  # fmt: skip

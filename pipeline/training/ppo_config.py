@@ -6,10 +6,13 @@ trainer. docs/ppo.md gives the reasons for the defaults."""
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from model.presets import BETA_PARAMS, BetaParam, Preset
+from pipeline.util.config_cli import RUN_CONTROL, VALIDATION, opt
+from pipeline.util.defaults import DEFAULT_STORE
+from pipeline.util.device import Device, resolve_device
 from pipeline.util.input_error import InputError
 from pipeline.util.stage_choices import AnchorKL, Critic, GradClip, HeadInit, RewardScaling
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
@@ -23,78 +26,112 @@ PRESETS = {
 }
 
 
+SCALE = "Training scale (default: the preset's)"
+
+
 @dataclass(frozen=True)
 class PPOControl:
     """Data, run directory and how long this invocation may go (not fingerprinted)."""
 
-    store: Path
-    out: Path
-    init: Path  # the IL checkpoint PPO starts from
-    subset: Path | None = None  # the K training scenarios (None: the whole split)
-    split: str = "train"
-    resume: bool = False
-    device: str = "cpu"
-    max_minutes: float | None = None
-    stop_after_iterations: int | None = None
+    store: Path = opt(help="Scenario store.", cli_default=DEFAULT_STORE)
+    out: Path = opt(help="Run directory.", cli_default=Path("runs/ppo"))
+    init: Path = opt(help="The IL checkpoint PPO starts from (IL_RUN/checkpoint).")
+    subset: Path | None = opt(None, "The K training scenarios (a subset manifest; default: the whole split).")
+    split: str = opt("train", "Split: train, val or test.")
+    resume: bool = opt(False, "Continue the run in --out (same configuration).", panel=RUN_CONTROL)
+    device: str = opt("cpu", "auto (cuda when available), cpu or cuda.", cli_type=Device, cli_default=Device.AUTO,
+                      convert=resolve_device)  # fmt: skip
+    max_minutes: float | None = opt(None, "Stop (and save) after this many minutes.", panel=RUN_CONTROL)
+    stop_after_iterations: int | None = opt(None, "Stop (and save) after N iterations.", min=1, panel=RUN_CONTROL)
 
 
 @dataclass(frozen=True)
 class PPOConfig:
-    preset: Preset = Preset.TINY
-    dynamics: Dynamics = Dynamics.BICYCLE
-    num_envs: int = PRESETS["tiny"]["num_envs"]  # environment slots over all processes
-    rollout_steps: int = PRESETS["tiny"]["rollout_steps"]  # steps per slot per iteration
-    total_steps: int = PRESETS["tiny"]["total_steps"]  # env-steps over all processes
-    lr: float = 3e-5  # the policy's (encoder, heads); the paper's 3e-4 moves a precise policy too far (docs/ppo.md)
-    value_lr: float | None = 1e-3  # the value head's and the separate critic's (None: lr)
-    spread_lr: float | None = 1e-3  # il-mean: the policy head's, which only sets the spread κ (None: lr; 0: frozen)
-    epochs: int = 1  # passes over each rollout
-    minibatch_size: int = PRESETS["tiny"]["minibatch_size"]  # samples per optimiser step per process (at most)
-    gamma: float = 0.99
-    gae_lambda: float = 0.9
-    clip: float = 0.2
-    max_grad_norm: float = 0.5
-    grad_clip: GradClip = GradClip.JOINT  # one norm over policy and critic, or each its own (issue 28)
-    ent_coef: float = 0.01  # the paper's table: w_ent, w_value = 1, 0.01 (SPEC §5); w_ent = 1 drives the Beta
-    value_coef: float = 0.5  # to uniform (docs/ppo.md). w_value only weighs a critic that shares the encoder
-    norm_adv: bool = True  # advantages normalised per minibatch
-    clip_value: float | None = None  # value-loss clipping range (None: unclipped)
-    target_kl: float | None = None  # stop an update once a minibatch's approx-KL exceeds 1.5x this (SB3)
-    beta_offset: float = 1.0  # α, β = softplus(·) + beta_offset (1: CaRL; 0: plain softplus)
-    beta_param: BetaParam = BetaParam.IL_MEAN  # or alpha-beta (the paper), mean-concentration (model/presets.py)
-    init_heads: HeadInit = HeadInit.FRESH
-    distill_steps: int = 300  # init_heads=distill: optimiser steps fitting the policy head to the IL head
-    init_std: tuple[float, ...] = (0.5, 0.005)  # mean-concentration, il-mean: the spread κ starts with (a, κ)
-    value_warmup: int = 20  # iterations that train the value only (the policy waits for useful advantages)
-    critic: Critic = Critic.SMALL  # the value's encoder: its own small one (the pilot's choice, docs/ppo.md), a copy of
-    # the policy's (separate), the policy's latent with (shared) or without (detached) gradient
-    token_buckets: int = 4  # the encoders take a batch in this many runs of similar token counts (ActorCritic.encode)
-    train_agents: Agents = Agents.LOG
-    train_idm: IdmMode = IdmMode.WAYMAX
-    end_on_collision: bool | None = None  # None: the reward form's (bounded, carl: True; authors: False)
-    end_on_offroad: bool | None = None  # None: as end_on_collision
-    end_on_arrival: bool = False
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    seed: int = 0
-    val_every: int = 10  # iterations between closed-loop validations (0: never)
-    val_split: str = "val"
-    val_limit: int | None = None
-    val_subset: str | None = None  # a subset manifest of val_split (model selection on held-out training scenarios)
-    val_agents: Agents = Agents.LOG
-    val_idm: IdmMode = IdmMode.WAYMAX
-    val_protocol: Protocol = Protocol.FULL_EPISODE
-    checkpoint_every: int = 10  # iterations between checkpoints (and always at the end)
-    reward_scaling: RewardScaling = RewardScaling.NONE  # return-std: rewards / running std of the return (issue 28)
-    anchor_coef: float | None = None  # weight of KL(π ‖ π_start) on the update's states, a pull towards the start
-    # (0: off). None: 1 where the start is the IL policy (il-mean, or heads distilled from it), 0 for fresh heads of
-    # another parametrisation, whose start is untrained (issue 28, docs/ppo-experiments.md "E4")
+    preset: Preset = opt(Preset.TINY, "Training scale; the init checkpoint's model must be this size.")
+    dynamics: Dynamics = opt(Dynamics.BICYCLE, "Action space (PPO: bicycle).")
+    num_envs: int = opt(PRESETS["tiny"]["num_envs"], "Parallel episodes, all processes.", min=1, panel=SCALE,
+                        show_default=False)  # fmt: skip
+    rollout_steps: int = opt(PRESETS["tiny"]["rollout_steps"], "Steps per env per iteration.", min=1, panel=SCALE,
+                             show_default=False)  # fmt: skip
+    total_steps: int = opt(PRESETS["tiny"]["total_steps"], "Env-steps in all, all processes (tiny 2M, paper 16M).",
+                           min=1, panel=SCALE, show_default=False)  # fmt: skip
+    # the policy's (encoder, heads); the paper's 3e-4 moves a precise policy too far (docs/ppo.md)
+    lr: float = opt(3e-5, "The policy's Adam learning rate (the paper: 3e-4).")
+    value_lr: float | None = opt(1e-3, "The value head's and the separate critic's learning rate (none: --lr).")
+    spread_lr: float | None = opt(1e-3, "il-mean: the policy head's learning rate, which only sets the spread "
+                                  "(none: --lr; 0: frozen).")  # fmt: skip
+    epochs: int = opt(1, "Passes over each rollout.", min=1)
+    minibatch_size: int = opt(PRESETS["tiny"]["minibatch_size"], "Samples per optimiser step per process (at most).",
+                              min=1, panel=SCALE, show_default=False)  # fmt: skip
+    gamma: float = opt(0.99, "Discount.")
+    gae_lambda: float = opt(0.9, "GAE lambda.")
+    clip: float = opt(0.2, "PPO ratio clipping range.")
+    max_grad_norm: float = opt(0.5, "Gradient-norm clip.")
+    grad_clip: GradClip = opt(GradClip.JOINT, "joint: one norm over policy and critic; separate: each its own.")
+    # the paper's table: w_ent, w_value = 1, 0.01 (SPEC §5); w_ent = 1 drives the Beta to uniform (docs/ppo.md).
+    # w_value only weighs a critic that shares the encoder
+    ent_coef: float = opt(0.01, "w_ent (the paper's table: 1).")
+    value_coef: float = opt(0.5, "w_value (the paper's table: 0.01).")
+    norm_adv: bool = opt(True, "Normalise advantages per minibatch.")
+    clip_value: float | None = opt(None, "Value-loss clipping range (none: unclipped).")
+    target_kl: float | None = opt(None, "Stop an update's epochs once a minibatch's approx-KL exceeds 1.5x this.")
+    beta_offset: float = opt(1.0, "alpha, beta = softplus + this (1 CaRL, 0 Roach).")
+    beta_param: BetaParam = opt(BetaParam.IL_MEAN, "Beta outputs: alpha-beta (paper), mean-concentration, il-mean "
+                                "(model/presets.py).")  # fmt: skip
+    init_heads: HeadInit = opt(HeadInit.FRESH, "Policy/value heads: fresh or distilled from IL.")
+    distill_steps: int = opt(300, "init-heads distill: optimiser steps fitting the policy head to the IL head.", min=0)
+    init_std: tuple[float, ...] = opt((0.5, 0.005), "Initial spread (a [m/s²], κ [1/m]) of non-alpha-beta policies.")
+    value_warmup: int = opt(20, "Iterations that train the value only (the policy waits for useful advantages).",
+                            min=0)  # fmt: skip
+    # the value's encoder: its own small one (the pilot's choice, docs/ppo.md), a copy of the policy's (separate),
+    # the policy's latent with (shared) or without (detached) gradient
+    critic: Critic = opt(Critic.SMALL, "The value's encoder: a separate copy, shared, detached, or a small one of "
+                         "its own.")  # fmt: skip
+    token_buckets: int = opt(4, "Encode each batch in this many runs of similar token counts (speed).", min=1)
+    train_agents: Agents = opt(Agents.LOG, "Other objects while training: log or reactive.")
+    train_idm: IdmMode = opt(IdmMode.WAYMAX, "Reactive training agents' conventions.")
+    end_on_collision: bool | None = opt(None, "A collision ends a training episode (default: the reward form's; "
+                                        "bounded, carl: yes, authors: no).")  # fmt: skip
+    end_on_offroad: bool | None = opt(None, "Offroad ends a training episode (default: as --end-on-collision).")
+    end_on_arrival: bool = opt(False, "Arrival ends a training episode.")
+    reward: RewardConfig = opt(factory=RewardConfig)
+    seed: int = opt(0, "Seed of initialisation, scenario streams and actions.")
+    val_every: int = opt(10, "Validation every n iterations (0: never).", min=0, panel=VALIDATION)
+    val_split: str = opt("val", "Validation split.", panel=VALIDATION)
+    val_limit: int | None = opt(None, "Only the first N scenarios.", min=1, panel=VALIDATION)
+    val_subset: str | None = opt(None, "Validate on a subset manifest of --val-split (held-out training scenarios: "
+                                 "`ecd sample --exclude K`).", panel=VALIDATION)  # fmt: skip
+    val_agents: Agents = opt(Agents.LOG, "log or reactive.", panel=VALIDATION)
+    val_idm: IdmMode = opt(IdmMode.WAYMAX, "Reactive agents' conventions.", panel=VALIDATION)
+    val_protocol: Protocol = opt(Protocol.FULL_EPISODE, "full-episode or end-at-arrival.", panel=VALIDATION)
+    checkpoint_every: int = opt(10, "Iterations between checkpoints (and always at the end).", min=1,
+                                panel=RUN_CONTROL)  # fmt: skip
+    reward_scaling: RewardScaling = opt(RewardScaling.NONE, "return-std: rewards / running std of the discounted "
+                                        "return (issue 28).")  # fmt: skip
+    # (issue 28, docs/ppo-experiments.md "E4")
+    anchor_coef: float | None = opt(None, "Weight of KL(policy || the start) in the loss (0: off). Default: 1 where "
+                                    "the start is the IL policy (--beta-param il-mean, or --init-heads distill), "
+                                    "else 0.", min=0.0)  # fmt: skip
     # Issue 40's levers (in the fingerprint only when set: runs made before them keep theirs, `to_dict`):
-    anchor_kl: AnchorKL = AnchorKL.FULL  # the anchor's KL: full, or the mean's shift at the start's spread
-    anchor_anneal_steps: int | None = None  # the anchor's weight falls linearly to 0 over these env-steps (None: fixed)
-    anchor_target: float | None = None  # a KL target [nats]: the weight adapts to hold the anchor's KL near it
-    bc_coef: float = 0.0  # weight of a behaviour-cloning term: IL's weighted L1 of the mean on logged states
-    bc_tokens: str | None = None  # the token shards (`ecd tokenise`) whose rows of the K scenarios the BC term uses
-    bc_batch_size: int = 256  # BC rows per optimiser step
+    anchor_kl: AnchorKL = opt(AnchorKL.FULL, "The anchor's KL: full, or mean (the mean's shift at the start's "
+                              "spread; the spread free).")  # fmt: skip
+    anchor_anneal_steps: int | None = opt(None, "The anchor's weight falls linearly to 0 over these env-steps.", min=1)
+    anchor_target: float | None = opt(None, "A KL target [nats]: the anchor's weight doubles above 1.5x it and "
+                                      "halves below it / 1.5.")  # fmt: skip
+    bc_coef: float = opt(0.0, "Weight of a behaviour-cloning term (IL's L1 of the mean on --bc-tokens' rows).",
+                         min=0.0)  # fmt: skip
+    bc_tokens: str | None = opt(None, "Token shards (`ecd tokenise`, a folder) whose rows of the K scenarios the BC "
+                                "term fits.")  # fmt: skip
+    bc_batch_size: int = opt(256, "BC rows per optimiser step.", min=1)
+
+    @classmethod
+    def from_options(cls, values: dict) -> PPOConfig:
+        """The configuration from the options given: the preset's training scale where they name none."""
+        values = dict(values)
+        preset = values.pop("preset", Preset.TINY)
+        if preset not in PRESETS:
+            raise InputError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+        return cls(preset=preset, **{**PRESETS[preset], **values})
 
     def __post_init__(self) -> None:
         for name, parse in (("dynamics", Dynamics.parse), ("train_agents", Agents.parse),
@@ -196,3 +233,12 @@ def preset_config(preset: str, **overrides) -> PPOConfig:
         raise InputError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
     values = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
     return PPOConfig(preset=preset, **values)
+
+
+def run_record_options(record: dict, path: Path) -> dict:
+    """A PPO run's config.json as `ecd train ppo`'s options: its configuration and inputs (not its
+    run folder: --out names the new one)."""
+    if record.get("policy") != "ppo":
+        kind = record.get("policy", "non-training")
+        raise InputError(f"--config {path}: the record of a {kind} run, not of a PPO run")
+    return {**record["config"], **{k: record[k] for k in ("store", "init", "split", "subset") if k in record}}

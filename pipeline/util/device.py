@@ -1,7 +1,8 @@
-"""`--device auto|cpu|cuda`, one rule for every stage."""
+"""`--device auto|cpu|cuda`, one rule for every stage; and the process's place among torchrun's."""
 
 from __future__ import annotations
 
+import os
 from enum import StrEnum
 
 from pipeline.util.input_error import InputError
@@ -26,3 +27,9 @@ def resolve_device(name: Device | str) -> str:
     if device is Device.CUDA and not torch.cuda.is_available():
         raise InputError("--device cuda requested but CUDA is not available")
     return device.value
+
+
+def torchrun_rank() -> tuple[int, int] | None:
+    """(RANK, WORLD_SIZE) when torchrun started this process as one of several, else None."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    return (int(os.environ["RANK"]), world) if world > 1 else None

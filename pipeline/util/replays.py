@@ -6,25 +6,29 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 from pipeline.util.input_error import InputError
+from sim.option_field import opt
 
 
 @dataclass(frozen=True)
 class Replays:
     """Corrective replays per scenario (pipeline/tokens/shards.py); count 0: the log alone."""
 
-    count: int = 0
-    sigma_accel: float = 0.5  # m/s², the noise's standard deviation on the acceleration
-    sigma_curvature: float = 0.02  # 1/m, on the curvature
-    rho: float = 0.9  # the noise's correlation from one step to the next
-    max_error: float = 2.5  # m: rows kept while the SDC is within this distance of its logged path
-    seed: int = 0
-    lead_max: int = 0  # steps: each replay's clock runs ahead of the log's by 0..lead_max (drawn per scenario)
-    stop_decel: float = 0.0  # m/s²: > 0, the tracker stands at the route's end (sim/tracker.py TrackerGains)
-    stop_ahead: bool = False  # with stop_decel: it brakes before the end so as to stand there (TrackerGains)
+    count: int = opt(0, "Corrective replays per scenario: the tracker with noise, labelled by the tracker.", min=0)
+    sigma_accel: float = opt(0.5, "The noise's standard deviation on the acceleration [m/s²].")
+    sigma_curvature: float = opt(0.02, "The noise's standard deviation on the curvature [1/m].")
+    rho: float = opt(0.9, "The noise's correlation from one step to the next.", min=0.0, max=0.999)
+    max_error: float = opt(2.5, "Rows kept while the SDC is within this distance of its logged path [m].")
+    seed: int = opt(0, "Seed of the replays' noise.")
+    lead_max: int = opt(0, "Each replay's clock runs ahead of the log's by 0..N steps (an early arrival; drawn per "
+                        "scenario).", min=0)  # fmt: skip
+    stop_decel: float = opt(0.0, "> 0: the tracker stands at the route's end, braking at this [m/s²] "
+                            "(sim/tracker.py TrackerGains).", min=0.0)  # fmt: skip
+    stop_ahead: bool = opt(False, "With stop-decel: brake before the end so as to stand there, not from it on.")
     # Closed-loop data aggregation (DAgger): `driven` more replays per scenario driven by the bicycle IL
     # checkpoint `driver` (plus the same noise) instead of the tracker, their states labelled by the tracker
-    driven: int = 0
-    driver: str = ""  # the checkpoint folder ("": none)
+    driven: int = opt(0, "DAgger: more replays per scenario driven by --replays.driver (with the same noise), "
+                      "labelled by the tracker.", min=0)  # fmt: skip
+    driver: str = opt("", "The bicycle IL checkpoint folder that drives the driven replays.")
 
     def __post_init__(self) -> None:
         if self.count < 0 or not 0.0 <= self.rho < 1.0 or self.max_error <= 0 or self.lead_max < 0:

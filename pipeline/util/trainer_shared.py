@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from pipeline.util.atomic import atomic_path, write_json_atomic
+from pipeline.util.device import torchrun_rank
 from sim.choices import Protocol
 from sim.protocol import primary
 
@@ -32,12 +33,6 @@ class Dist:
     def barrier(self) -> None:
         if self.world > 1:
             torch.distributed.barrier()
-
-
-def torchrun_rank() -> tuple[int, int] | None:
-    """(RANK, WORLD_SIZE) when torchrun started this process as one of several, else None."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    return (int(os.environ["RANK"]), world) if world > 1 else None
 
 
 def init_distributed(device: str) -> Dist:

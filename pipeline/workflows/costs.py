@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 SAMPLES_PER_SCENARIO = 80  # IL samples (scenario-steps t = 10..89) per training scenario
-# A corrective replay (`ecd tokenise --replays`, pipeline/tokens/shards.py) adds about the log's samples again
+# A corrective replay (`ecd tokenise --replays.count`, pipeline/tokens/shards.py) adds about the log's samples again
 # (the rows off the logged path by more than max_error dropped: 2.95 x 80 rows per scenario with 2 replays on the
 # benchmark store), and its tracker's drive costs this much per scenario while tokenising (200 scenarios with 2
 # replays: 17.7 s against 7.7 s without, one thread, 2026-12-24)

@@ -535,7 +535,7 @@ class Quickstart:
             self.cut.append(f"stopped at its deadline after {summary['env_steps']:,} env-steps")
 
     def planners(self) -> dict[str, str]:
-        """Name in the report -> what `ecd eval --planner` takes."""
+        """Name in the report -> what `ecd eval --planners` takes."""
         return {"expert": "expert", "idm": "idm", "il-bicycle": str(self.run_dir("il-bicycle") / "checkpoint"),
                 "il-waypoints": str(self.run_dir("il-waypoints") / "checkpoint"),
                 "ppo": str(self.run_dir("ppo") / "checkpoint")}  # fmt: skip

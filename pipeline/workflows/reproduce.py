@@ -13,11 +13,12 @@ The plan (for a store with N training scenarios):
 
 Each step is built as the configuration objects its stage runs on (the same classes the quickstart
 hands to the stages in process: ILConfig, PPOConfig, EmbedConfig, SampleConfig, EvalConfig,
-ReportConfig) and run as the `ecd` command that builds exactly those objects
-(pipeline/workflows/commands.py; training under `torchrun` with --gpus > 1), in a subprocess
-with its output in OUT/logs/STEP.log; a step whose result exists is skipped, a training step
-interrupted earlier resumes (`--resume`). `--dry-run` prints the plan with each step's estimated
-compute from the cost model the quickstart uses too (pipeline/workflows/costs.py); `--limit L` shrinks every step (L
+ReportConfig), written as the step's config file OUT/configs/STEP.yaml and run as
+`ecd <stage> --config OUT/configs/STEP.yaml`, which builds exactly those objects (training under
+`torchrun` with --gpus > 1), in a subprocess with its output in OUT/logs/STEP.log; a step whose
+result exists is skipped, a training step interrupted earlier resumes (`--resume`). `--dry-run`
+prints the plan with each step's estimated compute from the cost model the quickstart uses too
+(pipeline/workflows/costs.py) and writes nothing; `--limit L` shrinks every step (L
 training scenarios, L validation scenarios, one epoch, short PPO, the sweep grid's four corners)
 for a trial of the whole plan.
 """
@@ -38,11 +39,12 @@ from pipeline.store.loader import ScenarioStore
 from pipeline.training.il_config import ILConfig, RunControl
 from pipeline.training.ppo_config import PPOControl, preset_config
 from pipeline.util.atomic import write_json_atomic
+from pipeline.util.config_cli import config_document, write_config
 from pipeline.util.defaults import DEFAULT_SWEEP_XY, DEFAULT_SWEEP_YAW
 from pipeline.util.input_error import InputError
 from pipeline.util.stage_choices import Method, ReportMode, Trainer
 from pipeline.workflows import costs
-from pipeline.workflows.commands import ecd_executable, options
+from pipeline.workflows.commands import ecd_executable
 from sim.choices import Agents, Dynamics
 
 TRIAL_PPO_ENVS, TRIAL_PPO_ITERATIONS = 64, 4  # --limit: PPO of 4 iterations of 64 envs
@@ -57,7 +59,21 @@ class Step:
     estimate_s: float | None  # None: no measured rate for this preset and device
     distributed: bool = False  # a training step (torchrun when --gpus > 1)
     resume_marker: Path | None = None  # exists when an interrupted run can be resumed
-    configs: tuple = ()  # the configuration objects the command builds (in the order of its options)
+    configs: tuple = ()  # the configuration objects the command builds (in the order of its parameters)
+    config_file: Path | None = None  # where the step's config file goes (argv names it; `write_configs`)
+
+
+def _config_step(name: str, words: tuple[str, ...], config_file: Path, configs: tuple, **step) -> Step:
+    """A step run as `ecd WORDS --config FILE`, FILE holding `configs`."""
+    return Step(name, (*words, "--config", str(config_file)), configs=configs, config_file=config_file, **step)
+
+
+def write_configs(steps: list[Step]) -> None:
+    """Write every step's config file (what its command line names)."""
+    for s in steps:
+        if s.config_file is not None:
+            s.config_file.parent.mkdir(parents=True, exist_ok=True)
+            write_config(s.config_file, *s.configs)
 
 
 @dataclass(frozen=True)
@@ -95,30 +111,31 @@ class _Planner:
         self.n_eval = min(n_val, cfg.limit) if self.trial else n_val
         self.val_limit = self.n_eval if self.trial else None  # a trial validates on its own scenarios only
 
+    def config_file(self, name: str) -> Path:
+        return self.o / "configs" / f"{name}.yaml"
+
     def sample(self, name: str, method: Method, k: int, subset: Path, embeddings: Path | None = None) -> Step:
         c = self.cfg
         sc = SampleConfig(c.store, subset, method, k, seed=c.seed, embeddings=embeddings)
-        argv = ("sample", *options(sc, SampleConfig(c.store, subset), ("method", "k", "seed", "store", "out")))
         pool = min(self.n_train, SNE_POOL)
-        return Step(name, argv, subset, costs.sample_seconds(method, pool), configs=(sc,))
+        return _config_step(name, ("sample",), self.config_file(name), (sc,), done=subset,
+                            estimate_s=costs.sample_seconds(method, pool))  # fmt: skip
 
     def il(self, name: str, dynamics: Dynamics, subset: Path | None, scenarios: int) -> Step:
         c, run = self.cfg, self.o / name
         il = ILConfig(dynamics=dynamics, preset=c.preset, epochs=1 if self.trial else ILConfig.epochs, seed=c.seed,
                       val_limit=self.val_limit)  # fmt: skip
         control = RunControl(c.store, run, subset=subset, device=c.device)
-        argv = ("train", "il", *options(il, ILConfig(), ("dynamics", "preset", "seed")),
-                *options(control, RunControl(c.store, run), ("store", "out", "device")))  # fmt: skip
         est = costs.il_seconds(c.preset, c.device, scenarios, il.epochs, c.gpus)
-        return Step(name, argv, run / "summary.json", est, True, run / "checkpoint" / "trainer.pt", (il, control))
+        resume = run / "checkpoint" / "trainer.pt"
+        return _config_step(name, ("train", "il"), self.config_file(name), (il, control), done=run / "summary.json",
+                            estimate_s=est, distributed=True, resume_marker=resume)  # fmt: skip
 
     def embed(self, name: str, checkpoint: Path, out: Path) -> Step:
         c = self.cfg
         e = EmbedConfig(c.store, checkpoint, out, "train", device=c.device)
-        always = ("checkpoint", "store", "out", "split", "device")
-        argv = ("embed", *options(e, EmbedConfig(c.store, checkpoint, out), always))
         est = costs.embed_seconds(c.preset, c.device, self.n_train)
-        return Step(name, argv, out / "manifest.json", est, configs=(e,))
+        return _config_step(name, ("embed",), self.config_file(name), (e,), done=out / "manifest.json", estimate_s=est)
 
     def ppo(self, name: str, init: Path, subset: Path) -> Step:
         c, run = self.cfg, self.o / name
@@ -127,10 +144,9 @@ class _Planner:
         total = TRIAL_PPO_ITERATIONS * TRIAL_PPO_ENVS * base.rollout_steps if self.trial else base.total_steps
         ppo = preset_config(c.preset, total_steps=total, seed=c.seed, **trial)
         control = PPOControl(c.store, run, init, subset, device=c.device)
-        argv = ("train", "ppo", *options(ppo, base, ("preset", "total_steps", "seed")),
-                *options(control, PPOControl(c.store, run, init), ("store", "out", "init", "device")))  # fmt: skip
         est = costs.ppo_seconds(c.preset, c.device, ppo.total_steps, ppo.num_envs, c.gpus)
-        return Step(name, argv, run / "summary.json", est, True, run / "config.json", (ppo, control))
+        return _config_step(name, ("train", "ppo"), self.config_file(name), (ppo, control), done=run / "summary.json",
+                            estimate_s=est, distributed=True, resume_marker=run / "config.json")  # fmt: skip
 
     def eval(self, name: str, planners: list[str], agents: Agents, sweep: bool = False) -> Step:
         c, out = self.cfg, self.o / name
@@ -139,15 +155,13 @@ class _Planner:
             xy, yaw = (min(xy), max(xy)), (min(yaw), max(yaw))
         e = EvalConfig(c.store, out, "val", tuple(planners), agents=agents, sweep=sweep, sweep_xy=xy, sweep_yaw=yaw,
                        limit=c.limit, device=c.device)  # fmt: skip
-        always = ("store", "out", "split", "planners", "agents", "device")
-        argv = ("eval", *options(e, EvalConfig(c.store, out), always))
         episodes = self.n_eval * len(planners) * (len(xy) * len(yaw) if sweep else 1)
-        return Step(name, argv, out / "summary.json", costs.eval_seconds(c.preset, c.device, episodes), configs=(e,))
+        return _config_step(name, ("eval",), self.config_file(name), (e,), done=out / "summary.json",
+                            estimate_s=costs.eval_seconds(c.preset, c.device, episodes))  # fmt: skip
 
     def report(self, name: str, runs: tuple[Path, ...], baseline: str, out: Path) -> Step:
         r = ReportConfig(runs, ReportMode.COMPARE, Trainer.PPO, baseline=baseline, out=out)
-        base = ReportConfig(runs, ReportMode.COMPARE, Trainer.PPO)  # the CLI's defaults
-        argv = ("report", *map(str, runs), *options(r, base, ("baseline", "out")))
+        argv = ("report", *map(str, runs), "--baseline", baseline, "--out", str(out))
         return Step(name, argv, out.with_suffix(".md"), 1.0, configs=(r,))
 
 
@@ -255,9 +269,11 @@ def execute(cfg: ReproduceConfig, say=print) -> Outcome:
         {
             "config": {k: str(v) for k, v in vars(cfg).items()},
             "notes": notes,
-            "steps": [{"name": s.name, "argv": list(s.argv)} for s in steps],
+            "steps": [{"name": s.name, "argv": list(s.argv),
+                       **({"config": config_document(*s.configs)} if s.config_file else {})} for s in steps],
         },
-    )
+    )  # fmt: skip
+    write_configs(steps)
     logs = cfg.out / "logs"
     logs.mkdir(exist_ok=True)
     outcome = Outcome()
