@@ -1,6 +1,9 @@
 """`ecd train ppo`: PPO with a Beta policy in the batched simulator (EasyChauffeur-PPO).
 
-The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5); `run` reads in this order:
+The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5). `run` is the loop over its named
+steps, each a function below with its inputs and outputs in its signature: `open_run_folder`,
+`build_learner`, `start` or `resume`, then per iteration `collect_rollout`, `compute_advantages`,
+`update_policy`, `iteration_log` and `save_and_validate`.
 
 0. Configuration: `PPOConfig` (fingerprinted) and `PPOControl` (data, run folder, how long this
    invocation may go), with the presets' training scales (pipeline/training/ppo_config.py).
@@ -35,7 +38,8 @@ The algorithm, top to bottom (cleanrl's layout; SPEC §4, §5); `run` reads in t
    pipeline/training/ppo_bc.py), global gradient-norm clipping, Adam
    (the policy's mean at lr, the critic at value_lr, il-mean's spread at spread_lr); an optional
    target-KL stop. The first `value_warmup` iterations train the value only.
-6. Logging: a row of iterations.csv (and TensorBoard), validation every val_every iterations,
+6. Logging: a row of iterations.csv (and TensorBoard, in the groups charts, losses and speed; one
+   name per quantity: the PPOLoss terms are the CSV's columns), validation every val_every iterations,
    checkpoints, the curves (pipeline/viz/training_curves.py); at the end each rank's weight digest
    and the summary (pipeline/util/trainer_shared.py finish_run).
 
@@ -72,14 +76,14 @@ from __future__ import annotations
 import copy
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
 from torch import nn
 
 from model.checkpoint import load_model, load_trainer, read_config, recover_checkpoint, save_checkpoint
-from model.tokens import TOKEN_WIDTH
+from model.tokens import TOKEN_WIDTH, TokenLayout
 from pipeline.episodes.episode_runner import validate
 from pipeline.store.loader import ScenarioStore, store_hash
 from pipeline.store.subset import subset_ids
@@ -106,6 +110,7 @@ from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.stage_choices import HeadInit, RewardScaling
 from pipeline.util.tensorboard import Board
 from pipeline.util.trainer_shared import (
+    Dist,
     append_csv,
     best_validation,
     finish_run,
@@ -120,9 +125,8 @@ from sim.bank import ScenarioBank
 from sim.choices import Protocol
 from sim.protocol import metrics, primary
 
-# iterations.csv's loss columns and the PPOLoss terms they average
-STATS = {"pg_loss": "policy", "value_loss": "value", "entropy": "entropy", "approx_kl": "approx_kl",
-         "clipfrac": "clipfrac", "anchor_kl": "anchor_kl"}  # fmt: skip
+# iterations.csv's loss columns: the PPOLoss terms, averaged over an update's minibatches
+LOSS_COLUMNS = ("pg_loss", "value_loss", "entropy", "approx_kl", "clipfrac", "anchor_kl")
 
 
 def bc_rows(tokens_dir: Path, ids: list[str], layout, dynamics, seed: int, device) -> BCRows:
@@ -158,14 +162,130 @@ def _last_good(out: Path) -> str:
     return f"stopped; the last good checkpoint is {out / 'checkpoint'} (iteration {iteration})"
 
 
+@dataclass(frozen=True)
+class RunFolder:
+    """What the set-up settled: the processes, the K scenarios, the fingerprint and the run folder."""
+
+    control: PPOControl  # resume=False when a resumed run had no checkpoint yet (it starts over)
+    dist: Dist
+    reader: ScenarioStore
+    ids: list[str]  # the K training scenarios
+    envs: int  # environment slots of this process
+    key: str  # the run's fingerprint
+    init_cfg: dict  # the init checkpoint's record
+
+    @property
+    def out(self) -> Path:
+        return Path(self.control.out)
+
+    @property
+    def store(self) -> Path:
+        return Path(self.control.store)
+
+
+@dataclass
+class Learner:
+    """The trained networks, their optimiser and the environments they act in."""
+
+    model: nn.Module  # EasyChauffeur: encoder, IL head, policy and value heads
+    layout: TokenLayout
+    policy: ActorCritic  # the model with its critic (and anchor) as one module
+    net: nn.Module  # the policy, wrapped in DDP on several processes
+    opt: torch.optim.Optimizer
+    clipped: list  # the parameter groups whose gradient norms are clipped (each on its own or together)
+    env: TrainingEnvs
+    scale: ReturnScale | None  # reward_scaling return-std: the running spread of the return
+    bc: BCRows | None  # bc_coef > 0: the BC term's rows of the K scenarios
+    memory: dict  # what the slots need (config.json)
+    distill: dict | None  # init_heads distill: how the heads were fitted (config.json)
+
+
+@dataclass
+class Clock:
+    """Where training stands (a checkpoint's trainer state holds it)."""
+
+    iteration: int = 0
+    env_steps: int = 0
+    anchor_coef: float = 0.0  # --anchor-target: the anchor's weight, adapted after every iteration
+    this_run: int = 0  # iterations of this invocation
+    start: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class Rollout:
+    """rollout_steps steps of every slot: (T, N, ...) tensors, the episodes that finished in them."""
+
+    values: torch.Tensor  # (T, N, tokens, TOKEN_WIDTH)
+    mask: torch.Tensor  # (T, N, tokens) bool
+    unit: torch.Tensor  # (T, N, action_dim) the actions on [0, 1]
+    logp: torch.Tensor  # (T, N)
+    value: torch.Tensor  # (T, N)
+    reward: torch.Tensor  # (T, N), the truncation bootstrap added
+    done: torch.Tensor  # (T, N) 1.0 where the episode ended after the step
+    finished: list[dict[str, torch.Tensor]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @classmethod
+    def allocate(cls, steps: int, envs: int, layout: TokenLayout, action_dim: int, device) -> Rollout:
+        n_tok = layout.num_tokens
+        zeros = [torch.zeros(steps, envs, device=device) for _ in range(4)]
+        return cls(torch.zeros(steps, envs, n_tok, TOKEN_WIDTH, device=device),
+                   torch.zeros(steps, envs, n_tok, dtype=torch.bool, device=device),
+                   torch.zeros(steps, envs, action_dim, device=device), *zeros)  # fmt: skip
+
+
+@dataclass
+class Update:
+    """One update's losses (means over its minibatches) and how it went."""
+
+    losses: dict[str, float]  # the PPOLoss terms of LOSS_COLUMNS (and bc_loss with the BC term)
+    updates: int  # optimiser steps
+    anchor_coef: float  # the anchor's weight it used
+    seconds: float
+
+
 def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -> dict:
-    # ------------------------------------------------------------------------ set-up: data and run folder
+    """Train (or go on training) the run in control.out; its summary."""
+    folder = open_run_folder(cfg, control)
+    dist = folder.dist
+    learner = build_learner(cfg, folder)
+    clock = resume(cfg, folder, learner) if folder.control.resume else start(cfg, folder, learner)
+    board = Board(folder.out, dist.main)
+    buffer = Rollout.allocate(cfg.rollout_steps, folder.envs, learner.layout, cfg.dynamics.action_dim, dist.device)
+    if dist.main and cfg.val_every and clock.iteration == 0:  # where PPO starts from, for the curves and RUN/best
+        validate_start(cfg, folder, learner)
+    dist.barrier()
+    clock.start, stopped = time.perf_counter(), False
+    while clock.iteration < cfg.iterations:
+        rollout = collect_rollout(cfg, folder, learner, buffer, clock.iteration)
+        advantages, returns = compute_advantages(cfg, learner, rollout)
+        update = update_policy(cfg, folder, learner, rollout, advantages, returns, clock)
+        clock.iteration, clock.this_run = clock.iteration + 1, clock.this_run + 1
+        clock.env_steps += rollout.reward.numel() * dist.world
+        log = iteration_log(cfg, folder, learner, rollout, returns, update)
+        over, last = should_stop(folder, clock), clock.iteration >= cfg.iterations
+        stopped = over and not last
+        save = last or over or clock.iteration % cfg.checkpoint_every == 0
+        validate_now = bool(cfg.val_every) and (clock.iteration % cfg.val_every == 0 or last)
+        save_and_validate(cfg, folder, learner, clock, log, board, progress, save=save, validate=validate_now)
+        dist.barrier()
+        if over:
+            break
+    summary = {"iterations": clock.iteration, "env_steps": clock.env_steps,
+               "seconds": round(time.perf_counter() - clock.start, 2), "stopped_early": stopped}  # fmt: skip
+    return finish_run(folder.out, dist, learner.policy, summary)
+
+
+# ---------------------------------------------------------------------------- set-up: data and run folder
+
+
+def open_run_folder(cfg: PPOConfig, control: PPOControl) -> RunFolder:
+    """The processes, the K scenarios and the run's fingerprint; the run folder claimed (a resumed
+    run's half-written checkpoint put back, a run without a checkpoint yet started over)."""
     store, out = Path(control.store), Path(control.out)
     dist = init_distributed(control.device)
-    device = dist.device
     if cfg.num_envs % dist.world:
         raise InputError(f"--num-envs {cfg.num_envs} must divide among {dist.world} processes")
-    envs = cfg.num_envs // dist.world
     reader = ScenarioStore(store)
     ids = subset_ids(reader.ids(control.split), control.subset, control.split, store)
     init_cfg = read_config(control.init)
@@ -187,236 +307,283 @@ def run(cfg: PPOConfig, control: PPOControl, progress: Progress | None = None) -
             for name in ("iterations.csv", "validation.csv"):
                 (out / name).unlink(missing_ok=True)
     dist.barrier()
+    return RunFolder(control, dist, reader, ids, cfg.num_envs // dist.world, key, init_cfg)
 
-    # ------------------------------------------------------------------------ set-up: policy, envs, optimiser
+
+# ---------------------------------------------------------------------------- set-up: policy, envs, optimiser
+
+
+def build_learner(cfg: PPOConfig, folder: RunFolder) -> Learner:
+    """The policy from the init checkpoint (seeded), the K scenarios' environments, the optimiser."""
+    device, dist = folder.dist.device, folder.dist
     torch.manual_seed(cfg.seed)
-    model, layout, _ = load_init(cfg, Path(control.init), device)
+    model, layout, _ = load_init(cfg, Path(folder.control.init), device)
     if cfg.beta_param != "il-mean":  # PPO trains the encoder, the policy and the value heads (il-mean: the IL head too)
         model.il_head.requires_grad_(False)
-    bank = ScenarioBank(reader.load(control.split, ids, device=device), cfg.sim_config())
-    memory = check_env_memory(bank, envs, cfg, layout, device)
+    bank = ScenarioBank(folder.reader.load(folder.control.split, folder.ids, device=device), cfg.sim_config())
+    memory = check_env_memory(bank, folder.envs, cfg, layout, device)
     distill = distill_heads(model, bank, layout, cfg, device) if cfg.init_heads is HeadInit.DISTILL else None
     anchor = copy.deepcopy(model) if cfg.anchor_coef > 0 else None  # the start, before any training or resume
     policy = ActorCritic(model, layout, cfg.critic, cfg.token_buckets, anchor, cfg.anchor_kl).to(device)
-    bc = None  # the BC term's rows of the K scenarios
+    bc = None
     if cfg.bc_coef:
-        bc = bc_rows(Path(cfg.bc_tokens), ids, layout, cfg.dynamics, cfg.seed * 7_919 + dist.rank, device)
+        bc = bc_rows(Path(cfg.bc_tokens), folder.ids, layout, cfg.dynamics, cfg.seed * 7_919 + dist.rank, device)
     net = nn.parallel.DistributedDataParallel(policy) if dist.world > 1 else policy
     opt = torch.optim.Adam(param_groups(policy, cfg), eps=1e-5)
     clipped = clip_groups(policy, cfg.grad_clip)  # each group's gradient norm clipped on its own
-    env = TrainingEnvs(bank, envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
-    scale = ReturnScale(envs, cfg.gamma, device) if cfg.reward_scaling is RewardScaling.RETURN_STD else None
-    iteration, env_steps = 0, 0
-    adaptive_coef = float(cfg.anchor_coef)  # --anchor-target: the anchor's weight, adapted after every iteration
-    if control.resume:
-        loaded, _, _ = load_model(out / "checkpoint", device)
-        model.load_state_dict(loaded.state_dict())
-        trainer = load_trainer(out / "checkpoint")
-        if policy.critic_encoder is not None:
-            policy.critic_encoder.load_state_dict(trainer["critic"])
-        opt.load_state_dict(trainer["optimizer"])
-        iteration, env_steps = int(trainer["iteration"]), int(trainer["env_steps"])
-        adaptive_coef = float(trainer.get("anchor_coef", adaptive_coef))
-        ranks = trainer["ranks"]
-        if len(ranks) != dist.world:
-            raise InputError(f"{out}: the run was made with {len(ranks)} processes, not {dist.world}")
-        mine = ranks[dist.rank]
-        env.load_state_dict(mine["env"])
-        if scale is not None:
-            scale.load_state_dict(mine["scale"])
-        set_rng_states(mine["rng"], device)
-        if dist.main:
-            for name in ("iterations.csv", "validation.csv"):
-                truncate_csv(out / name, iteration, "iteration")
-    if dist.main and not control.resume:
-        out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out / "config.json", {
-            "fingerprint": key, "policy": "ppo", "config": cfg.to_dict(), "store": str(store),
+    env = TrainingEnvs(bank, folder.envs, cfg.seed * 1_000_003 + dist.rank, cfg, layout)
+    scale = ReturnScale(folder.envs, cfg.gamma, device) if cfg.reward_scaling is RewardScaling.RETURN_STD else None
+    return Learner(model, layout, policy, net, opt, clipped, env, scale, bc, memory, distill)
+
+
+def start(cfg: PPOConfig, folder: RunFolder, learner: Learner) -> Clock:
+    """A new run: its record RUN/config.json (rank 0), the clock at 0."""
+    if folder.dist.main:
+        store, control = folder.store, folder.control
+        folder.out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(folder.out / "config.json", {
+            "fingerprint": folder.key, "policy": "ppo", "config": cfg.to_dict(), "store": str(store),
             "store_manifest_sha256": store_hash(store), "split": control.split,
-            "subset": str(control.subset) if control.subset else None, "scenarios": len(ids),
-            "init": str(control.init), "init_config": {k: init_cfg.get(k) for k in ("fingerprint", "run", "step")},
-            "world_size": dist.world, "memory": memory, "distill": distill, "code_version": code_version(),
-            "layout": layout.to_dict(), "sim": cfg.sim_config().to_dict(),
+            "subset": str(control.subset) if control.subset else None, "scenarios": len(folder.ids),
+            "init": str(control.init),
+            "init_config": {k: folder.init_cfg.get(k) for k in ("fingerprint", "run", "step")},
+            "world_size": folder.dist.world, "memory": learner.memory, "distill": learner.distill,
+            "code_version": code_version(), "layout": learner.layout.to_dict(), "sim": cfg.sim_config().to_dict(),
         })  # fmt: skip
-    board = Board(out, dist.main)
-    protocol = Protocol.END_AT_ARRIVAL if cfg.end_on_arrival else Protocol.FULL_EPISODE
-    train_metrics = metrics(protocol)
-    best_metric = primary(cfg.val_protocol).name
+    return Clock(anchor_coef=float(cfg.anchor_coef))
 
-    def validate_now() -> dict:  # closed-loop validation through the evaluator, outside the training RNG
-        rng = rng_states(device)
-        val = validate(model, layout, store, cfg.val_split, cfg.val_limit, cfg.val_agents, cfg.val_idm,
-                       cfg.val_protocol, device, "ppo", Path(cfg.val_subset) if cfg.val_subset else None)  # fmt: skip
-        set_rng_states(rng, device)
-        return val
 
-    # the rollout buffer: one row per step of every slot
-    t_steps, d, n_tok = cfg.rollout_steps, cfg.dynamics.action_dim, layout.num_tokens
-    buf_values = torch.zeros(t_steps, envs, n_tok, TOKEN_WIDTH, device=device)
-    buf_mask = torch.zeros(t_steps, envs, n_tok, dtype=torch.bool, device=device)
-    buf_unit = torch.zeros(t_steps, envs, d, device=device)
-    buf_logp, buf_value, buf_reward, buf_done = (torch.zeros(t_steps, envs, device=device) for _ in range(4))
-    if dist.main and cfg.val_every and iteration == 0:  # where PPO starts from, for the curves and RUN/best
-        val = validate_now()
-        truncate_csv(out / "validation.csv", -1, "iteration")
-        append_csv(out / "validation.csv", [{"iteration": 0, "env_steps": 0, **val}])
-        info = {"policy": "ppo", "iteration": 0, "env_steps": 0, "run": str(out), "fingerprint": key}
-        save_checkpoint(out / "best", model, layout, {**info, "validation": val})
-    dist.barrier()
-    start = time.perf_counter()
-    iterations_this_run, stopped = 0, False
-    while iteration < cfg.iterations:
-        # -------------------------------------------------------------------- rollout
-        t0 = time.perf_counter()
-        model.eval()
-        finished: list[dict[str, torch.Tensor]] = []
-        with torch.no_grad():
-            for k in range(t_steps):
-                values, mask = env.observe()
-                buf_values[k], buf_mask[k] = values, mask
-                unit, logp, _, value = policy(values, mask)
-                step = env.step(model.to_action(unit))
-                reward = step.reward if scale is None else scale(step.reward, step.ended)
-                if step.final_tokens is not None:  # bootstrap the time limit (and arrival) with V(final state)
-                    _, _, _, v_final = policy(*step.final_tokens)
-                    reward = reward.index_add(0, torch.nonzero(step.truncated, as_tuple=True)[0], cfg.gamma * v_final)
-                if step.finished is not None:
-                    finished.append(step.finished)
-                buf_unit[k], buf_logp[k], buf_value[k] = unit, logp, value
-                buf_reward[k], buf_done[k] = reward, step.ended.to(torch.float32)
-            if not bool(torch.isfinite(buf_reward).all()):
-                raise InputError(f"{out}: iteration {iteration}: non-finite reward; {_last_good(out)}")
+def resume(cfg: PPOConfig, folder: RunFolder, learner: Learner) -> Clock:
+    """RUN/checkpoint back: weights, critic, optimiser, this rank's envs, return scale and RNG; the
+    logs cut back to its iteration."""
+    out, dist, device = folder.out, folder.dist, folder.dist.device
+    loaded, _, _ = load_model(out / "checkpoint", device)
+    learner.model.load_state_dict(loaded.state_dict())
+    trainer = load_trainer(out / "checkpoint")
+    if learner.policy.critic_encoder is not None:
+        learner.policy.critic_encoder.load_state_dict(trainer["critic"])
+    learner.opt.load_state_dict(trainer["optimizer"])
+    clock = Clock(int(trainer["iteration"]), int(trainer["env_steps"]),
+                  float(trainer.get("anchor_coef", float(cfg.anchor_coef))))  # fmt: skip
+    ranks = trainer["ranks"]
+    if len(ranks) != dist.world:
+        raise InputError(f"{out}: the run was made with {len(ranks)} processes, not {dist.world}")
+    mine = ranks[dist.rank]
+    learner.env.load_state_dict(mine["env"])
+    if learner.scale is not None:
+        learner.scale.load_state_dict(mine["scale"])
+    set_rng_states(mine["rng"], device)
+    if dist.main:
+        for name in ("iterations.csv", "validation.csv"):
+            truncate_csv(out / name, clock.iteration, "iteration")
+    return clock
 
-            # ---------------------------------------------------------------- GAE
-            _, _, _, next_value = policy(*env.observe())
-            adv, returns = gae(buf_reward, buf_value, buf_done, next_value, cfg.gamma, cfg.gae_lambda)
-        t_rollout = time.perf_counter() - t0
 
-        # -------------------------------------------------------------------- update
-        t1 = time.perf_counter()
-        model.train()
-        b = t_steps * envs
-        f_values, f_mask = buf_values.view(b, n_tok, TOKEN_WIDTH), buf_mask.view(b, n_tok)
-        f_unit, f_logp, f_adv = buf_unit.view(b, d), buf_logp.view(b), adv.view(b)
-        f_ret, f_val = returns.view(b), buf_value.view(b)
-        n_mb = math.ceil(b / cfg.minibatch_size)
-        policy_on = 0.0 if iteration < cfg.value_warmup else 1.0
-        anchor_coef = adaptive_coef if cfg.anchor_target is not None else cfg.anchor_weight(env_steps)
-        stats = dict.fromkeys(STATS, 0.0)
-        bc_sum = 0.0
-        updates, kl_stop = 0, False
-        for _epoch in range(cfg.epochs):
-            perm = torch.randperm(b, device=device)
-            for mb in perm.chunk(n_mb):
-                _, new_logp, entropy, new_value, *kl = net(f_values[mb], f_mask[mb], f_unit[mb], anchor is not None)
-                loss = ppo_loss(new_logp, f_logp[mb], f_adv[mb], new_value, f_val[mb], f_ret[mb], entropy,
-                                clip=cfg.clip, clip_value=cfg.clip_value, norm_adv=cfg.norm_adv,
-                                ent_coef=cfg.ent_coef, value_coef=cfg.value_coef, policy_on=policy_on,
-                                anchor_kl=kl[0] if kl else None, anchor_coef=anchor_coef)  # fmt: skip
-                total = loss.total
-                if bc is not None:
-                    bc_loss = bc.loss(model, iteration, updates, cfg.bc_batch_size)
-                    total = total + policy_on * cfg.bc_coef * bc_loss
-                    bc_sum += float(bc_loss.detach())
-                    if not math.isfinite(bc_sum):
-                        raise InputError(f"{out}: iteration {iteration}: non-finite BC loss; {_last_good(out)}")
-                terms = loss.floats()
-                for name in ("value", "entropy", "policy", "total"):
-                    if not math.isfinite(terms[name]):  # the value first: non-finite values make the advantages so
-                        raise InputError(f"{out}: iteration {iteration}: non-finite {name} loss; {_last_good(out)}")
-                opt.zero_grad(set_to_none=True)
-                total.backward()
-                clip_gradients(clipped, cfg.max_grad_norm)
-                opt.step()
-                updates += 1
-                for column, term in STATS.items():
-                    stats[column] += terms[term]
-                if cfg.target_kl is not None and terms["approx_kl"] > 1.5 * cfg.target_kl:  # SB3's early stop
-                    kl_stop = True
-                    break
-            if kl_stop:
+def validate_policy(cfg: PPOConfig, folder: RunFolder, learner: Learner) -> dict:
+    """Closed-loop validation through the evaluator, outside the training RNG."""
+    device = folder.dist.device
+    rng = rng_states(device)
+    val = validate(learner.model, learner.layout, folder.store, cfg.val_split, cfg.val_limit, cfg.val_agents,
+                   cfg.val_idm, cfg.val_protocol, device, "ppo",
+                   Path(cfg.val_subset) if cfg.val_subset else None)  # fmt: skip
+    set_rng_states(rng, device)
+    return val
+
+
+def validate_start(cfg: PPOConfig, folder: RunFolder, learner: Learner) -> None:
+    """Iteration 0's validation row and RUN/best: the policy PPO starts from."""
+    out = folder.out
+    val = validate_policy(cfg, folder, learner)
+    truncate_csv(out / "validation.csv", -1, "iteration")
+    append_csv(out / "validation.csv", [{"iteration": 0, "env_steps": 0, **val}])
+    info = {"policy": "ppo", "iteration": 0, "env_steps": 0, "run": str(out), "fingerprint": folder.key}
+    save_checkpoint(out / "best", learner.model, learner.layout, {**info, "validation": val})
+
+
+# ---------------------------------------------------------------------------- the loop's steps
+
+
+def collect_rollout(cfg: PPOConfig, folder: RunFolder, learner: Learner, buffer: Rollout, iteration: int) -> Rollout:
+    """rollout_steps steps of every slot into `buffer` (sampled actions, rewards, values)."""
+    t0 = time.perf_counter()
+    learner.model.eval()
+    buffer.finished = []
+    env, policy, scale = learner.env, learner.policy, learner.scale
+    with torch.no_grad():
+        for k in range(cfg.rollout_steps):
+            values, mask = env.observe()
+            buffer.values[k], buffer.mask[k] = values, mask
+            unit, logp, _, value = policy(values, mask)
+            step = env.step(learner.model.to_action(unit))
+            reward = step.reward if scale is None else scale(step.reward, step.ended)
+            if step.final_tokens is not None:  # bootstrap the time limit (and arrival) with V(final state)
+                _, _, _, v_final = policy(*step.final_tokens)
+                reward = reward.index_add(0, torch.nonzero(step.truncated, as_tuple=True)[0], cfg.gamma * v_final)
+            if step.finished is not None:
+                buffer.finished.append(step.finished)
+            buffer.unit[k], buffer.logp[k], buffer.value[k] = unit, logp, value
+            buffer.reward[k], buffer.done[k] = reward, step.ended.to(torch.float32)
+        if not bool(torch.isfinite(buffer.reward).all()):
+            raise InputError(f"{folder.out}: iteration {iteration}: non-finite reward; {_last_good(folder.out)}")
+    buffer.seconds = time.perf_counter() - t0
+    return buffer
+
+
+def compute_advantages(cfg: PPOConfig, learner: Learner, rollout: Rollout) -> tuple[torch.Tensor, torch.Tensor]:
+    """(advantages, returns), each (T, N): GAE(γ, λ), the value of the state after the rollout
+    bootstrapping the rest."""
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        _, _, _, next_value = learner.policy(*learner.env.observe())
+        out = gae(rollout.reward, rollout.value, rollout.done, next_value, cfg.gamma, cfg.gae_lambda)
+    rollout.seconds += time.perf_counter() - t0
+    return out
+
+
+def update_policy(cfg: PPOConfig, folder: RunFolder, learner: Learner, rollout: Rollout, advantages: torch.Tensor,
+                  returns: torch.Tensor, clock: Clock) -> Update:  # fmt: skip
+    """`epochs` passes over the rollout in minibatches: PPO's loss (+ the anchor's, + BC's), clipped
+    gradients, Adam; a target-KL stop. The value alone during the warm-up."""
+    t0, out, iteration = time.perf_counter(), folder.out, clock.iteration
+    learner.model.train()
+    b, n_tok = rollout.reward.numel(), learner.layout.num_tokens
+    f_values, f_mask = rollout.values.view(b, n_tok, TOKEN_WIDTH), rollout.mask.view(b, n_tok)
+    f_unit, f_logp, f_adv = rollout.unit.view(b, -1), rollout.logp.view(b), advantages.view(b)
+    f_ret, f_val = returns.view(b), rollout.value.view(b)
+    policy_on = 0.0 if iteration < cfg.value_warmup else 1.0
+    anchor_coef = clock.anchor_coef if cfg.anchor_target is not None else cfg.anchor_weight(clock.env_steps)
+    sums, bc_sum, updates = dict.fromkeys(LOSS_COLUMNS, 0.0), 0.0, 0
+    for _epoch in range(cfg.epochs):
+        for mb in torch.randperm(b, device=folder.dist.device).chunk(math.ceil(b / cfg.minibatch_size)):
+            _, new_logp, entropy, new_value, *kl = learner.net(f_values[mb], f_mask[mb], f_unit[mb],
+                                                               learner.policy.anchor is not None)  # fmt: skip
+            loss = ppo_loss(new_logp, f_logp[mb], f_adv[mb], new_value, f_val[mb], f_ret[mb], entropy,
+                            clip=cfg.clip, clip_value=cfg.clip_value, norm_adv=cfg.norm_adv,
+                            ent_coef=cfg.ent_coef, value_coef=cfg.value_coef, policy_on=policy_on,
+                            anchor_kl=kl[0] if kl else None, anchor_coef=anchor_coef)  # fmt: skip
+            total = loss.total
+            if learner.bc is not None:
+                bc_loss = learner.bc.loss(learner.model, iteration, updates, cfg.bc_batch_size)
+                total = total + policy_on * cfg.bc_coef * bc_loss
+                bc_sum += float(bc_loss.detach())
+                if not math.isfinite(bc_sum):
+                    raise InputError(f"{out}: iteration {iteration}: non-finite BC loss; {_last_good(out)}")
+            terms = loss.floats()
+            for name in ("value_loss", "entropy", "pg_loss", "total"):
+                if not math.isfinite(terms[name]):  # the value first: non-finite values make the advantages so
+                    raise InputError(f"{out}: iteration {iteration}: non-finite {name}; {_last_good(out)}")
+            learner.opt.zero_grad(set_to_none=True)
+            total.backward()
+            clip_gradients(learner.clipped, cfg.max_grad_norm)
+            learner.opt.step()
+            updates += 1
+            for column in LOSS_COLUMNS:
+                sums[column] += terms[column]
+            if cfg.target_kl is not None and terms["approx_kl"] > 1.5 * cfg.target_kl:  # SB3's early stop
                 break
-        t_update = time.perf_counter() - t1
-        if cfg.anchor_target is not None and policy_on and updates:
-            adaptive_coef = adapt_anchor(adaptive_coef, stats["anchor_kl"] / updates, cfg.anchor_target)
-        iteration += 1
-        env_steps += b * dist.world
-        iterations_this_run += 1
-
-        # -------------------------------------------------------------------- logging
-        var = f_ret.var()
-        explained = float(1 - (f_ret - f_val).var() / var) if float(var) > 0 else float("nan")
-        if finished:  # episodes, return sum, steps sum, metric sums (summed over ranks)
-            flags = {k2: torch.cat([f[k2] for f in finished]) for k2 in finished[0]}
-            sums = [flags["reward"].sum(), flags["steps"].to(torch.float32).sum()]
-            sums += [flags[m.column].to(torch.float32).sum() for m in train_metrics]
-            ep = torch.stack([torch.tensor(float(flags["reward"].numel()), device=device), *sums])
         else:
-            ep = torch.zeros(3 + len(train_metrics), device=device)
-        if dist.world > 1:
-            torch.distributed.all_reduce(ep)
-        n_ep = int(ep[0])
-        row = {"iteration": iteration, "env_steps": env_steps, "episodes": n_ep,
-               "return": round(float(ep[1]) / n_ep, 4) if n_ep else "",
-               "episode_steps": round(float(ep[2]) / n_ep, 2) if n_ep else "",
-               **{m.name: round(100 * float(ep[3 + i]) / n_ep, 3) if n_ep else "" for i, m in enumerate(train_metrics)},
-               **{k2: round(v / max(updates, 1), 6) for k2, v in stats.items()},
-               **({"bc_loss": round(bc_sum / max(updates, 1), 6)} if bc is not None else {}),
-               **({"anchor_coef": round(anchor_coef, 6)} if cfg.anchor_target is not None else {}),
-               "explained_variance": round(explained, 4), "updates": updates, "lr": cfg.lr,
-               "reward_scale": round(float(scale.std), 6) if scale is not None else 1.0,
-               "sps_rollout": round(b * dist.world / t_rollout, 1), "sps_update": round(b * dist.world / t_update, 1),
-               "sps": round(b * dist.world / (t_rollout + t_update), 1)}  # fmt: skip
-        over = control.max_minutes is not None and (time.perf_counter() - start) / 60 >= control.max_minutes
-        over = over or (
-            control.stop_after_iterations is not None and iterations_this_run >= control.stop_after_iterations
-        )
-        if dist.world > 1:
-            flag = torch.tensor([float(over)], device=device)
-            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
-            over = bool(flag.item())
-        last_iteration = iteration >= cfg.iterations
-        stopped = over and not last_iteration
-        save = last_iteration or over or iteration % cfg.checkpoint_every == 0
-        # every rank's trainer state (its envs, its stream, its RNG) goes into rank 0's checkpoint
-        mine = {"env": env.state_dict(), "rng": rng_states(device)} if save else None
-        if save and scale is not None:
-            mine["scale"] = scale.state_dict()
-        ranks = [mine]
-        if save and dist.world > 1:
-            ranks = [None] * dist.world
-            torch.distributed.all_gather_object(ranks, mine)
-        if dist.main:
-            append_csv(out / "iterations.csv", [row])
-            board.log(row, env_steps, "train")
-            if progress:
-                ret = f"{row['return']:.2f}" if n_ep else "-"
-                progress(f"train ppo ({cfg.preset}) return {ret}", min(env_steps, cfg.total_steps), cfg.total_steps)
-            val = None
-            if cfg.val_every and (iteration % cfg.val_every == 0 or last_iteration):
-                val = validate_now()
-                vrow = {"iteration": iteration, "env_steps": env_steps, **val}
-                append_csv(out / "validation.csv", [vrow])
-                board.log(vrow, env_steps, "validation")
-            info = {"policy": "ppo", "iteration": iteration, "env_steps": env_steps, "run": str(out),
-                    "fingerprint": key}  # fmt: skip
-            # RUN/best before RUN/checkpoint: a run killed between the two redoes this iteration on
-            # --resume (the same validation, the same RUN/best), never skips its RUN/best
-            if val is not None and val[best_metric] > best_validation(out, best_metric):
-                save_checkpoint(out / "best", model, layout, {**info, "validation": val})
-            if save:
-                trainer = {"optimizer": opt.state_dict(), "iteration": iteration, "env_steps": env_steps,
-                           "anchor_coef": adaptive_coef,
-                           "ranks": ranks, "critic": policy.critic_state()}  # fmt: skip
-                save_checkpoint(out / "checkpoint", model, layout, info, trainer)
-            if save:
-                plot_ppo_curves(out)
-        dist.barrier()
-        if over:
-            break
-    summary = {"iterations": iteration, "env_steps": env_steps, "seconds": round(time.perf_counter() - start, 2),
-               "stopped_early": stopped}  # fmt: skip
-    return finish_run(out, dist, policy, summary)
+            continue
+        break
+    if cfg.anchor_target is not None and policy_on and updates:
+        clock.anchor_coef = adapt_anchor(clock.anchor_coef, sums["anchor_kl"] / updates, cfg.anchor_target)
+    losses = {k: round(v / max(updates, 1), 6) for k, v in sums.items()}
+    if learner.bc is not None:
+        losses["bc_loss"] = round(bc_sum / max(updates, 1), 6)
+    return Update(losses, updates, anchor_coef, time.perf_counter() - t0)
+
+
+def iteration_log(cfg: PPOConfig, folder: RunFolder, learner: Learner, rollout: Rollout, returns: torch.Tensor,
+                  update: Update) -> dict[str, dict]:  # fmt: skip
+    """The iteration's log in its groups: `charts` (the finished episodes, summed over ranks),
+    `losses` (and the value's fit) and `speed` (env-steps/s)."""
+    charts = episode_charts(cfg, folder, rollout.finished)
+    f_ret, f_val = returns.view(-1), rollout.value.view(-1)
+    var = f_ret.var()
+    explained = float(1 - (f_ret - f_val).var() / var) if float(var) > 0 else float("nan")
+    scale = learner.scale
+    losses = {**update.losses, **({"anchor_coef": round(update.anchor_coef, 6)} if cfg.anchor_target is not None
+              else {}), "explained_variance": round(explained, 4), "updates": update.updates, "lr": cfg.lr,
+              "reward_scale": round(float(scale.std), 6) if scale is not None else 1.0}  # fmt: skip
+    samples = rollout.reward.numel() * folder.dist.world
+    speed = {"sps_rollout": round(samples / rollout.seconds, 1), "sps_update": round(samples / update.seconds, 1),
+             "sps": round(samples / (rollout.seconds + update.seconds), 1)}  # fmt: skip
+    return {"charts": charts, "losses": losses, "speed": speed}
+
+
+def episode_charts(cfg: PPOConfig, folder: RunFolder, finished: list[dict[str, torch.Tensor]]) -> dict:
+    """The episodes that finished in the rollout, over all ranks: their count, mean return and
+    length, and the training protocol's metrics in %."""
+    protocol = Protocol.END_AT_ARRIVAL if cfg.end_on_arrival else Protocol.FULL_EPISODE
+    device, train_metrics = folder.dist.device, metrics(protocol)
+    if finished:  # episodes, return sum, steps sum, metric sums
+        flags = {k: torch.cat([f[k] for f in finished]) for k in finished[0]}
+        sums = [flags["reward"].sum(), flags["steps"].to(torch.float32).sum()]
+        sums += [flags[m.column].to(torch.float32).sum() for m in train_metrics]
+        ep = torch.stack([torch.tensor(float(flags["reward"].numel()), device=device), *sums])
+    else:
+        ep = torch.zeros(3 + len(train_metrics), device=device)
+    if folder.dist.world > 1:
+        torch.distributed.all_reduce(ep)
+    n = int(ep[0])
+    rates = {m.name: round(100 * float(ep[3 + i]) / n, 3) if n else "" for i, m in enumerate(train_metrics)}
+    return {"episodes": n, "return": round(float(ep[1]) / n, 4) if n else "",
+            "episode_steps": round(float(ep[2]) / n, 2) if n else "", **rates}  # fmt: skip
+
+
+def should_stop(folder: RunFolder, clock: Clock) -> bool:
+    """Whether this invocation's time (--max-minutes) or iterations (--stop-after-iterations) are up,
+    on any rank."""
+    control = folder.control
+    over = control.max_minutes is not None and (time.perf_counter() - clock.start) / 60 >= control.max_minutes
+    over = over or (control.stop_after_iterations is not None and clock.this_run >= control.stop_after_iterations)
+    if folder.dist.world > 1:
+        flag = torch.tensor([float(over)], device=folder.dist.device)
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        over = bool(flag.item())
+    return over
+
+
+def save_and_validate(cfg: PPOConfig, folder: RunFolder, learner: Learner, clock: Clock, log: dict[str, dict],
+                      board: Board, progress: Progress | None, *, save: bool, validate: bool) -> None:  # fmt: skip
+    """Rank 0: the log as a row of iterations.csv and in TensorBoard by group, the progress bar, the
+    validation (and RUN/best when it improves), the checkpoint with every rank's trainer state, the
+    curves."""
+    out, dist, device = folder.out, folder.dist, folder.dist.device
+    mine = {"env": learner.env.state_dict(), "rng": rng_states(device)} if save else None
+    if save and learner.scale is not None:
+        mine["scale"] = learner.scale.state_dict()
+    ranks = [mine]
+    if save and dist.world > 1:  # every rank's trainer state (its envs, its stream, its RNG) into rank 0's checkpoint
+        ranks = [None] * dist.world
+        torch.distributed.all_gather_object(ranks, mine)
+    if not dist.main:
+        return
+    row = {"iteration": clock.iteration, "env_steps": clock.env_steps}
+    for group, values in log.items():
+        row |= values
+        board.log(values, clock.env_steps, group)
+    append_csv(out / "iterations.csv", [row])
+    if progress:
+        ret = f"{row['return']:.2f}" if row["episodes"] else "-"
+        progress(f"train ppo ({cfg.preset}) return {ret}", min(clock.env_steps, cfg.total_steps), cfg.total_steps)
+    info = {"policy": "ppo", "iteration": clock.iteration, "env_steps": clock.env_steps, "run": str(out),
+            "fingerprint": folder.key}  # fmt: skip
+    if validate:
+        val = validate_policy(cfg, folder, learner)
+        vrow = {"iteration": clock.iteration, "env_steps": clock.env_steps, **val}
+        append_csv(out / "validation.csv", [vrow])
+        board.log(vrow, clock.env_steps, "validation")
+        # RUN/best before RUN/checkpoint: a run killed between the two redoes this iteration on
+        # --resume (the same validation, the same RUN/best), never skips its RUN/best
+        metric = primary(cfg.val_protocol).name
+        if val[metric] > best_validation(out, metric):
+            save_checkpoint(out / "best", learner.model, learner.layout, {**info, "validation": val})
+    if save:
+        trainer = {"optimizer": learner.opt.state_dict(), "iteration": clock.iteration,
+                   "env_steps": clock.env_steps, "anchor_coef": clock.anchor_coef, "ranks": ranks,
+                   "critic": learner.policy.critic_state()}  # fmt: skip
+        save_checkpoint(out / "checkpoint", learner.model, learner.layout, info, trainer)
+        plot_ppo_curves(out)
 
 
 def report(out: Path, summary: dict) -> str:

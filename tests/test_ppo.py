@@ -340,7 +340,7 @@ def test_bad_ppo_input_is_one_line_with_exit_2(procedural_store, il_checkpoint, 
         (il_checkpoint, ["--beta-param", "il-mean", "--init-heads", "distill"], "nothing to distill"),
         (il_checkpoint, ["--reward.w-speed", "fast"], "--reward.w-speed"),
         (il_checkpoint, ["--reward.progress-cap", "2"], "--reward.progress-cap"),
-        (nan, [], "iteration 0: non-finite value loss"),
+        (nan, [], "iteration 0: non-finite value_loss"),
     )
     for init, extra, needle in cases:
         out = tmp_path / f"run-{needle[:6].strip()}"

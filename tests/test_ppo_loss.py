@@ -44,9 +44,9 @@ def _loss(*, norm_adv=False, clip_value=None, policy_on=1.0, adv=ADV):
 def test_the_hand_worked_minibatch():
     out = _loss().floats()
     # policy: mean of max(-A·r, -A·clip(r)) = (-2.4 + 0.8 - 1.1 + 1.8 + 1.5 - 1.0) / 6 = -0.4 / 6
-    assert out["policy"] == pytest.approx(-0.4 / 6, abs=1e-6)
+    assert out["pg_loss"] == pytest.approx(-0.4 / 6, abs=1e-6)
     # value: 0.5 · mean (V - R)² = 0.5 · (0.25 + 0.09 + 0.01 + 1 + 1 + 0.09) / 6 = 0.5 · 2.44 / 6
-    assert out["value"] == pytest.approx(0.5 * 2.44 / 6, abs=1e-6)
+    assert out["value_loss"] == pytest.approx(0.5 * 2.44 / 6, abs=1e-6)
     # entropy: (0.5 + 1 - 0.5 + 2 + 0 + 1) / 6 = 4 / 6
     assert out["entropy"] == pytest.approx(4 / 6, abs=1e-6)
     # total: 1 · (-0.4/6 - 0.01 · 4/6) + 0.5 · 0.5 · 2.44/6 = -0.0666667 - 0.0066667 + 0.1016667 = 0.0283333
@@ -61,15 +61,15 @@ def test_the_hand_worked_minibatch():
 def test_the_hand_worked_minibatch_with_its_variants():
     # clip_value 0.2: V clipped to V0 ± 0.2 = (1.2, -0.2, 2.1, -1.0, 0.3, 0.2); (Vc - R)² = (0.64, 0.04,
     # 0.01, 1, 0.49, 0.01); the larger per sample (0.64, 0.09, 0.01, 1, 1, 0.09) sum to 2.83: 0.5 · 2.83 / 6
-    assert _loss(clip_value=0.2).floats()["value"] == pytest.approx(0.5 * 2.83 / 6, abs=1e-6)
+    assert _loss(clip_value=0.2).floats()["value_loss"] == pytest.approx(0.5 * 2.83 / 6, abs=1e-6)
     # norm_adv: A has mean 1/6 and (unbiased) std √(534/36/5) = 1.7224014, so A' = (A - 1/6) / 1.7224014 =
     # (1.0644054, -0.6773489, 0.4838206, -1.2579336, -0.6773489, 1.0644054); max(-A'·r, -A'·clip(r)) =
     # (-1.2772864, 0.5418791, -0.5322027, 1.1321403, 1.0160233, -0.5322027), mean 0.0580585
-    assert _loss(norm_adv=True).floats()["policy"] == pytest.approx(0.0580585, abs=1e-6)
+    assert _loss(norm_adv=True).floats()["pg_loss"] == pytest.approx(0.0580585, abs=1e-6)
     # policy_on 0 (value warm-up): the total is the weighted value loss alone, 0.5 · 0.5 · 2.44 / 6
     off = _loss(policy_on=0.0).floats()
     assert off["total"] == pytest.approx(0.25 * 2.44 / 6, abs=1e-6)
-    assert off["policy"] == pytest.approx(-0.4 / 6, abs=1e-6)  # still computed (and logged)
+    assert off["pg_loss"] == pytest.approx(-0.4 / 6, abs=1e-6)  # still computed (and logged)
 
 
 def _reference(adv, *, norm_adv, clip_value, policy_on):
@@ -93,8 +93,8 @@ def _reference(adv, *, norm_adv, clip_value, policy_on):
         clipped += (abs(r - 1) > CLIP) / n
     total = policy_on * (pg - ENT_COEF * ent) + VALUE_COEF * value
     return {
-        "policy": pg,
-        "value": value,
+        "pg_loss": pg,
+        "value_loss": value,
         "entropy": ent,
         "total": total,
         "approx_kl": kl,
@@ -115,17 +115,17 @@ def test_every_term_matches_a_loop_over_samples(norm_adv, clip_value, policy_on)
 
 
 def test_a_wide_value_clip_is_no_clip_and_scaled_advantages_normalise_alike():
-    assert _loss(clip_value=10.0).floats()["value"] == pytest.approx(_loss().floats()["value"], abs=1e-7)
+    assert _loss(clip_value=10.0).floats()["value_loss"] == pytest.approx(_loss().floats()["value_loss"], abs=1e-7)
     scaled = [3.0 * a + 5.0 for a in ADV]  # normalisation removes shift and scale
-    assert _loss(norm_adv=True, adv=scaled).floats()["policy"] == pytest.approx(
-        _loss(norm_adv=True).floats()["policy"], abs=1e-6
+    assert _loss(norm_adv=True, adv=scaled).floats()["pg_loss"] == pytest.approx(
+        _loss(norm_adv=True).floats()["pg_loss"], abs=1e-6
     )
 
 
 def test_one_sample_is_not_normalised():
     one = ppo_loss(*(t[:1] for t in _tensors()), clip=CLIP, clip_value=None, norm_adv=True, ent_coef=ENT_COEF,
                    value_coef=VALUE_COEF, policy_on=1.0)  # fmt: skip
-    assert one.policy.item() == pytest.approx(-2.4, abs=1e-6)  # -A·clip(r) = -2 · 1.2, A left as it is
+    assert one.pg_loss.item() == pytest.approx(-2.4, abs=1e-6)  # -A·clip(r) = -2 · 1.2, A left as it is
 
 
 def test_only_the_total_carries_the_gradient_to_the_network():

@@ -31,16 +31,16 @@ def gae(rewards, values, dones, next_value, gamma: float, lam: float) -> tuple[t
 class PPOLoss:
     """The terms of one minibatch's loss, each a 0-d tensor; `total` is the one to backpropagate."""
 
-    policy: torch.Tensor  # clipped surrogate: mean of max(-A·r, -A·clip(r, 1 ± clip))
-    value: torch.Tensor  # 0.5 · mean squared error of the value (optionally clipped)
+    pg_loss: torch.Tensor  # clipped surrogate: mean of max(-A·r, -A·clip(r, 1 ± clip))
+    value_loss: torch.Tensor  # 0.5 · mean squared error of the value (optionally clipped)
     entropy: torch.Tensor  # mean entropy of the policy
-    total: torch.Tensor  # policy_on · (policy − ent_coef · entropy) + value_coef · value
+    total: torch.Tensor  # policy_on · (pg_loss − ent_coef · entropy) + value_coef · value_loss
     approx_kl: torch.Tensor  # mean of (r − 1) − log r (no gradient)
     clipfrac: torch.Tensor  # fraction of samples with |r − 1| > clip (no gradient)
     anchor_kl: torch.Tensor  # mean KL(π ‖ π_start) (0 without an anchor); total adds policy_on · anchor_coef · it
 
     def floats(self) -> dict[str, float]:
-        """Every term as a Python float, by name (one host sync)."""
+        """Every term as a Python float, by name (one host sync): iterations.csv's loss columns."""
         names = [f.name for f in fields(self)]
         with torch.no_grad():
             values = torch.stack([getattr(self, n) for n in names]).tolist()
