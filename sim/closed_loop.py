@@ -17,7 +17,7 @@ import torch
 
 from sim.choices import Protocol
 from sim.env import SimState, Simulator, StepOutput
-from sim.protocol import ARRIVAL_THRESHOLDS, metrics, threshold_column
+from sim.protocol import ARRIVAL_THRESHOLDS, EPISODE_METRICS, Fold, metrics, threshold_column
 
 if TYPE_CHECKING:
     from sim.planners import Planner
@@ -64,7 +64,8 @@ def rollout(sim: Simulator, planner: Planner, state: SimState | None = None, rec
 
 
 def episode_flags(state: SimState) -> dict[str, torch.Tensor]:
-    """Per-episode results (B,) from a final state: the columns of both protocols (sim/protocol.py)."""
+    """Per-episode results (B,) from a final state: the columns of both protocols, then those of the
+    registered metrics (sim/protocol.py)."""
     steps = state.steps.clamp(min=1)
     clean = ~state.offroad & ~state.collision
     reached = {threshold_column(tau): (state.log_progress_max > tau) & clean for tau in ARRIVAL_THRESHOLDS}
@@ -85,7 +86,21 @@ def episode_flags(state: SimState) -> dict[str, torch.Tensor]:
         "steps": state.steps,
         "mean_log_divergence": state.log_div_sum / steps,
         "reward": state.reward_sum,
+        **registered_columns(state, steps),
     }
+
+
+def registered_columns(state: SimState, steps: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The registered episode metrics' columns (B,) from their accumulators (sim/protocol.py Fold)."""
+    registered = list(EPISODE_METRICS.values())
+    if state.metric_acc.shape[1] != len(registered):
+        raise ValueError(f"the state keeps {state.metric_acc.shape[1]} registered metrics, {len(registered)} are "
+                         "registered now: register metrics before making the simulator")  # fmt: skip
+    out = {}
+    for k, m in enumerate(registered):
+        acc = state.metric_acc[:, k]
+        out[m.metric.column] = acc > 0 if m.fold is Fold.ANY else acc / steps if m.fold is Fold.MEAN else acc
+    return out
 
 
 def rates(flags: dict[str, torch.Tensor], protocol: Protocol | str = Protocol.FULL_EPISODE) -> dict[str, float]:

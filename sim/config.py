@@ -41,4 +41,4 @@ class SimConfig:
         return self.dynamics.action_dim
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return asdict(self) | {"reward": self.reward.to_dict()}

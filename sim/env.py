@@ -43,7 +43,8 @@ from sim.idm import (
 from sim.metrics import kinematic_infeasibility, log_divergence, wrong_way
 from sim.offroad import Z_WEIGHT
 from sim.overlap import box_corners, boxes_overlap
-from sim.reward_terms import StepFacts, step_reward
+from sim.protocol import EPISODE_METRICS, EpisodeMetric, Fold
+from sim.reward_terms import StepFacts, check_terms, step_reward
 from sim.route_progress import build_route, log_progress, progress_ratio, project
 from sim.scenario import DT, Scenario, _TensorTree
 from sim.shift import apply_shift, candidate_shifts
@@ -83,6 +84,7 @@ class SimState(_TensorTree):
     shift: torch.Tensor  # (B, 3) applied Ego-Shift (Δx, Δy [m, SDC frame], Δyaw [rad])
     shift_draw: torch.Tensor  # (B,) int64, accepted draw index, NO_STEP if unshifted
     edges: EdgeCache  # road-edge points near the SDC
+    metric_acc: torch.Tensor  # (B, M) the registered episode metrics' accumulators (sim/protocol.py)
 
 
 @dataclass(frozen=True)
@@ -152,12 +154,25 @@ def _max_progress(state: SimState, log_prog: torch.Tensor) -> tuple[torch.Tensor
     return before, torch.maximum(before, log_prog)
 
 
+def fold_metrics(registered: tuple[EpisodeMetric, ...], acc: torch.Tensor, facts: StepFacts) -> torch.Tensor:
+    """(B, M) the registered metrics' accumulators after one more step (sim/protocol.py Fold)."""
+    if not registered:
+        return acc
+    columns = []
+    for k, m in enumerate(registered):
+        value, before = m.value(facts).to(acc.dtype), acc[:, k]
+        columns.append(torch.maximum(before, value) if m.fold in (Fold.ANY, Fold.MAX) else before + value)
+    return torch.stack(columns, 1)
+
+
 class Simulator:
     """Closed-loop simulation of a batch of scenarios under one configuration."""
 
     def __init__(self, scenario: Scenario, config: SimConfig | None = None) -> None:
         self.scenario = scenario
         self.config = cfg = config or SimConfig()
+        check_terms(cfg.reward)
+        self.episode_metrics = tuple(EPISODE_METRICS.values())  # the registered metrics this simulator keeps
         log = scenario.log
         device = scenario.device
         b, a, t = log.valid.shape
@@ -274,6 +289,7 @@ class Simulator:
             done=false, arrived=false, offroad=false, collision=false, wrong_way=false, infeasible=false,
             arrival_step=never, first_offroad=never, first_collision=never,
             steps=torch.zeros_like(t), log_div_sum=zero, reward_sum=zero, shift=shift, shift_draw=draw, edges=edges,
+            metric_acc=torch.zeros(self.batch, len(self.episode_metrics), dtype=yaw.dtype, device=device),
         )  # fmt: skip
         if state is None or mask is None:
             return fresh
@@ -370,6 +386,7 @@ class Simulator:
             first_collision=first(state.first_collision, overlap), steps=state.steps + 1,
             log_div_sum=state.log_div_sum + divergence, reward_sum=state.reward_sum + reward,
             shift=state.shift, shift_draw=state.shift_draw, edges=edges,
+            metric_acc=fold_metrics(self.episode_metrics, state.metric_acc, facts),
         )  # fmt: skip
         new = replace(tree_where(active, new, state), edges=edges)  # finished scenarios stay frozen
         gate = lambda v: torch.where(active, v, torch.zeros_like(v))  # noqa: E731

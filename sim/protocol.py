@@ -16,11 +16,20 @@ Each metric is a "rate" (the mean of a 0/1 column: Wilson interval), a "score" (
 [0, 1] column that averages rates: the conservative Wilson interval at its mean) or a "mean"
 (normal interval), pipeline/util/stats.py.
 The first metric of a protocol is the one model selection maximises (IL/PPO RUN/best).
+
+A new metric joins by one module: `register_metric(EpisodeMetric(...))` declares its per-step value
+(a function of the step's facts, sim/reward_terms.py StepFacts) and how an episode folds the steps
+(any, sum, max, mean). From that one declaration the simulator keeps its accumulator (SimState
+metric_acc), the episodes get its column (sim/closed_loop.py episode_flags, episodes.parquet) and
+every protocol it names lists it after the built-in metrics (summaries, reports, training logs).
+tests/test_episode_metrics.py adds one.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from enum import StrEnum
 
 from sim.choices import Protocol
 
@@ -53,9 +62,44 @@ _METRICS = {
 }
 
 
+class Fold(StrEnum):
+    """How an episode folds a registered metric's per-step values into its column."""
+
+    ANY = "any"  # true at some step (a rate)
+    SUM = "sum"
+    MAX = "max"
+    MEAN = "mean"  # the sum over the steps taken / their number
+
+
+@dataclass(frozen=True)
+class EpisodeMetric:
+    metric: Metric  # its name in tables, its episode column, its kind
+    value: Callable  # (StepFacts) -> (B,) this step's value (bool or float), on the SDC after the step
+    fold: Fold
+    protocols: tuple[Protocol, ...] = (Protocol.FULL_EPISODE, Protocol.END_AT_ARRIVAL)  # whose tables list it
+
+
+EPISODE_METRICS: dict[str, EpisodeMetric] = {}  # by episode column, in registration order
+
+
+def register_metric(m: EpisodeMetric) -> EpisodeMetric:
+    """Add a metric (a column registered twice, or a built-in column, is refused)."""
+    built_in = {x.column for ms in _METRICS.values() for x in ms}
+    if m.metric.column in built_in or EPISODE_METRICS.get(m.metric.column, m) != m:
+        raise ValueError(f"episode column {m.metric.column!r} is registered twice")
+    EPISODE_METRICS[m.metric.column] = m
+    return m
+
+
+def unregister_metric(column: str) -> None:
+    EPISODE_METRICS.pop(column, None)
+
+
 def metrics(protocol: Protocol | str) -> tuple[Metric, ...]:
-    """The reported metrics of a protocol, in the paper's column order (AR first, PR last)."""
-    return _METRICS[Protocol.parse(protocol)]
+    """The reported metrics of a protocol, in the paper's column order (AR first, PR last), then the
+    registered ones that name it."""
+    protocol = Protocol.parse(protocol)
+    return _METRICS[protocol] + tuple(m.metric for m in EPISODE_METRICS.values() if protocol in m.protocols)
 
 
 def primary(protocol: Protocol | str) -> Metric:

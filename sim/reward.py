@@ -4,7 +4,7 @@ sim/env.py gathers at each step."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 from sim.choices import ProgressForm, RewardForm
 from sim.errors import UserError
@@ -67,12 +67,28 @@ class RewardConfig:
                            "episodes end at a failure (docs/ppo.md).", panel=PANEL)  # fmt: skip
     wrongway_factor: float = opt(0.5, "carl: the progress increment's factor while driving the wrong way.", min=0.0,
                                  max=1.0, panel=PANEL)  # fmt: skip
+    # more terms by name, each + weight · term(config, facts): sim/reward_terms.py's registry (docs/architecture.md)
+    terms: tuple[tuple[str, float], ...] = opt((), "Registered reward terms with their weights, as name=weight,... "
+                                               "(sim/reward_terms.py).", panel=PANEL)  # fmt: skip
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "progress_form", ProgressForm.parse(self.progress_form))
         object.__setattr__(self, "form", RewardForm.parse(self.form))
         if not 0.0 <= self.wrongway_factor <= 1.0:
             raise UserError(f"--reward.wrongway-factor must be in [0, 1], got {self.wrongway_factor}")
+        terms = self.terms.items() if isinstance(self.terms, dict) else self.terms
+        object.__setattr__(self, "terms", tuple((str(name), float(w)) for name, w in terms))
+        if len({name for name, _ in self.terms}) != len(self.terms):
+            raise UserError(f"--reward.terms names a term twice: {self.terms}")
+
+    def to_dict(self) -> dict:
+        """The fields, without `terms` when none: the records made before it existed stay the same."""
+        out = asdict(self)
+        if not self.terms:
+            del out["terms"]
+        else:
+            out["terms"] = dict(self.terms)
+        return out
 
 
 def ends_at_failure(form: RewardForm | str) -> bool:

@@ -2,19 +2,31 @@
 
 `RewardConfig` (sim/reward.py, without torch so that the CLI can name it) declares the forms and
 weights; `Simulator.step` (sim/env.py) gathers one step's `StepFacts` and adds `step_reward` to
-the step. A new reward term is a line in `step_reward` (and a `StepFacts` field if it needs a
-fact the step does not gather yet), with its weight in RewardConfig.
+the step.
+
+A new reward term joins by one module: a function (RewardConfig, StepFacts) -> (B,) registered
+with `@reward_term("name")`, weighed by `--reward.terms name=w` (RewardConfig.terms; in a config
+file `[reward.terms]`). The module is imported by the code that uses it, or named in its package's
+entry points (group `ecd.reward_terms`, loaded when a simulator first checks its terms). A term
+that needs a fact the step does not gather yet adds a StepFacts field here. tests/test_reward_terms.py
+adds one.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from importlib import import_module
+from importlib.metadata import entry_points
 
 import torch
 
 from sim.choices import ProgressForm, RewardForm
+from sim.errors import UserError
 from sim.protocol import ARRIVAL_THRESHOLDS
 from sim.reward import RewardConfig
+
+ENTRY_POINTS = "ecd.reward_terms"
 
 
 @dataclass(frozen=True)
@@ -32,11 +44,42 @@ class StepFacts:
     progress_after: torch.Tensor  # P(t): the same after it
 
 
+Term = Callable[[RewardConfig, "StepFacts"], torch.Tensor]  # (config, facts) -> (B,)
+REWARD_TERMS: dict[str, Term] = {}
+_LOADED: list[bool] = []  # whether the entry points were imported
+
+
+def reward_term(name: str) -> Callable[[Term], Term]:
+    """Register a reward term under `name` (RewardConfig.terms weighs it)."""
+
+    def add(fn: Term) -> Term:
+        if REWARD_TERMS.get(name, fn) is not fn:
+            raise ValueError(f"reward term {name!r} is registered twice")
+        REWARD_TERMS[name] = fn
+        return fn
+
+    return add
+
+
+def check_terms(r: RewardConfig) -> None:
+    """Refuse a configuration that weighs a term no module registered (before any step is run)."""
+    if r.terms and not _LOADED:
+        _LOADED.append(True)
+        for ep in entry_points(group=ENTRY_POINTS):
+            import_module(ep.value.split(":")[0])
+    unknown = [name for name, _ in r.terms if name not in REWARD_TERMS]
+    if unknown:
+        known = ", ".join(sorted(REWARD_TERMS)) or "none"
+        raise UserError(f"--reward.terms: unknown reward term {unknown[0]!r} (registered: {known})")
+
+
 def step_reward(r: RewardConfig, f: StepFacts) -> torch.Tensor:
     """(B,) the reward of one step (RewardConfig's docstring defines every term)."""
     reward = carl_reward(r, f) if r.form is RewardForm.CARL else speed_reward(r, f)
     if r.w_progress:
         reward = reward + r.w_progress * progress_reward(r, f)
+    for name, weight in r.terms:
+        reward = reward + weight * REWARD_TERMS[name](r, f)
     return reward
 
 

@@ -383,7 +383,7 @@ def test_a_30000_point_store_works_through_every_stage(womd_scenario_sample, tmp
 
 
 def test_a_damaged_scenario_is_reported_as_one(sample_bytes):
-    from pipeline.store.ingest_jobs import decode_record
+    from pipeline.womd.record_formats import decode_record
 
     with pytest.raises(InputError, match="not a well-formed Scenario proto"):
         decode_record(sample_bytes[:5000], "x", None)

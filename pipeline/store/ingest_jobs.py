@@ -34,9 +34,9 @@ from pipeline.util.atomic import WriteError, atomic_path, remove_stale_temps, wr
 from pipeline.util.input_error import InputError, RecordLocation
 from pipeline.util.provenance import code_version, fingerprint
 from pipeline.util.workers import worker_context, worker_init
-from pipeline.womd.capacity import SCENARIO_DEFAULT_CAPACITY, WOMD_CAPACITIES, check_capacity, fit_roadgraph
-from pipeline.womd.features import WomdScenario, decode_scenario, fallback_scenario_id
-from pipeline.womd.scenario_proto import decode_scenario_proto, is_scenario_proto
+from pipeline.womd.capacity import WOMD_CAPACITIES, check_capacity
+from pipeline.womd.features import fallback_scenario_id
+from pipeline.womd.record_formats import decode_record
 from pipeline.womd.tfrecord import Compression, RecordSpan, expand_sources, open_records, read_span, scan_records
 
 MANIFEST = "manifest.json"
@@ -220,16 +220,6 @@ def _units(scans: list[tuple[int, str, list[RecordSpan], InputError | None]], pe
 def _reject(location: RecordLocation, err: InputError) -> dict:
     return {"file": location.path, "record": location.record, "offset": location.offset,
             "feature": err.feature, "error": err.reason}  # fmt: skip
-
-
-def decode_record(data: bytes, fallback_id: str, roadgraph_points: int | None) -> tuple[WomdScenario, str]:
-    """A record, tf.Example or Scenario proto (told apart by content) -> (scenario fitted to the
-    store's roadgraph capacity, format name)."""
-    if is_scenario_proto(data):
-        scenario = decode_scenario_proto(data, fallback_id)
-        return fit_roadgraph(scenario, roadgraph_points or SCENARIO_DEFAULT_CAPACITY), "scenario"
-    scenario = decode_scenario(data, fallback_id)
-    return (fit_roadgraph(scenario, roadgraph_points) if roadgraph_points else scenario), "tf_example"
 
 
 def process_unit(unit: Unit, cfg: IngestConfig) -> tuple[str, int, int]:

@@ -216,7 +216,7 @@ class PPOConfig:
     def to_dict(self) -> dict:
         """Every field, less those of LATER_FIELDS at their default: a configuration that does not use
         a lever added later has the fingerprint it had before the lever existed."""
-        d = asdict(self)
+        d = asdict(self) | {"reward": self.reward.to_dict()}
         for f in fields(self):
             if f.name in LATER_FIELDS and d[f.name] == f.default:
                 del d[f.name]

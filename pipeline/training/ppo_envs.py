@@ -117,5 +117,6 @@ class TrainingEnvs:
         self.slot_scenario = d["slot_scenario"].to(self.slot_scenario.device)
         self.sim = self.bank.simulator(self.slot_scenario)
         device = self.slot_scenario.device
-        saved = iter(d["state"][name].to(device) for name, _ in tree_items(self.state))  # by name, in field order
+        # by name, in field order; a state saved before the metric accumulators existed has none (M = 0 then)
+        saved = iter(d["state"].get(name, cur).to(device) for name, cur in tree_items(self.state))
         self.state = tree_map(lambda _: next(saved), self.state)

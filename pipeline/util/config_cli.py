@@ -93,6 +93,29 @@ def _is_tuple(kind: Any) -> bool:
     return typing.get_origin(kind) is tuple
 
 
+def _is_weights(kind: Any) -> bool:
+    """tuple[tuple[str, float], ...]: named weights (name=w,... on the command line, a table in a file)."""
+    return _is_tuple(kind) and typing.get_args(kind)[:1] == (tuple[str, float],)
+
+
+def _weights(value: Any, where: str) -> tuple[tuple[str, float], ...]:
+    """'a=1, b=0.5' or {'a': 1, 'b': 0.5} as (('a', 1.0), ('b', 0.5))."""
+    if isinstance(value, str):
+        pairs = [p.split("=", 1) for p in split_list(value)]
+        if any(len(p) != 2 for p in pairs):
+            raise InputError(f"{where}: expected name=weight,..., got {value!r}")
+        value = dict(pairs)
+    if not isinstance(value, dict):
+        raise ValueError
+    out = []
+    for name, w in value.items():
+        w = float(w)
+        if not math.isfinite(w):
+            raise InputError(f"{where}: the weight of {name!r} must be finite")
+        out.append((str(name), w))
+    return tuple(out)
+
+
 def knobs(cls: type, section: str, prefix: tuple[str, ...] = ()) -> list[Knob]:
     """The options of a configuration dataclass, nested dataclasses flattened."""
     hints = typing.get_type_hints(cls)
@@ -117,7 +140,9 @@ def _parameter(knob: Knob) -> inspect.Parameter:
     meta = knob.field.metadata
     kind = meta.get("cli_type", knob.kind)
     default = knob.default()
-    if _is_tuple(kind):  # a comma list on the command line
+    if _is_weights(kind):  # name=weight,... on the command line
+        kind, default = str, ",".join(f"{n}={_text(w)}" for n, w in default or ())
+    elif _is_tuple(kind):  # a comma list on the command line
         kind, default = str, (",".join(_text(v) for v in default) if default is not None else None)
     decl = knob.flag
     if kind is bool:
@@ -149,6 +174,8 @@ def _coerce(knob: Knob, value: Any, where: str) -> Any:
         raise InputError(f"{where}: {knob.key} cannot be null")
     kind = knob.field.metadata.get("cli_type", knob.kind)
     try:
+        if _is_weights(kind):
+            return _weights(value, where)
         if _is_tuple(kind):
             item = (typing.get_args(kind) or (str,))[0]
             if isinstance(value, str):
@@ -180,13 +207,14 @@ def _coerce(knob: Knob, value: Any, where: str) -> Any:
         raise InputError(f"{where}: {knob.key} = {value!r} is not {expected}") from None
 
 
-def _flat(values: dict, where: str, prefix: str = "") -> dict[str, Any]:
-    """{'reward': {'form': 'carl'}} and {'reward.form': 'carl'} as {'reward.form': 'carl'}."""
+def _flat(values: dict, tables: set[str], prefix: str = "") -> dict[str, Any]:
+    """{'reward': {'form': 'carl'}} and {'reward.form': 'carl'} as {'reward.form': 'carl'}; the keys
+    in `tables` (named weights) keep their table."""
     out = {}
     for key, value in values.items():
         key = prefix + str(key).replace("-", "_")
-        if isinstance(value, dict):
-            out |= _flat(value, where, key + ".")
+        if isinstance(value, dict) and key not in tables:
+            out |= _flat(value, tables, key + ".")
         else:
             out[key] = value
     return out
@@ -237,7 +265,7 @@ def config_values(path: Path, command: str, records: RecordReader | None, by_key
         if records is None:
             raise InputError(f"--config {path}: a run folder's record; ecd {command} takes config files only")
         values = records(values, path)
-    flat = _flat(values, str(path))
+    flat = _flat(values, {k for k, knob in by_key.items() if _is_weights(knob.kind)})
     unknown = sorted(set(flat) - set(by_key))
     if unknown:
         raise InputError(f"--config {path}: unknown key {unknown[0]!r} for ecd {command} (its keys are its options "
@@ -341,6 +369,9 @@ def option_values(obj: Any, base: Any | None = None, prefix: tuple[str, ...] = (
                 out[f.name] = inner
             continue
         if base is not None and value == getattr(base, f.name):
+            continue
+        if _is_weights(typing.get_type_hints(type(obj))[f.name]):
+            out[f.name] = dict(value)
             continue
         out[f.name] = (value.value if isinstance(value, Enum) else str(value) if isinstance(value, Path)
                        else list(value) if isinstance(value, tuple) else value)  # fmt: skip
