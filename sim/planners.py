@@ -21,6 +21,7 @@ tokenise the state. `sim.closed_loop.rollout` drives any of them.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Protocol
 
@@ -42,9 +43,6 @@ from sim.idm import (
 )
 from sim.scenario import DT
 
-REFERENCE_PLANNERS = ("expert", "constant-velocity", "idm")
-DEFAULT_DYNAMICS = {"expert": Dynamics.DELTA, "constant-velocity": Dynamics.BICYCLE, "idm": Dynamics.BICYCLE}
-
 
 class Planner(Protocol):
     name: str
@@ -54,6 +52,30 @@ class Planner(Protocol):
         ...
 
 
+# The planners `ecd eval --planners NAME` knows by name: NAME -> (its class or factory, called with the
+# dynamics; its own dynamics). A new one joins by one module: `@reference_planner("name", Dynamics.X)`
+# on its class (tests/test_planners.py adds one). Checkpoints are planners too, by their folder.
+REFERENCE_PLANNERS: dict[str, tuple[Callable[[Dynamics], Planner], Dynamics]] = {}
+
+
+def reference_planner(name: str, dynamics: Dynamics):
+    """Register a planner class (or factory) under `name`, acting by default with `dynamics`."""
+
+    def add(factory):
+        if REFERENCE_PLANNERS.get(name, (factory,))[0] is not factory:
+            raise ValueError(f"planner {name!r} is registered twice")
+        REFERENCE_PLANNERS[name] = (factory, dynamics)
+        return factory
+
+    return add
+
+
+def default_dynamics(name: str) -> Dynamics:
+    """A reference planner's own action space."""
+    return REFERENCE_PLANNERS[name][1]
+
+
+@reference_planner("expert", Dynamics.DELTA)
 class ExpertPlanner:
     def __init__(self, dynamics: Dynamics | str = Dynamics.DELTA) -> None:
         self.name, self.dynamics = "expert", Dynamics.parse(dynamics)
@@ -62,6 +84,7 @@ class ExpertPlanner:
         return sim.expert_action(state)
 
 
+@reference_planner("constant-velocity", Dynamics.BICYCLE)
 class ConstantVelocityPlanner:
     def __init__(self, dynamics: Dynamics | str = Dynamics.BICYCLE) -> None:
         self.name, self.dynamics = "constant-velocity", Dynamics.parse(dynamics)
@@ -75,6 +98,7 @@ class ConstantVelocityPlanner:
         return torch.stack([c * dx + s * dy, -s * dx + c * dy, torch.zeros_like(dx)], dim=-1)
 
 
+@reference_planner("idm", Dynamics.BICYCLE)
 class IdmPlanner:
     """IDM along the SDC's logged route (ecd's IDM conventions). With stop_at_end (the default) the
     route's end is a stop line: a second IDM term with the end as a lead at rest, without time
@@ -130,9 +154,5 @@ def make_planner(name: str, dynamics: Dynamics | str | None = None) -> Planner:
     """A reference planner by name; dynamics defaults to the planner's own (expert: delta)."""
     if name not in REFERENCE_PLANNERS:
         raise UserError(f"unknown planner {name!r}; expected one of {', '.join(REFERENCE_PLANNERS)} (or a checkpoint)")
-    dyn = Dynamics.parse(dynamics) if dynamics else DEFAULT_DYNAMICS[name]
-    if name == "expert":
-        return ExpertPlanner(dyn)
-    if name == "constant-velocity":
-        return ConstantVelocityPlanner(dyn)
-    return IdmPlanner(dyn)
+    factory, own = REFERENCE_PLANNERS[name]
+    return factory(Dynamics.parse(dynamics) if dynamics else own)

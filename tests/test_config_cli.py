@@ -182,7 +182,7 @@ def test_a_record_of_another_stage_is_refused(tmp_path):
     record = tmp_path / "config.json"
     record.write_text(json.dumps({"fingerprint": "x", "policy": "il", "config": {}, "code_version": {}}))
     res = runner.invoke(app, ["train", "ppo", "--config", str(record)])
-    assert res.exit_code == 2 and "not of a PPO run" in res.output
+    assert res.exit_code == 2 and "a record of ecd train il, not of ecd train ppo" in res.output
     res = runner.invoke(app, ["sample", "--config", str(record)])
     assert res.exit_code == 2 and "takes config files only" in res.output
 

@@ -137,8 +137,8 @@ def run_record_options(record: dict, path: Path) -> dict:
     """An IL run's config.json as `ecd train il`'s options: its configuration, its store and the
     tokens it trained on (with their layout); not its run folder (--out names the new one)."""
     if record.get("policy") != "il":
-        kind = record.get("policy", "non-training")
-        raise InputError(f"--config {path}: the record of a {kind} run, not of an IL run")
+        kind = f"ecd train {record['policy']}" if "policy" in record else "another stage"
+        raise InputError(f"--config {path}: a record of {kind}, not of ecd train il")
     config = {k: v for k, v in record["config"].items() if k not in ("raw_weights", "extra")}
     if record["config"].get("extra"):
         raise InputError(f"--config {path}: the run has extra settings ({record['config']['extra']}) no option sets")

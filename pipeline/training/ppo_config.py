@@ -239,6 +239,6 @@ def run_record_options(record: dict, path: Path) -> dict:
     """A PPO run's config.json as `ecd train ppo`'s options: its configuration and inputs (not its
     run folder: --out names the new one)."""
     if record.get("policy") != "ppo":
-        kind = record.get("policy", "non-training")
-        raise InputError(f"--config {path}: the record of a {kind} run, not of a PPO run")
+        kind = f"ecd train {record['policy']}" if "policy" in record else "another stage"
+        raise InputError(f"--config {path}: a record of {kind}, not of ecd train ppo")
     return {**record["config"], **{k: record[k] for k in ("store", "init", "split", "subset") if k in record}}
