@@ -42,7 +42,7 @@ valid objects, for one cheap distance pass.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from enum import StrEnum
 
 import torch
@@ -364,6 +364,34 @@ def find_leads_boxes(
     return _scatter_back(order, valid.shape[1], (has, gap, v_lead, lead), (0, 0, 0, -1))  # type: ignore[return-value]
 
 
+@dataclass(frozen=True)
+class _Boxes:
+    """The lead search's view of every object, each (B, A), or (P,) once gathered for pairs."""
+
+    x: torch.Tensor  # centre [m]
+    y: torch.Tensor
+    cos: torch.Tensor  # of the heading
+    sin: torch.Tensor
+    half_length: torch.Tensor  # [m]
+    half_width: torch.Tensor
+    radius: torch.Tensor  # bounding circle [m]
+    magnitude: torch.Tensor  # max(|x|, |y|) [m], for the rounding bound
+
+    @classmethod
+    def of(cls, xy, yaw, length, width) -> _Boxes:
+        x, y = xy[..., 0], xy[..., 1]
+        return cls(x, y, torch.cos(yaw), torch.sin(yaw), 0.5 * length, 0.5 * width, 0.5 * torch.hypot(length, width),
+                   torch.maximum(x.abs(), y.abs()))  # fmt: skip
+
+    def at(self, *index) -> _Boxes:
+        """The same fields at an index (e.g. `at(bi, slot)`: (P,) of pairs)."""
+        return _Boxes(*(getattr(self, f.name)[index] for f in fields(self)))
+
+    def gather(self, slots: torch.Tensor) -> _Boxes:
+        """(B, F) fields of the objects in `slots` (B, F)."""
+        return _Boxes(*(torch.gather(getattr(self, f.name), 1, slots) for f in fields(self)))
+
+
 def _find_leads_boxes(
     xy: torch.Tensor,
     yaw: torch.Tensor,
@@ -396,42 +424,60 @@ def _find_leads_boxes(
     """
     b, a = valid.shape
     points = math.floor(lookahead) + 1
-    dtype, dev = xy.dtype, xy.device
-    unit = torch.finfo(dtype).eps
-    cos, sin = torch.cos(yaw), torch.sin(yaw)
-    radius = 0.5 * torch.hypot(length, width)
-    x, y = xy[..., 0], xy[..., 1]
+    boxes = _Boxes.of(xy, yaw, length, width)
     # Followers compacted to the front (the objects stay in their compacted slots).
     nf = max(int(follower.sum(1).max()) if b else 0, 1)
     fslot = torch.argsort((~follower).to(torch.int8), dim=1, stable=True)[:, :nf]  # (B, F) slot of each follower
+    bi, fi, li = _corridor_pairs(boxes, valid, follower, fslot, length, width, lookahead)
+    fo = fslot[bi, fi]  # the follower's slot of each pair
+    first = _first_boxes(xy, yaw, length, width, boxes, bi, fi, fo, li, nf, lookahead)
+    return _leads(vel, bi, fo, li, first, b, a, points, xy.dtype)
+
+
+def _corridor_pairs(boxes: _Boxes, valid, follower, fslot, length, width, lookahead: float):
+    """1. Broad phase: the (scenario, follower index, object slot) triples (P,) whose object lies in
+    the corridor the follower's boxes sweep, widened by the object's radius and a margin."""
+    a, nf = valid.shape[1], fslot.shape[1]
+    points = math.floor(lookahead) + 1
+    x, y, radius = boxes.x, boxes.y, boxes.radius
+    unit = torch.finfo(x.dtype).eps
     is_f = torch.gather(follower, 1, fslot)
     # Error scale per scenario: coordinates' magnitude, the span of two boxes, the shortest side.
     seen = valid | follower
     zero, inf = torch.zeros_like(x), torch.full_like(x, math.inf)
-    mag = torch.where(seen, torch.maximum(x.abs(), y.abs()), zero).amax(1)  # (B,)
+    mag = torch.where(seen, boxes.magnitude, zero).amax(1)  # (B,)
     diag = torch.where(seen, 2.0 * radius, zero).amax(1)
     side = torch.where(seen, torch.minimum(length, width), inf).amin(1)
     eps_b = _slack_eps(mag + lookahead + 2.0 * diag, lookahead + 2.0 * diag, side, unit)  # (B,) >= any pair's eps
     margin = (1.01 * eps_b + 16.0 * unit * (mag + lookahead + diag + 1.0))[:, None]  # + the matmul's rounding
-    # 1. Broad phase: the corridor of the boxes, u along the follower's heading, n across it.
-    feat = torch.stack([x, y, cos, sin, 0.5 * length, 0.5 * width, radius, torch.maximum(x.abs(), y.abs())], -1)
-    fx, fy, fc, fsn, fl, fw = torch.gather(feat, 1, fslot[..., None].expand(-1, -1, feat.shape[-1])).unbind(-1)[:6]
+    # u along the follower's heading, n across it
+    f = boxes.gather(fslot)
     kmid = 0.5 * (points - 1)
-    nan = torch.full_like(fx, math.nan)  # rows of padding followers (and, below, invalid objects) never pass
-    axes = torch.cat([torch.stack([fc, fsn, torch.where(is_f, -(fc * fx + fsn * fy + kmid), nan)], -1),
-                      torch.stack([-fsn, fc, torch.where(is_f, fsn * fx - fc * fy, nan)], -1)], 1)  # fmt: skip
-    obj = torch.where(valid[..., None], torch.cat([xy, torch.ones_like(x)[..., None]], -1), math.nan)  # (B, A, 3)
-    dist = torch.bmm(axes, obj.transpose(1, 2)).abs_().sub_(torch.cat([kmid + fl, fw], 1)[..., None])  # (B, 2F, A)
+    nan = torch.full_like(f.x, math.nan)  # rows of padding followers (and, below, invalid objects) never pass
+    along = torch.stack([f.cos, f.sin, torch.where(is_f, -(f.cos * f.x + f.sin * f.y + kmid), nan)], -1)
+    across = torch.stack([-f.sin, f.cos, torch.where(is_f, f.sin * f.x - f.cos * f.y, nan)], -1)
+    axes = torch.cat([along, across], 1)  # (B, 2F, 3)
+    obj = torch.where(valid[..., None], torch.stack([x, y, torch.ones_like(x)], -1), math.nan)  # (B, A, 3)
+    half = torch.cat([kmid + f.half_length, f.half_width], 1)[..., None]  # (B, 2F, 1)
+    dist = torch.bmm(axes, obj.transpose(1, 2)).abs_().sub_(half)  # (B, 2F, A)
     inside = torch.maximum(dist[:, :nf], dist[:, nf:]) < (radius + margin)[:, None, :]  # (B, F, A)
     at = torch.nonzero(inside.view(-1))[:, 0]  # (cheaper than the (B, F, A) index triples)
     bi, fi, li = at // (nf * a), at // a % nf, at % a
-    fo = fslot[bi, fi]  # the follower's slot
-    keep = torch.nonzero((fo != li) & is_f[bi, fi] & valid[bi, li])[:, 0]
-    bi, fi, li, fo = bi[keep], fi[keep], li[keep], fo[keep]
-    # 2. Closed-form slacks of the boxes (K, P), in the follower's frame.
-    x0, y0, c, s, al, aw, r0, m0 = feat[bi, fo].t().contiguous()
-    x1, y1, cj, sj, jl, jw, r1, m1 = feat[bi, li].t().contiguous()
-    rx, ry = x1 - x0, y1 - y0
+    keep = torch.nonzero((fslot[bi, fi] != li) & is_f[bi, fi] & valid[bi, li])[:, 0]
+    return bi[keep], fi[keep], li[keep]
+
+
+def _first_boxes(xy, yaw, length, width, boxes: _Boxes, bi, fi, fo, li, nf: int, lookahead: float):
+    """(P,) the first of each pair's boxes k = 0..L that overlaps the object (L + 1: none):
+    2. closed-form separating-axis slacks of every box, in the follower's frame, decide the sure
+    hits and misses; 3. the corner-based test (`_box_hits`) the boxes in between that could still
+    be a follower's first."""
+    points = math.floor(lookahead) + 1
+    dtype, dev = xy.dtype, xy.device
+    unit = torch.finfo(dtype).eps
+    f, o = boxes.at(bi, fo), boxes.at(bi, li)
+    c, s, al, aw, cj, sj, jl, jw = f.cos, f.sin, f.half_length, f.half_width, o.cos, o.sin, o.half_length, o.half_width
+    rx, ry = o.x - f.x, o.y - f.y
     cd, sd = c * cj + s * sj, c * sj - s * cj  # cos, sin of the object's yaw relative to the follower's
     acd, asd = cd.abs(), sd.abs()
     k = torch.arange(points, dtype=dtype, device=dev)[:, None]
@@ -445,15 +491,16 @@ def _find_leads_boxes(
             aw + jl * asd + jw * acd - (ry * c - rx * s).abs(),  # follower's side (the same for every box)
         ),
     )  # (K, P)
-    pdiag = 2.0 * (r0 + r1)
+    pdiag = 2.0 * (f.radius + o.radius)
     side = torch.minimum(torch.minimum(al, aw), torch.minimum(jl, jw)) * 2.0
-    eps = _slack_eps(torch.maximum(m0, m1) + lookahead + pdiag, lookahead + pdiag, side, unit)
+    eps = _slack_eps(torch.maximum(f.magnitude, o.magnitude) + lookahead + pdiag, lookahead + pdiag, side, unit)
     # First sure hit and first possible hit per pair (points: none), as points - max((slack > t) * (points - k)).
     rev = torch.arange(points, 0, -1, dtype=torch.int16 if points < 2**15 else torch.long, device=dev)[:, None]
     sure = points - ((slack > eps) * rev).amax(0).long()  # (P,)
     poss = slack > -eps  # (K, P): not a sure miss
     ff = bi * nf + fi
-    bound = torch.full((b * nf,), points, dtype=torch.long, device=dev).scatter_reduce(0, ff, sure, reduce="amin")
+    bound = torch.full((xy.shape[0] * nf,), points, dtype=torch.long, device=dev)
+    bound = bound.scatter_reduce(0, ff, sure, reduce="amin")
     # The corner test decides the boxes that are neither sure hits nor sure misses, below the pair's first sure
     # hit and at most the follower's smallest sure hit (above that, no box can be the follower's first).
     upto = torch.minimum(sure, bound[ff] + 1)
@@ -461,10 +508,14 @@ def _find_leads_boxes(
     kk = torch.arange(points, device=dev)[:, None]
     ke, pe = torch.nonzero(poss[:, some] & (kk < upto[some]), as_tuple=True)
     pe = some[pe]
-    # 3. The corner-based test where the closed form cannot tell.
-    hit = _box_hits(xy, yaw, length, width, cos, sin, radius, bi[pe], fo[pe], li[pe], ke, lookahead)
-    first = sure.scatter_reduce(0, pe, torch.where(hit, ke, points), reduce="amin")  # first box that overlaps
-    # Per follower: the nearest first box; among the objects it hits, the slowest (ties: the lowest slot).
+    hit = _box_hits(xy, yaw, length, width, boxes.cos, boxes.sin, boxes.radius, bi[pe], fo[pe], li[pe], ke, lookahead)
+    return sure.scatter_reduce(0, pe, torch.where(hit, ke, points), reduce="amin")
+
+
+def _leads(vel, bi, fo, li, first, b: int, a: int, points: int, dtype):
+    """Per follower slot (B, A): the nearest first box and, among the objects it hits, the slowest
+    (ties: the lowest slot); (has_lead, gap, v_lead, lead slot)."""
+    dev = vel.device
     flat = bi * a + fo
     nearest = torch.full((b * a,), points, dtype=torch.long, device=dev)
     nearest = nearest.scatter_reduce(0, flat, first, reduce="amin")

@@ -74,7 +74,7 @@ def _write_run(run_dir: Path, rows: list[dict]) -> str:
 def test_the_reference_planners_are_the_simulators():
     from sim.planners import REFERENCE_PLANNERS
 
-    assert failures.REFERENCE_PLANNERS == REFERENCE_PLANNERS
+    assert tuple(REFERENCE_PLANNERS) == failures.REFERENCE_PLANNERS  # the built-in ones, by name
 
 
 # ------------------------------------------------------------------------------------ first failures

@@ -51,7 +51,7 @@ AFTER_ARRIVAL = " after arrival"
 KINDS = (OFFROAD, COLLISION, OFFROAD + AFTER_ARRIVAL, COLLISION + AFTER_ARRIVAL, LOW_PROGRESS, OK)
 NEVER = -1  # the step of what did not happen
 ALL, OTHER_FAMILY = "all", "other"
-# sim/planners.py's REFERENCE_PLANNERS, here without importing torch (tests/test_failures_report.py checks they agree)
+# sim/planners.py's built-in REFERENCE_PLANNERS by name, without torch (tests/test_failures_report.py checks)
 REFERENCE_PLANNERS = ("expert", "constant-velocity", "idm")
 DEFAULT_REFERENCE = "idm"
 GROUP = ("run", "planner", "dynamics", "agents", "setting")  # what one row group shares
