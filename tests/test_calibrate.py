@@ -15,16 +15,12 @@ from cli import app
 from pipeline.util.input_error import InputError
 from pipeline.workflows import calibrate as cal_module
 from pipeline.workflows import quickstart as qs_module
+from pipeline.workflows import quickstart_plan
 from pipeline.workflows.calibrate import Calibration, CalibrationError, calibrate
 from pipeline.workflows.costs import CALIBRATION_REFERENCE, Speed
-from pipeline.workflows.quickstart import (
-    PLAN_FRACTION,
-    Quickstart,
-    QuickstartConfig,
-    plan_for_budget,
-    scale_at,
-    scale_for_budget,
-)
+from pipeline.workflows.quickstart import Quickstart, QuickstartConfig
+from pipeline.workflows.quickstart_plan import plan_for_budget, scale_at, scale_for_budget
+from pipeline.workflows.replan import PLAN_FRACTION
 
 runner = CliRunner()
 
@@ -48,14 +44,15 @@ def test_the_plan_fills_the_budget_on_a_slower_and_a_faster_machine(budget):
     for plan in (ref, slow, fast):
         assert plan.total_s <= PLAN_FRACTION * budget * 60  # calibration included
         bigger = scale_at(plan.f * 1.05 + 0.01)  # a little more would not fit
-        assert sum(qs_module._estimates(bigger, plan.speed).values()) + plan.calibration_s > PLAN_FRACTION * budget * 60
+        more = sum(quickstart_plan.estimates(bigger, plan.speed).values()) + plan.calibration_s
+        assert more > PLAN_FRACTION * budget * 60
     for a, b in ((slow, ref), (ref, fast)):
         assert a.scale.train < b.scale.train and a.scale.k < b.scale.k and a.scale.ppo_steps < b.scale.ppo_steps
         assert a.scale.il_epochs <= b.scale.il_epochs and a.scale.val < b.scale.val
     assert ref.ppo_boost == slow.ppo_boost == fast.ppo_boost == 1.0
     # the slower machine's plan on the reference one would take about half its estimate
     assert slow.total_s == pytest.approx(sum(slow.estimates.values()) + 15.0)
-    assert sum(qs_module._estimates(slow.scale).values()) < 0.6 * sum(slow.estimates.values())
+    assert sum(quickstart_plan.estimates(slow.scale).values()) < 0.6 * sum(slow.estimates.values())
 
 
 def test_a_faster_ppo_spends_its_saving_on_env_steps():
@@ -223,7 +220,7 @@ def test_a_folder_from_before_the_il_recipes_keeps_the_papers(tmp_path):
     new = Quickstart(QuickstartConfig(tmp_path / "new", budget_minutes=8), lines.append, measure=measured)
     new.claim()
     assert new.scale.il_recipe == "path-clock-stop"
-    assert qs_module.IL_RECIPES[new.scale.il_recipe].replays.count == 2
+    assert quickstart_plan.IL_RECIPES[new.scale.il_recipe].replays.count == 2
     record = json.loads((tmp_path / "new" / "quickstart.json").read_text())
     from pipeline.util.provenance import fingerprint
 

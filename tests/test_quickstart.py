@@ -14,7 +14,8 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.util.input_error import InputError
 from pipeline.workflows import quickstart as qs_module
-from pipeline.workflows.quickstart import REFERENCE_MINUTES, Quickstart, QuickstartConfig, scale_for_budget
+from pipeline.workflows.quickstart import Quickstart, QuickstartConfig
+from pipeline.workflows.quickstart_plan import REFERENCE_MINUTES, scale_for_budget
 from pipeline.workflows.quickstart_report import pick_examples
 
 runner = CliRunner()

@@ -15,12 +15,15 @@ import pytest
 
 from pipeline.util.input_error import InputError
 from pipeline.workflows import quickstart as qs_module
+from pipeline.workflows import quickstart_plan
 from pipeline.workflows.calibrate import Calibration
 from pipeline.workflows.costs import CALIBRATION_REFERENCE
-from pipeline.workflows.quickstart import STAGE_NAMES, Quickstart, QuickstartConfig, first_sizes, parse_slow
+from pipeline.workflows.quickstart import Quickstart, QuickstartConfig, parse_slow
+from pipeline.workflows.quickstart_plan import STAGE_NAMES, first_sizes
 from pipeline.workflows.replan import (
     PLAN_FRACTION,
     REPLAN_ABOVE,
+    STAGE_SIZES,
     Floors,
     Replan,
     Sizes,
@@ -191,14 +194,12 @@ def test_a_run_slowed_mid_way_re_plans_and_ends_inside_the_budget(tmp_path, from
     assert qs.elapsed() <= budget, (qs.elapsed(), [r.line() for r in qs.replans()])
     made = qs.replans()
     # the first stage with sizes of its own after the slow one re-plans, after the stage just before it
-    first = next(n for n in STAGE_NAMES[k + 1 :] if n in qs_module.STAGE_SIZES)
+    first = next(n for n in STAGE_NAMES[k + 1 :] if n in STAGE_SIZES)
     assert made and made[0].after == STAGE_NAMES[STAGE_NAMES.index(first) - 1]
     assert any(line.startswith("re-plan after") for line in Faked.lines)
     # a stage's sizes are fixed when it starts: what it ran with is what its start record says
     for name, z in qs.ran.items():
-        assert qs.sizes_of(name) == replace(
-            qs.sizes(), **{f: getattr(z, f) for f in qs_module.STAGE_SIZES.get(name, ())}
-        )
+        assert qs.sizes_of(name) == replace(qs.sizes(), **{f: getattr(z, f) for f in STAGE_SIZES.get(name, ())})
     md = (qs.out / "stages" / "started" / "ppo.json").read_text()
     assert json.loads(md)["sizes"]["ppo_steps"] == qs.ran["ppo"].ppo_steps
 
@@ -240,7 +241,7 @@ def test_a_training_stage_gets_a_deadline_that_leaves_room_for_the_floors(tmp_pa
     qs._spent_before, qs._t0 = 0.0, qs.clock()
     later = ["ppo", "eval", "render", "report"]
     floor = qs.floor_sizes(["il-waypoints", *later])
-    est = qs_module._estimates(qs.scale, qs.plan.speed, floor)
+    est = quickstart_plan.estimates(qs.scale, qs.plan.speed, floor)
     seconds = qs._deadline_s("il-waypoints", later, 1.0)
     assert seconds == pytest.approx(0.97 * 1200 - sum(est[n] for n in later))
     assert floor.ppo_steps == 2 * ITERATION and floor.shifts == () and floor.il_waypoints_epochs == 1

@@ -226,7 +226,7 @@ def stage_blocks(qs, planned: dict, stages: dict, records: dict, ran: dict) -> l
 
 
 def write_report(qs) -> tuple[Path, Path]:
-    from pipeline.workflows.quickstart import IL_RECIPES
+    from pipeline.workflows.quickstart_plan import IL_RECIPES
 
     out = Path(qs.out)
     rows, names = summary_rows(qs)
