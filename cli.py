@@ -638,6 +638,19 @@ def quickstart(
 
 @app.command()
 @user_errors
+def migrate(
+    paths: Annotated[list[Path], typer.Argument(help="Folders (or records) written by an older ecd; walked.")],
+    dry_run: Annotated[bool, typer.Option(help="Say what would change; change nothing.")] = False,
+) -> None:
+    """Bring run folders, checkpoints and quickstarts of an older ecd to the current record formats
+    (pipeline/workflows/migrate.py): what each reader refuses, naming this command."""
+    from pipeline.workflows import migrate as stage
+
+    typer.echo(stage.report(stage.run(stage.MigrateConfig(tuple(paths), dry_run)), dry_run))
+
+
+@app.command()
+@user_errors
 def reproduce(
     store: StoreOpt = DEFAULT_STORE,
     out: Annotated[Path, typer.Option(help="Output directory (a re-run skips the finished steps).")] = Path(

@@ -31,7 +31,6 @@ from sim.errors import UserError
 
 FORMAT = "ecd-checkpoint"
 VERSION = 1
-_LEGACY_ACTION_SPACES = {"bicycle": Dynamics.BICYCLE, "waypoints": Dynamics.DELTA}  # format 1 before `dynamics`
 
 
 def save_checkpoint(path: Path, model: EasyChauffeur, layout: TokenLayout, info: dict, trainer: dict | None = None):
@@ -100,11 +99,9 @@ def read_config(path: Path) -> dict:
         raise UserError(f"{cfg_path}: corrupt checkpoint config ({exc})") from None
     if config.get("format") != FORMAT:
         raise UserError(f"{cfg_path}: not an ecd checkpoint (format {config.get('format')!r})")
-    legacy = config.pop("action_space", None)
-    if legacy is not None:
-        if legacy not in _LEGACY_ACTION_SPACES:
-            raise UserError(f"{cfg_path}: unknown action space {legacy!r}")
-        config["dynamics"] = _LEGACY_ACTION_SPACES[legacy].value
+    if "action_space" in config:  # format 1 before `dynamics`
+        raise UserError(f"{cfg_path}: a checkpoint of an older ecd (it records an action_space); run "
+                        f"`ecd migrate {path}` first")  # fmt: skip
     try:
         config["dynamics"] = Dynamics(config.get("dynamics"))
     except ValueError:

@@ -123,7 +123,9 @@ def test_the_plan_is_recorded_and_reused_on_a_rerun(tmp_path):
         other.claim()
 
 
-def test_a_folder_from_before_the_calibration_keeps_its_sizes(tmp_path):
+def test_a_folder_from_before_the_calibration_is_migrated_to_the_reference_machine(tmp_path):
+    """An uncalibrated quickstart.json (before issue 27) is refused naming `ecd migrate`, which
+    records the reference machine's rates at no cost: the sizes it ran with, speed 1 everywhere."""
     out = tmp_path / "old"
     out.mkdir()
     from dataclasses import asdict
@@ -131,10 +133,20 @@ def test_a_folder_from_before_the_calibration_keeps_its_sizes(tmp_path):
     from pipeline.util.provenance import fingerprint
 
     record = {"budget_minutes": 5.0, "scale": asdict(scale_for_budget(5.0))}
-    (out / "quickstart.json").write_text(json.dumps(record | {"fingerprint": fingerprint(record), "device": "cpu"}))
+    extra = {"fingerprint": fingerprint(record), "device": "cpu", "paths": {"out": str(out)}}
+    (out / "quickstart.json").write_text(json.dumps(record | extra))
+    qs = Quickstart(QuickstartConfig(out, budget_minutes=5.0), lambda line: None, measure=lambda: 1 / 0)
+    with pytest.raises(InputError, match="run `ecd migrate"):
+        qs.claim()
+    assert runner.invoke(app, ["migrate", str(out)]).exit_code == 0
     qs = Quickstart(QuickstartConfig(out, budget_minutes=5.0), lambda line: None, measure=lambda: 1 / 0)
     qs.claim()
-    assert qs.scale == scale_for_budget(5.0) and qs.plan.speed == Speed()
+    assert qs.scale == scale_for_budget(5.0) and qs.plan.speed == Speed() and qs.plan.calibration_s == 0.0
+    no_paths = tmp_path / "older"
+    no_paths.mkdir()
+    (no_paths / "quickstart.json").write_text(json.dumps(record | {"fingerprint": fingerprint(record)}))
+    res = runner.invoke(app, ["migrate", str(no_paths)])
+    assert res.exit_code == 2 and "cannot be migrated: start a new --out" in res.output
 
 
 def test_an_occupied_folder_is_refused_before_measuring(tmp_path):
@@ -213,9 +225,10 @@ def test_a_real_calibration_measures_every_rate():
     assert all(v == float(f"{v:.4g}") for v in c.rates().values())  # recorded as planned with
 
 
-def test_a_folder_from_before_the_il_recipes_keeps_the_papers(tmp_path):
-    """A quickstart.json whose scale has no il_recipe (made before issue 39) resumes with the
-    paper's layout on the log alone, the recipe its IL runs were made with; a new one gets path-clock-stop."""
+def test_a_folder_from_before_the_il_recipes_is_migrated_to_the_papers(tmp_path):
+    """A quickstart.json whose scale has no il_recipe (made before issue 39) is refused naming `ecd
+    migrate`, which records the paper's recipe (the one its IL runs were made with) under the same
+    fingerprint; it then resumes with it. A new one gets path-clock-stop."""
     lines: list[str] = []
     new = Quickstart(QuickstartConfig(tmp_path / "new", budget_minutes=8), lines.append, measure=measured)
     new.claim()
@@ -229,8 +242,14 @@ def test_a_folder_from_before_the_il_recipes_keeps_the_papers(tmp_path):
     old = tmp_path / "old"
     old.mkdir()
     (old / "quickstart.json").write_text(json.dumps(record))
+    with pytest.raises(InputError, match="run `ecd migrate"):
+        Quickstart(QuickstartConfig(old, budget_minutes=8), lines.append, measure=lambda: 1 / 0).claim()
+    res = runner.invoke(app, ["migrate", str(old)])
+    assert res.exit_code == 0 and "scale.il_recipe: paper" in res.output, res.output
+    assert json.loads((old / "quickstart.json").read_text())["fingerprint"] == record["fingerprint"]
     again = Quickstart(QuickstartConfig(old, budget_minutes=8), lines.append, measure=lambda: 1 / 0)
     again.claim()
     assert again.scale.il_recipe == "paper" and again.scale.train == new.scale.train
     # the paper's recipe costs IL less: no replays to tokenise and train on
     assert again.plan.estimates["il-bicycle"] < new.plan.estimates["il-bicycle"]
+    assert runner.invoke(app, ["migrate", str(old)]).output.startswith("nothing to migrate")

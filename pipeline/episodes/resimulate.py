@@ -28,7 +28,7 @@ from sim.closed_loop import Rollout, rollout
 from sim.config import SimConfig
 from sim.env import Simulator
 from sim.errors import UserError
-from sim.idm import IdmParams, legacy_params
+from sim.idm import IdmParams
 from sim.planners import REFERENCE_PLANNERS, Planner
 from sim.scenario import Scenario
 from sim.shift import ShiftConfig
@@ -110,14 +110,15 @@ def resimulate(
     (planner, the batch's rows) -> the planner that acts instead (one that acts the same, e.g. to look on)."""
     run_dir = Path(run_dir)
     reader = ScenarioStore(store_of(config, run_dir))
-    specs = {p.get("label"): p["name"] for p in config.get("planners", [])}  # rows older than planner_spec
     if any(p.get("sample_seed") is not None for p in config.get("planners", [])):
         raise InputError(f"{run_dir}: episodes of a sampled policy (ecd eval --sample) cannot be re-simulated one "
                          "by one (the draws follow the batches); render the evaluation without --sample")  # fmt: skip
     if config.get("reward"):
         raise InputError(f"{run_dir}: an evaluation with --reward ends episodes as training does; render one without")
-    idm = IdmParams(**config["idm"]) if "idm" in config else legacy_params()  # older runs: ecd's old IDM
-    protocol = Protocol.parse(config.get("protocol", Protocol.END_AT_ARRIVAL))  # older runs ended at arrival
+    if "idm" not in config or "protocol" not in config or any("planner_spec" not in r for r in rows):
+        raise InputError(f"{run_dir}: an evaluation of an older ecd (no IDM, protocol or planner_spec record); "
+                         f"run `ecd migrate {run_dir}` first")  # fmt: skip
+    idm, protocol = IdmParams(**config["idm"]), Protocol.parse(config["protocol"])
     extra = {
         (s["agents"], s["mode"], s["max_xy"], round(s["max_yaw_deg"], 6), s["seed"]): s for s in config["settings"]
     }
@@ -140,7 +141,7 @@ def resimulate(
                 mode=setting.shift.mode, max_xy=setting.shift.max_xy, max_yaw=setting.shift.max_yaw, seed=first["seed"],
                 sigma_fraction=s["sigma_fraction"], max_retries=s["max_retries"],
             ))  # fmt: skip
-        spec = first.get("planner_spec") or specs.get(planner_name, planner_name)
+        spec = first["planner_spec"]
         planner = resolve_planner(planner_of(spec, planner_name, run_dir), dynamics)
         sc = reader.load(config["split"], [m["scenario_id"] for m in members], device=device)
         sim_cfg = SimConfig(dynamics=dynamics, agents=agents, shift=setting.shift, idm=idm,

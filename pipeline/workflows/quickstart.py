@@ -35,9 +35,9 @@ progress line every PROGRESS_EVERY_S seconds.
 The stages are given absolute paths (the store, the checkpoints, the subset, the folders), so
 what they record (an eval's store and planners, PPO's init and subset) names the same folders
 from any working directory: `ecd render episodes OUT/eval/...` and `ecd report` work from
-anywhere, and find the folders again after OUT was moved (pipeline/render.py `locate`). Folders
-made before quickstart.json recorded "paths" keep the paths relative to their cwd that their
-stages' fingerprints hold, so they still resume.
+anywhere, and find the folders again after OUT was moved (pipeline/render.py `locate`). A folder of
+an older ecd is refused with one line (`ecd migrate OUT` brings forward those it can,
+pipeline/workflows/migrate.py).
 """
 
 from __future__ import annotations
@@ -121,15 +121,6 @@ class Stage:
     run: Callable[[], None]
 
 
-def _relative_paths(out: Path) -> bool:
-    """OUT was made before quickstart.json recorded "paths": its stages were given paths relative
-    to the cwd (their fingerprints hold them), so they are given the same ones again."""
-    try:
-        return "paths" not in json.loads((out / "quickstart.json").read_text())
-    except (OSError, ValueError, TypeError):
-        return False
-
-
 class _Ticker:
     """A running stage's progress callback: a line at most every PROGRESS_EVERY_S seconds (the
     stages call it per optimiser step, PPO iteration, episode batch, scenario). slow_by: from the
@@ -166,8 +157,7 @@ class Quickstart:
         self.slow = parse_slow(cfg.slow)
         self.measure = measure or (lambda: calibrate(cfg.device, QuickScale().ppo_envs))
         self.out = Path(cfg.out)
-        if not _relative_paths(self.out):
-            self.out = self.out.resolve()
+        self.out = self.out.resolve()
         self.store = self.out / "store"
         self.data = self.out / "data"
         self.calibration: Calibration | None = None
@@ -199,12 +189,16 @@ class Quickstart:
             old = json.loads(path.read_text())
             if old.get("budget_minutes") != budget:
                 raise _another_quickstart(self.out, old)
+            if "paths" not in old:
+                raise InputError(f"{self.out}: a quickstart made before ecd recorded its paths (its stages' records "
+                                 "hold paths relative to where it ran); start a new --out")  # fmt: skip
+            if "il_recipe" not in old.get("scale", {}) or "calibration" not in old:
+                raise InputError(f"{self.out}: a quickstart of an older ecd (no IL recipe or calibration record); "
+                                 f"run `ecd migrate {self.out}` first")  # fmt: skip
             try:
-                scale = QuickScale(**{"il_recipe": "paper", **old["scale"]})  # one made before the recipes: paper
+                scale = QuickScale(**old["scale"])
             except (KeyError, TypeError):
                 raise InputError(f"{path}: unreadable sizes ({old.get('scale')}); choose another --out") from None
-            if "calibration" not in old:  # made before the calibration: the reference machine's sizes
-                return Plan(budget, scale, estimates(scale), costs.Speed())
             self.calibration = cal = Calibration.from_dict(old["calibration"])
             self.say(f"calibration: as recorded in quickstart.json ({_fmt_s(cal.seconds)}): {cal.describe()}")
             speed = costs.Speed.measured(cal.rates())
