@@ -18,11 +18,6 @@ from typing import Annotated
 
 import typer
 from typer.core import TyperGroup
-
-try:  # the running command's context: click's, which typer depends on or (since 0.2x) vendors
-    from click import get_current_context
-except ImportError:
-    from typer._click.globals import get_current_context
 from typer.exceptions import TyperException
 
 from pipeline.episodes.eval_config import EvalConfig
@@ -37,7 +32,7 @@ from pipeline.training.il_config import run_record_options as il_run_options
 from pipeline.training.ppo_config import PPOConfig, PPOControl
 from pipeline.training.ppo_config import run_record_options as ppo_run_options
 from pipeline.util.atomic import WriteError, describe_write_error, write_errno
-from pipeline.util.config_cli import config_command
+from pipeline.util.config_cli import command_name, config_command
 from pipeline.util.defaults import (
     DEFAULT_COUNTS,
     DEFAULT_DATA,
@@ -119,8 +114,6 @@ IdmOpt = Annotated[IdmMode, typer.Option(help="Reactive agents: Waymax's IDM con
 ProtocolOpt = Annotated[
     Protocol, typer.Option(help="full-episode (the published numbers) or end-at-arrival (docs/evaluation.md).")
 ]
-ModelDynamicsOpt = Annotated[Dynamics, typer.Option(help="Action space: bicycle or delta (the paper's waypoints).")]
-SubsetOpt = Annotated[Path | None, typer.Option(help="Subset manifest (JSON with 'ids', or one id per line).")]
 IdsOpt = Annotated[str | None, typer.Option(help="Comma-separated scenario ids.")]
 LimitOpt = Annotated[int | None, typer.Option(min=0, help="At most this many.")]
 
@@ -142,12 +135,7 @@ def _how_to_go_on(command: str) -> tuple[str, str]:
 
 def _command_path(fn) -> str:
     """`ingest`, `train il`, `bench ingest`: the running command's path without the program name."""
-    ctx = get_current_context(silent=True)
-    names = []
-    while ctx is not None and ctx.parent is not None:
-        names.append(ctx.info_name or "")
-        ctx = ctx.parent
-    return " ".join(reversed(names)) or fn.__name__
+    return command_name() or fn.__name__
 
 
 def _torch_write_failure(exc: BaseException) -> bool:

@@ -8,13 +8,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from model.presets import LAYOUT_HELP, PRESETS, LayoutName, Preset
-from pipeline.util.config_cli import RUN_CONTROL, VALIDATION, opt
+from pipeline.util.config_cli import RUN_CONTROL, VALIDATION
 from pipeline.util.defaults import DEFAULT_STORE
 from pipeline.util.device import Device, resolve_device
 from pipeline.util.input_error import InputError
 from pipeline.util.replays import Replays
 from pipeline.util.stage_choices import DataMode, LossUnits, LrSchedule
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
+from sim.option_field import opt
 
 DEFAULT_WEIGHTS = {Dynamics.BICYCLE: (1.0, 5.0), Dynamics.DELTA: (1.0, 50.0, 50.0)}
 

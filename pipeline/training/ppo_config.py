@@ -10,12 +10,13 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from model.presets import BETA_PARAMS, BetaParam, Preset
-from pipeline.util.config_cli import RUN_CONTROL, VALIDATION, opt
+from pipeline.util.config_cli import RUN_CONTROL, VALIDATION
 from pipeline.util.defaults import DEFAULT_STORE
 from pipeline.util.device import Device, resolve_device
 from pipeline.util.input_error import InputError
 from pipeline.util.stage_choices import AnchorKL, Critic, GradClip, HeadInit, RewardScaling
 from sim.choices import Agents, Dynamics, IdmMode, Protocol
+from sim.option_field import opt
 from sim.reward import RewardConfig, ends_at_failure
 
 # Training scale per preset (the model's size comes from the init checkpoint and must match).

@@ -36,7 +36,6 @@ except ImportError:
 
 from pipeline.util.input_error import InputError
 from pipeline.util.parse import float_list, int_list, split_list
-from sim.option_field import opt  # noqa: F401  (the configurations' field, re-exported for pipeline's)
 
 CONFIG_SUFFIXES = (".toml", ".yaml", ".yml", ".json")
 
@@ -302,7 +301,8 @@ def _build(cls: type, values: dict[str, Any], prefix: tuple[str, ...], command: 
     return make(kwargs) if make is not None else cls(**kwargs)
 
 
-def _command_name() -> str:
+def command_name() -> str:
+    """`train ppo`, `bench ingest`: the running command's path without the program name ("" outside one)."""
     ctx = get_current_context(silent=True)
     names = []
     while ctx is not None and ctx.parent is not None:
@@ -332,7 +332,7 @@ def config_command(records: RecordReader | None = None):
 
         @functools.wraps(fn)
         def command(**kwargs):
-            ctx, name = get_current_context(), _command_name() or fn.__name__
+            ctx, name = get_current_context(), command_name() or fn.__name__
             path = kwargs.pop("config")
             values = {k.key: k.default() for k in all_knobs if "cli_default" in k.field.metadata}
             if path is not None:
