@@ -22,9 +22,9 @@ from typer.exceptions import TyperException
 
 from pipeline.episodes.eval_config import EvalConfig
 from pipeline.episodes.eval_config import run_record_options as eval_run_options
-from pipeline.sample import SampleConfig
 from pipeline.store.embed_config import EmbedConfig
 from pipeline.store.embed_config import plan_record_options as embed_plan_options
+from pipeline.store.sample_config import SampleConfig
 from pipeline.tokens.tokenise_config import TokeniseConfig
 from pipeline.tokens.tokenise_config import plan_record_options as token_plan_options
 from pipeline.training.il_config import ILConfig, RunControl

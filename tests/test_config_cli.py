@@ -15,8 +15,8 @@ from typer.testing import CliRunner
 
 from cli import app
 from pipeline.episodes.eval_config import EvalConfig
-from pipeline.sample import SampleConfig, SneSettings
 from pipeline.store.embed_config import EmbedConfig
+from pipeline.store.sample_config import SampleConfig, SneSettings
 from pipeline.tokens.tokenise_config import TokeniseConfig
 from pipeline.training.il_config import ILConfig, RunControl
 from pipeline.training.ppo_config import PPOConfig, PPOControl

@@ -34,8 +34,8 @@ from pathlib import Path
 from pipeline.embed import EmbedConfig
 from pipeline.evaluate import EvalConfig
 from pipeline.report import ReportConfig
-from pipeline.sample import SampleConfig
 from pipeline.store.loader import ScenarioStore
+from pipeline.store.sample_config import SampleConfig
 from pipeline.training.il_config import ILConfig, RunControl
 from pipeline.training.ppo_config import PPOControl, preset_config
 from pipeline.util.atomic import write_json_atomic
