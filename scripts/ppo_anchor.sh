@@ -16,7 +16,8 @@
 #             (the log replayed) on the validation scenarios, both settings
 #   il-report CLOCK=1 ilc-sS paired against il-sS (runs/anchor/report-ilc-vs-il-sS-AGENTS.md)
 #   ppo ARM   PPO-bicycle from il-sS (ilc-sS for clock-*) on k400 (or the arm's K), validated on held200 every 25
-#             iterations; ARM names the options on top of ecd's defaults (the `case` below) -> runs/anchor/ARM-sS
+#             iterations; scripts/configs/anchor/ARM.toml holds the arm's options on top of common.toml (what every
+#             arm shares) -> runs/anchor/ARM-sS
 #   eval ARM  each seed's ARM-sS/best on the validation scenarios, both agent settings
 #   shift ARM HEAVY Ego-Shifting (5 m, 20 deg, reactive) of each seed's IL start and ARM-sS/best
 #   report ARM paired reports against the IL start (runs/anchor/report-ARM-sS-AGENTS.md) and robustness-ARM-sS.md
@@ -35,10 +36,10 @@ start=il  # the IL start of ARM: il-sS, or ilc-sS (CLOCK=1 il, the path-clock la
 [[ $arm == clock-* ]] && start=ilc
 layout=path c=  # CLOCK=1: the path-clock layout, its tokens and IL runs suffixed -clock and c
 [ "${CLOCK:-0}" = 1 ] && layout=path-clock c=c
+C=scripts/configs/anchor  # the runs' configurations: il.toml; common.toml with ARM.toml on top (ppo ARM)
 il_train() {  # il_train TOKENS EPOCHS SEED OUT
-  finished $4 || $ECD train il --dynamics bicycle --store $S --preset fast --batch-size 128 --lr 5e-4 \
-    --lr-schedule cosine --epochs $2 --val-every 0 --seed $3 --layout $layout --tokens $1 --out $4 --device cpu \
-    $(resume_flag $4)
+  finished $4 || $ECD train il --config $C/il.toml --epochs $2 --seed $3 --layout $layout --tokens $1 --out $4 \
+    --device cpu $(resume_flag $4)
 }
 ev() {  # ev OUT [eval options...]
   local out=$1; shift
@@ -73,48 +74,18 @@ il-report)
       $ECD report $R/il-s$s-eval-$a $R/ilc-s$s-eval-$a --baseline il-bicycle:il-s$s --out $R/report-ilc-vs-il-s$s-$a
     done
   done ;;
-ppo)
-  # the reward whose return is the episode's AR[95:75] score: the levels passed, forfeited at the first failure (-1)
-  levels=(--reward.w-speed 0 --reward.w-offroad -1 --reward.w-collision -1 --reward.w-wrongway -1 --reward.w-progress 1 --reward.progress-form levels)
+ppo)  # ARM's options: scripts/configs/anchor/ARM.toml on top of common.toml (tests/test_config_cli.py checks that
+  # they give the configurations of the committed runs in results/anchor)
+  [ -f $C/$arm.toml ] && [ $arm != common ] && [ $arm != il ] || { echo "unknown arm $arm" >&2; exit 2; }
   for s in $SEEDS; do
     k=k400  # the K training scenarios
-    bc=(--bc-coef 1 --bc-tokens $S/tokens/train-bicycle-pool1400-dagger-ahead-s$s)  # IL round 2's rows of k400
-    case $arm in
-    recipe) opts=() ;;  # ecd's defaults (issue 28's recipe: anchor 1, lr 3e-5, bounded reward)
-    noanchor) opts=(--anchor-coef 0) ;;  # one lever: the KL anchor off
-    lr3e-4) opts=(--lr 3e-4 --target-kl 0.01) ;;  # the paper's learning rate inside a trust region
-    noanchor-ent0) opts=(--anchor-coef 0 --ent-coef 0) ;;  # the anchor off and no entropy bonus widening the spread
-    noanchor-levels) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") ;;  # ... and the metric as the reward
-    bc) opts=(--anchor-coef 0 --ent-coef 0 "${bc[@]}") ;;  # BC on the logged states of K in place of the anchor
-    meankl) opts=(--anchor-kl mean --ent-coef 0) ;;  # the anchor on the mean alone, the spread free
-    anneal) opts=(--anchor-anneal-steps 2000000) ;;  # the anchor annealed to 0 over 2 M env-steps
-    noanchor-levels-k1400) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") k=pool1400 ;;  # K = all 1,400
-    # the sampled policy close to its mean: a fifth of the spread, frozen
-    levels-narrow) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --init-std 0.1,0.001 --spread-lr 0) ;;
-    meankl-levels) opts=(--anchor-kl mean --ent-coef 0 "${levels[@]}") ;;  # the mean anchor with the levels reward
-    noanchor-carl) opts=(--anchor-coef 0 --ent-coef 0 --reward.form carl) ;;  # route progress gained, dense (CaRL)
-    noanchor-authors) opts=(--anchor-coef 0 --ent-coef 0 --reward.form authors) ;;  # -|v_log - v| per step, full episodes
-    kltarget) opts=(--anchor-target 0.05) ;;  # the recipe's anchor as a KL budget (its KL settles at ~0.011 nats)
-    # from the path-clock IL start (CLOCK=1 il): the time left and the pace it needs observed
-    clock-recipe) opts=() ;;
-    clock-noanchor-levels) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}") ;;
-    clock-lr3e-4) opts=(--lr 3e-4 --target-kl 0.01) ;;  # the paper's learning rate inside a trust region
-    # the spread frozen at its start (the unanchored runs' spread collapses, approx_kl rising as it does)
-    clock-noanchor-levels-frozen) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --spread-lr 0) ;;
-    # 4x the samples per update at the same minibatch count: a quarter of the gradient noise (a drift by diffusion?)
-    clock-noanchor-levels-big) opts=(--anchor-coef 0 --ent-coef 0 "${levels[@]}" --num-envs 1024 \
-      --minibatch-size 5120) ;;
-    # trained and selected with reactive agents, the setting with room above IL (collisions 10-11 %)
-    clock-reactive) opts=(--train-agents reactive --val-agents reactive) ;;
-    clock-reactive-meankl-levels) opts=(--train-agents reactive --val-agents reactive --anchor-kl mean --ent-coef 0 \
-      "${levels[@]}") ;;
-    *) echo "unknown arm $arm" >&2; exit 2 ;;
-    esac
+    [ $arm = noanchor-levels-k1400 ] && k=pool1400  # K = all 1,400
+    opts=()
+    [ $arm = bc ] && opts=(--bc-tokens $S/tokens/train-bicycle-pool1400-dagger-ahead-s$s)  # IL round 2's rows of K
     out=$R/$arm-s$s
     finished $out && continue
-    $ECD train ppo --preset fast --store $S --subset $R/$k.json --init $R/$start-s$s/checkpoint --out $out --seed $s \
-      --total-steps $STEPS --val-split train --val-subset $R/held200.json --val-every 25 --max-minutes $MAX_MINUTES \
-      --device cpu $(resume_flag $out) "${opts[@]}"
+    $ECD train ppo --config $C/common.toml --config $C/$arm.toml --subset $R/$k.json --init $R/$start-s$s/checkpoint \
+      --seed $s --total-steps $STEPS --max-minutes $MAX_MINUTES --out $out --device cpu $(resume_flag $out) "${opts[@]}"
   done ;;
 eval)
   for s in $SEEDS; do

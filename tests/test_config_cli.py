@@ -244,3 +244,36 @@ def _as_fields(options: dict) -> dict:
             out[key] = tuple(out[key])
     out["store"] = Path(out["store"])
     return out
+
+
+ANCHOR = Path(__file__).resolve().parents[1] / "scripts" / "configs" / "anchor"
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "anchor"
+ARMS = sorted(p.stem for p in ANCHOR.glob("*.toml") if p.stem not in ("common", "il"))
+
+
+@pytest.mark.parametrize("arm", ARMS)
+def test_the_experiment_configs_build_the_committed_runs(arm, monkeypatch):
+    """scripts/ppo_anchor.sh runs each arm from common.toml and ARM.toml: together with the script's
+    per-run options they give exactly the configuration its committed run recorded (seed 0)."""
+    record = json.loads((RESULTS / f"{arm}-s0" / "config.json").read_text())
+    seen = _ppo_stub(monkeypatch)
+    extra = ["--bc-tokens", record["config"]["bc_tokens"]] if record["config"].get("bc_tokens") else []
+    args = ["train", "ppo", "--config", str(ANCHOR / "common.toml"), "--config", str(ANCHOR / f"{arm}.toml"),
+            "--init", record["init"], "--subset", record["subset"], "--seed", "0", "--total-steps", "2000000",
+            "--device", "cpu", *extra]  # fmt: skip
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads(json.dumps(seen[0][0].to_dict())) == record["config"], arm  # as the fingerprint reads it
+
+
+def test_the_il_config_builds_the_committed_il_runs(monkeypatch):
+    from pipeline import train_il as stage
+
+    seen = _captured(monkeypatch, stage)
+    monkeypatch.setattr(stage, "report", lambda *a, **k: "")
+    for run, layout, epochs in (("il-s0", "path", 6), ("ilc-s0", "path-clock", 6), ("il1c-s0", "path-clock", 10)):
+        record = json.loads((RESULTS / run / "config.json").read_text())
+        args = ["train", "il", "--config", str(ANCHOR / "il.toml"), "--layout", layout, "--epochs", str(epochs),
+                "--tokens", record["tokens"], "--seed", "0", "--device", "cpu"]  # fmt: skip
+        assert runner.invoke(app, args).exit_code == 0
+        assert json.loads(json.dumps(seen[-1][0].to_dict())) == record["config"], run

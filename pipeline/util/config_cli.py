@@ -3,9 +3,9 @@
 A stage's configuration is a frozen dataclass whose fields carry their command-line help in their
 metadata (`opt`). `config_command` turns a command function whose parameters are such dataclasses
 into a Typer command with one option per field, named as the field (`--val-split`; a field of a
-nested dataclass as `--reward.w-progress`), plus `--config FILE`. The values come, last one wins,
-from: the dataclass defaults, the config file (TOML, YAML or JSON, keys as the fields, nested
-dataclasses as tables), and the options given on the command line. A run folder's config.json is a
+nested dataclass as `--reward.w-progress`), plus `--config FILE` (repeatable). The values come,
+last one wins, from: the dataclass defaults, the config files in order (TOML, YAML or JSON, keys
+as the fields, nested dataclasses as tables), and the options given on the command line. A run folder's config.json is a
 config file too, where the command names how to read it (`records`): `ecd train ppo --config
 runs/x/config.json --seed 1` re-runs runs/x with another seed. No torch here.
 """
@@ -156,9 +156,10 @@ def _parameter(knob: Knob) -> inspect.Parameter:
 
 CONFIG_OPTION = inspect.Parameter(
     "config", inspect.Parameter.KEYWORD_ONLY, default=None,
-    annotation=Annotated[Path | None, typer.Option(
+    annotation=Annotated[list[Path] | None, typer.Option(
         help="A config file (TOML, YAML or JSON; keys as the options without --, nested ones as tables), or a run "
-        "folder's config.json: its values, then the options given here (docs/cli.md).", rich_help_panel="Config")],
+        "folder's config.json; repeated, each over the one before; the options given here over all (docs/cli.md).",
+        rich_help_panel="Config")],
 )  # fmt: skip
 
 
@@ -333,9 +334,9 @@ def config_command(records: RecordReader | None = None):
         @functools.wraps(fn)
         def command(**kwargs):
             ctx, name = get_current_context(), command_name() or fn.__name__
-            path = kwargs.pop("config")
+            paths = kwargs.pop("config") or ()
             values = {k.key: k.default() for k in all_knobs if "cli_default" in k.field.metadata}
-            if path is not None:
+            for path in paths:  # each over the one before
                 values |= config_values(path, name, records, by_key)
             for k in all_knobs:
                 if ctx.get_parameter_source(k.name) not in (ParameterSource.DEFAULT, None):
