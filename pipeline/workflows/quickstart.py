@@ -61,10 +61,10 @@ from pipeline.workflows.quickstart_plan import (
     STAGE_NAMES,
     Plan,
     QuickScale,
-    _fmt_s,
     check_budget,
     estimates,
     first_sizes,
+    fmt_s,
     plan_for_budget,
 )
 from pipeline.workflows.replan import (
@@ -142,7 +142,7 @@ class _Ticker:
             return
         self.last = now
         share = f" ({100 * done / total:.0f} %)" if total else ""
-        self.say(f"    {self.stage}: {label}: {done:,}/{total:,}{share}, {_fmt_s(now - self.start)} in")
+        self.say(f"    {self.stage}: {label}: {done:,}/{total:,}{share}, {fmt_s(now - self.start)} in")
 
 
 class Quickstart:
@@ -200,7 +200,7 @@ class Quickstart:
             except (KeyError, TypeError):
                 raise InputError(f"{path}: unreadable sizes ({old.get('scale')}); choose another --out") from None
             self.calibration = cal = Calibration.from_dict(old["calibration"])
-            self.say(f"calibration: as recorded in quickstart.json ({_fmt_s(cal.seconds)}): {cal.describe()}")
+            self.say(f"calibration: as recorded in quickstart.json ({fmt_s(cal.seconds)}): {cal.describe()}")
             speed = costs.Speed.measured(cal.rates())
             recorded = old.get("plan") or {}
             return Plan(budget, scale, estimates(scale, speed), speed, cal.seconds, recorded.get("f"),
@@ -210,7 +210,7 @@ class Quickstart:
         self.say(f"calibration: measuring this machine ({self.cfg.device}): ingest, IL steps, PPO iterations, "
                  "closed-loop episodes")  # fmt: skip
         self.calibration = cal = self.measure()
-        self.say(f"calibration: {_fmt_s(cal.seconds)}: {cal.describe()}")
+        self.say(f"calibration: {fmt_s(cal.seconds)}: {cal.describe()}")
         return plan_for_budget(budget, cal)
 
     # ------------------------------------------------------------------ sizes and re-plans
@@ -516,12 +516,12 @@ class Quickstart:
         for i, stage in enumerate(stages, 1):
             head = f"[{i}/{len(stages)}] {stage.name}"
             if (prior := self.done(stage.name)) is not None:
-                self.say(f"{head}: done earlier ({_fmt_s(prior['seconds'])}), skipped")
+                self.say(f"{head}: done earlier ({fmt_s(prior['seconds'])}), skipped")
                 continue
             note = self._before_stage(stage, stages)
             est = self.estimates_now()
             left = self.pace * sum(est[n] for n in STAGE_NAMES[i - 1 :])
-            self.say(f"{head}: running (elapsed {_fmt_s(self.elapsed())}, about {_fmt_s(left)} left{note})")
+            self.say(f"{head}: running (elapsed {fmt_s(self.elapsed())}, about {fmt_s(left)} left{note})")
             start = self.clock()
             slow_by = self.slow[1] if self.slow and self.slow[0] == stage.name else 1.0
             self.tick = _Ticker(self.say, stage.name, slow_by)
@@ -532,10 +532,10 @@ class Quickstart:
             seconds = self.clock() - start
             record = {"seconds": round(seconds, 2)} | ({"cut": self.cut} if self.cut else {})
             write_json_atomic(self.out / "stages" / f"{stage.name}.json", record)
-            self.say(f"{head}: done in {_fmt_s(seconds)}" + "".join(f"; {c}" for c in self.cut))
+            self.say(f"{head}: done in {fmt_s(seconds)}" + "".join(f"; {c}" for c in self.cut))
         self.given = None
-        self.say(f"quickstart finished: {_fmt_s(self.elapsed())} with the calibration (plan "
-                 f"{_fmt_s(self.plan.total_s)}, budget {_fmt_s(self.cfg.budget_minutes * 60)}, "
+        self.say(f"quickstart finished: {fmt_s(self.elapsed())} with the calibration (plan "
+                 f"{fmt_s(self.plan.total_s)}, budget {fmt_s(self.cfg.budget_minutes * 60)}, "
                  f"{len(self.replans())} re-plans)")  # fmt: skip
         return self.out / "report.html"
 

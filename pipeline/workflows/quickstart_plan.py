@@ -33,7 +33,7 @@ class ILRecipe:
 # are about the optimiser steps of 10 epochs of the log alone and drive as well as 10 (the arm path-stop-e3).
 # "path-clock-stop" (docs/results.md, "The clock in the observation"): path-stop in the path-clock layout, where the
 # ego token holds the time left and the pace it needs.
-# "paper": the paper's layout on the log alone, the recipe of every quickstart.json without an il_recipe.
+# "paper": the paper's layout on the log alone (what `ecd migrate` records for a quickstart.json without one).
 STOP_REPLAYS = Replays(count=2, lead_max=20, stop_decel=4.0)  # path-stop's corrective replays
 IL_RECIPES = {
     "path-stop": ILRecipe(
@@ -135,11 +135,11 @@ class Plan:
                f"  speed against the reference machine: host {sp.host:.2f}, IL {sp.il:.2f}, PPO {sp.ppo:.2f}, "
                f"eval {sp.eval:.2f}" + (f"; PPO env-steps x{self.ppo_boost:.2f} (PPO faster than IL predicts)"
                                         if self.ppo_boost > 1 else "")]  # fmt: skip
-        out += [f"  {name:<13} {_fmt_s(sec):>7}" for name, sec in self.estimates.items()]
-        out.append(f"  {'estimate':<13} {_fmt_s(self.total_s):>7} (calibration {_fmt_s(self.calibration_s)} included) "
-                   f"of a {_fmt_s(self.budget_minutes * 60)} budget")  # fmt: skip
+        out += [f"  {name:<13} {fmt_s(sec):>7}" for name, sec in self.estimates.items()]
+        out.append(f"  {'estimate':<13} {fmt_s(self.total_s):>7} (calibration {fmt_s(self.calibration_s)} included) "
+                   f"of a {fmt_s(self.budget_minutes * 60)} budget")  # fmt: skip
         if self.total_s > self.budget_minutes * 60:
-            out.append(f"note: the smallest sizes need about {_fmt_s(self.total_s)} here, more than the budget")
+            out.append(f"note: the smallest sizes need about {fmt_s(self.total_s)} here, more than the budget")
         return out
 
 
@@ -200,6 +200,6 @@ def estimates(s: QuickScale, speed: costs.Speed | None = None, sizes: Sizes | No
     }  # fmt: skip
 
 
-def _fmt_s(seconds: float) -> str:
+def fmt_s(seconds: float) -> str:
     m, s = divmod(round(seconds), 60)
     return f"{m}m{s:02d}s" if m else f"{s}s"

@@ -109,13 +109,13 @@ class Replan:
 
     def line(self) -> str:
         head = (f"re-plan after {self.after}: the stages ran at {self.pace:.2f}x their estimates, projecting "
-                f"{_fmt_s(self.projected_s)} against a {_fmt_s(self.target_s / PLAN_FRACTION)} budget")  # fmt: skip
+                f"{fmt_s(self.projected_s)} against a {fmt_s(self.target_s / PLAN_FRACTION)} budget")  # fmt: skip
         cuts = ", ".join(self.changes()) or "nothing left to shrink"
         tail = "" if self.fits else "; the floors do not fit either: the stages left run at their floors"
-        return f"{head}: {cuts} (now {_fmt_s(self.planned_s)}){tail}"
+        return f"{head}: {cuts} (now {fmt_s(self.planned_s)}){tail}"
 
 
-def _fmt_s(seconds: float) -> str:
+def fmt_s(seconds: float) -> str:
     m, s = divmod(round(seconds), 60)
     return f"{m}m{s:02d}s" if m else f"{s}s"
 
