@@ -97,12 +97,33 @@ class OneLineErrors(TyperGroup):
         sys.exit(code if isinstance(code, int) else 0)
 
 
-app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, help="EasyChauffeur planning toolkit.")
-bench_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Benchmarks (results: docs/benchmarks.md).")
-render_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Pictures of scenarios and of episodes.")
+app = typer.Typer(
+    cls=OneLineErrors,
+    add_completion=False,
+    rich_markup_mode="markdown",
+    no_args_is_help=True,
+    help="EasyChauffeur planning toolkit.",
+)
+bench_app = typer.Typer(
+    add_completion=False,
+    rich_markup_mode="markdown",
+    no_args_is_help=True,
+    help="Benchmarks (results: docs/benchmarks.md).",
+)
+render_app = typer.Typer(
+    add_completion=False,
+    rich_markup_mode="markdown",
+    no_args_is_help=True,
+    help="Pictures of scenarios and of episodes.",
+)
 app.add_typer(bench_app, name="bench")
 app.add_typer(render_app, name="render")
-merge_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Join the shards of a sharded eval or embed.")
+merge_app = typer.Typer(
+    add_completion=False,
+    rich_markup_mode="markdown",
+    no_args_is_help=True,
+    help="Join the shards of a sharded eval or embed.",
+)
 app.add_typer(merge_app, name="merge")
 
 DeviceOpt = Annotated[Device, typer.Option(help="auto (cuda when available), cpu or cuda.")]
@@ -486,8 +507,7 @@ def tokenise(cfg: TokeniseConfig) -> None:
                f"{len(man['shards'])} shards")  # fmt: skip
 
 
-train_app = typer.Typer(
-    add_completion=False, no_args_is_help=True, help="Train the planner: `il` (behaviour cloning) or `ppo` (from an IL "
+train_app = typer.Typer(add_completion=False, rich_markup_mode="markdown", no_args_is_help=True, help="Train the planner: `il` (behaviour cloning) or `ppo` (from an IL "
     "checkpoint); single process or torchrun (DDP)."
 )  # fmt: skip
 app.add_typer(train_app, name="train")
