@@ -507,8 +507,9 @@ def tokenise(cfg: TokeniseConfig) -> None:
                f"{len(man['shards'])} shards")  # fmt: skip
 
 
-train_app = typer.Typer(add_completion=False, rich_markup_mode="markdown", no_args_is_help=True, help="Train the planner: `il` (behaviour cloning) or `ppo` (from an IL "
-    "checkpoint); single process or torchrun (DDP)."
+train_app = typer.Typer(
+    add_completion=False, rich_markup_mode="markdown", no_args_is_help=True,
+    help="Train the planner: `il` (behaviour cloning) or `ppo` (from an IL checkpoint); single process or torchrun (DDP).",
 )  # fmt: skip
 app.add_typer(train_app, name="train")
 
