@@ -509,7 +509,7 @@ def tokenise(cfg: TokeniseConfig) -> None:
 
 train_app = typer.Typer(
     add_completion=False, rich_markup_mode="markdown", no_args_is_help=True,
-    help="Train the planner: `il` (behaviour cloning) or `ppo` (from an IL checkpoint); single process or torchrun (DDP).",
+    help="Train the planner: `il` (behaviour cloning) or `ppo` (from an IL checkpoint); one process or torchrun.",
 )  # fmt: skip
 app.add_typer(train_app, name="train")
 
