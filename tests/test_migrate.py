@@ -53,6 +53,8 @@ def test_an_evaluation_of_before_issue_16_is_refused_then_migrated_and_re_simula
         pq.write_table(pq.read_table(t).drop_columns(["planner_spec"]), t)
     refused = runner.invoke(app, ["render", "episodes", str(out), "--limit", "1", "--out", str(tmp_path / "r")])
     assert refused.exit_code == 2 and f"run `ecd migrate {out}` first" in refused.output, refused.output
+    again = runner.invoke(app, ["eval", "--config", str(out / "config.json"), "--out", str(tmp_path / "again")])
+    assert again.exit_code == 2 and f"run `ecd migrate {out}` first" in again.output, again.output
     res = runner.invoke(app, ["migrate", str(out)])
     assert res.exit_code == 0 and f"migrated {2 + len(tables)} record(s)" in res.output, res.output
     migrated, rows = read_run(out)

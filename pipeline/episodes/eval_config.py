@@ -65,13 +65,15 @@ def run_record_options(record: dict, path: Path) -> dict:
 
     if "planners" not in record or "settings" not in record:
         raise InputError(f"--config {path}: not the record of an evaluation (no planners and settings)")
+    if "idm" not in record or "protocol" not in record:
+        raise InputError(f"--config {path}: an evaluation of an older ecd; run `ecd migrate {path.parent}` first")
     if record.get("shard"):
         raise InputError(f"--config {path}: the record of one shard; give the whole run's options")
     planners, settings = record["planners"], record["settings"]
     dynamics = {p["dynamics"] for p in planners}
     modes = [m for m in IdmMode if asdict(IdmParams.for_mode(m)) == record["idm"]]
     if not modes:
-        raise InputError(f"--config {path}: its IDM parameters are neither --idm set's (an older run)")
+        raise InputError(f"--config {path}: its IDM parameters are neither --idm set's (ecd's IDM of before issue 11)")
     first = settings[0]
     out = {
         "store": record["store"], "split": record["split"], "planners": [p["name"] for p in planners],
