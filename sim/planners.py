@@ -41,6 +41,7 @@ from sim.idm import (
     legacy_params,
     path_pose,
 )
+from sim.registry import Registry
 from sim.scenario import DT
 
 
@@ -55,24 +56,17 @@ class Planner(Protocol):
 # The planners `ecd eval --planners NAME` knows by name: NAME -> (its class or factory, called with the
 # dynamics; its own dynamics). A new one joins by one module: `@reference_planner("name", Dynamics.X)`
 # on its class (tests/test_planners.py adds one). Checkpoints are planners too, by their folder.
-REFERENCE_PLANNERS: dict[str, tuple[Callable[[Dynamics], Planner], Dynamics]] = {}
+REFERENCE_PLANNERS = Registry("planner")  # name -> (factory: Dynamics -> Planner, its own Dynamics)
 
 
-def reference_planner(name: str, dynamics: Dynamics):
+def reference_planner(name: str, dynamics: Dynamics) -> Callable:
     """Register a planner class (or factory) under `name`, acting by default with `dynamics`."""
 
     def add(factory):
-        if REFERENCE_PLANNERS.get(name, (factory,))[0] is not factory:
-            raise ValueError(f"planner {name!r} is registered twice")
-        REFERENCE_PLANNERS[name] = (factory, dynamics)
+        REFERENCE_PLANNERS.add(name, (factory, dynamics))
         return factory
 
     return add
-
-
-def default_dynamics(name: str) -> Dynamics:
-    """A reference planner's own action space."""
-    return REFERENCE_PLANNERS[name][1]
 
 
 @reference_planner("expert", Dynamics.DELTA)

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 from sim.choices import Protocol
+from sim.registry import Registry
 
 ARRIVAL_THRESHOLDS = (0.75, 0.80, 0.85, 0.90, 0.95)
 
@@ -79,16 +80,14 @@ class EpisodeMetric:
     protocols: tuple[Protocol, ...] = (Protocol.FULL_EPISODE, Protocol.END_AT_ARRIVAL)  # whose tables list it
 
 
-EPISODE_METRICS: dict[str, EpisodeMetric] = {}  # by episode column, in registration order
+EPISODE_METRICS = Registry("episode column")  # by episode column, in registration order
 
 
 def register_metric(m: EpisodeMetric) -> EpisodeMetric:
     """Add a metric (a column registered twice, or a built-in column, is refused)."""
-    built_in = {x.column for ms in _METRICS.values() for x in ms}
-    if m.metric.column in built_in or EPISODE_METRICS.get(m.metric.column, m) != m:
+    if m.metric.column in {x.column for ms in _METRICS.values() for x in ms}:
         raise ValueError(f"episode column {m.metric.column!r} is registered twice")
-    EPISODE_METRICS[m.metric.column] = m
-    return m
+    return EPISODE_METRICS.add(m.metric.column, m)
 
 
 def unregister_metric(column: str) -> None:

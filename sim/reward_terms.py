@@ -16,14 +16,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from importlib import import_module
-from importlib.metadata import entry_points
 
 import torch
 
 from sim.choices import ProgressForm, RewardForm
 from sim.errors import UserError
 from sim.protocol import ARRIVAL_THRESHOLDS
+from sim.registry import Registry
 from sim.reward import RewardConfig
 
 ENTRY_POINTS = "ecd.reward_terms"
@@ -45,28 +44,18 @@ class StepFacts:
 
 
 Term = Callable[[RewardConfig, "StepFacts"], torch.Tensor]  # (config, facts) -> (B,)
-REWARD_TERMS: dict[str, Term] = {}
-_LOADED: list[bool] = []  # whether the entry points were imported
+REWARD_TERMS = Registry("reward term", ENTRY_POINTS)  # name -> Term
 
 
 def reward_term(name: str) -> Callable[[Term], Term]:
     """Register a reward term under `name` (RewardConfig.terms weighs it)."""
-
-    def add(fn: Term) -> Term:
-        if REWARD_TERMS.get(name, fn) is not fn:
-            raise ValueError(f"reward term {name!r} is registered twice")
-        REWARD_TERMS[name] = fn
-        return fn
-
-    return add
+    return lambda fn: REWARD_TERMS.add(name, fn)
 
 
 def check_terms(r: RewardConfig) -> None:
     """Refuse a configuration that weighs a term no module registered (before any step is run)."""
-    if r.terms and not _LOADED:
-        _LOADED.append(True)
-        for ep in entry_points(group=ENTRY_POINTS):
-            import_module(ep.value.split(":")[0])
+    if r.terms:
+        REWARD_TERMS.load()
     unknown = [name for name, _ in r.terms if name not in REWARD_TERMS]
     if unknown:
         known = ", ".join(sorted(REWARD_TERMS)) or "none"

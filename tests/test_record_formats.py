@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from cli import app
 from pipeline.store.loader import ScenarioStore
 from pipeline.womd.features import decode_scenario
-from pipeline.womd.record_formats import RecordFormat, decode_record, formats, register, unregister
+from pipeline.womd.record_formats import FORMATS, RecordFormat, decode_record, formats, register
 from pipeline.womd.tfrecord import TFRecordWriter, iter_records
 
 MAGIC = b"TOY1"
@@ -30,7 +30,7 @@ runner = CliRunner()
 def toy_format():
     register(TOY)
     yield TOY
-    unregister(TOY.name)
+    del FORMATS[TOY.name]
 
 
 def _files(tmp_path):

@@ -21,13 +21,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from importlib import import_module
-from importlib.metadata import entry_points
 
 from pipeline.util.input_error import InputError
 from pipeline.womd.capacity import SCENARIO_DEFAULT_CAPACITY, fit_roadgraph
 from pipeline.womd.features import WomdScenario, decode_scenario
 from pipeline.womd.scenario_proto import decode_scenario_proto, is_scenario_proto
+from sim.registry import Registry
 
 ENTRY_POINTS = "ecd.record_formats"
 
@@ -41,30 +40,17 @@ class RecordFormat:
     priority: int = 0  # formats are tried lowest first
 
 
-_FORMATS: dict[str, RecordFormat] = {}
-_LOADED: list[bool] = []  # whether the entry points were imported
+FORMATS = Registry("record format", ENTRY_POINTS)  # by name
 
 
 def register(fmt: RecordFormat) -> RecordFormat:
     """Add a format (a name registered twice is refused: two modules would disagree on it)."""
-    known = _FORMATS.get(fmt.name)
-    if known is not None and known != fmt:
-        raise ValueError(f"record format {fmt.name!r} is registered twice")
-    _FORMATS[fmt.name] = fmt
-    return fmt
-
-
-def unregister(name: str) -> None:
-    _FORMATS.pop(name, None)
+    return FORMATS.add(fmt.name, fmt)
 
 
 def formats() -> list[RecordFormat]:
     """The registered formats in the order records are tested (the entry points' loaded first)."""
-    if not _LOADED:
-        _LOADED.append(True)
-        for ep in entry_points(group=ENTRY_POINTS):
-            import_module(ep.value.split(":")[0])
-    return sorted(_FORMATS.values(), key=lambda f: f.priority)
+    return sorted(FORMATS.load().values(), key=lambda f: f.priority)
 
 
 def format_of(data: bytes) -> RecordFormat:
