@@ -316,10 +316,8 @@ def save_and_validate(cfg: ILConfig, folder: RunFolder, learner: Learner, clock:
     every = max(cfg.val_every, 1)
     due = bool(cfg.val_every) and epoch_done and (clock.epoch % every == 0 or clock.epoch == cfg.epochs)
     if due or (cfg.val_every and stopped):
-        rng = rng_states(dist.device)  # validation draws nothing, but keep training's streams exact
         val = validate(learner.model, layout, folder.control.store, cfg.val_split, cfg.val_limit, cfg.val_agents,
                        cfg.val_idm, cfg.val_protocol, dist.device, "il")  # fmt: skip
-        set_rng_states(rng, dist.device)
         append_csv(out / "validation.csv", [{"epoch": epoch, "step": clock.step, "samples": clock.samples, **val}])
     trainer = {"optimizer": learner.opt.state_dict(), "epoch": clock.epoch, "epoch_step": clock.epoch_step,
                "step": clock.step, "samples": clock.samples, "rng": rng_states(dist.device)}  # fmt: skip

@@ -380,14 +380,10 @@ def resume(cfg: PPOConfig, folder: RunFolder, learner: Learner) -> Clock:
 
 
 def validate_policy(cfg: PPOConfig, folder: RunFolder, learner: Learner) -> dict:
-    """Closed-loop validation through the evaluator, outside the training RNG."""
-    device = folder.dist.device
-    rng = rng_states(device)
-    val = validate(learner.model, learner.layout, folder.store, cfg.val_split, cfg.val_limit, cfg.val_agents,
-                   cfg.val_idm, cfg.val_protocol, device, "ppo",
-                   Path(cfg.val_subset) if cfg.val_subset else None)  # fmt: skip
-    set_rng_states(rng, device)
-    return val
+    """Closed-loop validation through the evaluator (outside the training RNG)."""
+    return validate(learner.model, learner.layout, folder.store, cfg.val_split, cfg.val_limit, cfg.val_agents,
+                    cfg.val_idm, cfg.val_protocol, folder.dist.device, "ppo",
+                    Path(cfg.val_subset) if cfg.val_subset else None)  # fmt: skip
 
 
 def validate_start(cfg: PPOConfig, folder: RunFolder, learner: Learner) -> None:

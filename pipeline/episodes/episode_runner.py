@@ -8,12 +8,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pyarrow as pa
+import torch
 
 from model.planner import LearnedPlanner
 from pipeline.episodes.settings import Setting
 from pipeline.episodes.tables import summarize
 from pipeline.store.loader import ScenarioStore
 from pipeline.store.subset import subset_ids
+from pipeline.util.trainer_shared import rng_states, set_rng_states
 from sim.choices import Agents, IdmMode, Protocol, RewardForm
 from sim.closed_loop import episode_flags, rollout
 from sim.config import SimConfig
@@ -100,10 +102,13 @@ def validate(
 ) -> dict:
     """A trainer's closed-loop validation: the model's acting head on the first `limit` scenarios
     of `split` (all when None), or of a subset manifest of it (`subset`: e.g. held-out training
-    scenarios), unshifted; the protocol's metrics rounded to 4 digits, episodes."""
+    scenarios), unshifted; the protocol's metrics rounded to 4 digits, episodes. Outside the
+    training RNG: validation draws nothing, but the trainer's streams come back exactly as they were."""
     reader = ScenarioStore(store)
     ids = subset_ids(reader.ids(split), subset, split, store)
     ids = ids[:limit] if limit else ids
+    rng = rng_states(torch.device(device))
     table = run_episodes(reader, split, ids, LearnedPlanner(model, layout, name), Setting(agents, ShiftConfig()), 64,
                          str(device), idm=IdmParams.for_mode(idm), protocol=protocol)  # fmt: skip
+    set_rng_states(rng, torch.device(device))
     return {m: round(e.value, 4) for m, e in summarize(table, protocol).items()} | {"episodes": table.num_rows}
