@@ -356,26 +356,22 @@ def config_command(records: RecordReader | None = None):
     return decorate
 
 
-def option_values(obj: Any, base: Any | None = None, prefix: tuple[str, ...] = ()) -> dict[str, Any]:
-    """A configuration as a config file's nested table: every option field (those equal to `base`'s
-    left out, when given), enums as their values, tuples as lists, paths as text."""
+def option_values(obj: Any) -> dict[str, Any]:
+    """A configuration as a config file's nested table: every option field, enums as their values,
+    tuples as lists (named weights as a table), paths as text."""
+    hints = typing.get_type_hints(type(obj))
     out: dict[str, Any] = {}
     for f in fields(obj):
         if not f.metadata.get("option", True):
             continue
         value = getattr(obj, f.name)
         if is_dataclass(value):
-            inner = option_values(value, getattr(base, f.name) if base is not None else None, (*prefix, f.name))
-            if inner:
-                out[f.name] = inner
-            continue
-        if base is not None and value == getattr(base, f.name):
-            continue
-        if _is_weights(typing.get_type_hints(type(obj))[f.name]):
+            out[f.name] = option_values(value)
+        elif _is_weights(hints[f.name]):
             out[f.name] = dict(value)
-            continue
-        out[f.name] = (value.value if isinstance(value, Enum) else str(value) if isinstance(value, Path)
-                       else list(value) if isinstance(value, tuple) else value)  # fmt: skip
+        else:
+            out[f.name] = (value.value if isinstance(value, Enum) else str(value) if isinstance(value, Path)
+                           else list(value) if isinstance(value, tuple) else value)  # fmt: skip
     return out
 
 
