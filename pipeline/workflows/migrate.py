@@ -102,9 +102,9 @@ def _evaluation(path: Path, record: dict, dry_run: bool) -> list[str]:
     specs = {p.get("label"): p["name"] for p in record["planners"]}
     tables = [path.parent / "episodes.parquet", *sorted((path.parent / "runs").glob("*/episodes.parquet"))]
     for table_path in (t for t in tables if t.is_file()):
-        table = pq.read_table(table_path)
-        if "planner_spec" in table.column_names:
+        if "planner_spec" in pq.read_schema(table_path).names:  # current: only the footer is read
             continue
+        table = pq.read_table(table_path)
         names = [specs.get(p, p) for p in table.column("planner").to_pylist()]
         at = table.column_names.index("planner") + 1
         table = table.add_column(at, "planner_spec", pa.array(names, pa.string()))
